@@ -1,0 +1,285 @@
+"""The ``flowverify`` command: parses arguments and calls the library. Nothing else lives here.
+
+Bad input prints one line, ``flowverify: error: <file>: <entry>: <problem>``, and exits with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+from pathlib import Path
+
+from flowverify.errors import InputError
+
+EXIT_BAD_INPUT = 2
+
+
+def _cat_ids(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cat-ids must be comma-separated integers, got {text!r}") from None
+    if not ids:
+        raise argparse.ArgumentTypeError("--cat-ids is empty")
+    return ids
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _split_spec(spec: str) -> tuple[str, str | None]:
+    """'path/to/FILE.json:0.9' -> ('path/to/FILE.json', '0.9'); the last colon separates."""
+    path, sep, rest = spec.rpartition(":")
+    if not sep or not path:
+        return spec, None
+    return path, rest
+
+
+def _add_eval_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cat-ids", type=_cat_ids, default=None, help="categories to evaluate, e.g. 1004,1005 (default: all with ground truth)")
+    p.add_argument("--iou", type=float, default=0.5, help="IoU threshold for a true positive (default 0.5)")
+    p.add_argument("--max-dets", type=int, default=100, help="detections kept per image and category (default 100)")
+
+
+def _eval_config(args):
+    from flowverify.evaluate import EvalConfig
+
+    return EvalConfig(iou=args.iou, max_dets=args.max_dets, cat_ids=args.cat_ids)
+
+
+def _load_tables(dets, specs: list[str], need_threshold: bool, default_grid=None):
+    """Score files with their threshold (rerank, ablate) or threshold grid (tune)."""
+    from flowverify.formats import load_scores
+
+    tables, thresholds = [], []
+    for spec in specs:
+        path, rest = _split_spec(spec)
+        if rest is None and need_threshold:
+            raise InputError(f"--score needs FILE:THRESHOLD, got {spec!r}")
+        try:
+            values = _floats(rest) if rest is not None else default_grid
+        except argparse.ArgumentTypeError as exc:
+            raise InputError(f"--score {spec!r}: {exc}") from None
+        if need_threshold and len(values) != 1:
+            raise InputError(f"--score {spec!r}: give exactly one threshold")
+        tables.append(load_scores(path, dets))
+        thresholds.append(values[0] if need_threshold else values)
+    names = [t.name for t in tables]
+    if len(set(names)) != len(names):
+        raise InputError(f"score files need distinct file names (their stem names the test), got {names}")
+    return tables, thresholds
+
+
+def _markdown_table(header: list[str], rows: list[list]) -> str:
+    def fmt(v):
+        return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _csv_text(header: list[str], rows: list[list]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def cmd_evaluate(args) -> int:
+    from flowverify.evaluate import CocoEvaluator
+    from flowverify.formats import load_detections, load_ground_truth
+
+    gt = load_ground_truth(args.gt)
+    config = _eval_config(args)
+    results = []
+    for path in args.dets:
+        dets = load_detections(path, gt)
+        results.append((path, CocoEvaluator(gt, dets, config).evaluate(), len(dets)))
+    if args.pr_plot:
+        from flowverify.evaluate.pr_plot import plot_pr_curves
+
+        plot_pr_curves([(Path(p).stem, r) for p, r, _ in results], args.pr_plot)
+    if args.json:
+        objs = [dict(detections=p, **r.to_json(gt.category_names)) for p, r, _ in results]
+        print(json.dumps(objs[0] if len(objs) == 1 else objs, indent=2))
+    else:
+        rows = [[Path(p).name, r.map, r.max_precision, n] for p, r, n in results]
+        print(_markdown_table(["detections", "mAP", "max precision", "#detections"], rows), end="")
+        dropped = results[0][1].dropped
+        if dropped:
+            print(f"(dropped categories without ground truth: {dropped})")
+    return 0
+
+
+def cmd_simobj(args) -> int:
+    import numpy as np
+
+    from flowverify.formats import load_detections, write_scores
+    from flowverify.verify import SimObjConfig, simobj_scores
+
+    if args.viewpoints < 1:
+        raise InputError(f"--viewpoints must be >= 1, got {args.viewpoints}")
+    dets = load_detections(args.dets)
+    values = simobj_scores(dets, SimObjConfig(iou=args.iou, isolated=args.isolated))
+    write_scores(args.output, dets, np.repeat(values[:, None], args.viewpoints, axis=1))
+    print(f"wrote SimObj for {len(dets)} detections to {args.output}")
+    return 0
+
+
+def cmd_rerank(args) -> int:
+    from flowverify.formats import load_detections, write_json_atomic
+    from flowverify.verify import Criterion, rerank
+
+    dets = load_detections(args.dets)
+    tables, thresholds = _load_tables(dets, args.score, need_threshold=True)
+    records = rerank(dets, [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)])
+    write_json_atomic(args.output, records)
+    n_pass = sum(1 for r in records if r["verified"])
+    print(f"{n_pass} of {len(records)} detections pass; wrote {args.output}")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from flowverify.evaluate import CocoEvaluator
+    from flowverify.evaluate.search import Objective, grid_search
+    from flowverify.formats import load_detections, load_ground_truth, write_json_atomic, write_text_atomic
+
+    objective = Objective.parse(args.objective)
+    gt = load_ground_truth(args.gt)
+    dets = load_detections(args.dets, gt)
+    tables, grids = _load_tables(dets, args.score, need_threshold=False, default_grid=args.grid)
+    config = _eval_config(args)
+    evaluator = CocoEvaluator(gt, dets, config)
+    result = grid_search(evaluator, tables, grids, objective, jobs=args.jobs)
+    header = [*result.names, "map", "max_precision", "objective"]
+    rows = [[row[k] for k in header] for row in result.rows]
+    write_text_atomic(args.csv, _csv_text(header, rows))
+    best = result.best
+    summary = {
+        "objective": objective.label,
+        "best": {
+            "thresholds": {t.name: {"file": t.path, "threshold": best[t.name]} for t in tables},
+            "map": best["map"],
+            "max_precision": best["max_precision"],
+            "objective": best["objective"],
+            "rerank_args": [f"--score {t.path}:{best[t.name]:g}" for t in tables],
+        },
+        "base_detector": {"map": result.base.map, "max_precision": result.base.max_precision},
+        "config": {
+            "gt": args.gt,
+            "dets": args.dets,
+            "cat_ids": list(evaluator.cat_ids),
+            "iou": config.iou,
+            "max_dets": config.max_dets,
+            "grid": {t.name: list(g) for t, g in zip(tables, grids, strict=True)},
+            "settings": len(result.rows),
+        },
+    }
+    write_json_atomic(args.output, summary, indent=2)
+    thr = ", ".join(f"{t.name} > {best[t.name]:g}" for t in tables)
+    print(
+        f"best {objective.label} = {best['objective']:.4f} at {thr} (mAP {best['map']:.4f}, max precision "
+        f"{best['max_precision']:.4f}); base detector mAP {result.base.map:.4f}, max precision "
+        f"{result.base.max_precision:.4f}; {len(rows)} settings in {args.csv}"
+    )
+    return 0
+
+
+def cmd_ablate(args) -> int:
+    from flowverify.evaluate import CocoEvaluator
+    from flowverify.evaluate.search import ablation
+    from flowverify.formats import load_detections, load_ground_truth, write_text_atomic
+    from flowverify.verify import Criterion
+
+    gt = load_ground_truth(args.gt)
+    dets = load_detections(args.dets, gt)
+    tables, thresholds = _load_tables(dets, args.score, need_threshold=True)
+    criteria = [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)]
+    rows = ablation(CocoEvaluator(gt, dets, _eval_config(args)), criteria, jobs=args.jobs)
+    header = ["Method", "mAP", "max Precision"]
+    body = [[label, r.map, r.max_precision] for label, r in rows]
+    md = _markdown_table(header, body)
+    tests = ", ".join(f"{c.name} > {c.threshold:g}" for c in criteria)
+    md = f"Ablation on {Path(args.dets).name}; all tests: {tests}\n\n{md}"
+    if args.md:
+        write_text_atomic(args.md, md)
+    if args.csv:
+        write_text_atomic(args.csv, _csv_text(header, body))
+    print(md, end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("evaluate", help="COCO mAP and max precision under the paper's protocol")
+    p.add_argument("gt", help="COCO ground-truth JSON")
+    p.add_argument("dets", nargs="+", help="one or more COCO results JSON files (one row each)")
+    _add_eval_options(p)
+    p.add_argument("--json", action="store_true", help="print JSON with per-class figures")
+    p.add_argument("--pr-plot", metavar="FILE", help="write the PR curves as a PNG")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("simobj", help="SimObj (similar-object test) per detection, as a score file")
+    p.add_argument("dets", help="COCO results JSON")
+    p.add_argument("-o", "--output", required=True, help="score file to write")
+    p.add_argument("--iou", type=float, default=0.5, help="eta_iou: overlap above which another object competes")
+    p.add_argument("--viewpoints", type=int, default=1, help="repeat the value V times (default 1; broadcasts)")
+    p.add_argument("--isolated", choices=("score", "one"), default="score", help="value with no competitor (default: the detector score, as published)")
+    p.set_defaults(func=cmd_simobj)
+
+    p = sub.add_parser("rerank", help="rank detections that pass all tests above those that fail")
+    p.add_argument("dets", help="COCO results JSON")
+    p.add_argument("--score", action="append", required=True, metavar="FILE:THRESH", help="a score file and its threshold (pass: strictly above); repeat")
+    p.add_argument("-o", "--output", required=True, help="re-ranked results JSON")
+    p.set_defaults(func=cmd_rerank)
+
+    p = sub.add_parser("tune", help="grid search of thresholds on a validation set")
+    p.add_argument("gt", help="COCO ground-truth JSON of the validation set")
+    p.add_argument("dets", help="COCO results JSON")
+    p.add_argument("--score", action="append", required=True, metavar="FILE[:T1,T2,...]", help="a score file and its threshold grid (default --grid); repeat")
+    p.add_argument("--grid", type=_floats, default=(0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0), help="default thresholds per score (default 0,0.1,...,1)")
+    p.add_argument("--objective", default="map", help="map | max_precision | precision@R (default map)")
+    _add_eval_options(p)
+    p.add_argument("--csv", required=True, help="write the full grid here")
+    p.add_argument("-o", "--output", required=True, help="write the best setting here (JSON)")
+    p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser("ablate", help="drop each test in turn (paper appendix table)")
+    p.add_argument("gt", help="COCO ground-truth JSON")
+    p.add_argument("dets", help="COCO results JSON")
+    p.add_argument("--score", action="append", required=True, metavar="FILE:THRESH", help="a score file and its threshold; repeat")
+    _add_eval_options(p)
+    p.add_argument("--md", help="write the table as Markdown")
+    p.add_argument("--csv", help="write the table as CSV")
+    p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    p.set_defaults(func=cmd_ablate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"flowverify: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as exc:
+        print(f"flowverify: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Threshold grid search (``tune``) and ablation (``ablate``) over precomputed score files.
+
+Producing scores and scoring them are separate: the verification scores are computed once and
+written as score files; here every setting re-ranks the same detections and re-evaluates them
+with one prepared :class:`CocoEvaluator`. Settings are spread over processes (fork), each of
+which inherits the prepared evaluator.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing as mp
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowverify.evaluate.coco_eval import CocoEvaluator, EvalResult
+from flowverify.formats.scores import ScoreTable
+from flowverify.verify.rerank import Criterion, common_viewpoints, passes, rerank_scores
+
+DEFAULT_GRID = tuple(round(0.1 * i, 1) for i in range(11))
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What ``tune`` maximises: ``map``, ``max_precision`` or ``precision@R`` (precision at recall R)."""
+
+    kind: str
+    recall: float | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> Objective:
+        if text in ("map", "max_precision"):
+            return cls(text)
+        if text.startswith("precision@"):
+            try:
+                recall = float(text.split("@", 1)[1])
+            except ValueError:
+                recall = -1.0
+            if 0.0 <= recall <= 1.0:
+                return cls("precision_at_recall", recall)
+        raise ValueError(f"unknown objective {text!r}: use map, max_precision or precision@R with R in [0, 1]")
+
+    @property
+    def label(self) -> str:
+        return f"precision@{self.recall:g}" if self.kind == "precision_at_recall" else self.kind
+
+    def value(self, result: EvalResult) -> float:
+        if self.kind == "map":
+            return result.map
+        if self.kind == "max_precision":
+            return result.max_precision
+        return result.precision_at_recall(self.recall)
+
+
+def evaluate_criteria(evaluator: CocoEvaluator, criteria: list[Criterion]) -> EvalResult:
+    """Re-rank by the pass rule of ``criteria`` and evaluate (no criteria: the base detector)."""
+    scores = evaluator.dets.scores
+    if not criteria:
+        return evaluator.evaluate(scores)
+    return evaluator.evaluate(rerank_scores(scores, passes(criteria)))
+
+
+_STATE: dict = {}
+
+
+def _run_settings(chunk: list[tuple[float, ...]]) -> list[tuple[float, float]]:
+    evaluator, tables = _STATE["evaluator"], _STATE["tables"]
+    out = []
+    for thresholds in chunk:
+        criteria = [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)]
+        r = evaluate_criteria(evaluator, criteria)
+        out.append((r.map, r.max_precision, r.precision_at_recall(_STATE["recall"])))
+    return out
+
+
+def _parallel(settings: list, jobs: int, func) -> list:
+    """Run ``func`` over chunks of ``settings`` on ``jobs`` forked processes, in order."""
+    if jobs <= 1 or len(settings) < 2:
+        return func(settings)
+    size = max(1, -(-len(settings) // (jobs * 4)))
+    chunks = [settings[i : i + size] for i in range(0, len(settings), size)]
+    with mp.get_context("fork").Pool(jobs) as pool:
+        parts = pool.map(func, chunks)
+    return [row for part in parts for row in part]
+
+
+def default_jobs() -> int:
+    """Number of CPU cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+@dataclass
+class GridResult:
+    """Every setting of the grid with its figures, and the best one (first in grid order on ties)."""
+
+    names: list[str]
+    rows: list[dict]
+    best: dict
+    base: EvalResult
+
+
+def grid_search(
+    evaluator: CocoEvaluator,
+    tables: list[ScoreTable],
+    grids: Sequence[Sequence[float]],
+    objective: Objective,
+    jobs: int | None = None,
+) -> GridResult:
+    """Evaluate the pass rule at every combination of ``grids`` (one grid per table)."""
+    if len(tables) != len(grids) or not tables:
+        raise ValueError("give one threshold grid per score table, and at least one table")
+    common_viewpoints(tables)
+    names = [t.name for t in tables]
+    if len(set(names)) != len(names):
+        raise ValueError(f"score tables need distinct names, got {names}")
+    settings = list(itertools.product(*[tuple(float(v) for v in g) for g in grids]))
+    _STATE.update(evaluator=evaluator, tables=tables, recall=objective.recall or 0.0)
+    try:
+        figures = _parallel(settings, jobs or default_jobs(), _run_settings)
+    finally:
+        _STATE.clear()
+    rows = []
+    for thresholds, (m, mp_, p_at_r) in zip(settings, figures, strict=True):
+        row = dict(zip(names, thresholds, strict=True))
+        row.update(map=m, max_precision=mp_)
+        row["objective"] = {"map": m, "max_precision": mp_}.get(objective.kind, p_at_r)
+        rows.append(row)
+    best_index = int(np.argmax([r["objective"] for r in rows]))
+    return GridResult(names, rows, rows[best_index], evaluator.evaluate())
+
+
+def _run_ablation(chunk: list[list[int]]) -> list[EvalResult]:
+    evaluator, criteria = _STATE["evaluator"], _STATE["criteria"]
+    return [evaluate_criteria(evaluator, [criteria[i] for i in keep]) for keep in chunk]
+
+
+def ablation(
+    evaluator: CocoEvaluator, criteria: list[Criterion], jobs: int | None = None
+) -> list[tuple[str, EvalResult]]:
+    """Rows of the paper's ablation table: base detector, all tests, and all tests minus each one."""
+    n = len(criteria)
+    settings = [[], list(range(n))] + [[j for j in range(n) if j != i] for i in range(n)]
+    labels = ["Base detector", "All tests"] + [f"All tests - {c.name}" for c in criteria]
+    _STATE.update(evaluator=evaluator, criteria=criteria)
+    try:
+        results = _parallel(settings, jobs or default_jobs(), _run_ablation)
+    finally:
+        _STATE.clear()
+    return list(zip(labels, results, strict=True))

@@ -1,0 +1,244 @@
+"""COCO ground truth and detector results.
+
+Records
+-------
+GroundTruth
+    ``image_ids``: list, in file order (ints or strings, as in the file).
+    ``ann_*``: one entry per annotation. ``ann_boxes_xywh`` is ``[M x 4] float64`` in image pixels
+    (COCO ``[x, y, w, h]``, continuous coordinates); ``ann_area`` is the file's ``area`` (``w*h``
+    where absent); ``ann_iscrowd`` is ``[M] bool``.
+    ``category_names``: declared categories (``{id: name}``); ``category_ids`` adds the ids that
+    annotations use without declaring them (the published W-RGBD file does this).
+Detections
+    A detector's results: ``records`` keeps every input dict unchanged (extra fields preserved);
+    ``ids``, ``image_ids`` are lists, ``category_ids [N] int64``, ``boxes_xywh [N x 4] float64``,
+    ``scores [N] float64``. When no record has an ``id``, ids ``0..N-1`` in file order are assigned
+    (``ids_assigned``); a file where only some records have one is refused.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import numbers
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flowverify.errors import InputError, entry_label
+from flowverify.formats.atomic import read_json
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _hashable_id(value: Any) -> bool:
+    return _is_int(value) or isinstance(value, str)
+
+
+def check_box_xywh(bbox: Any, path: str, entry: str) -> list[float]:
+    """Return ``bbox`` as four floats, or raise: it must be four finite numbers with w, h > 0."""
+    if not isinstance(bbox, list | tuple) or len(bbox) != 4 or not all(_is_real(v) for v in bbox):
+        raise InputError(f"'bbox' must be [x, y, w, h] (4 numbers), got {bbox!r}", path, entry)
+    box = [float(v) for v in bbox]
+    if not all(math.isfinite(v) for v in box):
+        raise InputError(f"'bbox' has a non-finite value: {bbox!r}", path, entry)
+    if box[2] <= 0 or box[3] <= 0:
+        raise InputError(f"'bbox' width and height must be > 0, got w={box[2]:g} h={box[3]:g}", path, entry)
+    return box
+
+
+def _require(record: Any, keys: tuple[str, ...], path: str, entry: str) -> None:
+    if not isinstance(record, dict):
+        raise InputError(f"expected an object, got {type(record).__name__}", path, entry)
+    missing = [k for k in keys if k not in record]
+    if missing:
+        raise InputError(f"missing field(s) {', '.join(repr(k) for k in missing)}", path, entry)
+
+
+@dataclass
+class GroundTruth:
+    """COCO ground truth, validated (see the module docstring for the fields)."""
+
+    path: str
+    dataset: dict
+    image_ids: list
+    category_names: dict[int, str]
+    category_ids: set[int]
+    ann_ids: np.ndarray
+    ann_image_ids: list
+    ann_category_ids: np.ndarray
+    ann_boxes_xywh: np.ndarray
+    ann_area: np.ndarray
+    ann_iscrowd: np.ndarray
+    image_index: dict = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.image_index = {img: i for i, img in enumerate(self.image_ids)}
+
+
+def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
+    """Read and validate a COCO ground-truth file (images, annotations, optional categories)."""
+    path = str(path)
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise InputError("a COCO ground-truth file must be a JSON object", path)
+    for key in ("images", "annotations"):
+        if not isinstance(data.get(key), list):
+            raise InputError(f"missing list '{key}'", path)
+    image_ids: list = []
+    seen: set = set()
+    for i, img in enumerate(data["images"]):
+        entry = f"images {entry_label(i, img)}"
+        _require(img, ("id",), path, entry)
+        if not _hashable_id(img["id"]):
+            raise InputError(f"image 'id' must be an int or a string, got {img['id']!r}", path, entry)
+        if img["id"] in seen:
+            raise InputError(f"duplicate image id {img['id']!r}", path, entry)
+        seen.add(img["id"])
+        image_ids.append(img["id"])
+    names: dict[int, str] = {}
+    for i, cat in enumerate(data.get("categories", []) or []):
+        entry = f"categories {entry_label(i, cat)}"
+        _require(cat, ("id",), path, entry)
+        if not _is_int(cat["id"]):
+            raise InputError(f"category 'id' must be an int, got {cat['id']!r}", path, entry)
+        names[int(cat["id"])] = str(cat.get("name", cat["id"]))
+    anns = data["annotations"]
+    m = len(anns)
+    ann_ids = np.zeros(m, dtype=np.int64)
+    ann_cats = np.zeros(m, dtype=np.int64)
+    boxes = np.zeros((m, 4), dtype=np.float64)
+    areas = np.zeros(m, dtype=np.float64)
+    crowd = np.zeros(m, dtype=bool)
+    ann_images: list = []
+    seen_ann: set = set()
+    for i, ann in enumerate(anns):
+        entry = f"annotations {entry_label(i, ann)}"
+        _require(ann, ("id", "image_id", "category_id", "bbox"), path, entry)
+        if not _is_int(ann["id"]) or ann["id"] in seen_ann:
+            raise InputError(f"annotation 'id' must be a unique int, got {ann['id']!r}", path, entry)
+        seen_ann.add(ann["id"])
+        if ann["image_id"] not in seen:
+            raise InputError(f"unknown image_id {ann['image_id']!r}", path, entry)
+        if not _is_int(ann["category_id"]):
+            raise InputError(f"'category_id' must be an int, got {ann['category_id']!r}", path, entry)
+        boxes[i] = check_box_xywh(ann["bbox"], path, entry)
+        area = ann.get("area", boxes[i, 2] * boxes[i, 3])
+        if not _is_real(area) or not math.isfinite(area) or area < 0:
+            raise InputError(f"'area' must be a finite number >= 0, got {area!r}", path, entry)
+        areas[i] = area
+        crowd[i] = bool(ann.get("iscrowd", 0))
+        ann_ids[i] = ann["id"]
+        ann_cats[i] = ann["category_id"]
+        ann_images.append(ann["image_id"])
+    return GroundTruth(
+        path=path,
+        dataset=data,
+        image_ids=image_ids,
+        category_names=names,
+        category_ids=set(names) | {int(c) for c in ann_cats},
+        ann_ids=ann_ids,
+        ann_image_ids=ann_images,
+        ann_category_ids=ann_cats,
+        ann_boxes_xywh=boxes,
+        ann_area=areas,
+        ann_iscrowd=crowd,
+    )
+
+
+@dataclass
+class Detections:
+    """A detector's results, validated (see the module docstring for the fields)."""
+
+    path: str
+    records: list[dict]
+    ids: list
+    image_ids: list
+    category_ids: np.ndarray
+    boxes_xywh: np.ndarray
+    scores: np.ndarray
+    ids_assigned: bool = False
+    index: dict = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.index = {det_id: i for i, det_id in enumerate(self.ids)}
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def detections_from_records(records: list, path: str = "<detections>", gt: GroundTruth | None = None) -> Detections:
+    """Validate a list of COCO result dicts; with ``gt``, images and categories must be known to it."""
+    if not isinstance(records, list):
+        raise InputError("a detections file must be a JSON list of results", path)
+    n = len(records)
+    with_id = sum(1 for r in records if isinstance(r, dict) and "id" in r)
+    if 0 < with_id < n:
+        raise InputError(f"{with_id} of {n} detections have an 'id': give every detection one or none", path)
+    ids_assigned = with_id == 0
+    ids: list = []
+    image_ids: list = []
+    cats = np.zeros(n, dtype=np.int64)
+    boxes = np.zeros((n, 4), dtype=np.float64)
+    scores = np.zeros(n, dtype=np.float64)
+    seen: set = set()
+    for i, rec in enumerate(records):
+        entry = entry_label(i, rec)
+        _require(rec, ("image_id", "category_id", "bbox", "score"), path, entry)
+        det_id = i if ids_assigned else rec["id"]
+        if not _hashable_id(det_id):
+            raise InputError(f"'id' must be an int or a string, got {det_id!r}", path, entry)
+        if det_id in seen:
+            raise InputError(f"duplicate detection id {det_id!r}", path, entry)
+        seen.add(det_id)
+        if not _hashable_id(rec["image_id"]):
+            raise InputError(f"'image_id' must be an int or a string, got {rec['image_id']!r}", path, entry)
+        if not _is_int(rec["category_id"]):
+            raise InputError(f"'category_id' must be an int, got {rec['category_id']!r}", path, entry)
+        score = rec["score"]
+        if not _is_real(score) or not math.isfinite(score):
+            raise InputError(f"'score' must be a finite number, got {score!r}", path, entry)
+        boxes[i] = check_box_xywh(rec["bbox"], path, entry)
+        if gt is not None:
+            if rec["image_id"] not in gt.image_index:
+                raise InputError(f"image_id {rec['image_id']!r} is not in the ground truth {gt.path}", path, entry)
+            if int(rec["category_id"]) not in gt.category_ids:
+                raise InputError(
+                    f"category_id {rec['category_id']} is unknown to the ground truth {gt.path}", path, entry
+                )
+        ids.append(det_id)
+        image_ids.append(rec["image_id"])
+        cats[i] = rec["category_id"]
+        scores[i] = score
+    return Detections(path, records, ids, image_ids, cats, boxes, scores, ids_assigned)
+
+
+def load_detections(path: str | os.PathLike, gt: GroundTruth | None = None) -> Detections:
+    """Read and validate a COCO results file (``[{id, image_id, category_id, bbox, score}, ...]``)."""
+    path = str(path)
+    return detections_from_records(read_json(path), path, gt)
+
+
+def detections_to_records(dets: Detections, **columns: np.ndarray | list) -> list[dict]:
+    """Return copies of the input records with ``id`` filled in and ``columns`` set per detection.
+
+    The input records are never modified; each keyword gives one value per detection (numpy
+    scalars become plain Python numbers so the result serialises as JSON).
+    """
+    out = []
+    for i, rec in enumerate(dets.records):
+        new = copy.deepcopy(rec)
+        new["id"] = dets.ids[i]
+        for name, values in columns.items():
+            value = values[i]
+            new[name] = value.item() if isinstance(value, np.generic) else value
+        out.append(new)
+    return out

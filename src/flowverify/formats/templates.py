@@ -1,0 +1,69 @@
+"""Object template lists, in the schema of the authors' ``RGBD_N1_15vp.json``.
+
+``[{"category_id": int, "category_name": str, "image_files": [V paths], "mask_files": [V paths],
+"vp_names": [V str], "split": optional str}, ...]``. Paths are relative to a template root.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from flowverify.errors import InputError, entry_label
+from flowverify.formats.atomic import read_json
+from flowverify.formats.coco import _is_int
+
+
+@dataclass(frozen=True)
+class TemplateObject:
+    """One enrolled object: V template viewpoints with their masks."""
+
+    category_id: int
+    category_name: str
+    image_files: tuple[str, ...]
+    mask_files: tuple[str, ...]
+    vp_names: tuple[str, ...]
+    split: str | None = None
+
+    @property
+    def num_viewpoints(self) -> int:
+        return len(self.image_files)
+
+
+def load_templates(path: str | os.PathLike) -> list[TemplateObject]:
+    """Read and validate a template list; category ids are unique and each object has V >= 1."""
+    path = str(path)
+    data = read_json(path)
+    if not isinstance(data, list):
+        raise InputError("a template list must be a JSON list of objects", path)
+    objects: list[TemplateObject] = []
+    seen: set[int] = set()
+    for i, rec in enumerate(data):
+        entry = entry_label(i, rec)
+        keys = ("category_id", "category_name", "image_files", "mask_files", "vp_names")
+        if not isinstance(rec, dict):
+            raise InputError("expected an object", path, entry)
+        missing = [k for k in keys if k not in rec]
+        if missing:
+            raise InputError(f"missing field(s) {', '.join(repr(k) for k in missing)}", path, entry)
+        if not _is_int(rec["category_id"]) or rec["category_id"] in seen:
+            raise InputError(f"'category_id' must be a unique int, got {rec['category_id']!r}", path, entry)
+        seen.add(rec["category_id"])
+        lists = {k: rec[k] for k in ("image_files", "mask_files", "vp_names")}
+        for key, value in lists.items():
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise InputError(f"'{key}' must be a list of strings", path, entry)
+        sizes = {k: len(v) for k, v in lists.items()}
+        if len(set(sizes.values())) != 1 or sizes["image_files"] == 0:
+            raise InputError(f"image_files, mask_files and vp_names must have the same length >= 1, got {sizes}", path, entry)
+        objects.append(
+            TemplateObject(
+                category_id=int(rec["category_id"]),
+                category_name=str(rec["category_name"]),
+                image_files=tuple(rec["image_files"]),
+                mask_files=tuple(rec["mask_files"]),
+                vp_names=tuple(rec["vp_names"]),
+                split=rec.get("split"),
+            )
+        )
+    return objects

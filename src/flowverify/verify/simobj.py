@@ -1,0 +1,66 @@
+"""SimObj, the similar-object test (paper §4.1, test 1).
+
+For a detection D with detector confidence c(D), look for detections D' of *another* object in
+the same image that overlap D. SimObj(D) = min over those D' of max(0, c(D) - c(D')); the test is
+``SimObj > eta_diff`` (paper default 0.0).
+
+The authors' published scores (``SimObj_0.5.json``) differ from the paper's text in two ways,
+and the defaults follow the published scores, which they reproduce exactly:
+
+* overlap is IoU **strictly above** ``eta_iou`` with the legacy pixel convention (a box spans
+  ``w + 1`` by ``h + 1`` pixels, as in the Faster R-CNN code TDID builds on); the text says
+  "at least" and does not name a convention.
+* a detection with no such D' gets c(D), not 1 (``isolated="score"``); with ``eta_diff = 0`` both
+  pass whenever c(D) > 0. ``isolated="one"`` gives the text's value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowverify.formats.coco import Detections
+
+
+@dataclass(frozen=True)
+class SimObjConfig:
+    """``iou``: eta_iou, the overlap above which D' competes with D; ``isolated``: "score" | "one"."""
+
+    iou: float = 0.5
+    isolated: str = "score"
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.iou <= 1.0:
+            raise ValueError(f"SimObj iou must be in [0, 1], got {self.iou}")
+        if self.isolated not in ("score", "one"):
+            raise ValueError(f"SimObj isolated must be 'score' or 'one', got {self.isolated!r}")
+
+
+def box_iou_pixel(boxes_xywh: np.ndarray) -> np.ndarray:
+    """Pairwise IoU ``[N x N]`` of xywh boxes in the pixel convention (each box w+1 by h+1)."""
+    x1, y1 = boxes_xywh[:, 0], boxes_xywh[:, 1]
+    x2, y2 = x1 + boxes_xywh[:, 2], y1 + boxes_xywh[:, 3]
+    iw = np.minimum(x2[:, None], x2[None]) - np.maximum(x1[:, None], x1[None]) + 1
+    ih = np.minimum(y2[:, None], y2[None]) - np.maximum(y1[:, None], y1[None]) + 1
+    inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
+    area = (boxes_xywh[:, 2] + 1) * (boxes_xywh[:, 3] + 1)
+    return inter / (area[:, None] + area[None] - inter)
+
+
+def simobj_scores(dets: Detections, config: SimObjConfig = SimObjConfig()) -> np.ndarray:
+    """Return SimObj per detection, ``[N] float64``, aligned with ``dets``."""
+    out = np.empty(len(dets), dtype=np.float64)
+    by_image: dict = {}
+    for i, img in enumerate(dets.image_ids):
+        by_image.setdefault(img, []).append(i)
+    isolated = dets.scores if config.isolated == "score" else np.ones(len(dets))
+    for members in by_image.values():
+        idx = np.asarray(members)
+        s = dets.scores[idx]
+        cats = dets.category_ids[idx]
+        rival = (box_iou_pixel(dets.boxes_xywh[idx]) > config.iou) & (cats[:, None] != cats[None])
+        diff = np.where(rival, np.maximum(0.0, s[:, None] - s[None]), np.inf)
+        best = diff.min(axis=1)
+        out[idx] = np.where(rival.any(axis=1), best, isolated[idx])
+    return out

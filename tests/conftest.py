@@ -1,0 +1,24 @@
+"""Shared fixtures: the authors' published W-RGBD files and small generated COCO worlds."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+WRGBD_CATS = (1004, 1005, 1007, 1053, 1055, 1050, 1052, 1054, 1252)
+
+
+def shared_data_dir() -> Path:
+    """``$FLOWVERIFY_SHARED_DATA`` or ``../shared/data`` beside the repository."""
+    return Path(os.environ.get("FLOWVERIFY_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def wrgbd() -> Path:
+    path = shared_data_dir() / "wrgbd-published"
+    if not (path / "WRGBD_GT.json").exists():
+        pytest.skip(f"published W-RGBD data not found at {path} (set FLOWVERIFY_SHARED_DATA)")
+    return path

@@ -145,7 +145,7 @@ class CocoEvaluator:
         self.dropped = [c for c in cats if self.classes[c].num_gt == 0]
         if len(self.dropped) == len(cats):
             raise InputError("none of the evaluated categories has ground truth", gt.path)
-        zero_id = [c for c in cats if any(g.gt_id_zero.any() for g in self.classes[c].matchable.values())]
+        zero_id = sorted({int(c) for c in gt.ann_category_ids[gt.ann_ids == 0]} & set(cats))
         if zero_id:
             warnings.warn(
                 f"{gt.path}: an annotation with id 0 in categories {zero_id}; pycocotools (and so this "

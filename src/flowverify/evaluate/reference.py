@@ -35,6 +35,7 @@ def pycocotools_figures(gt_dataset: dict, results: list[dict], config: EvalConfi
         cats = list(config.cat_ids) if config.cat_ids is not None else sorted(
             {c["id"] for c in gt_dataset.get("categories", [])} | {a["category_id"] for a in gt_dataset["annotations"]}
         )
+        cats = sorted(set(cats))  # COCOeval sorts and dedupes catIds
         ev.params.catIds = cats
         ev.params.iouThrs = np.array([config.iou])
         # COCOeval sorts maxDets; the cap we report is wherever max_dets lands.

@@ -1,0 +1,57 @@
+import itertools
+import json
+
+import numpy as np
+import pytest
+from cocogen import random_world
+
+from flowverify.evaluate import CocoEvaluator
+from flowverify.evaluate.search import Objective, ablation, evaluate_criteria, grid_search
+from flowverify.formats.coco import detections_from_records, load_ground_truth
+from flowverify.formats.scores import ScoreTable
+from flowverify.verify import Criterion
+
+
+@pytest.fixture
+def world(tmp_path):
+    gt_dict, dets = random_world(21, n_images=15)
+    path = tmp_path / "gt.json"
+    path.write_text(json.dumps(gt_dict))
+    gt = load_ground_truth(path)
+    d = detections_from_records(dets, "dets", gt)
+    rng = np.random.default_rng(0)
+    tables = [ScoreTable(n, f"{n}.json", rng.uniform(size=(len(d), 3))) for n in ("a", "b")]
+    return CocoEvaluator(gt, d), tables
+
+
+@pytest.mark.parametrize("objective", ["map", "max_precision", "precision@0.5"])
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_grid_search_finds_the_brute_force_best(world, objective, jobs):
+    evaluator, tables = world
+    grids = [(0.0, 0.3, 0.6), (0.2, 0.8)]
+    obj = Objective.parse(objective)
+    result = grid_search(evaluator, tables, grids, obj, jobs=jobs)
+    assert len(result.rows) == 6
+    brute = []
+    for t in itertools.product(*grids):
+        r = evaluate_criteria(evaluator, [Criterion(tab, th) for tab, th in zip(tables, t, strict=True)])
+        brute.append((obj.value(r), t))
+    best_value = max(v for v, _ in brute)
+    first_best = next(t for v, t in brute if v == best_value)
+    assert result.best["objective"] == best_value
+    assert (result.best["a"], result.best["b"]) == first_best
+
+
+def test_ablation_rows(world):
+    evaluator, tables = world
+    rows = ablation(evaluator, [Criterion(tables[0], 0.5), Criterion(tables[1], 0.5)], jobs=2)
+    assert [label for label, _ in rows] == ["Base detector", "All tests", "All tests - a", "All tests - b"]
+    assert rows[0][1].map == evaluator.evaluate().map
+    only_b = evaluate_criteria(evaluator, [Criterion(tables[1], 0.5)])
+    assert rows[2][1].map == only_b.map
+
+
+@pytest.mark.parametrize("text", ["precision@1.5", "recall", "precision@x"])
+def test_bad_objective(text):
+    with pytest.raises(ValueError, match="unknown objective"):
+        Objective.parse(text)

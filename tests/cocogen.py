@@ -10,10 +10,14 @@ from __future__ import annotations
 import numpy as np
 
 
-def random_world(seed: int, n_images: int = 25, n_cats: int = 5, string_ids: bool = False, max_dets: int = 100):
+def random_world(
+    seed: int, n_images: int = 25, n_cats: int = 5, string_ids: bool = False, max_dets: int = 100
+):
     rng = np.random.default_rng(seed)
     image_ids = [f"img_{i:03d}" if string_ids else int(i + 1) for i in rng.permutation(n_images)]
-    images = [{"id": img, "width": 640, "height": 480, "file_name": f"{img}.jpg"} for img in image_ids]
+    images = [
+        {"id": img, "width": 640, "height": 480, "file_name": f"{img}.jpg"} for img in image_ids
+    ]
     cats = list(range(1, n_cats + 1))
     no_dets_cat = cats[-1]  # a class with ground truth but no detections
     no_gt_cat = cats[-2]  # a class with detections but no ground truth
@@ -25,14 +29,16 @@ def random_world(seed: int, n_images: int = 25, n_cats: int = 5, string_ids: boo
             cat = int(rng.choice([c for c in cats if c != no_gt_cat]))
             x, y = rng.uniform(0, 500), rng.uniform(0, 380)
             w, h = rng.uniform(8, 140), rng.uniform(8, 100)
-            anns.append({
-                "id": len(anns) + 1,
-                "image_id": img,
-                "category_id": cat,
-                "bbox": [x, y, w, h],
-                "area": w * h,
-                "iscrowd": int(rng.random() < 0.05),
-            })
+            anns.append(
+                {
+                    "id": len(anns) + 1,
+                    "image_id": img,
+                    "category_id": cat,
+                    "bbox": [x, y, w, h],
+                    "area": w * h,
+                    "iscrowd": int(rng.random() < 0.05),
+                }
+            )
     dets = []
     # a few images get more detections than the per-image cap
     crowded = set(rng.choice(len(image_ids), size=2, replace=False).tolist())
@@ -53,6 +59,18 @@ def random_world(seed: int, n_images: int = 25, n_cats: int = 5, string_ids: boo
             if cat == no_dets_cat:
                 continue
             score = float(rng.choice(score_pool)) if rng.random() < 0.5 else float(rng.uniform())
-            dets.append({"id": len(dets), "image_id": img, "category_id": cat, "bbox": [x, y, w, h], "score": score})
-    gt = {"images": images, "annotations": anns, "categories": [{"id": c, "name": f"c{c}"} for c in cats]}
+            dets.append(
+                {
+                    "id": len(dets),
+                    "image_id": img,
+                    "category_id": cat,
+                    "bbox": [x, y, w, h],
+                    "score": score,
+                }
+            )
+    gt = {
+        "images": images,
+        "annotations": anns,
+        "categories": [{"id": c, "name": f"c{c}"} for c in cats],
+    }
     return gt, dets

@@ -12,7 +12,7 @@ WRGBD_CATS = (1004, 1005, 1007, 1053, 1055, 1050, 1052, 1054, 1252)
 
 
 def shared_data_dir() -> Path:
-    """``$FLOWVERIFY_SHARED_DATA`` or ``../shared/data`` beside the repository."""
+    """``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the repository."""
     return Path(os.environ.get("FLOWVERIFY_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 

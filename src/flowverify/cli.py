@@ -21,7 +21,9 @@ def _cat_ids(text: str) -> tuple[int, ...]:
     try:
         ids = tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--cat-ids must be comma-separated integers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"--cat-ids must be comma-separated integers, got {text!r}"
+        ) from None
     if not ids:
         raise argparse.ArgumentTypeError("--cat-ids is empty")
     return ids
@@ -31,7 +33,9 @@ def _floats(text: str) -> tuple[float, ...]:
     try:
         return tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
 
 
 def _split_spec(spec: str) -> tuple[str, str | None]:
@@ -43,9 +47,21 @@ def _split_spec(spec: str) -> tuple[str, str | None]:
 
 
 def _add_eval_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cat-ids", type=_cat_ids, default=None, help="categories to evaluate, e.g. 1004,1005 (default: all with ground truth)")
-    p.add_argument("--iou", type=float, default=0.5, help="IoU threshold for a true positive (default 0.5)")
-    p.add_argument("--max-dets", type=int, default=100, help="detections kept per image and category (default 100)")
+    p.add_argument(
+        "--cat-ids",
+        type=_cat_ids,
+        default=None,
+        help="categories to evaluate, e.g. 1004,1005 (default: all with ground truth)",
+    )
+    p.add_argument(
+        "--iou", type=float, default=0.5, help="IoU threshold for a true positive (default 0.5)"
+    )
+    p.add_argument(
+        "--max-dets",
+        type=int,
+        default=100,
+        help="detections kept per image and category (default 100)",
+    )
 
 
 def _eval_config(args):
@@ -73,7 +89,9 @@ def _load_tables(dets, specs: list[str], need_threshold: bool, default_grid=None
         thresholds.append(values[0] if need_threshold else values)
     names = [t.name for t in tables]
     if len(set(names)) != len(names):
-        raise InputError(f"score files need distinct file names (their stem names the test), got {names}")
+        raise InputError(
+            f"score files need distinct file names (their stem names the test), got {names}"
+        )
     return tables, thresholds
 
 
@@ -151,7 +169,12 @@ def cmd_rerank(args) -> int:
 def cmd_tune(args) -> int:
     from flowverify.evaluate import CocoEvaluator
     from flowverify.evaluate.search import Objective, grid_search
-    from flowverify.formats import load_detections, load_ground_truth, write_json_atomic, write_text_atomic
+    from flowverify.formats import (
+        load_detections,
+        load_ground_truth,
+        write_json_atomic,
+        write_text_atomic,
+    )
 
     objective = Objective.parse(args.objective)
     gt = load_ground_truth(args.gt)
@@ -233,23 +256,54 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simobj", help="SimObj (similar-object test) per detection, as a score file")
     p.add_argument("dets", help="COCO results JSON")
     p.add_argument("-o", "--output", required=True, help="score file to write")
-    p.add_argument("--iou", type=float, default=0.5, help="eta_iou: overlap above which another object competes")
-    p.add_argument("--viewpoints", type=int, default=1, help="repeat the value V times (default 1; broadcasts)")
-    p.add_argument("--isolated", choices=("score", "one"), default="score", help="value with no competitor (default: the detector score, as published)")
+    p.add_argument(
+        "--iou",
+        type=float,
+        default=0.5,
+        help="eta_iou: overlap above which another object competes",
+    )
+    p.add_argument(
+        "--viewpoints", type=int, default=1, help="repeat the value V times (default 1; broadcasts)"
+    )
+    p.add_argument(
+        "--isolated",
+        choices=("score", "one"),
+        default="score",
+        help="value with no competitor (default: the detector score, as published)",
+    )
     p.set_defaults(func=cmd_simobj)
 
     p = sub.add_parser("rerank", help="rank detections that pass all tests above those that fail")
     p.add_argument("dets", help="COCO results JSON")
-    p.add_argument("--score", action="append", required=True, metavar="FILE:THRESH", help="a score file and its threshold (pass: strictly above); repeat")
+    p.add_argument(
+        "--score",
+        action="append",
+        required=True,
+        metavar="FILE:THRESH",
+        help="a score file and its threshold (pass: strictly above); repeat",
+    )
     p.add_argument("-o", "--output", required=True, help="re-ranked results JSON")
     p.set_defaults(func=cmd_rerank)
 
     p = sub.add_parser("tune", help="grid search of thresholds on a validation set")
     p.add_argument("gt", help="COCO ground-truth JSON of the validation set")
     p.add_argument("dets", help="COCO results JSON")
-    p.add_argument("--score", action="append", required=True, metavar="FILE[:T1,T2,...]", help="a score file and its threshold grid (default --grid); repeat")
-    p.add_argument("--grid", type=_floats, default=(0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0), help="default thresholds per score (default 0,0.1,...,1)")
-    p.add_argument("--objective", default="map", help="map | max_precision | precision@R (default map)")
+    p.add_argument(
+        "--score",
+        action="append",
+        required=True,
+        metavar="FILE[:T1,T2,...]",
+        help="a score file and its threshold grid (default --grid); repeat",
+    )
+    p.add_argument(
+        "--grid",
+        type=_floats,
+        default=(0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0),
+        help="default thresholds per score (default 0,0.1,...,1)",
+    )
+    p.add_argument(
+        "--objective", default="map", help="map | max_precision | precision@R (default map)"
+    )
     _add_eval_options(p)
     p.add_argument("--csv", required=True, help="write the full grid here")
     p.add_argument("-o", "--output", required=True, help="write the best setting here (JSON)")
@@ -259,7 +313,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ablate", help="drop each test in turn (paper appendix table)")
     p.add_argument("gt", help="COCO ground-truth JSON")
     p.add_argument("dets", help="COCO results JSON")
-    p.add_argument("--score", action="append", required=True, metavar="FILE:THRESH", help="a score file and its threshold; repeat")
+    p.add_argument(
+        "--score",
+        action="append",
+        required=True,
+        metavar="FILE:THRESH",
+        help="a score file and its threshold; repeat",
+    )
     _add_eval_options(p)
     p.add_argument("--md", help="write the table as Markdown")
     p.add_argument("--csv", help="write the table as CSV")

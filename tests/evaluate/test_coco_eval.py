@@ -3,12 +3,13 @@ import json
 
 import numpy as np
 import pytest
-from cocogen import random_world
 
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator, EvalConfig
 from flowverify.evaluate.reference import pycocotools_figures
 from flowverify.formats.coco import detections_from_records, load_ground_truth
+
+from cocogen import random_world
 
 
 def _ours(tmp_path, gt_dict, dets, config):
@@ -53,7 +54,9 @@ def test_rescored_matches_pycocotools_on_rescored_file(tmp_path):
     for _ in range(3):
         new = np.round(rng.uniform(size=len(dets)), 1)  # coarse: many ties
         rescored = [dict(d, score=float(s)) for d, s in zip(dets, new, strict=True)]
-        assert ev.evaluate(new).map == pytest.approx(pycocotools_figures(gt_dict, rescored)["map"], abs=1e-9)
+        assert ev.evaluate(new).map == pytest.approx(
+            pycocotools_figures(gt_dict, rescored)["map"], abs=1e-9
+        )
 
 
 def test_zero_annotation_id_quirk_is_reproduced(tmp_path):
@@ -77,7 +80,12 @@ def test_inputs_not_mutated(tmp_path):
 def test_perfect_detections_score_one(tmp_path):
     gt_dict, _ = random_world(5)
     dets = [
-        {"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 0.9}
+        {
+            "image_id": a["image_id"],
+            "category_id": a["category_id"],
+            "bbox": a["bbox"],
+            "score": 0.9,
+        }
         for a in gt_dict["annotations"]
         if not a["iscrowd"]
     ]

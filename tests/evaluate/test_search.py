@@ -3,13 +3,14 @@ import json
 
 import numpy as np
 import pytest
-from cocogen import random_world
 
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.search import Objective, ablation, evaluate_criteria, grid_search
 from flowverify.formats.coco import detections_from_records, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion
+
+from cocogen import random_world
 
 
 @pytest.fixture
@@ -34,7 +35,9 @@ def test_grid_search_finds_the_brute_force_best(world, objective, jobs):
     assert len(result.rows) == 6
     brute = []
     for t in itertools.product(*grids):
-        r = evaluate_criteria(evaluator, [Criterion(tab, th) for tab, th in zip(tables, t, strict=True)])
+        r = evaluate_criteria(
+            evaluator, [Criterion(tab, th) for tab, th in zip(tables, t, strict=True)]
+        )
         brute.append((obj.value(r), t))
     best_value = max(v for v, _ in brute)
     first_best = next(t for v, t in brute if v == best_value)
@@ -45,7 +48,12 @@ def test_grid_search_finds_the_brute_force_best(world, objective, jobs):
 def test_ablation_rows(world):
     evaluator, tables = world
     rows = ablation(evaluator, [Criterion(tables[0], 0.5), Criterion(tables[1], 0.5)], jobs=2)
-    assert [label for label, _ in rows] == ["Base detector", "All tests", "All tests - a", "All tests - b"]
+    assert [label for label, _ in rows] == [
+        "Base detector",
+        "All tests",
+        "All tests - a",
+        "All tests - b",
+    ]
     assert rows[0][1].map == evaluator.evaluate().map
     only_b = evaluate_criteria(evaluator, [Criterion(tables[1], 0.5)])
     assert rows[2][1].map == only_b.map

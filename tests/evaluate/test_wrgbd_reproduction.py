@@ -3,11 +3,12 @@
 import json
 
 import pytest
-from conftest import WRGBD_CATS
 
 from flowverify.evaluate import CocoEvaluator, EvalConfig
 from flowverify.evaluate.reference import pycocotools_figures
 from flowverify.formats import load_detections, load_ground_truth
+
+from conftest import WRGBD_CATS
 
 
 def test_table1_base_detector_row(wrgbd):
@@ -25,6 +26,8 @@ def test_agrees_with_pycocotools_on_published_files(wrgbd):
     config = EvalConfig(cat_ids=WRGBD_CATS)
     ref = pycocotools_figures(gt_dict, records, config)
     gt = load_ground_truth(wrgbd / "WRGBD_GT.json")
-    ours = CocoEvaluator(gt, load_detections(wrgbd / "TDID_RGBD_OUT_030.json", gt), config).evaluate()
+    ours = CocoEvaluator(
+        gt, load_detections(wrgbd / "TDID_RGBD_OUT_030.json", gt), config
+    ).evaluate()
     assert ours.map == pytest.approx(ref["map"], abs=1e-9)
     assert ours.max_precision == pytest.approx(ref["max_precision"], abs=1e-9)

@@ -16,7 +16,9 @@ from flowverify.formats import (
 
 GT = {
     "images": [{"id": "a"}, {"id": "b"}],
-    "annotations": [{"id": 1, "image_id": "a", "category_id": 7, "bbox": [0, 0, 10, 10], "area": 100}],
+    "annotations": [
+        {"id": 1, "image_id": "a", "category_id": 7, "bbox": [0, 0, 10, 10], "area": 100}
+    ],
     "categories": [{"id": 7, "name": "mug"}],
 }
 DET = {"id": 5, "image_id": "a", "category_id": 7, "bbox": [1, 1, 9, 9], "score": 0.5}
@@ -60,8 +62,10 @@ def test_nan_score_and_nan_box_refused(tmp_path):
 
 
 def test_missing_field_named(tmp_path):
-    path = _write(tmp_path, "dets.json", [{"id": 1, "image_id": "a", "bbox": [0, 0, 1, 1], "score": 1.0}])
-    with pytest.raises(InputError, match="missing field.*'category_id'"):
+    path = _write(
+        tmp_path, "dets.json", [{"id": 1, "image_id": "a", "bbox": [0, 0, 1, 1], "score": 1.0}]
+    )
+    with pytest.raises(InputError, match=r"missing field.*'category_id'"):
         load_detections(path)
 
 
@@ -102,8 +106,14 @@ def test_ground_truth_errors(tmp_path):
 @pytest.mark.parametrize(
     ("entries", "message"),
     [
-        ([{"id": 5, "scores": [0.1, 0.2]}, {"id": 6, "scores": [0.3]}], "inconsistent V"),  # V changes
-        ([{"id": 5, "scores": [0.1]}, {"id": 99, "scores": [0.3]}], "unknown detection id 99"),  # stray id
+        (
+            [{"id": 5, "scores": [0.1, 0.2]}, {"id": 6, "scores": [0.3]}],
+            "inconsistent V",
+        ),  # V changes
+        (
+            [{"id": 5, "scores": [0.1]}, {"id": 99, "scores": [0.3]}],
+            "unknown detection id 99",
+        ),  # stray id
         ([{"id": 5, "scores": [0.1]}], "misses 1 of 2 detections"),  # a detection without scores
         ([{"id": 5, "scores": []}, {"id": 6, "scores": []}], "non-empty list"),  # empty scores
         ([{"id": 5, "scores": [0.1]}, {"id": 5, "scores": [0.1]}], "duplicate entry"),  # twice
@@ -128,7 +138,13 @@ def test_scores_round_trip_in_detection_order(tmp_path):
 
 
 def test_templates(tmp_path):
-    obj = {"category_id": 1, "category_name": "mug", "image_files": ["a.png"], "mask_files": ["a_m.png"], "vp_names": ["0"]}
+    obj = {
+        "category_id": 1,
+        "category_name": "mug",
+        "image_files": ["a.png"],
+        "mask_files": ["a_m.png"],
+        "vp_names": ["0"],
+    }
     objs = load_templates(_write(tmp_path, "t.json", [obj]))
     assert objs[0].num_viewpoints == 1
     with pytest.raises(InputError, match="same length"):

@@ -40,8 +40,10 @@ def test_rerank_scores_order_and_ties():
 
 
 def test_rerank_records_keep_everything():
-    recs = [{"id": i, "image_id": 1, "category_id": 1, "bbox": [0, 0, 1, 1], "score": s, "extra": i}
-            for i, s in enumerate([0.9, 0.5, 0.7])]
+    recs = [
+        {"id": i, "image_id": 1, "category_id": 1, "bbox": [0, 0, 1, 1], "score": s, "extra": i}
+        for i, s in enumerate([0.9, 0.5, 0.7])
+    ]
     dets = detections_from_records(recs)
     out = rerank(dets, [Criterion(_table("t", [[0.0], [1.0], [0.0]]), 0.5)])
     assert [r["id"] for r in out] == [0, 1, 2]  # nothing removed or reordered in the file
@@ -50,4 +52,8 @@ def test_rerank_records_keep_everything():
     assert out[1]["score"] > out[0]["score"] > out[2]["score"]
     assert [r["extra"] for r in out] == [0, 1, 2]
     again = rerank(detections_from_records(out), [])
-    assert [r["detector_score"] for r in again] == [0.9, 0.5, 0.7]  # the original survives a second pass
+    assert [r["detector_score"] for r in again] == [
+        0.9,
+        0.5,
+        0.7,
+    ]  # the original survives a second pass

@@ -9,7 +9,10 @@ from flowverify.verify import SimObjConfig, simobj_scores
 
 def _dets(rows):
     return detections_from_records(
-        [{"id": i, "image_id": img, "category_id": c, "bbox": b, "score": s} for i, (img, c, b, s) in enumerate(rows)]
+        [
+            {"id": i, "image_id": img, "category_id": c, "bbox": b, "score": s}
+            for i, (img, c, b, s) in enumerate(rows)
+        ]
     )
 
 
@@ -27,8 +30,14 @@ def _dets(rows):
         # disjoint boxes are no competitors
         ([("a", 1, [0, 0, 10, 10], 0.7), ("a", 2, [50, 50, 10, 10], 0.5)], [0.7, 0.5]),
         # the minimum over competitors
-        ([("a", 1, [0, 0, 10, 10], 0.9), ("a", 2, [0, 0, 10, 10], 0.5), ("a", 3, [1, 0, 10, 10], 0.8)],
-         [pytest.approx(0.1), 0.0, 0.0]),
+        (
+            [
+                ("a", 1, [0, 0, 10, 10], 0.9),
+                ("a", 2, [0, 0, 10, 10], 0.5),
+                ("a", 3, [1, 0, 10, 10], 0.8),
+            ],
+            [pytest.approx(0.1), 0.0, 0.0],
+        ),
     ],
 )
 def test_cases(rows, expected):

@@ -159,7 +159,9 @@ class CocoEvaluator:
         if ranks is None:
             ranks = {img: r for r, img in enumerate(sorted(gt.image_ids, key=_sort_key))}
             self._image_rank = ranks
-            self._gt_ignored = gt.ann_iscrowd | (gt.ann_area < _AREA_ALL[0]) | (gt.ann_area > _AREA_ALL[1])
+            self._gt_ignored = (
+                gt.ann_iscrowd | (gt.ann_area < _AREA_ALL[0]) | (gt.ann_area > _AREA_ALL[1])
+            )
         det_index = np.flatnonzero(dets.category_ids == cat)
         img_rank = np.asarray([ranks[dets.image_ids[i]] for i in det_index], dtype=np.int64)
         # Groups numbered by image rank, so sorting by group id is sorting by image.
@@ -179,7 +181,10 @@ class CocoEvaluator:
                 continue
             g_idx = gt_index[a:b]
             g_ign = self._gt_ignored[g_idx]
-            g_idx, g_ign = g_idx[np.argsort(g_ign, kind="mergesort")], np.sort(g_ign, kind="mergesort")
+            g_idx, g_ign = (
+                g_idx[np.argsort(g_ign, kind="mergesort")],
+                np.sort(g_ign, kind="mergesort"),
+            )
             slots = np.flatnonzero(group == g)
             crowd = gt.ann_iscrowd[g_idx]
             ious = box_iou_coco(boxes[slots], gt.ann_boxes_xywh[g_idx], crowd)
@@ -194,10 +199,16 @@ class CocoEvaluator:
             num_gt=num_gt,
         )
 
-    def _match(self, group: _Group, local: np.ndarray, tp: np.ndarray, ign: np.ndarray, out: np.ndarray) -> None:
+    def _match(
+        self, group: _Group, local: np.ndarray, tp: np.ndarray, ign: np.ndarray, out: np.ndarray
+    ) -> None:
         """Greedy matching of ``COCOeval.evaluateImg``: detections ``local`` (positions in the
         group, best first) are written to ``tp``/``ign`` at ``out`` (their class positions)."""
-        g_ign, g_crowd, g_zero = group.gt_ignore.tolist(), group.gt_crowd.tolist(), group.gt_id_zero.tolist()
+        g_ign, g_crowd, g_zero = (
+            group.gt_ignore.tolist(),
+            group.gt_crowd.tolist(),
+            group.gt_id_zero.tolist(),
+        )
         taken = [False] * len(g_ign)
         for d, row in zip(out.tolist(), group.ious[local].tolist(), strict=True):
             best, m = self._thr, -1

@@ -10,7 +10,9 @@ from flowverify.evaluate.coco_eval import RECALL_THRESHOLDS, EvalResult
 from flowverify.formats.atomic import write_bytes_atomic
 
 
-def plot_pr_curves(results: list[tuple[str, EvalResult]], path: str | os.PathLike, title: str = "") -> Path:
+def plot_pr_curves(
+    results: list[tuple[str, EvalResult]], path: str | os.PathLike, title: str = ""
+) -> Path:
     """Draw the class-averaged interpolated PR curve of each (label, result) and save it."""
     import matplotlib
 

@@ -16,7 +16,9 @@ import numpy as np
 from flowverify.evaluate.coco_eval import EvalConfig
 
 
-def pycocotools_figures(gt_dataset: dict, results: list[dict], config: EvalConfig = EvalConfig()) -> dict:
+def pycocotools_figures(
+    gt_dataset: dict, results: list[dict], config: EvalConfig = EvalConfig()
+) -> dict:
     """Return ``{"map", "max_precision", "per_class": {cat: ap}}`` from ``COCOeval`` directly."""
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
@@ -32,8 +34,13 @@ def pycocotools_figures(gt_dataset: dict, results: list[dict], config: EvalConfi
             dt.dataset = {"images": copy.deepcopy(gt_dataset["images"]), "annotations": []}
             dt.createIndex()
         ev = COCOeval(gt, dt, "bbox")
-        cats = list(config.cat_ids) if config.cat_ids is not None else sorted(
-            {c["id"] for c in gt_dataset.get("categories", [])} | {a["category_id"] for a in gt_dataset["annotations"]}
+        cats = (
+            list(config.cat_ids)
+            if config.cat_ids is not None
+            else sorted(
+                {c["id"] for c in gt_dataset.get("categories", [])}
+                | {a["category_id"] for a in gt_dataset["annotations"]}
+            )
         )
         cats = sorted(set(cats))  # COCOeval sorts and dedupes catIds
         ev.params.catIds = cats

@@ -41,7 +41,9 @@ class Objective:
                 recall = -1.0
             if 0.0 <= recall <= 1.0:
                 return cls("precision_at_recall", recall)
-        raise ValueError(f"unknown objective {text!r}: use map, max_precision or precision@R with R in [0, 1]")
+        raise ValueError(
+            f"unknown objective {text!r}: use map, max_precision or precision@R with R in [0, 1]"
+        )
 
     @property
     def label(self) -> str:

@@ -65,6 +65,8 @@ def read_json(path: str | os.PathLike) -> Any:
     except FileNotFoundError:
         raise InputError("file not found", path) from None
     except json.JSONDecodeError as exc:
-        raise InputError(f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}", path) from None
+        raise InputError(
+            f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}", path
+        ) from None
     except (ValueError, UnicodeDecodeError, IsADirectoryError, PermissionError) as exc:
         raise InputError(f"cannot read JSON: {exc}", path) from None

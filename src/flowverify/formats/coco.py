@@ -51,7 +51,9 @@ def check_box_xywh(bbox: Any, path: str, entry: str) -> list[float]:
     if not all(math.isfinite(v) for v in box):
         raise InputError(f"'bbox' has a non-finite value: {bbox!r}", path, entry)
     if box[2] <= 0 or box[3] <= 0:
-        raise InputError(f"'bbox' width and height must be > 0, got w={box[2]:g} h={box[3]:g}", path, entry)
+        raise InputError(
+            f"'bbox' width and height must be > 0, got w={box[2]:g} h={box[3]:g}", path, entry
+        )
     return box
 
 
@@ -99,7 +101,9 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
         entry = f"images {entry_label(i, img)}"
         _require(img, ("id",), path, entry)
         if not _hashable_id(img["id"]):
-            raise InputError(f"image 'id' must be an int or a string, got {img['id']!r}", path, entry)
+            raise InputError(
+                f"image 'id' must be an int or a string, got {img['id']!r}", path, entry
+            )
         if img["id"] in seen:
             raise InputError(f"duplicate image id {img['id']!r}", path, entry)
         seen.add(img["id"])
@@ -124,12 +128,16 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
         entry = f"annotations {entry_label(i, ann)}"
         _require(ann, ("id", "image_id", "category_id", "bbox"), path, entry)
         if not _is_int(ann["id"]) or ann["id"] in seen_ann:
-            raise InputError(f"annotation 'id' must be a unique int, got {ann['id']!r}", path, entry)
+            raise InputError(
+                f"annotation 'id' must be a unique int, got {ann['id']!r}", path, entry
+            )
         seen_ann.add(ann["id"])
         if ann["image_id"] not in seen:
             raise InputError(f"unknown image_id {ann['image_id']!r}", path, entry)
         if not _is_int(ann["category_id"]):
-            raise InputError(f"'category_id' must be an int, got {ann['category_id']!r}", path, entry)
+            raise InputError(
+                f"'category_id' must be an int, got {ann['category_id']!r}", path, entry
+            )
         boxes[i] = check_box_xywh(ann["bbox"], path, entry)
         area = ann.get("area", boxes[i, 2] * boxes[i, 3])
         if not _is_real(area) or not math.isfinite(area) or area < 0:
@@ -175,14 +183,18 @@ class Detections:
         return len(self.ids)
 
 
-def detections_from_records(records: list, path: str = "<detections>", gt: GroundTruth | None = None) -> Detections:
+def detections_from_records(
+    records: list, path: str = "<detections>", gt: GroundTruth | None = None
+) -> Detections:
     """Validate a list of COCO result dicts; with ``gt``, images and categories must be known to it."""
     if not isinstance(records, list):
         raise InputError("a detections file must be a JSON list of results", path)
     n = len(records)
     with_id = sum(1 for r in records if isinstance(r, dict) and "id" in r)
     if 0 < with_id < n:
-        raise InputError(f"{with_id} of {n} detections have an 'id': give every detection one or none", path)
+        raise InputError(
+            f"{with_id} of {n} detections have an 'id': give every detection one or none", path
+        )
     ids_assigned = with_id == 0
     ids: list = []
     image_ids: list = []
@@ -200,19 +212,29 @@ def detections_from_records(records: list, path: str = "<detections>", gt: Groun
             raise InputError(f"duplicate detection id {det_id!r}", path, entry)
         seen.add(det_id)
         if not _hashable_id(rec["image_id"]):
-            raise InputError(f"'image_id' must be an int or a string, got {rec['image_id']!r}", path, entry)
+            raise InputError(
+                f"'image_id' must be an int or a string, got {rec['image_id']!r}", path, entry
+            )
         if not _is_int(rec["category_id"]):
-            raise InputError(f"'category_id' must be an int, got {rec['category_id']!r}", path, entry)
+            raise InputError(
+                f"'category_id' must be an int, got {rec['category_id']!r}", path, entry
+            )
         score = rec["score"]
         if not _is_real(score) or not math.isfinite(score):
             raise InputError(f"'score' must be a finite number, got {score!r}", path, entry)
         boxes[i] = check_box_xywh(rec["bbox"], path, entry)
         if gt is not None:
             if rec["image_id"] not in gt.image_index:
-                raise InputError(f"image_id {rec['image_id']!r} is not in the ground truth {gt.path}", path, entry)
+                raise InputError(
+                    f"image_id {rec['image_id']!r} is not in the ground truth {gt.path}",
+                    path,
+                    entry,
+                )
             if int(rec["category_id"]) not in gt.category_ids:
                 raise InputError(
-                    f"category_id {rec['category_id']} is unknown to the ground truth {gt.path}", path, entry
+                    f"category_id {rec['category_id']} is unknown to the ground truth {gt.path}",
+                    path,
+                    entry,
                 )
         ids.append(det_id)
         image_ids.append(rec["image_id"])

@@ -46,7 +46,9 @@ def load_scores(path: str | os.PathLike, dets: Detections, name: str | None = No
             raise InputError("each entry needs 'id' and 'scores'", path, entry)
         index = dets.index.get(rec["id"])
         if index is None:
-            raise InputError(f"unknown detection id {rec['id']!r} (not in {dets.path})", path, entry)
+            raise InputError(
+                f"unknown detection id {rec['id']!r} (not in {dets.path})", path, entry
+            )
         if index in rows:
             raise InputError(f"duplicate entry for detection id {rec['id']!r}", path, entry)
         scores = rec["scores"]
@@ -55,14 +57,20 @@ def load_scores(path: str | os.PathLike, dets: Detections, name: str | None = No
         if width is None:
             width = len(scores)
         elif len(scores) != width:
-            raise InputError(f"inconsistent V: {len(scores)} scores where earlier entries have {width}", path, entry)
+            raise InputError(
+                f"inconsistent V: {len(scores)} scores where earlier entries have {width}",
+                path,
+                entry,
+            )
         if not all(math.isfinite(v) for v in scores):
             raise InputError(f"'scores' has a NaN or infinite value: {scores!r}", path, entry)
         rows[index] = scores
     if len(rows) != len(dets):
         missing = [dets.ids[i] for i in range(len(dets)) if i not in rows]
         shown = ", ".join(repr(m) for m in missing[:5]) + (" ..." if len(missing) > 5 else "")
-        raise InputError(f"misses {len(missing)} of {len(dets)} detections of {dets.path} (ids {shown})", path)
+        raise InputError(
+            f"misses {len(missing)} of {len(dets)} detections of {dets.path} (ids {shown})", path
+        )
     values = np.zeros((len(dets), width or 1), dtype=np.float64)
     for index, scores in rows.items():
         values[index] = scores
@@ -74,5 +82,7 @@ def write_scores(path: str | os.PathLike, dets: Detections, values: np.ndarray) 
     values = np.asarray(values, dtype=np.float64)
     if values.ndim != 2 or values.shape[0] != len(dets):
         raise ValueError(f"values must be [N x V] with N={len(dets)}, got shape {values.shape}")
-    records = [{"id": det_id, "scores": row.tolist()} for det_id, row in zip(dets.ids, values, strict=True)]
+    records = [
+        {"id": det_id, "scores": row.tolist()} for det_id, row in zip(dets.ids, values, strict=True)
+    ]
     return write_json_atomic(path, records)

@@ -47,7 +47,9 @@ def load_templates(path: str | os.PathLike) -> list[TemplateObject]:
         if missing:
             raise InputError(f"missing field(s) {', '.join(repr(k) for k in missing)}", path, entry)
         if not _is_int(rec["category_id"]) or rec["category_id"] in seen:
-            raise InputError(f"'category_id' must be a unique int, got {rec['category_id']!r}", path, entry)
+            raise InputError(
+                f"'category_id' must be a unique int, got {rec['category_id']!r}", path, entry
+            )
         seen.add(rec["category_id"])
         lists = {k: rec[k] for k in ("image_files", "mask_files", "vp_names")}
         for key, value in lists.items():
@@ -55,7 +57,11 @@ def load_templates(path: str | os.PathLike) -> list[TemplateObject]:
                 raise InputError(f"'{key}' must be a list of strings", path, entry)
         sizes = {k: len(v) for k, v in lists.items()}
         if len(set(sizes.values())) != 1 or sizes["image_files"] == 0:
-            raise InputError(f"image_files, mask_files and vp_names must have the same length >= 1, got {sizes}", path, entry)
+            raise InputError(
+                f"image_files, mask_files and vp_names must have the same length >= 1, got {sizes}",
+                path,
+                entry,
+            )
         objects.append(
             TemplateObject(
                 category_id=int(rec["category_id"]),

@@ -1,0 +1,167 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from flowverify.cli import main
+
+from cocogen import random_world
+from conftest import WRGBD_CATS
+
+
+@pytest.fixture
+def files(tmp_path):
+    gt, dets = random_world(8, n_images=12, string_ids=True)
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    (tmp_path / "dets.json").write_text(json.dumps(dets))
+    scores = [{"id": d["id"], "scores": [((d["id"] * 37) % 100) / 100, 0.5]} for d in dets]
+    (tmp_path / "fprec.json").write_text(json.dumps(scores))
+    return tmp_path
+
+
+def test_evaluate_json_and_plot(files, capsys):
+    assert (
+        main(
+            [
+                "evaluate",
+                str(files / "gt.json"),
+                str(files / "dets.json"),
+                "--json",
+                "--pr-plot",
+                str(files / "pr.png"),
+            ]
+        )
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) >= {"map", "max_precision", "per_class"} and 0 < out["map"] < 1
+    assert (files / "pr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_simobj_rerank_tune_ablate_pipeline(files, capsys):
+    d = str(files / "dets.json")
+    assert main(["simobj", d, "-o", str(files / "simobj.json"), "--viewpoints", "2"]) == 0
+    assert (
+        main(
+            [
+                "rerank",
+                d,
+                "--score",
+                f"{files}/fprec.json:0.5",
+                "--score",
+                f"{files}/simobj.json:0",
+                "-o",
+                str(files / "rr.json"),
+            ]
+        )
+        == 0
+    )
+    rr = json.loads((files / "rr.json").read_text())
+    assert len(rr) == len(json.loads((files / "dets.json").read_text()))
+    assert {"verified", "detector_score", "score"} <= set(rr[0])
+    assert (
+        main(
+            [
+                "tune",
+                str(files / "gt.json"),
+                d,
+                "--score",
+                f"{files}/fprec.json:0,0.5",
+                "--score",
+                f"{files}/simobj.json",
+                "--grid",
+                "0,0.1",
+                "--csv",
+                str(files / "grid.csv"),
+                "-o",
+                str(files / "best.json"),
+                "--jobs",
+                "1",
+            ]
+        )
+        == 0
+    )
+    assert len((files / "grid.csv").read_text().splitlines()) == 1 + 2 * 2
+    best = json.loads((files / "best.json").read_text())
+    assert set(best["best"]["thresholds"]) == {"fprec", "simobj"}
+    assert (
+        main(
+            [
+                "ablate",
+                str(files / "gt.json"),
+                d,
+                "--score",
+                f"{files}/fprec.json:0.5",
+                "--md",
+                str(files / "ab.md"),
+            ]
+        )
+        == 0
+    )
+    assert "All tests - fprec" in (files / "ab.md").read_text()
+    # a re-ranked file is itself a valid results file
+    assert main(["evaluate", str(files / "gt.json"), str(files / "rr.json")]) == 0
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (
+            lambda dets, scores: dets.__setitem__(0, dict(dets[0], image_id="nowhere")),
+            "image_id 'nowhere'",
+        ),
+        (
+            lambda dets, scores: dets.__setitem__(0, dict(dets[0], bbox=[1, 1, -2, 3])),
+            "width and height",
+        ),
+        (lambda dets, scores: scores.pop(), "misses 1 of"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(files, capsys, mutate, message):
+    dets = json.loads((files / "dets.json").read_text())
+    scores = json.loads((files / "fprec.json").read_text())
+    mutate(dets, scores)
+    (files / "bad.json").write_text(json.dumps(dets))
+    (files / "badscores.json").write_text(json.dumps(scores))
+    rc = main(
+        [
+            "tune",
+            str(files / "gt.json"),
+            str(files / "bad.json"),
+            "--score",
+            str(files / "badscores.json"),
+            "--csv",
+            str(files / "g.csv"),
+            "-o",
+            str(files / "b.json"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and err.count("\n") == 1
+    assert not (files / "g.csv").exists() and not (files / "b.json").exists()
+
+
+def test_malformed_json_exit_2(tmp_path, capsys):
+    (tmp_path / "gt.json").write_text("{not json")
+    assert main(["evaluate", str(tmp_path / "gt.json"), str(tmp_path / "gt.json")]) == 2
+    assert "malformed JSON" in capsys.readouterr().err
+
+
+def test_console_script_on_published_files(wrgbd):
+    # The README's first job, through the installed entry point and without importing torch.
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys; from flowverify.cli import main; rc = main(sys.argv[1:]); "
+        "assert 'torch' not in sys.modules; sys.exit(rc)",
+        "evaluate",
+        str(wrgbd / "WRGBD_GT.json"),
+        str(wrgbd / "TDID_RGBD_OUT_030.json"),
+        "--cat-ids",
+        ",".join(map(str, WRGBD_CATS)),
+        "--json",
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    figures = json.loads(out)
+    assert (round(figures["map"], 3), round(figures["max_precision"], 3)) == (0.222, 0.587)

@@ -94,6 +94,20 @@ def box_iou_coco(dt: np.ndarray, gt: np.ndarray, crowd: np.ndarray) -> np.ndarra
     return inter / union
 
 
+@dataclass(frozen=True)
+class MatchFlags:
+    """Per-detection matching outcome, ``[N] bool`` each, aligned with the detections.
+
+    ``tp``: matched to a ground-truth box (a true positive); ``ignored``: matched to a crowd box
+    (neither true nor false); ``evaluated``: in an evaluated class and within the per-image cap.
+    An evaluated detection that is neither ``tp`` nor ``ignored`` is a false positive.
+    """
+
+    tp: np.ndarray
+    ignored: np.ndarray
+    evaluated: np.ndarray
+
+
 @dataclass
 class _Group:
     """Ground truth of one (image, category) that some detection overlaps enough to match."""
@@ -252,16 +266,25 @@ class CocoEvaluator:
             dropped=list(self.dropped),
         )
 
-    def _class_curve(self, cls: _Class, s: np.ndarray) -> tuple[np.ndarray, int]:
-        """``COCOeval.accumulate`` for one class: the 101-point interpolated precision curve."""
+    def match(self, scores: np.ndarray | None = None) -> MatchFlags:
+        """Per-detection outcome of the matching under ``scores`` (see :class:`MatchFlags`)."""
+        scores = self.dets.scores if scores is None else np.asarray(scores, dtype=np.float64)
+        n = len(self.dets)
+        tp, ign, kept = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+        for cat in self.cat_ids:
+            cls = self.classes[cat]
+            c_tp, c_ign, c_keep = self._class_flags(cls, scores[cls.det_index])
+            tp[cls.det_index], ign[cls.det_index], kept[cls.det_index] = c_tp, c_ign, c_keep
+        return MatchFlags(tp & ~ign, ign, kept)
+
+    def _class_flags(self, cls: _Class, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``COCOeval.evaluateImg`` for one class: (matched, ignored, within the per-image cap)."""
         n = len(s)
-        if n == 0:
-            return np.zeros(len(RECALL_THRESHOLDS)), 0
         pos = np.arange(n)
         # Within an image: stable sort by score (ties keep file order), then the per-image cap.
         order = np.lexsort((pos, -s, cls.group))
         grp = cls.group[order]
-        first = np.r_[0, np.flatnonzero(np.diff(grp)) + 1]
+        first = np.r_[0, np.flatnonzero(np.diff(grp)) + 1] if n else np.zeros(0, dtype=np.int64)
         counts = np.diff(np.r_[first, n])
         rank = pos - np.repeat(first, counts)
         tp = np.zeros(n, dtype=bool)
@@ -276,6 +299,13 @@ class CocoEvaluator:
         keep = np.zeros(n, dtype=bool)
         keep[order[rank < cap]] = True
         ign |= ~tp & cls.area_out
+        return tp, ign, keep
+
+    def _class_curve(self, cls: _Class, s: np.ndarray) -> tuple[np.ndarray, int]:
+        """``COCOeval.accumulate`` for one class: the 101-point interpolated precision curve."""
+        if len(s) == 0:
+            return np.zeros(len(RECALL_THRESHOLDS)), 0
+        tp, ign, keep = self._class_flags(cls, s)
         # Across images: stable sort by score over images in sorted-id order.
         k = np.flatnonzero(keep)
         final = k[np.lexsort((k, cls.image_rank[k], -s[k]))]
@@ -291,6 +321,20 @@ class CocoEvaluator:
         valid = idx < len(final)
         q[valid] = pr[idx[valid]]
         return q, len(final)
+
+    def gt_per_image(self) -> dict:
+        """Number of non-ignored ground-truth boxes of the evaluated classes, per image id."""
+        counts = dict.fromkeys(self.gt.image_ids, 0)
+        cats = set(self.cat_ids)
+        for img, cat, ignored in zip(
+            self.gt.ann_image_ids,
+            self.gt.ann_category_ids.tolist(),
+            self._gt_ignored.tolist(),
+            strict=True,
+        ):
+            if cat in cats and not ignored:
+                counts[img] += 1
+        return counts
 
 
 def evaluate(gt: GroundTruth, dets: Detections, config: EvalConfig = EvalConfig()) -> EvalResult:

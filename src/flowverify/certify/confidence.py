@@ -105,16 +105,9 @@ def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> dict:
 
 def plot_reliability(table: dict, path, title: str = "") -> None:
     """Reliability diagram (accuracy against confidence per bin) as a PNG, written atomically."""
-    import io
+    from flowverify.plotting import new_figure, save_png
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from flowverify.formats.atomic import write_bytes_atomic
-
-    fig, ax = plt.subplots(figsize=(4.5, 4.5), dpi=120)
+    fig, ax = new_figure((4.5, 4.5))
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect")
     conf = [r["confidence"] for r in table["bins"]]
     acc = [r["accuracy"] for r in table["bins"]]
@@ -123,12 +116,4 @@ def plot_reliability(table: dict, path, title: str = "") -> None:
     ax.set_ylabel("fraction correct")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    write_bytes_atomic(path, buf.getvalue())
+    save_png(fig, path, title, legend_loc="upper left")

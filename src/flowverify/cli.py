@@ -9,6 +9,7 @@ import argparse
 import csv
 import io
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -301,6 +302,32 @@ def cmd_apply(args) -> int:
     return 0
 
 
+def cmd_train_flow(args) -> int:
+    from flowverify.match.training.loop import TrainConfig, train
+    from flowverify.match.training.stage1_data import Stage1Pairs
+
+    if args.stage != 1:
+        raise InputError("stage 2 needs the built-in benchmark, which does not exist yet")
+    config = TrainConfig(
+        stage=args.stage,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        encoder=args.encoder,
+        init=args.init,
+    )
+    data = Path(args.data)
+    pairs = {
+        s: Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), s, args.seed)
+        for s in ("train", "val")
+    }
+    figures = train(config, args.out, pairs["train"], pairs["val"])
+    print(json.dumps({"run": args.out, "val": figures}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -447,6 +474,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-o", "--output", required=True, help="results JSON with accepted / p_correct")
     p.set_defaults(func=cmd_apply)
+
+    p = sub.add_parser("train-flow", help="train FlowMatchNet (resumes from OUT/last.pt)")
+    p.add_argument("--stage", type=int, default=1, help="1: real photos under random warps")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, log.jsonl)")
+    p.add_argument(
+        "--data",
+        default=os.environ.get(
+            "FLOWVERIFY_SHARED_DATA",
+            str(Path(__file__).resolve().parents[2].parent / "shared" / "data"),
+        ),
+        help="folder with coco128/ and bsds500/ (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
+    )
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--encoder", choices=("efficientnet_lite0", "conv3"), default="efficientnet_lite0"
+    )
+    p.add_argument("--init", default=None, help="checkpoint to start from")
+    p.set_defaults(func=cmd_train_flow)
     return parser
 
 

@@ -1,0 +1,223 @@
+"""FlowMatchNet (paper Appendix B): dense template-to-crop correspondences.
+
+Input: a template ``[B x 3 x 256 x 256]`` with its mask ``[B x 1 x 256 x 256]`` and a detection crop
+``[B x 3 x 256 x 256]``. Output: for every template pixel the *absolute* position in the crop,
+``[B x 2 x 256 x 256]`` float, crop pixels with pixel centres at +0.5, and a confidence logit
+``[B x 1 x 256 x 256]`` (beyond the paper: where the network believes its flow is within 3 px).
+
+Architecture (coarse to fine, FlowNetC-style, every level with CoordConv channels):
+
+1. A siamese encoder: EfficientNet-Lite0, ImageNet-pretrained, truncated after block 10 (stride
+   16, 112 channels); its stride-8 and stride-4 activations are kept for refinement.
+2. Stride 16: the *full all-pairs correlation* of template and crop features, one matrix product
+   ``[B x HW x HW]`` (never a ``B x C x HW x HW`` tensor). Each template cell sees its whole
+   correlation row as channels (FlowNetC), plus the soft-argmax of that row; a decoder predicts
+   absolute crop coordinates as a correction of the soft-argmax.
+3. Strides 8 and 4: the coordinates are upsampled, crop features are sampled in a (2r+1)^2 window
+   around them (local correlation), and a decoder predicts a residual and the confidence.
+
+The paper's encoder (three convolutions) is :class:`ConvEncoder`, for the comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from flowverify.match.backbone import EfficientNetLite0, load_checkpoint, pretrained_path
+
+SIZE = 256  # network input size (template and crop)
+TAP_S4, TAP_S8, LAST_S16 = 2, 4, 10  # EfficientNet-Lite0 block indices
+
+
+@dataclass(frozen=True)
+class FlowMatchConfig:
+    """Architecture settings (saved with the weights)."""
+
+    encoder: str = "efficientnet_lite0"  # or "conv3" (the paper's three-conv encoder)
+    dim16: int = 64
+    dim8: int = 32
+    dim4: int = 16
+    radius8: int = 3
+    radius4: int = 2
+
+
+def coord_grid(b: int, h: int, w: int, stride: float, device=None) -> torch.Tensor:
+    """Pixel-centre coordinates ``[B x 2 x H x W]`` (x, y) in input pixels of a stride-``stride`` grid."""
+    ys = (torch.arange(h, device=device, dtype=torch.float32) + 0.5) * stride
+    xs = (torch.arange(w, device=device, dtype=torch.float32) + 0.5) * stride
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy]).unsqueeze(0).expand(b, -1, -1, -1)
+
+
+def coord_channels(x: torch.Tensor) -> torch.Tensor:
+    """CoordConv: append normalised x, y in [-1, 1] to ``x``."""
+    b, _, h, w = x.shape
+    g = coord_grid(b, h, w, 1.0, x.device)
+    g = g / torch.tensor([w, h], device=x.device, dtype=x.dtype).view(1, 2, 1, 1) * 2 - 1
+    return torch.cat([x, g], dim=1)
+
+
+def conv_block(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
+
+
+class ConvEncoder(nn.Module):
+    """The paper's encoder: three strided convolutions (trained from scratch), same taps."""
+
+    def __init__(self):
+        super().__init__()
+        self.s4 = nn.Sequential(
+            conv_block(3, 32),
+            nn.Conv2d(32, 24, 3, 2, 1),
+            nn.ReLU(),
+            nn.Conv2d(24, 24, 3, 2, 1),
+            nn.ReLU(),
+        )
+        self.s8 = nn.Sequential(nn.Conv2d(24, 40, 3, 2, 1), nn.ReLU(), conv_block(40, 40))
+        self.s16 = nn.Sequential(nn.Conv2d(40, 112, 3, 2, 1), nn.ReLU(), conv_block(112, 112))
+        self.channels = (24, 40, 112)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        f4 = self.s4(x)
+        f8 = self.s8(f4)
+        return [f4, f8, self.s16(f8)]
+
+
+class LiteEncoder(nn.Module):
+    """EfficientNet-Lite0 blocks 0..10; returns stride 4, 8 and 16 features."""
+
+    def __init__(self):
+        super().__init__()
+        # The ImageNet checkpoint gives the shapes and the initial weights; FlowMatchNet's own
+        # weights are loaded over it.
+        self.net = EfficientNetLite0(
+            load_checkpoint(pretrained_path()), num_blocks=LAST_S16 + 1, head=False
+        )
+        self.channels = (
+            self.net.channels[TAP_S4],
+            self.net.channels[TAP_S8],
+            self.net.channels[LAST_S16],
+        )
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return self.net.features(x, taps=(TAP_S4, TAP_S8))
+
+
+class Refine(nn.Module):
+    """One refinement level: local correlation around the current estimate, residual decoder."""
+
+    def __init__(self, c_feat: int, dim: int, radius: int, hidden_in: int, widths: tuple[int, ...]):
+        super().__init__()
+        self.proj = nn.Conv2d(c_feat + 2, dim, 1)
+        self.squeeze = nn.Conv2d(hidden_in, widths[-1], 1)
+        self.radius = radius
+        c = (2 * radius + 1) ** 2 + dim + 2 + 1 + widths[-1]
+        layers = []
+        for width in widths:
+            layers.append(conv_block(c, width))
+            c = width
+        self.decoder = nn.Sequential(*layers)
+        self.head = nn.Conv2d(c, 3, 3, padding=1)
+        self.hidden_out = c
+
+    def forward(self, ft, fc, xy, mask, hidden, stride):
+        b, _, h, w = ft.shape
+        t = F.normalize(self.proj(coord_channels(ft)), dim=1)
+        c = F.normalize(self.proj(coord_channels(fc)), dim=1)
+        r = self.radius
+        d = torch.arange(-r, r + 1, dtype=xy.dtype, device=xy.device) * stride
+        dy, dx = torch.meshgrid(d, d, indexing="ij")
+        offsets = torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=-1)  # [K x 2]
+        pts = xy.permute(0, 2, 3, 1).unsqueeze(1) + offsets.view(
+            1, -1, 1, 1, 2
+        )  # [B x K x H x W x 2]
+        grid = pts / SIZE * 2 - 1
+        k = offsets.shape[0]
+        sampled = F.grid_sample(
+            c, grid.view(b, k * h, w, 2), align_corners=False, padding_mode="zeros"
+        )
+        corr = (sampled.view(b, -1, k, h, w) * t.unsqueeze(2)).sum(1)  # [B x K x H x W]
+        hidden = self.squeeze(
+            F.interpolate(hidden, size=(h, w), mode="bilinear", align_corners=False)
+        )
+        z = self.decoder(torch.cat([corr, t, xy / SIZE * 2 - 1, mask, hidden], 1))
+        out = self.head(z)
+        return xy + out[:, :2] * stride, out[:, 2:3], z
+
+
+class FlowMatchNetModule(nn.Module):
+    """The network (see the module docstring); :class:`flowverify.FlowMatchNet` wraps it for use."""
+
+    def __init__(self, config: FlowMatchConfig = FlowMatchConfig()):
+        super().__init__()
+        self.config = config
+        self.encoder = LiteEncoder() if config.encoder == "efficientnet_lite0" else ConvEncoder()
+        c4, c8, c16 = self.encoder.channels
+        d = config.dim16
+        self.proj16 = nn.Conv2d(c16 + 2, d, 1)
+        self.temperature = nn.Parameter(torch.tensor(10.0))
+        n16 = (SIZE // 16) ** 2
+        self.corr_proj = nn.Conv2d(n16, 96, 1)
+        self.dec16 = nn.Sequential(conv_block(96 + d + 2 + 2 + 1, 96), conv_block(96, 64))
+        self.head16 = nn.Conv2d(64, 3, 3, padding=1)
+        self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=(64, 32))
+        self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=32, widths=(24,))
+
+    def encode(self, rgb: torch.Tensor) -> list[torch.Tensor]:
+        """Encoder features ``[s4, s8, s16]`` of normalised images (cache these for templates)."""
+        return self.encoder(rgb)
+
+    def forward_features(
+        self, ft: list[torch.Tensor], fc: list[torch.Tensor], mask: torch.Tensor
+    ) -> dict:
+        """Flow from cached features; ``mask`` ``[B x 1 x 256 x 256]`` in {0, 1}.
+
+        Returns ``{"flow": [B x 2 x 256 x 256], "conf": [B x 1 x 256 x 256] logits,
+        "levels": [(stride, flow, conf) for strides 16, 8, 4]}``.
+        """
+        t4, t8, t16 = ft
+        c4, c8, c16 = fc
+        b, _, h, w = t16.shape
+        t = F.normalize(self.proj16(coord_channels(t16)), dim=1).flatten(2)  # [B x D x HW]
+        c = F.normalize(self.proj16(coord_channels(c16)), dim=1).flatten(2)
+        corr = torch.bmm(t.transpose(1, 2), c) * self.temperature  # [B x HWt x HWc]
+        prob = corr.softmax(dim=-1)
+        centres = coord_grid(1, h, w, SIZE / h, t16.device).flatten(2)[0].t()  # [HWc x 2]
+        soft = (prob @ centres).transpose(1, 2).reshape(b, 2, h, w)  # expected crop position
+        corr_img = corr.transpose(1, 2).reshape(b, h * w, h, w)  # channels: crop cells
+        m16 = F.adaptive_avg_pool2d(mask, (h, w))
+        z = torch.cat(
+            [
+                self.corr_proj(corr_img),
+                t.view(b, -1, h, w),
+                soft / SIZE * 2 - 1,
+                coord_channels(m16)[:, 1:],
+                m16,
+            ],
+            1,
+        )
+        z = self.dec16(z)
+        out = self.head16(z)
+        xy16 = soft + out[:, :2] * 16
+        levels = [(16, xy16, out[:, 2:3])]
+        xy8 = F.interpolate(xy16, scale_factor=2, mode="bilinear", align_corners=False)
+        m8 = F.adaptive_avg_pool2d(mask, xy8.shape[-2:])
+        xy8, conf8, z8 = self.ref8(t8, c8, xy8, m8, z, 8)
+        levels.append((8, xy8, conf8))
+        xy4 = F.interpolate(xy8, scale_factor=2, mode="bilinear", align_corners=False)
+        m4 = F.adaptive_avg_pool2d(mask, xy4.shape[-2:])
+        xy4, conf4, _ = self.ref4(t4, c4, xy4, m4, z8, 4)
+        levels.append((4, xy4, conf4))
+        flow = F.interpolate(xy4, size=(SIZE, SIZE), mode="bilinear", align_corners=False)
+        conf = F.interpolate(conf4, size=(SIZE, SIZE), mode="bilinear", align_corners=False)
+        return {"flow": flow, "conf": conf, "levels": levels}
+
+    def forward(self, template: torch.Tensor, mask: torch.Tensor, crop: torch.Tensor) -> dict:
+        return self.forward_features(self.encode(template), self.encode(crop), mask)
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)

@@ -1,0 +1,186 @@
+"""Resumable, seeded, logged training of FlowMatchNet on the CPU.
+
+``run_dir`` holds ``last.pt`` (model, optimiser, step; written atomically every ``ckpt_every``
+steps), ``log.jsonl`` (one line per ``log_every`` steps, and one per validation) and
+``config.json``. Re-running the same command resumes from ``last.pt``; the data are a pure
+function of (seed, step), so an interrupted run continues with the batches it would have seen.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowverify.match.backbone import normalise
+from flowverify.match.flowmatchnet import FlowMatchConfig, FlowMatchNetModule
+from flowverify.match.training.loss import flow_loss, pck
+
+FROZEN_BLOCKS = 5  # stem and blocks 0-4 (strides 2-8) keep their ImageNet weights
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run."""
+
+    stage: int = 1
+    steps: int = 4000
+    batch: int = 8
+    lr: float = 3e-4
+    warmup: int = 100
+    seed: int = 0
+    threads: int = 2
+    encoder: str = "efficientnet_lite0"
+    init: str | None = None  # weights to start from (stage 2 starts from stage 1)
+    val_pairs: int = 48
+    val_every: int = 250
+    ckpt_every: int = 50
+    log_every: int = 10
+
+
+def to_batch(samples: list[dict]) -> dict[str, torch.Tensor]:
+    """Stack numpy samples into network tensors (images normalised, masks float)."""
+    t = torch.from_numpy(np.stack([s["template"] for s in samples])).permute(0, 3, 1, 2)
+    c = torch.from_numpy(np.stack([s["crop"] for s in samples])).permute(0, 3, 1, 2)
+    return {
+        "template": normalise(t),
+        "crop": normalise(c),
+        "mask": torch.from_numpy(np.stack([s["mask"] for s in samples])).float().unsqueeze(1),
+        "flow": torch.from_numpy(np.stack([s["flow"] for s in samples]))
+        .permute(0, 3, 1, 2)
+        .float(),
+        "valid": torch.from_numpy(np.stack([s["valid"] for s in samples])).float().unsqueeze(1),
+    }
+
+
+def build_model(config: TrainConfig) -> FlowMatchNetModule:
+    model = FlowMatchNetModule(FlowMatchConfig(encoder=config.encoder))
+    if config.init:
+        model.load_state_dict(
+            torch.load(config.init, map_location="cpu", weights_only=True)["model"]
+        )
+    return model
+
+
+def _frozen(model: FlowMatchNetModule) -> list[torch.nn.Module]:
+    if model.config.encoder != "efficientnet_lite0":
+        return []
+    net = model.encoder.net
+    return [net._conv_stem, net._bn0, *net._blocks[:FROZEN_BLOCKS]]
+
+
+def _lr(config: TrainConfig, step: int) -> float:
+    warm = min(1.0, (step + 1) / config.warmup)
+    return config.lr * warm * 0.5 * (1 + math.cos(math.pi * min(step, config.steps) / config.steps))
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def validate(model: FlowMatchNetModule, batches: list[dict]) -> dict:
+    model.eval()
+    sums: dict[str, float] = {}
+    with torch.inference_mode():
+        for b in batches:
+            out = model(b["template"], b["mask"], b["crop"])
+            for k, v in pck(out["flow"], b["flow"], b["valid"] * b["mask"]).items():
+                sums[k] = sums.get(k, 0.0) + v / len(batches)
+    model.train()
+    _set_frozen_eval(model)
+    return sums
+
+
+def _set_frozen_eval(model: FlowMatchNetModule) -> None:
+    # The encoder's batch norms keep their ImageNet statistics (batches of 8 are too small).
+    for module in model.encoder.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.eval()
+
+
+def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pairs) -> dict:
+    """Train (or resume) until ``config.steps``; return the last validation figures."""
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    cfg_path = run / "config.json"
+    if cfg_path.exists() and json.loads(cfg_path.read_text()) != asdict(config):
+        raise ValueError(f"{cfg_path} holds another configuration; use a new run folder")
+    cfg_path.write_text(json.dumps(asdict(config), indent=2))
+    model = build_model(config)
+    for module in _frozen(model):
+        for p in module.parameters():
+            p.requires_grad = False
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=1e-4)
+    step, elapsed = 0, 0.0
+    last = run / "last.pt"
+    if last.exists():
+        state = torch.load(last, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        step, elapsed = int(state["step"]), float(state["elapsed"])
+    model.train()
+    _set_frozen_eval(model)
+    val = [
+        to_batch([val_pairs.sample(i) for i in range(j, min(j + 8, config.val_pairs))])
+        for j in range(0, config.val_pairs, 8)
+    ]
+    log = open(run / "log.jsonl", "a")
+    figures: dict = {}
+    t_last = time.perf_counter()
+    while step < config.steps:
+        t0 = time.perf_counter()
+        batch = to_batch([train_pairs.sample(step * config.batch + i) for i in range(config.batch)])
+        for group in opt.param_groups:
+            group["lr"] = _lr(config, step)
+        out = model(batch["template"], batch["mask"], batch["crop"])
+        loss, stats = flow_loss(out["levels"], batch["flow"], batch["valid"] * batch["mask"])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 5.0)
+        opt.step()
+        step += 1
+        elapsed += time.perf_counter() - t0
+        if step % config.log_every == 0:
+            log.write(
+                json.dumps(
+                    {
+                        "step": step,
+                        "loss": float(loss),
+                        **stats,
+                        "lr": _lr(config, step - 1),
+                        "sec_per_step": (time.perf_counter() - t_last) / config.log_every,
+                        "elapsed_s": elapsed,
+                    }
+                )
+                + "\n"
+            )
+            log.flush()
+            t_last = time.perf_counter()
+        if step % config.val_every == 0 or step == config.steps:
+            figures = validate(model, val)
+            log.write(json.dumps({"step": step, "val": figures, "elapsed_s": elapsed}) + "\n")
+            log.flush()
+        if step % config.ckpt_every == 0 or step == config.steps:
+            _save_atomic(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "step": step,
+                    "elapsed": elapsed,
+                    "config": asdict(config),
+                },
+                last,
+            )
+    log.close()
+    return figures or validate(model, val)

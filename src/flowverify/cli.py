@@ -96,6 +96,12 @@ def _load_tables(dets, specs: list[str], need_threshold: bool, default_grid=None
     return tables, thresholds
 
 
+def _default_data() -> str:
+    """The shared data folder: $FLOWVERIFY_SHARED_DATA, else ../shared/data beside the checkout."""
+    here = Path(__file__).resolve().parents[2].parent
+    return os.environ.get("FLOWVERIFY_SHARED_DATA", str(here / "shared" / "data"))
+
+
 def _markdown_table(header: list[str], rows: list[list]) -> str:
     def fmt(v):
         return f"{v:.3f}" if isinstance(v, float) else str(v)
@@ -328,6 +334,45 @@ def cmd_train_flow(args) -> int:
     return 0
 
 
+def cmd_export_flow(args) -> int:
+    from flowverify.match.training.export import export_weights
+
+    print(f"wrote {export_weights(args.checkpoint, args.output)}")
+    return 0
+
+
+def cmd_flow_eval(args) -> int:
+    from flowverify.formats import write_json_atomic
+    from flowverify.match.api import FlowMatchNet
+    from flowverify.match.flow_eval import evaluate_flow
+    from flowverify.match.training.stage1_data import Stage1Pairs
+
+    data = Path(args.data)
+    pairs = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "val", seed=args.seed)
+    net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
+    table = evaluate_flow(net, pairs, args.pairs)
+    methods = ("flowmatchnet", "sift_homography", "identity")
+    bins = list(table["flowmatchnet"])
+    print(
+        f"stage-1 validation pairs (real photos, random homographies), {args.pairs} pairs, 256-px crops"
+    )
+    for metric in ("pck5", "pck3", "pck1", "epe"):
+        rows = [[m] + [table[m][b].get(metric, float("nan")) for b in bins] for m in methods]
+        print(f"\n{metric.upper()} by in-plane rotation")
+        print(
+            _markdown_table(
+                ["method"] + [f"{b} (n={table['identity'][b]['pairs']})" for b in bins], rows
+            ),
+            end="",
+        )
+    print(
+        f"\nSIFT + homography failed (fewer than 4 matches) on {table['sift_failures']} pairs (scored as identity)"
+    )
+    if args.json:
+        write_json_atomic(args.json, table, indent=2)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -480,10 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder (checkpoints, log.jsonl)")
     p.add_argument(
         "--data",
-        default=os.environ.get(
-            "FLOWVERIFY_SHARED_DATA",
-            str(Path(__file__).resolve().parents[2].parent / "shared" / "data"),
-        ),
+        default=_default_data(),
         help="folder with coco128/ and bsds500/ (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
     )
     p.add_argument("--steps", type=int, default=4000)
@@ -496,6 +538,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--init", default=None, help="checkpoint to start from")
     p.set_defaults(func=cmd_train_flow)
+
+    p = sub.add_parser(
+        "export-flow", help="write a training checkpoint as shipped FlowMatchNet weights"
+    )
+    p.add_argument("checkpoint", help="run folder's last.pt")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="weights file, e.g. src/flowverify/match/weights/flowmatchnet_s1.pt",
+    )
+    p.set_defaults(func=cmd_export_flow)
+
+    p = sub.add_parser(
+        "flow-eval", help="EPE and PCK of FlowMatchNet against SIFT + homography and identity"
+    )
+    p.add_argument("--weights", default="flowmatchnet-s1", help="shipped weights name or a file")
+    p.add_argument("--pairs", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--data",
+        default=_default_data(),
+        help="folder with coco128/ and bsds500/ (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
+    )
+    p.add_argument("--json", help="also write the full table here")
+    p.set_defaults(func=cmd_flow_eval)
     return parser
 
 

@@ -31,6 +31,7 @@ from flowverify.match.backbone import EfficientNetLite0, load_checkpoint, pretra
 
 SIZE = 256  # network input size (template and crop)
 TAP_S4, TAP_S8, LAST_S16 = 2, 4, 10  # EfficientNet-Lite0 block indices
+LOOKUP_MAX_CELLS = 32 * 32  # levels up to this size use the all-pairs lookup (see Refine)
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,13 @@ class LiteEncoder(nn.Module):
 
 
 class Refine(nn.Module):
-    """One refinement level: local correlation around the current estimate, residual decoder."""
+    """One refinement level: local correlation around the current estimate, residual decoder.
+
+    The local correlation is the dot product of each template cell's feature with the crop's
+    features bilinearly sampled in a (2r+1)^2 window. Bilinear sampling is linear, so on small
+    grids it is computed as RAFT does: all-pairs correlation (a matrix product), then the window
+    looked up in it, which costs far less than sampling every channel (same numbers).
+    """
 
     def __init__(self, c_feat: int, dim: int, radius: int, hidden_in: int, widths: tuple[int, ...]):
         super().__init__()
@@ -124,6 +131,19 @@ class Refine(nn.Module):
         self.head = nn.Conv2d(c, 3, 3, padding=1)
         self.hidden_out = c
 
+    @staticmethod
+    def _lookup(t: torch.Tensor, c: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        """Window correlation ``[B x K x H x W]`` via all-pairs correlation and a lookup."""
+        b, _, h, w = t.shape
+        hc, wc = c.shape[-2:]
+        k = grid.shape[1]
+        corr = torch.bmm(t.flatten(2).transpose(1, 2), c.flatten(2))  # [B x HW x HcWc]
+        pts = grid.permute(0, 2, 3, 1, 4).reshape(b * h * w, 1, k, 2)  # per template cell
+        looked = F.grid_sample(
+            corr.reshape(b * h * w, 1, hc, wc), pts, align_corners=False, padding_mode="zeros"
+        )
+        return looked.view(b, h, w, k).permute(0, 3, 1, 2)
+
     def forward(self, ft, fc, xy, mask, hidden, stride):
         b, _, h, w = ft.shape
         t = F.normalize(self.proj(coord_channels(ft)), dim=1)
@@ -137,10 +157,13 @@ class Refine(nn.Module):
         )  # [B x K x H x W x 2]
         grid = pts / SIZE * 2 - 1
         k = offsets.shape[0]
-        sampled = F.grid_sample(
-            c, grid.view(b, k * h, w, 2), align_corners=False, padding_mode="zeros"
-        )
-        corr = (sampled.view(b, -1, k, h, w) * t.unsqueeze(2)).sum(1)  # [B x K x H x W]
+        if h * w <= LOOKUP_MAX_CELLS:
+            corr = self._lookup(t, c, grid)
+        else:
+            sampled = F.grid_sample(
+                c, grid.reshape(b, k * h, w, 2), align_corners=False, padding_mode="zeros"
+            )
+            corr = (sampled.view(b, -1, k, h, w) * t.unsqueeze(2)).sum(1)  # [B x K x H x W]
         hidden = self.squeeze(
             F.interpolate(hidden, size=(h, w), mode="bilinear", align_corners=False)
         )
@@ -171,16 +194,8 @@ class FlowMatchNetModule(nn.Module):
         """Encoder features ``[s4, s8, s16]`` of normalised images (cache these for templates)."""
         return self.encoder(rgb)
 
-    def forward_features(
-        self, ft: list[torch.Tensor], fc: list[torch.Tensor], mask: torch.Tensor
-    ) -> dict:
-        """Flow from cached features; ``mask`` ``[B x 1 x 256 x 256]`` in {0, 1}.
-
-        Returns ``{"flow": [B x 2 x 256 x 256], "conf": [B x 1 x 256 x 256] logits,
-        "levels": [(stride, flow, conf) for strides 16, 8, 4]}``.
-        """
-        t4, t8, t16 = ft
-        c4, c8, c16 = fc
+    def coarse(self, t16: torch.Tensor, c16: torch.Tensor, mask: torch.Tensor):
+        """Stride-16 level: all-pairs correlation and its decoder -> (xy16, conf16, hidden)."""
         b, _, h, w = t16.shape
         t = F.normalize(self.proj16(coord_channels(t16)), dim=1).flatten(2)  # [B x D x HW]
         c = F.normalize(self.proj16(coord_channels(c16)), dim=1).flatten(2)
@@ -190,28 +205,49 @@ class FlowMatchNetModule(nn.Module):
         soft = (prob @ centres).transpose(1, 2).reshape(b, 2, h, w)  # expected crop position
         corr_img = corr.transpose(1, 2).reshape(b, h * w, h, w)  # channels: crop cells
         m16 = F.adaptive_avg_pool2d(mask, (h, w))
-        z = torch.cat(
-            [
-                self.corr_proj(corr_img),
-                t.view(b, -1, h, w),
-                soft / SIZE * 2 - 1,
-                coord_channels(m16)[:, 1:],
-                m16,
-            ],
-            1,
-        )
-        z = self.dec16(z)
+        feats = [
+            self.corr_proj(corr_img),
+            t.view(b, -1, h, w),
+            soft / SIZE * 2 - 1,
+            coord_channels(m16)[:, 1:],
+            m16,
+        ]
+        z = self.dec16(torch.cat(feats, 1))
         out = self.head16(z)
-        xy16 = soft + out[:, :2] * 16
-        levels = [(16, xy16, out[:, 2:3])]
+        return soft + out[:, :2] * 16, out[:, 2:3], z
+
+    def refine(
+        self, ft: list[torch.Tensor], fc: list[torch.Tensor], mask: torch.Tensor, xy16, z
+    ) -> list:
+        """Strides 8 and 4 from the coarse estimate -> [(8, xy8, conf8), (4, xy4, conf4)]."""
+        t4, t8, _ = ft
+        c4, c8, _ = fc
         xy8 = F.interpolate(xy16, scale_factor=2, mode="bilinear", align_corners=False)
         m8 = F.adaptive_avg_pool2d(mask, xy8.shape[-2:])
         xy8, conf8, z8 = self.ref8(t8, c8, xy8, m8, z, 8)
-        levels.append((8, xy8, conf8))
         xy4 = F.interpolate(xy8, scale_factor=2, mode="bilinear", align_corners=False)
         m4 = F.adaptive_avg_pool2d(mask, xy4.shape[-2:])
         xy4, conf4, _ = self.ref4(t4, c4, xy4, m4, z8, 4)
-        levels.append((4, xy4, conf4))
+        return [(8, xy8, conf8), (4, xy4, conf4)]
+
+    def forward_features(
+        self,
+        ft: list[torch.Tensor],
+        fc: list[torch.Tensor],
+        mask: torch.Tensor,
+        full_resolution: bool = True,
+    ) -> dict:
+        """Flow from cached features; ``mask`` ``[B x 1 x 256 x 256]`` in {0, 1}.
+
+        Returns ``{"levels": [(stride, flow, conf) for strides 16, 8, 4]}`` and, with
+        ``full_resolution``, ``"flow" [B x 2 x 256 x 256]`` and ``"conf" [B x 1 x 256 x 256]``
+        logits (bilinear from stride 4; inference samples the stride-4 maps at its points).
+        """
+        xy16, conf16, z = self.coarse(ft[2], fc[2], mask)
+        levels = [(16, xy16, conf16), *self.refine(ft, fc, mask, xy16, z)]
+        if not full_resolution:
+            return {"levels": levels}
+        _, xy4, conf4 = levels[-1]
         flow = F.interpolate(xy4, size=(SIZE, SIZE), mode="bilinear", align_corners=False)
         conf = F.interpolate(conf4, size=(SIZE, SIZE), mode="bilinear", align_corners=False)
         return {"flow": flow, "conf": conf, "levels": levels}

@@ -254,4 +254,12 @@ class Stage1Pairs:
         xi = np.clip(flow[..., 0].astype(int), 0, SIZE - 1)
         yi = np.clip(flow[..., 1].astype(int), 0, SIZE - 1)
         valid = mask.astype(bool) & inside & ~occluded[yi, xi]
-        return {"template": template, "mask": mask, "crop": crop, "flow": flow, "valid": valid}
+        rotation = float(np.degrees(np.arctan2(h[1, 0] - h[0, 1], h[0, 0] + h[1, 1])))
+        return {
+            "template": template,
+            "mask": mask,
+            "crop": crop,
+            "flow": flow,
+            "valid": valid,
+            "rotation_deg": rotation,
+        }

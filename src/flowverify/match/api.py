@@ -1,0 +1,224 @@
+"""The public face of FlowMatchNet: load shipped weights, match templates to crops.
+
+``net = FlowMatchNet.from_pretrained()`` loads the weights shipped in the package (no network);
+``net.match(template_rgb, template_mask, crop_rgb)`` gives a :class:`Matches`. For one crop and V
+templates, ``net.prepare_template`` once per template (features cached) and then
+``net.match_prepared(templates, crop_rgb)``: one encoder pass per crop.
+
+Images are ``[H x W x 3] uint8`` RGB (grayscale ``[H x W]`` is repeated to three channels; RGBA
+drops its alpha, which becomes the mask when none is given). Coordinates are pixels of the
+original images with pixel centres at +0.5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from flowverify.errors import InputError
+from flowverify.match.backbone import load_checkpoint, normalise
+from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
+
+# The weights this package ships, by name (files beside this module, in weights/).
+WEIGHTS = {"flowmatchnet-s1": "flowmatchnet_s1.pt"}
+DEFAULT_WEIGHTS = "flowmatchnet-s1"
+MIN_CROP = 8
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Correspondences of one template with one crop.
+
+    ``template_xy [N x 2] float32``: template pixel centres of the masked pixels;
+    ``crop_xy [N x 2] float32``: their predicted positions in the crop (crop pixels, may fall
+    outside the crop); ``confidence [N] float32``: predicted probability that each is within 3 px
+    (at 256-px crop resolution); ``stride``: the level the flow comes from.
+    """
+
+    template_xy: np.ndarray
+    crop_xy: np.ndarray
+    confidence: np.ndarray
+    stride: int = 4  # the network level the flow comes from (16: coarse only, see refine_top_k)
+
+
+@dataclass
+class PreparedTemplate:
+    """A template's cached encoder features and its masked pixels in network coordinates."""
+
+    features: list[torch.Tensor]
+    mask: torch.Tensor  # [1 x 1 x 256 x 256]
+    template_xy: np.ndarray  # [N x 2] original pixel centres
+    net_xy: torch.Tensor  # [N x 2] the same points in the 256-px network frame
+
+
+def as_rgb(image: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return ``(rgb uint8 [H x W x 3], alpha or None)``; refuse what cannot be an image."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise InputError(
+            f"{what} must be H x W (gray), H x W x 3 (RGB) or H x W x 4 (RGBA), got shape {img.shape}"
+        )
+    if img.dtype != np.uint8:
+        if np.issubdtype(img.dtype, np.floating) and np.nanmax(img) <= 1.0:
+            img = img * 255.0
+        img = np.clip(np.nan_to_num(img), 0, 255).astype(np.uint8)
+    alpha = img[..., 3] if img.shape[2] == 4 else None
+    return np.ascontiguousarray(img[..., :3]), alpha
+
+
+def _square_transform(h: int, w: int) -> tuple[float, float, float]:
+    """Scale and offsets that centre an h x w image in a SIZE x SIZE square (pad, then resize)."""
+    side = max(h, w)
+    s = SIZE / side
+    return s, (side - w) / 2 * s, (side - h) / 2 * s
+
+
+def _to_network(
+    img: np.ndarray, s: float, ox: float, oy: float, interp: int, border=0
+) -> np.ndarray:
+    a = np.array([[s, 0, ox + 0.5 * s - 0.5], [0, s, oy + 0.5 * s - 0.5]])  # +0.5-centre convention
+    return cv2.warpAffine(
+        img, a, (SIZE, SIZE), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border
+    )
+
+
+class FlowMatchNet:
+    """Dense correspondences from template pixels to a detection crop (paper Appendix B)."""
+
+    def __init__(self, module: FlowMatchNetModule, threads: int | None = None):
+        self.module = module.eval()
+        if threads:
+            torch.set_num_threads(threads)
+
+    @classmethod
+    def from_pretrained(
+        cls, weights: str | Path = DEFAULT_WEIGHTS, threads: int | None = None
+    ) -> FlowMatchNet:
+        """Load shipped weights by name (``WEIGHTS``) or a user's file by path (``weights_only``)."""
+        if str(weights) in WEIGHTS:
+            path = resources.files("flowverify.match") / "weights" / WEIGHTS[str(weights)]
+        else:
+            path = Path(weights)
+        if not Path(str(path)).exists():
+            raise InputError(f"FlowMatchNet weights not found: {path}")
+        state = load_checkpoint(str(path))
+        module = FlowMatchNetModule(FlowMatchConfig(**state["config"]))
+        module.load_state_dict(state["model"])
+        return cls(module, threads)
+
+    def prepare_template(
+        self, template_rgb: np.ndarray, template_mask: np.ndarray | None = None
+    ) -> PreparedTemplate:
+        """Encode a template once; the result is reused for every crop."""
+        rgb, alpha = as_rgb(template_rgb, "template")
+        mask = alpha if template_mask is None else np.asarray(template_mask)
+        if mask is None:
+            raise InputError("template has no mask: give template_mask or an RGBA image")
+        if mask.ndim == 3:
+            mask = mask[..., 0]
+        if mask.shape != rgb.shape[:2]:
+            raise InputError(
+                f"template mask is {mask.shape[:2]}, the image {rgb.shape[:2]}: they must match"
+            )
+        mask = mask > (127 if mask.dtype == np.uint8 and mask.max() > 1 else 0)
+        if not mask.any():
+            raise InputError("template mask is empty")
+        h, w = mask.shape
+        s, ox, oy = _square_transform(h, w)
+        t = _to_network(
+            rgb, s, ox, oy, cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR, border=(255, 255, 255)
+        )
+        m = _to_network(mask.astype(np.uint8) * 255, s, ox, oy, cv2.INTER_LINEAR) > 127
+        ys, xs = np.nonzero(mask)
+        template_xy = np.stack([xs + 0.5, ys + 0.5], axis=1).astype(np.float32)
+        net_xy = torch.from_numpy(template_xy * s + np.array([ox, oy], dtype=np.float32))
+        with torch.inference_mode():
+            feats = self.module.encode(normalise(torch.from_numpy(t).permute(2, 0, 1)[None]))
+        mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
+        return PreparedTemplate(feats, mask_t, template_xy, net_xy)
+
+    def match_prepared(
+        self,
+        templates: list[PreparedTemplate],
+        crop_rgb: np.ndarray,
+        refine_top_k: int | None = None,
+    ) -> list[Matches]:
+        """Match one crop against V prepared templates in one batched pass.
+
+        With ``refine_top_k``, every viewpoint gets the coarse (stride-16) level, and only the k
+        whose coarse confidence over the mask is highest are refined to stride 4; the others keep
+        the coarse flow (``Matches.stride == 16``). A viewpoint far from the object's pose rarely
+        passes verification, so this trades little accuracy for most of the time.
+        """
+        rgb, _ = as_rgb(crop_rgb, "crop")
+        h, w = rgb.shape[:2]
+        if h < MIN_CROP or w < MIN_CROP:
+            raise InputError(
+                f"crop is {h} x {w} pixels; at least {MIN_CROP} x {MIN_CROP} is needed"
+            )
+        if not templates:
+            return []
+        crop = cv2.resize(
+            rgb,
+            (SIZE, SIZE),
+            interpolation=cv2.INTER_AREA if max(h, w) > SIZE else cv2.INTER_LINEAR,
+        )
+        v = len(templates)
+        scale = torch.tensor([w / SIZE, h / SIZE])
+        with torch.inference_mode():
+            fc = self.module.encode(normalise(torch.from_numpy(crop).permute(2, 0, 1)[None]))
+            ft = [torch.cat([t.features[i] for t in templates]) for i in range(3)]
+            mask = torch.cat([t.mask for t in templates])
+            xy16, conf16, z = self.module.coarse(ft[2], fc[2].expand(v, -1, -1, -1), mask)
+            chosen = list(range(v))
+            if refine_top_k is not None and refine_top_k < v:
+                m16 = F.adaptive_avg_pool2d(mask, xy16.shape[-2:])
+                score = (torch.sigmoid(conf16) * m16).sum((1, 2, 3)) / m16.sum((1, 2, 3)).clamp_min(
+                    1e-6
+                )
+                chosen = sorted(torch.topk(score, max(0, refine_top_k)).indices.tolist())
+            maps = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
+            if chosen:
+                idx = torch.tensor(chosen)
+                sub = [f[idx] for f in ft]
+                crop_feats = [f.expand(len(chosen), -1, -1, -1) for f in fc]
+                fine = self.module.refine(sub, crop_feats, mask[idx], xy16[idx], z[idx])
+                _, xy4, conf4 = fine[-1]
+                for j, i in enumerate(chosen):
+                    maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
+            result = []
+            for i, t in enumerate(templates):
+                stride, xy_map, conf_map = maps[i]
+                grid = (t.net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
+                xy = F.grid_sample(xy_map, grid, align_corners=False, padding_mode="border")[
+                    0, :, 0
+                ].t()
+                conf = F.grid_sample(conf_map, grid, align_corners=False, padding_mode="border")[
+                    0, 0, 0
+                ]
+                crop_xy = (xy * scale).numpy().astype(np.float32)
+                result.append(
+                    Matches(
+                        t.template_xy,
+                        crop_xy,
+                        torch.sigmoid(conf).numpy().astype(np.float32),
+                        stride,
+                    )
+                )
+        return result
+
+    def match(
+        self, template_rgb: np.ndarray, template_mask: np.ndarray | None, crop_rgb: np.ndarray
+    ) -> Matches:
+        """Correspondences of one template (with its mask) in one crop."""
+        return self.match_prepared([self.prepare_template(template_rgb, template_mask)], crop_rgb)[
+            0
+        ]

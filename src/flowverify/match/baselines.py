@@ -1,0 +1,55 @@
+"""Classical correspondences for comparison: SIFT matches and a RANSAC homography made dense."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+RATIO = 0.7  # Lowe's ratio test, as in the paper's SIFTVerify (Appendix D)
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+
+
+class SiftMatcher:
+    """SIFT keypoints with cached template descriptors, ratio-test matching, seeded RANSAC."""
+
+    def __init__(self, ratio: float = RATIO, seed: int = 0):
+        self.sift = cv2.SIFT_create()
+        self.matcher = cv2.BFMatcher(cv2.NORM_L2)
+        self.ratio = ratio
+        self.seed = seed
+
+    def describe(self, rgb: np.ndarray, mask: np.ndarray | None = None):
+        """Keypoints ``[K x 2]`` (pixel centres at +0.5) and descriptors ``[K x 128]``."""
+        m = None if mask is None else (mask > 0).astype(np.uint8) * 255
+        kps, desc = self.sift.detectAndCompute(_gray(rgb), m)
+        pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2) + 0.5
+        return pts, desc
+
+    def match(self, template: tuple, crop: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """Matched template and crop points ``([M x 2], [M x 2])`` after the ratio test."""
+        (pt, dt), (pc, dc) = template, crop
+        if dt is None or dc is None or len(dt) < 2 or len(dc) < 2:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+        pairs = self.matcher.knnMatch(dt, dc, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < self.ratio * p[1].distance]
+        return pt[[g.queryIdx for g in good]], pc[[g.trainIdx for g in good]]
+
+    def dense_homography_flow(
+        self, template: tuple, crop: tuple, points: np.ndarray
+    ) -> np.ndarray | None:
+        """Crop positions of ``points`` under the RANSAC homography of the SIFT matches (None when
+        fewer than 4 matches or RANSAC fails)."""
+        a, b = self.match(template, crop)
+        if len(a) < 4:
+            return None
+        cv2.setRNGSeed(self.seed)
+        h, _ = cv2.findHomography(a - 0.5, b - 0.5, cv2.RANSAC, 3.0)
+        if h is None:
+            return None
+        p = cv2.perspectiveTransform(
+            (points - 0.5).reshape(-1, 1, 2).astype(np.float64), h
+        ).reshape(-1, 2)
+        return (p + 0.5).astype(np.float32)

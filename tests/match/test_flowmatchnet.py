@@ -1,0 +1,149 @@
+"""FlowMatchNet: the API contract, bad input, numerics of the fast paths, and a quality bound."""
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+skimage_data = pytest.importorskip("skimage.data")
+
+import flowverify.match.flowmatchnet as fm  # noqa: E402
+from flowverify import FlowMatchNet  # noqa: E402
+from flowverify.errors import InputError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def net():
+    return FlowMatchNet.from_pretrained(threads=2)
+
+
+def _pair(angle=12.0, scale=0.85, seed=0):
+    """A real photo (astronaut) as template, and its warp by a known homography on a gravel background."""
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(skimage_data.astronaut(), (256, 256), interpolation=cv2.INTER_AREA)
+    mask = np.zeros((256, 256), np.uint8)
+    cv2.ellipse(mask, (128, 120), (95, 110), 0, 0, 360, 1, -1)
+    a = cv2.getRotationMatrix2D((128, 128), angle, scale)
+    h = np.vstack([a, [0, 0, 1]])
+    h[2, :2] = rng.normal(0, 2e-4, 2)
+    bg = cv2.resize(np.repeat(skimage_data.gravel()[..., None], 3, 2), (256, 256))
+    warped = cv2.warpPerspective(img, h, (256, 256))
+    alpha = cv2.warpPerspective(mask.astype(np.float32), h, (256, 256))[..., None]
+    crop = (alpha * warped + (1 - alpha) * bg).astype(np.uint8)
+    return img, mask, crop, h
+
+
+def _gt(h, template_xy):
+    p = cv2.perspectiveTransform(
+        (template_xy - 0.5).reshape(-1, 1, 2).astype(np.float64), h
+    ).reshape(-1, 2)
+    return p + 0.5
+
+
+def test_match_contract(net):
+    img, mask, crop, _ = _pair()
+    m = net.match(img, mask, crop)
+    n = int(mask.sum())
+    assert (
+        m.template_xy.shape == (n, 2) and m.crop_xy.shape == (n, 2) and m.confidence.shape == (n,)
+    )
+    assert np.isfinite(m.crop_xy).all() and ((m.confidence >= 0) & (m.confidence <= 1)).all()
+    assert m.template_xy.dtype == np.float32 and m.stride == 4
+
+
+def test_learned_flow_beats_identity_and_is_accurate(net):
+    # an integration bound on real behaviour, not a stored number
+    img, mask, crop, h = _pair()
+    m = net.match(img, mask, crop)
+    err = np.linalg.norm(m.crop_xy - _gt(h, m.template_xy), axis=1)
+    identity = np.linalg.norm(m.template_xy - _gt(h, m.template_xy), axis=1)
+    assert np.median(err) < 0.5 * np.median(identity)
+    assert (err < 5).mean() > 0.3
+
+
+def test_batched_equals_single_and_non_square_crop(net):
+    img, mask, crop, _ = _pair()
+    img2, mask2, _, _ = _pair(angle=-20, seed=1)
+    crop = cv2.resize(crop, (200, 150))
+    single = [net.match(img, mask, crop), net.match(img2, mask2, crop)]
+    batch = net.match_prepared(
+        [net.prepare_template(img, mask), net.prepare_template(img2, mask2)], crop
+    )
+    for a, b in zip(single, batch, strict=True):
+        assert np.allclose(a.crop_xy, b.crop_xy, atol=1e-3)
+    assert (
+        single[0].crop_xy[:, 0].max() < 260 and single[0].crop_xy[:, 1].max() < 200
+    )  # crop pixels
+
+
+def test_refine_top_k(net):
+    img, mask, crop, _ = _pair()
+    templates = [net.prepare_template(img, mask)] + [
+        net.prepare_template(np.full_like(img, 90), mask) for _ in range(3)
+    ]
+    out = net.match_prepared(templates, crop, refine_top_k=1)
+    assert sorted(m.stride for m in out) == [4, 16, 16, 16]
+    assert out[0].stride == 4  # the true viewpoint has the highest coarse confidence
+
+
+@pytest.mark.parametrize(
+    ("template", "mask", "crop", "message"),
+    [
+        (
+            np.zeros((64, 64, 3), np.uint8),
+            np.zeros((64, 64), np.uint8),
+            np.zeros((64, 64, 3), np.uint8),
+            "mask is empty",
+        ),
+        (
+            np.zeros((64, 64, 3), np.uint8),
+            np.ones((32, 64), np.uint8),
+            np.zeros((64, 64, 3), np.uint8),
+            "must match",
+        ),
+        (
+            np.zeros((64, 64, 3), np.uint8),
+            np.ones((64, 64), np.uint8),
+            np.zeros((4, 40, 3), np.uint8),
+            "at least 8",
+        ),
+        (np.zeros((64, 64, 3), np.uint8), None, np.zeros((64, 64, 3), np.uint8), "no mask"),
+        (
+            np.zeros((64, 64, 2), np.uint8),
+            np.ones((64, 64), np.uint8),
+            np.zeros((64, 64, 3), np.uint8),
+            "H x W x 3",
+        ),
+    ],
+)
+def test_bad_input(net, template, mask, crop, message):
+    with pytest.raises(InputError, match=message):
+        net.match(template, mask, crop)
+
+
+def test_gray_and_rgba_inputs(net):
+    img, mask, crop, _ = _pair()
+    rgba = np.dstack([img, mask * 255])
+    a = net.match(rgba, None, crop)  # mask from alpha
+    b = net.match(
+        cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), mask, cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
+    )
+    assert len(a.template_xy) == len(b.template_xy) == int(mask.sum())
+
+
+def test_lookup_correlation_equals_sampling(net):
+    # the all-pairs lookup used on small grids gives the numbers of per-channel sampling
+    x = torch.from_numpy(np.random.default_rng(0).normal(size=(2, 3, 256, 256)).astype(np.float32))
+    module = net.module
+    with torch.inference_mode():
+        ft, fc = module.encode(x), module.encode(x.flip(0))
+        mask = torch.ones(2, 1, 256, 256)
+        fast = module.forward_features(ft, fc, mask, full_resolution=False)["levels"]
+        old = fm.LOOKUP_MAX_CELLS
+        try:
+            fm.LOOKUP_MAX_CELLS = 0
+            slow = module.forward_features(ft, fc, mask, full_resolution=False)["levels"]
+        finally:
+            fm.LOOKUP_MAX_CELLS = old
+    for (_, a, _), (_, b, _) in zip(fast, slow, strict=True):
+        assert torch.allclose(a, b, atol=1e-3)

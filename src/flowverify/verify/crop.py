@@ -1,0 +1,44 @@
+"""Detection crops as the paper takes them: the box padded to a square around its centre."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CropFrame:
+    """Where a crop lies in the scene: top-left ``(x0, y0)`` and ``side`` (scene pixels).
+
+    ``box_in_crop`` is the detector's box ``[x, y, w, h]`` in crop pixels (pixel centres at +0.5).
+    The crop may extend past the image; those pixels are black.
+    """
+
+    x0: float
+    y0: float
+    side: float
+    box_in_crop: tuple[float, float, float, float]
+
+
+class CropError(ValueError):
+    """A detection that cannot be cropped (the reason is the message)."""
+
+
+def square_crop(image: np.ndarray, box_xywh) -> tuple[np.ndarray, CropFrame]:
+    """Crop ``image`` around ``box_xywh`` padded to a square (side = max(w, h))."""
+    x, y, w, h = (float(v) for v in box_xywh)
+    if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
+        raise CropError(f"box {list(box_xywh)} has zero area or non-finite values")
+    ih, iw = image.shape[:2]
+    if x >= iw or y >= ih or x + w <= 0 or y + h <= 0:
+        raise CropError(f"box {list(box_xywh)} lies outside the {iw} x {ih} image")
+    side = max(w, h)
+    x0, y0 = x + w / 2 - side / 2, y + h / 2 - side / 2
+    xi0, yi0 = int(np.floor(x0)), int(np.floor(y0))
+    n = int(np.ceil(side))
+    out = np.zeros((n, n, 3), dtype=image.dtype)
+    sx0, sy0 = max(xi0, 0), max(yi0, 0)
+    sx1, sy1 = min(xi0 + n, iw), min(yi0 + n, ih)
+    out[sy0 - yi0 : sy1 - yi0, sx0 - xi0 : sx1 - xi0] = image[sy0:sy1, sx0:sx1]
+    return out, CropFrame(float(xi0), float(yi0), float(n), (x - xi0, y - yi0, w, h))

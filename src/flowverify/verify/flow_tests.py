@@ -1,0 +1,96 @@
+"""The FlowVerify tests on one template viewpoint's correspondences (paper §4.1, tests 2-5).
+
+Inputs: the template image, the crop, and :class:`flowverify.match.api.Matches` (template pixel
+centres and their crop positions, crop pixels). All scores lie in [0, 1]; higher passes.
+
+* FColor = (NCC(T(I), D) + 1) / 2 over the masked template pixels mapped inside the crop: the
+  template's colours against the crop's colours (bilinear) at the mapped positions, all three
+  channels. A constant patch on either side makes NCC undefined: FColor = 0.5 (no evidence).
+* FRigidity: see :mod:`flowverify.verify.rigidity`.
+* FPrecision = share of template pixels mapped inside the detector's box.
+* FRecall = IoU of the box spanned by the pixels mapped inside the crop with the detector's box.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from flowverify.verify.rigidity import rigidity
+
+
+def _inside(xy: np.ndarray, x: float, y: float, w: float, h: float) -> np.ndarray:
+    return (xy[:, 0] >= x) & (xy[:, 0] <= x + w) & (xy[:, 1] >= y) & (xy[:, 1] <= y + h)
+
+
+def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear colours ``[N x 3]`` at pixel-centre coordinates ``xy``."""
+    maps = (xy - 0.5).astype(np.float32)
+    out = cv2.remap(
+        image,
+        maps[:, 0].reshape(-1, 1),
+        maps[:, 1].reshape(-1, 1),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return out.reshape(-1, image.shape[2] if image.ndim == 3 else 1).astype(np.float64)
+
+
+def flow_color(
+    template: np.ndarray, crop: np.ndarray, template_xy: np.ndarray, crop_xy: np.ndarray
+) -> float:
+    side_h, side_w = crop.shape[:2]
+    ok = _inside(crop_xy, 0, 0, side_w, side_h)
+    if ok.sum() < 8:
+        return 0.0
+    a = _sample(template, template_xy[ok]).ravel()
+    b = _sample(crop, crop_xy[ok]).ravel()
+    a, b = a - a.mean(), b - b.mean()
+    den = np.linalg.norm(a) * np.linalg.norm(b)
+    if den < 1e-6 * max(len(a), 1):
+        return 0.5
+    return float((np.dot(a, b) / den + 1) / 2)
+
+
+def flow_precision(crop_xy: np.ndarray, box_in_crop) -> float:
+    return float(_inside(crop_xy, *box_in_crop).mean()) if len(crop_xy) else 0.0
+
+
+def box_iou_xywh(a, b) -> float:
+    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def flow_recall(crop_xy: np.ndarray, crop_side: float, box_in_crop) -> float:
+    ok = _inside(crop_xy, 0, 0, crop_side, crop_side)
+    if ok.sum() < 2:
+        return 0.0
+    p = crop_xy[ok]
+    lo, hi = p.min(0), p.max(0)
+    return box_iou_xywh((lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]), box_in_crop)
+
+
+def flow_scores(
+    template: np.ndarray,
+    crop: np.ndarray,
+    template_xy: np.ndarray,
+    crop_xy: np.ndarray,
+    box_in_crop,
+    rigidity_method: str = "plain",
+    rigidity_threshold: float = 2.0,
+    seed: int = 0,
+) -> tuple[dict[str, float], str]:
+    """The four flow tests for one viewpoint: ``({"FColor", "FRigid", "FPrec", "FRec"}, reason)``."""
+    rig = rigidity(
+        template_xy, crop_xy, rigidity_method, rigidity_threshold * crop.shape[0] / 256, seed=seed
+    )
+    scores = {
+        "FColor": flow_color(template, crop, template_xy, crop_xy),
+        "FRigid": rig.score,
+        "FPrec": flow_precision(crop_xy, box_in_crop),
+        "FRec": flow_recall(crop_xy, crop.shape[0], box_in_crop),
+    }
+    return scores, rig.reason

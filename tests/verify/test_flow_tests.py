@@ -1,0 +1,36 @@
+import numpy as np
+import pytest
+
+from flowverify.verify.crop import CropError, square_crop
+from flowverify.verify.flow_tests import box_iou_xywh, flow_color, flow_precision, flow_recall
+
+
+def test_square_crop_pads_and_records_the_frame():
+    img = np.arange(100 * 120 * 3, dtype=np.uint8).reshape(100, 120, 3)
+    crop, frame = square_crop(img, [100, 10, 40, 20])  # runs past the right edge
+    assert crop.shape == (40, 40, 3) and frame.side == 40
+    assert frame.box_in_crop == (0.0, 10.0, 40.0, 20.0)
+    assert (crop[:, 20:] == 0).all()  # outside the image: black
+    row = int(frame.y0) + 10  # crop row 10 is scene row y0 + 10
+    assert np.array_equal(crop[10, :20], img[row, 100:120])
+    for bad in ([0, 0, 0, 10], [500, 500, 10, 10], [np.nan, 0, 5, 5]):
+        with pytest.raises(CropError):
+            square_crop(img, bad)
+
+
+def test_flow_color_identity_and_inverted():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (64, 64, 3)).astype(np.uint8)
+    ys, xs = np.mgrid[8:56, 8:56]
+    xy = np.c_[xs.ravel() + 0.5, ys.ravel() + 0.5].astype(np.float32)
+    assert flow_color(img, img, xy, xy) == pytest.approx(1.0, abs=1e-6)
+    assert flow_color(img, 255 - img, xy, xy) == pytest.approx(0.0, abs=1e-6)
+    flat = np.full_like(img, 90)
+    assert flow_color(flat, img, xy, xy) == 0.5  # constant colour: no evidence either way
+
+
+def test_precision_and_recall():
+    xy = np.array([[10, 10], [20, 20], [30, 30], [90, 90]], dtype=np.float32)
+    assert flow_precision(xy, (5, 5, 30, 30)) == 0.75
+    assert flow_recall(xy[:3], 100, (10, 10, 20, 20)) == pytest.approx(1.0)
+    assert box_iou_xywh((0, 0, 10, 10), (5, 0, 10, 10)) == pytest.approx(50 / 150)

@@ -1,0 +1,77 @@
+"""Rigidity estimators: known geometry with injected outliers, degenerate input, planar scenes."""
+
+import numpy as np
+import pytest
+
+from flowverify.verify.rigidity import METHODS, rigidity
+
+
+def _two_views(n=600, depth=(4, 6), seed=0):
+    rng = np.random.default_rng(seed)
+    x = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(*depth, n)]
+    th = 0.25
+    rot = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+
+    def proj(p):
+        return 300 * p[:, :2] / p[:, 2:] + 128
+
+    return proj(x), proj(x @ rot.T + np.array([0.6, 0.1, 0])), rng
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("outliers", [0.0, 0.3])
+def test_inlier_ratio_of_a_true_two_view_flow(method, outliers):
+    a, b, rng = _two_views()
+    out = rng.random(len(a)) < outliers
+    b = b.copy()
+    b[out] = rng.uniform(0, 256, (out.sum(), 2))
+    r = rigidity(a, b, method, threshold=1.0, seed=0)
+    assert r.ok and abs(r.score - (1 - out.mean())) < 0.05
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_random_flow_is_not_rigid(method):
+    a, _, rng = _two_views()
+    r = rigidity(a, rng.uniform(0, 256, a.shape), method, threshold=1.0)
+    assert r.score < 0.2
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize(
+    ("a", "b", "reason"),
+    [
+        (np.zeros((5, 2)), np.zeros((5, 2)), "fewer than 8"),  # too few
+        (
+            np.c_[np.arange(30.0), 2 * np.arange(30.0)],
+            np.random.default_rng(0).uniform(0, 9, (30, 2)),
+            "collinear",
+        ),
+        (np.ones((30, 2)), np.ones((30, 2)), "coincide"),
+        (np.full((30, 2), np.nan), np.zeros((30, 2)), "non-finite"),
+    ],
+)
+def test_degenerate_input_reports_instead_of_raising(method, a, b, reason):
+    r = rigidity(a, b, method)
+    assert not r.ok and r.score == 0.0 and reason in r.reason
+
+
+def test_seeded():
+    a, b, rng = _two_views(seed=3)
+    b[:200] = rng.uniform(0, 256, (200, 2))
+    assert rigidity(a, b, "plain", seed=7).score == rigidity(a, b, "plain", seed=7).score
+
+
+def test_gric_prefers_the_homography_on_a_plane():
+    # a planar object: F fits any homography, so model selection should pick H
+    a, _, rng = _two_views(depth=(5, 5))
+    h = np.array([[1.1, 0.1, 5], [-0.05, 0.95, 3], [1e-4, 2e-4, 1]])
+    p = np.c_[a, np.ones(len(a))] @ h.T
+    b = p[:, :2] / p[:, 2:]
+    r = rigidity(a, b + rng.normal(0, 0.3, b.shape), "gric", threshold=1.0)
+    assert r.model == "H" and r.score > 0.9
+
+
+def test_gric_keeps_f_when_the_scene_has_depth():
+    a, b, rng = _two_views(depth=(2, 8))
+    r = rigidity(a, b + rng.normal(0, 0.3, b.shape), "gric", threshold=1.0)
+    assert r.model == "F" and r.score > 0.9

@@ -373,6 +373,26 @@ def cmd_flow_eval(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    from flowverify.formats import load_detections, load_templates
+    from flowverify.formats.atomic import read_json
+    from flowverify.verify.batch import image_paths_from_coco, verify_detections, write_outputs
+    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+
+    config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
+    dets = load_detections(args.dets)
+    objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
+    paths = image_paths_from_coco(read_json(args.coco), args.image_root)
+    verifier = Verifier(objects, args.matcher, config)
+    verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
+    settings = {"matcher": args.matcher, "viewpoints": args.viewpoints, **config.__dict__}
+    n_pass = write_outputs(args.out_dir, dets, verdicts, verifier.tests, settings)
+    print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
+    for image_id, reason in skipped:
+        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
+    return 1 if skipped else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -565,6 +585,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", help="also write the full table here")
     p.set_defaults(func=cmd_flow_eval)
+
+    p = sub.add_parser(
+        "verify", help="FlowVerify or SIFTVerify every detection; writes score files"
+    )
+    p.add_argument(
+        "--coco",
+        required=True,
+        help="COCO file whose images (id, file_name) resolve the detections",
+    )
+    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    p.add_argument("--dets", required=True, help="COCO results JSON")
+    p.add_argument(
+        "--objects", required=True, help="template list (published schema); paths relative to it"
+    )
+    p.add_argument(
+        "--out-dir", required=True, help="score files, verified.json and config.json go here"
+    )
+    p.add_argument("--matcher", choices=("flowmatchnet", "sift"), default="flowmatchnet")
+    p.add_argument(
+        "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
+    )
+    p.add_argument("--config", help="JSON of verify settings over the paper's defaults")
+    p.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
+    p.set_defaults(func=cmd_verify)
     return parser
 
 

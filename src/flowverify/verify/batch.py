@@ -1,0 +1,138 @@
+"""Verify a whole results file: images in parallel (fork), one verdict per detection.
+
+Unreadable images do not stop the run: their detections get the verdict "failed" with the
+reason, and the image is listed in ``skipped``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flowverify.errors import InputError
+from flowverify.formats.coco import Detections
+from flowverify.verify.verifier import Verdict, Verifier, read_image
+
+_STATE: dict = {}
+
+
+def _verify_image(job: tuple) -> tuple:
+    image_id, path, indices = job
+    verifier: Verifier = _STATE["verifier"]
+    dets: Detections = _STATE["dets"]
+    try:
+        image = read_image(path)
+    except InputError as exc:
+        return image_id, indices, None, str(exc)
+    records = [
+        {
+            "bbox": dets.boxes_xywh[i].tolist(),
+            "category_id": int(dets.category_ids[i]),
+            "score": float(dets.scores[i]),
+        }
+        for i in indices
+    ]
+    return image_id, indices, verifier.verify(image, records), ""
+
+
+def verify_detections(
+    verifier: Verifier, dets: Detections, image_paths: dict, jobs: int = 1, progress: bool = True
+) -> tuple[list[Verdict], list[tuple]]:
+    """Verdicts aligned with ``dets`` and the skipped images ``[(image_id, reason)]``."""
+    by_image: dict = {}
+    for i, img in enumerate(dets.image_ids):
+        by_image.setdefault(img, []).append(i)
+    missing = [img for img in by_image if img not in image_paths]
+    if missing:
+        raise InputError(
+            f"{len(missing)} detection image ids are not in the images file, e.g. {missing[:3]}"
+        )
+    work = [(img, str(image_paths[img]), idx) for img, idx in by_image.items()]
+    verdicts: list = [None] * len(dets)
+    skipped = []
+    _STATE.update(verifier=verifier, dets=dets)
+    t0 = time.perf_counter()
+    try:
+        if jobs > 1 and len(work) > 1:
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                with mp.get_context("fork").Pool(jobs) as pool:
+                    results = pool.imap(_verify_image, work, chunksize=1)
+                    outputs = _collect(results, len(work), progress, t0)
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            outputs = _collect(map(_verify_image, work), len(work), progress, t0)
+    finally:
+        _STATE.clear()
+    for image_id, indices, image_verdicts, reason in outputs:
+        if image_verdicts is None:
+            skipped.append((image_id, reason))
+            image_verdicts = [Verdict({}, -1, False, [reason]) for _ in indices]
+        for i, v in zip(indices, image_verdicts, strict=True):
+            verdicts[i] = v
+    return verdicts, skipped
+
+
+def _collect(results, total: int, progress: bool, t0: float) -> list:
+    out = []
+    for k, r in enumerate(results, 1):
+        out.append(r)
+        if progress and (k == total or k % max(1, total // 50) == 0):
+            rate = k / max(time.perf_counter() - t0, 1e-9)
+            print(
+                f"\rverify: {k}/{total} images ({rate:.2f} images/s)",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def score_matrix(verdicts: list[Verdict], test: str) -> np.ndarray:
+    """``[N x Vmax]`` scores of one test; viewpoints an object lacks, and unverifiable detections, are 0."""
+    width = max([len(v.scores.get(test, [])) for v in verdicts] + [1])
+    out = np.zeros((len(verdicts), width))
+    for i, v in enumerate(verdicts):
+        row = v.scores.get(test, [])
+        out[i, : len(row)] = row
+    return out
+
+
+def image_paths_from_coco(images_json: dict, root: str | Path) -> dict:
+    """``{image_id: path}`` from a COCO file's ``images`` (``id``, ``file_name``)."""
+    return {img["id"]: Path(root) / img["file_name"] for img in images_json.get("images", [])}
+
+
+def write_outputs(
+    out_dir: str | Path, dets: Detections, verdicts: list[Verdict], tests, settings: dict
+) -> int:
+    """Write one score file per test, ``verified.json`` (re-ranked results with ``passed``,
+    ``best_viewpoint``, ``failed_tests``) and ``config.json``; return how many passed."""
+    from flowverify.formats import detections_to_records, write_json_atomic, write_scores
+    from flowverify.verify.rerank import rerank_scores
+
+    out = Path(out_dir)
+    for test in tests:
+        write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
+    passed = np.array([v.passed for v in verdicts], dtype=bool)
+    records = detections_to_records(
+        dets,
+        score=rerank_scores(dets.scores, passed),
+        detector_score=[r.get("detector_score", r["score"]) for r in dets.records],
+        passed=passed.tolist(),
+        best_viewpoint=[v.best_viewpoint for v in verdicts],
+        failed_tests=[v.reasons for v in verdicts],
+    )
+    write_json_atomic(out / "verified.json", records)
+    write_json_atomic(out / "config.json", settings, indent=2)
+    return int(passed.sum())

@@ -1,0 +1,155 @@
+"""Verifier on a generated scene: a real photo object pasted into a real background."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+skimage_data = pytest.importorskip("skimage.data")
+pytest.importorskip("torch")
+
+from flowverify.cli import main  # noqa: E402
+from flowverify.formats import load_detections, load_scores  # noqa: E402
+from flowverify.formats.templates import load_templates  # noqa: E402
+from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects  # noqa: E402
+
+
+def _object(photo, angle):
+    img = cv2.resize(getattr(skimage_data, photo)(), (200, 200), interpolation=cv2.INTER_AREA)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, 2)
+    mask = np.zeros((200, 200), np.uint8)
+    cv2.ellipse(mask, (100, 100), (80, 92), 0, 0, 360, 255, -1)
+    rot = cv2.getRotationMatrix2D((100, 100), angle, 1.0)
+    img = cv2.warpAffine(img, rot, (200, 200), borderValue=(255, 255, 255))
+    mask = cv2.warpAffine(mask, rot, (200, 200))
+    img[mask == 0] = 255
+    return img, mask
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("world")
+    objects = []
+    for cat, photo in ((1, "astronaut"), (2, "coffee")):
+        files, masks = [], []
+        for v, angle in enumerate((-15, 0, 15)):
+            img, mask = _object(photo, angle)
+            cv2.imwrite(str(root / f"{photo}_{v}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(root / f"{photo}_{v}_mask.png"), mask)
+            files.append(f"{photo}_{v}.png")
+            masks.append(f"{photo}_{v}_mask.png")
+        objects.append(
+            {
+                "category_id": cat,
+                "category_name": photo,
+                "image_files": files,
+                "mask_files": masks,
+                "vp_names": ["a", "b", "c"],
+            }
+        )
+    (root / "objects.json").write_text(json.dumps(objects))
+    scene = cv2.resize(np.repeat(skimage_data.gravel()[..., None], 3, 2), (480, 360))
+    obj, mask = _object("astronaut", 5)
+    obj = cv2.resize(obj, (150, 150))
+    mask = cv2.resize(mask, (150, 150)) > 127
+    region = scene[100:250, 200:350]
+    region[mask] = obj[mask]
+    cv2.imwrite(str(root / "scene.png"), cv2.cvtColor(scene, cv2.COLOR_RGB2BGR))
+    (root / "broken.png").write_bytes(b"not an image")
+    images = {
+        "images": [{"id": "s", "file_name": "scene.png"}, {"id": "b", "file_name": "broken.png"}]
+    }
+    (root / "images.json").write_text(json.dumps(images))
+    box = [207.0, 104.0, 136.0, 143.0]  # the pasted object's visible extent
+    dets = [
+        {"id": 0, "image_id": "s", "category_id": 1, "bbox": box, "score": 0.6},  # true
+        {"id": 1, "image_id": "s", "category_id": 2, "bbox": box, "score": 0.4},  # wrong object
+        {
+            "id": 2,
+            "image_id": "s",
+            "category_id": 1,
+            "bbox": [10, 200, 120, 120],
+            "score": 0.8,
+        },  # background
+        {
+            "id": 3,
+            "image_id": "s",
+            "category_id": 1,
+            "bbox": [900, 900, 50, 50],
+            "score": 0.5,
+        },  # outside
+        {"id": 4, "image_id": "s", "category_id": 7, "bbox": box, "score": 0.5},  # unknown object
+        {"id": 5, "image_id": "b", "category_id": 1, "bbox": box, "score": 0.5},  # unreadable image
+    ]
+    (root / "dets.json").write_text(json.dumps(dets))
+    return root, dets
+
+
+def test_sift_verify_accepts_the_true_detection_only(world):
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    verdicts = Verifier(objects, "sift").verify(scene, [dict(d) for d in dets[:5]])
+    assert [v.passed for v in verdicts] == [True, False, False, False, False]
+    assert "outside" in verdicts[3].reasons[0] and "unknown object id 7" in verdicts[4].reasons[0]
+    assert verdicts[1].reasons  # says which tests failed
+
+
+def test_flow_verify_runs_and_explains(world):
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    v = Verifier(objects, "flowmatchnet", VerifyConfig(rigidity_method="gric")).verify(
+        scene, [dict(d) for d in dets[:5]]
+    )
+    assert all(len(v[i].scores["FRigid"]) == 3 for i in range(3))
+    assert not v[3].passed and not v[4].passed
+    # the true detection's colours agree better with its template than the background's do
+    assert max(v[0].scores["FColor"]) > max(v[2].scores["FColor"])
+
+
+def test_verify_cli_writes_score_files_and_reports_skipped(world, tmp_path, capsys):
+    root, _ = world
+    args = [
+        "verify",
+        "--coco",
+        str(root / "images.json"),
+        "--image-root",
+        str(root),
+        "--dets",
+        str(root / "dets.json"),
+        "--objects",
+        str(root / "objects.json"),
+        "--out-dir",
+        str(tmp_path),
+        "--matcher",
+        "sift",
+        "--jobs",
+        "1",
+    ]
+    assert main(args) == 1  # one image could not be read
+    assert "skipped image 'b'" in capsys.readouterr().err
+    dets = load_detections(root / "dets.json")
+    for test in ("SimObj", "SMatches", "SPrecision"):
+        assert load_scores(tmp_path / f"{test}.json", dets).values.shape == (6, 3)
+    verified = json.loads((tmp_path / "verified.json").read_text())
+    assert [r["passed"] for r in verified] == [True, False, False, False, False, False]
+    assert verified[0]["score"] > max(r["score"] for r in verified[1:])
+    # the score files feed rerank as they are
+    assert (
+        main(
+            [
+                "rerank",
+                str(root / "dets.json"),
+                "--score",
+                f"{tmp_path}/SMatches.json:0.1",
+                "--score",
+                f"{tmp_path}/SPrecision.json:0.9",
+                "-o",
+                str(tmp_path / "rr.json"),
+            ]
+        )
+        == 0
+    )

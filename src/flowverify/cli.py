@@ -393,6 +393,17 @@ def cmd_verify(args) -> int:
     return 1 if skipped else 0
 
 
+def cmd_enroll(args) -> int:
+    from flowverify.verify.enroll import enroll
+
+    entry = enroll(args.out, args.name, args.images, args.category_id)
+    print(
+        f"enrolled {entry['category_name']} (category {entry['category_id']}, {len(entry['image_files'])} views; "
+        f"masks: {', '.join(entry['mask_sources'])}) in {args.out}; inspect the masks in {Path(args.out).parent / 'masks'}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -609,6 +620,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="JSON of verify settings over the paper's defaults")
     p.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
     p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("enroll", help="add an object to a template list from a few photos")
+    p.add_argument("--out", required=True, help="template list to create or update (OBJECTS.json)")
+    p.add_argument("--category-id", type=int, default=None, help="default: the next free id")
+    p.add_argument("name", help="object name")
+    p.add_argument(
+        "images",
+        nargs="+",
+        help="photos: RGBA, or with <stem>_mask.png beside, or on a plain background",
+    )
+    p.set_defaults(func=cmd_enroll)
     return parser
 
 

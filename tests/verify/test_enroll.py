@@ -1,0 +1,64 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from flowverify.cli import main
+from flowverify.formats.templates import load_templates
+from flowverify.verify.enroll import extract_mask
+
+
+def _photo(background=(235, 235, 235), noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    img = np.full((160, 200, 3), background, np.float64)
+    img += rng.normal(0, noise, img.shape)
+    truth = np.zeros((160, 200), bool)
+    truth[40:120, 60:150] = True
+    img[truth] = rng.uniform(20, 120, (truth.sum(), 3))  # a textured, darker object
+    return np.clip(img, 0, 255).astype(np.uint8), truth
+
+
+@pytest.mark.parametrize(("noise", "method"), [(1.0, "threshold"), (40.0, "grabcut")])
+def test_extract_mask(noise, method):
+    img, truth = _photo(noise=noise)
+    mask, how = extract_mask(img)
+    assert how == method
+    iou = (mask & truth).sum() / (mask | truth).sum()
+    assert iou > 0.85
+
+
+def test_enroll_cli_alpha_maskfile_and_extracted(tmp_path, capsys):
+    img, truth = _photo()
+    bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    cv2.imwrite(str(tmp_path / "a.png"), np.dstack([bgr, truth.astype(np.uint8) * 255]))  # alpha
+    cv2.imwrite(str(tmp_path / "b.png"), bgr)
+    cv2.imwrite(str(tmp_path / "b_mask.png"), truth.astype(np.uint8) * 255)  # mask file
+    cv2.imwrite(str(tmp_path / "c.png"), bgr)  # extracted
+    out = tmp_path / "objects" / "objects.json"
+    assert (
+        main(
+            [
+                "enroll",
+                "--out",
+                str(out),
+                "mug",
+                str(tmp_path / "a.png"),
+                str(tmp_path / "b.png"),
+                str(tmp_path / "c.png"),
+            ]
+        )
+        == 0
+    )
+    assert main(["enroll", "--out", str(out), "cup", str(tmp_path / "c.png")]) == 0
+    objs = load_templates(out)
+    assert [o.category_name for o in objs] == ["mug", "cup"] and [o.category_id for o in objs] == [
+        1,
+        2,
+    ]
+    entry = json.loads(out.read_text())[0]
+    assert entry["mask_sources"] == ["alpha", "mask file", "threshold"]
+    for m in entry["mask_files"]:
+        assert cv2.imread(str(out.parent / m), cv2.IMREAD_GRAYSCALE).max() == 255
+    assert main(["enroll", "--out", str(out), "bad", str(tmp_path / "missing.png")]) == 2
+    assert "cannot read image" in capsys.readouterr().err

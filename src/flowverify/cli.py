@@ -404,6 +404,22 @@ def cmd_enroll(args) -> int:
     return 0
 
 
+def cmd_show(args) -> int:
+    from flowverify.formats import load_detections, load_templates
+    from flowverify.formats.atomic import read_json
+    from flowverify.verify.batch import image_paths_from_coco
+    from flowverify.verify.show import write_sheet
+    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+
+    dets = load_detections(args.dets)
+    objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
+    paths = image_paths_from_coco(read_json(args.coco), args.image_root)
+    config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
+    verifier = Verifier(objects, args.matcher, config, keep_matches=True)
+    print(f"wrote {write_sheet(verifier, dets, paths, args.ids, args.output)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -631,6 +647,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="photos: RGBA, or with <stem>_mask.png beside, or on a plain background",
     )
     p.set_defaults(func=cmd_enroll)
+
+    p = sub.add_parser(
+        "show", help="draw the verification of chosen detections (paper appendix figure)"
+    )
+    p.add_argument("--coco", required=True)
+    p.add_argument("--image-root", required=True)
+    p.add_argument("--dets", required=True)
+    p.add_argument("--objects", required=True)
+    p.add_argument(
+        "--ids",
+        required=True,
+        type=lambda t: [v for v in t.split(",") if v],
+        help="detection ids, e.g. 3,17",
+    )
+    p.add_argument("--matcher", choices=("flowmatchnet", "sift"), default="flowmatchnet")
+    p.add_argument("--viewpoints", type=int, default=None)
+    p.add_argument("--config", help="JSON of verify settings")
+    p.add_argument("-o", "--output", required=True, help="PNG to write")
+    p.set_defaults(func=cmd_show)
     return parser
 
 

@@ -153,3 +153,29 @@ def test_verify_cli_writes_score_files_and_reports_skipped(world, tmp_path, caps
         )
         == 0
     )
+
+
+def test_show_draws_a_panel_per_detection(world, tmp_path):
+    root, _ = world
+    out = tmp_path / "show.png"
+    args = [
+        "show",
+        "--coco",
+        str(root / "images.json"),
+        "--image-root",
+        str(root),
+        "--dets",
+        str(root / "dets.json"),
+        "--objects",
+        str(root / "objects.json"),
+        "--ids",
+        "0,2",
+        "--matcher",
+        "sift",
+        "-o",
+        str(out),
+    ]
+    assert main(args) == 0
+    img = cv2.imread(str(out))
+    assert img.shape[1] == 512 and img.shape[0] > 2 * 256
+    assert main([*args[:-4], "--ids", "99", "-o", str(out)]) == 2  # an unknown detection id

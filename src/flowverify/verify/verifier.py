@@ -77,6 +77,9 @@ class Verdict:
     best_viewpoint: int
     passed: bool
     reasons: list[str] = field(default_factory=list)
+    # with Verifier(keep_matches=True): the crop and the best viewpoint's correspondences
+    crop: np.ndarray | None = None
+    matches: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -145,10 +148,12 @@ class Verifier:
         matcher: str = "flowmatchnet",
         config: VerifyConfig = VerifyConfig(),
         net=None,
+        keep_matches: bool = False,
     ):
         if matcher not in ("flowmatchnet", "sift"):
             raise InputError(f"unknown matcher {matcher!r}: use flowmatchnet or sift")
         self.objects, self.matcher, self.config = objects, matcher, config
+        self.keep_matches = keep_matches
         self.tests = FLOW_TESTS if matcher == "flowmatchnet" else SIFT_TESTS
         self.thresholds = config.thresholds(matcher)
         self._cache: dict[int, list] = {}
@@ -202,6 +207,7 @@ class Verifier:
         scores = {t: [0.0] * v for t in self.tests}
         scores["SimObj"] = [simobj] * v
         notes: list[str] = []
+        pairs: list = [None] * v
         if self.matcher == "flowmatchnet":
             try:
                 matches = self.net.match_prepared(
@@ -222,13 +228,15 @@ class Verifier:
                 )
                 for k, val in s.items():
                     scores[k][i] = val
+                pairs[i] = (m.template_xy, m.crop_xy)
                 if reason:
                     notes.append(f"viewpoint {i}: {reason}")
         else:
             crop_desc = self.sift.describe(crop)
             bx, by, bw, bh = frame.box_in_crop
             for i, t in enumerate(templates):
-                _, b = self.sift.match(t, crop_desc)
+                a, b = self.sift.match(t, crop_desc)
+                pairs[i] = (a, b)
                 scores["SMatches"][i] = min(len(b) / SIFT_MATCH_NORMALISER, 1.0)
                 inside = (
                     (b[:, 0] >= bx) & (b[:, 0] <= bx + bw) & (b[:, 1] >= by) & (b[:, 1] <= by + bh)
@@ -250,4 +258,6 @@ class Verifier:
         ]
         if not passing.any() and notes:
             reasons += notes[:3]
+        if self.keep_matches:
+            return Verdict(scores, best, bool(passing.any()), reasons, crop, pairs[best])
         return Verdict(scores, best, bool(passing.any()), reasons)

@@ -1,92 +1,96 @@
-"""Per-test AUROC of true against false detections, FlowVerify (each rigidity estimator) and SIFTVerify.
+"""Per-test AUROC of right against wrong object labels: FlowVerify (each rigidity estimator) and SIFTVerify.
 
-    python benchmarks/verify_auroc.py [--pairs 150] [--weights flowmatchnet-s1]
+    python benchmarks/verify_auroc.py --bench BENCH_DIR [--split val] [--viewpoints 8]
 
-Until the built-in benchmark exists, the pairs are stage-1 validation pairs (real photos never
-used in training, random homographies): a true detection is a crop with its own template and the
-object's box; a false one is the same crop and box with another pair's template (a wrong object).
+BENCH_DIR comes from ``flowverify bench generate --family eth80``. Probes (``bench/probes.py``):
+every visible object's box labelled with the true object, a look-alike (another instance of the
+same category) and an object of another category, plus background boxes. AUROC of each test's
+best-viewpoint score (max over viewpoints) for "true" against each wrong kind.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from flowverify.bench.probes import KINDS, make_probes
 from flowverify.evaluate.auroc import auroc
-from flowverify.match.api import FlowMatchNet
-from flowverify.match.baselines import SiftMatcher
-from flowverify.match.training.stage1_data import Stage1Pairs
-from flowverify.verify.flow_tests import flow_scores
+from flowverify.formats.templates import load_templates
 from flowverify.verify.rigidity import METHODS
-from flowverify.verify.verifier import SIFT_MATCH_NORMALISER
-
-HERE = Path(__file__).resolve().parents[1]
+from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects, read_image
 
 
-def _box(sample) -> tuple:
-    ys, xs = np.nonzero(sample["valid"])
-    p = sample["flow"][ys, xs]
-    lo, hi = p.min(0), p.max(0)
-    return (float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1]))
+def run(
+    bench: Path,
+    split: str,
+    matcher: str,
+    config: VerifyConfig,
+    viewpoints: int | None,
+    probes: list,
+    gt: dict,
+) -> dict:
+    objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
+    verifier = Verifier(objects, matcher, config)
+    files = {im["id"]: bench / im["file_name"] for im in gt["images"]}
+    scores: dict[str, dict[str, list]] = {k: {} for k in KINDS}
+    by_image: dict = {}
+    for p in probes:
+        by_image.setdefault(p["image_id"], []).append(p)
+    for img, ps in by_image.items():
+        verdicts = verifier.verify(read_image(files[img]), ps)
+        for p, v in zip(ps, verdicts, strict=True):
+            for test, vals in v.scores.items():
+                if test != "SimObj" and vals:
+                    scores[p["probe"]].setdefault(test, []).append(max(vals))
+            scores[p["probe"]].setdefault("passed", []).append(float(v.passed))
+    return scores
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", type=int, default=150)
-    parser.add_argument("--weights", default="flowmatchnet-s1")
+    parser.add_argument("--bench", type=Path, required=True)
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--viewpoints", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument(
-        "--data",
-        default=os.environ.get("FLOWVERIFY_SHARED_DATA", str(HERE.parent / "shared" / "data")),
-    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    pairs = Stage1Pairs(f"{args.data}/coco128", f"{args.data}/bsds500", "val", seed=1)
-    net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
-    sift = SiftMatcher()
-    samples = [pairs.sample(i) for i in range(args.pairs)]
-    scores: dict[str, dict[str, list]] = {"true": {}, "false": {}}
-    t0 = time.perf_counter()
-    for i, s in enumerate(samples):
-        if s["valid"].sum() < 50:
-            continue
-        box = _box(s)
-        other = samples[(i + 1) % len(samples)]
-        crop_desc = sift.describe(s["crop"])
-        for label, t in (("true", s), ("false", other)):
-            m = net.match(t["template"], t["mask"], s["crop"])
-            row = scores[label]
-            for method in METHODS:
-                vals, _ = flow_scores(
-                    t["template"], s["crop"], m.template_xy, m.crop_xy, box, method
-                )
-                row.setdefault(f"FRigid[{method}]", []).append(vals["FRigid"])
-                if method == "plain":
-                    for k in ("FColor", "FPrec", "FRec"):
-                        row.setdefault(k, []).append(vals[k])
-            _, b = sift.match(sift.describe(t["template"], t["mask"]), crop_desc)
-            inside = (
-                (b[:, 0] >= box[0])
-                & (b[:, 0] <= box[0] + box[2])
-                & (b[:, 1] >= box[1])
-                & (b[:, 1] <= box[1] + box[3])
+    gt = json.loads((args.bench / args.split / "gt.json").read_text())
+    objs = json.loads((args.bench / f"objects_{args.split}.json").read_text())
+    cats = {o["category_id"]: o["category_name"].rstrip("0123456789") for o in objs}
+    probes = make_probes(gt, cats, seed=0)
+    counts = {k: sum(p["probe"] == k for p in probes) for k in KINDS}
+    print(f"{args.bench.name}/{args.split}: probes {counts}")
+    print("| matcher | test | AUROC vs lookalike | vs other | vs background | mean (true) |")
+    print("|---|---|---|---|---|---|")
+    setups = [("sift", "sift", VerifyConfig())] + [
+        (f"flowmatchnet, FRigid {m}", "flowmatchnet", VerifyConfig(rigidity_method=m))
+        for m in METHODS
+    ]
+    for label, matcher, config in setups:
+        t0 = time.perf_counter()
+        s = run(args.bench, args.split, matcher, config, args.viewpoints, probes, gt)
+        tests = [
+            t
+            for t in s["true"]
+            if not (
+                label.startswith("flowmatchnet, FRigid")
+                and t not in ("FRigid", "passed")
+                and not label.endswith("plain")
             )
-            row.setdefault("SMatches", []).append(min(len(b) / SIFT_MATCH_NORMALISER, 1.0))
-            row.setdefault("SPrecision", []).append(float(inside.mean()) if len(b) else 0.0)
-    n = len(scores["true"]["FColor"])
-    print(
-        f"{n} true and {n} false detections from stage-1 validation pairs ({time.perf_counter() - t0:.0f} s)"
-    )
-    print("| test | AUROC | mean (true) | mean (false) |")
-    print("|---|---|---|---|")
-    for k in scores["true"]:
-        pos, neg = np.array(scores["true"][k]), np.array(scores["false"][k])
-        print(f"| {k} | {auroc(pos, neg):.3f} | {pos.mean():.3f} | {neg.mean():.3f} |")
+        ]
+        for test in tests:
+            pos = np.array(s["true"][test])
+            cells = [
+                f"{auroc(pos, np.array(s[k][test])):.3f}" if s[k].get(test) else "-"
+                for k in ("lookalike", "other", "background")
+            ]
+            print(f"| {label} | {test} | {' | '.join(cells)} | {pos.mean():.3f} |")
+        print(f"<!-- {label}: {time.perf_counter() - t0:.0f} s -->", flush=True)
 
 
 if __name__ == "__main__":

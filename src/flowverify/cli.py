@@ -420,6 +420,43 @@ def cmd_show(args) -> int:
     return 0
 
 
+def cmd_bench_generate(args) -> int:
+    import glob
+
+    from flowverify.bench import eth80
+
+    if args.family != "eth80":
+        raise InputError(
+            "the 'synthetic' family (rendered objects) is not built yet; use --family eth80"
+        )
+    data = Path(args.data)
+    bsds = data / "bsds500" / "images"
+    backgrounds = {
+        "train": sorted(glob.glob(str(bsds / "train" / "*.jpg"))),
+        "val": sorted(glob.glob(str(bsds / "val" / "*.jpg"))),
+        "test": sorted(
+            glob.glob(str(bsds / "test" / "*.jpg"))
+            + glob.glob(str(data / "coco128" / "images" / "val2017" / "*.jpg"))
+        ),
+    }
+    if not all(backgrounds.values()) or not (data / "eth80").exists():
+        raise InputError(f"ETH-80 or BSDS500 not found under {data}")
+
+    def progress(split, k, n):
+        print(
+            f"\rgenerate {split}: {k}/{n} scenes",
+            end="" if k < n else "\n",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    summary = eth80.generate(
+        str(data / "eth80"), backgrounds, args.out, args.preset, args.seed, progress
+    )
+    print(json.dumps(summary["splits"]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -666,6 +703,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="JSON of verify settings")
     p.add_argument("-o", "--output", required=True, help="PNG to write")
     p.set_defaults(func=cmd_show)
+
+    bench = sub.add_parser("bench", help="the built-in benchmark").add_subparsers(
+        dest="bench_command", required=True
+    )
+    p = bench.add_parser("generate", help="generate a benchmark family")
+    p.add_argument("--family", choices=("eth80", "synthetic"), default="eth80")
+    p.add_argument("--preset", choices=("tiny", "small", "full"), default="tiny")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default=_default_data(), help="folder with eth80/, bsds500/, coco128/")
+    p.set_defaults(func=cmd_bench_generate)
     return parser
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-MAX_POINTS = 2000  # correspondences used (a seeded random subset of the dense flow)
+MAX_POINTS = 600  # correspondences used (a seeded random subset of the dense flow)
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ def rigidity(
     crop_xy: np.ndarray,
     method: str = "plain",
     threshold: float = 2.0,
-    iterations: int = 300,
+    iterations: int = 200,
     seed: int = 0,
     max_points: int = MAX_POINTS,
 ) -> RigidityResult:

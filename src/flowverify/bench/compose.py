@@ -1,0 +1,71 @@
+"""Scene composition shared by the benchmark families: paste object views into real photos.
+
+Objects are pasted in order, so later ones occlude earlier ones; each object's visible mask is
+what remains. Photometric changes: per object brightness, contrast and colour temperature; per
+scene a lighting gradient, blur, noise and JPEG. All randomness comes from the caller's rng.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+WIDTH, HEIGHT = 960, 540
+
+
+def background(rng: np.random.Generator, paths: list[str]) -> np.ndarray:
+    """A real photo, cropped and resized to 960 x 540 (RGB)."""
+    img = cv2.imread(paths[int(rng.integers(len(paths)))], cv2.IMREAD_COLOR)
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    h, w = img.shape[:2]
+    aspect = WIDTH / HEIGHT
+    ch = int(min(h, w / aspect) * rng.uniform(0.6, 1.0))
+    cw = int(ch * aspect)
+    y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+    return cv2.resize(img[y : y + ch, x : x + cw], (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
+
+
+def object_photometric(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    x = rgb.astype(np.float32) / 255
+    x = x * rng.uniform(0.7, 1.25) + rng.uniform(-0.06, 0.06)
+    temperature = rng.normal(0, 0.06)
+    x = x * np.array([1 + temperature, 1.0, 1 - temperature], np.float32)
+    return (np.clip(x, 0, 1) * 255).astype(np.uint8)
+
+
+def paste(
+    scene: np.ndarray,
+    owner: np.ndarray,
+    index: int,
+    rgb: np.ndarray,
+    mask: np.ndarray,
+    x: int,
+    y: int,
+) -> None:
+    """Paste ``rgb`` where ``mask`` at top-left (x, y), clipped to the scene; ``owner`` records
+    which object each pixel shows (index), so occlusion is exact."""
+    h, w = mask.shape
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, WIDTH), min(y + h, HEIGHT)
+    if x1 <= x0 or y1 <= y0:
+        return
+    m = mask[y0 - y : y1 - y, x0 - x : x1 - x]
+    scene[y0:y1, x0:x1][m] = rgb[y0 - y : y1 - y, x0 - x : x1 - x][m]
+    owner[y0:y1, x0:x1][m] = index
+
+
+def finish(scene: np.ndarray, rng: np.random.Generator) -> bytes:
+    """Scene-wide lighting gradient, blur, noise; JPEG bytes."""
+    x = scene.astype(np.float32)
+    gx = np.linspace(-1, 1, WIDTH)[None, :, None] * rng.normal(0, 0.12)
+    gy = np.linspace(-1, 1, HEIGHT)[:, None, None] * rng.normal(0, 0.12)
+    x = x * (1 + gx + gy)
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.5))
+    x = x + rng.normal(0, rng.uniform(0, 5), x.shape)
+    out = np.clip(x, 0, 255).astype(np.uint8)
+    _, buf = cv2.imencode(
+        ".jpg",
+        cv2.cvtColor(out, cv2.COLOR_RGB2BGR),
+        [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(60, 95))],
+    )
+    return buf.tobytes()

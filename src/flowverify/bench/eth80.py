@@ -1,0 +1,237 @@
+"""Benchmark family ``eth80``: the 80 real ETH-80 instances pasted into real photos.
+
+Objects: 8 categories x 10 instances (apple, car, cow, cup, dog, horse, pear, tomato), 41 views
+each on the upper hemisphere, with masks. Instances of one category are look-alikes and many
+have little texture: the hard real case.
+
+* Splits by instance (one-shot): in every category the 1st-6th instance train, 7th-8th val,
+  9th-10th test.
+* Templates: 8 views equally spaced in azimuth on the 90-degree elevation ring (0, 45, ..., 315).
+* Scenes: 960 x 540 real backgrounds (BSDS500, coco128), 1-6 objects of the split plus 0-2
+  distractors from the *train* split (not annotated), each a non-template view, 40-400 px,
+  occluding each other, with photometric changes, blur, noise and JPEG. Ground truth in COCO:
+  the visible box, the visible fraction, the view; objects less than 30 % visible are marked
+  ``iscrowd`` (matching them is neither right nor wrong).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flowverify.bench.compose import HEIGHT, WIDTH, background, finish, object_photometric, paste
+from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
+
+CATEGORIES = ("apple", "car", "cow", "cup", "dog", "horse", "pear", "tomato")
+TEMPLATE_VIEWS = tuple(f"090-{a:03d}" for a in (0, 45, 90, 135, 180, 225, 270, 315))
+SPLITS = {"train": range(1, 7), "val": range(7, 9), "test": range(9, 11)}
+PRESETS = {"tiny": 8, "small": 100, "full": 2000}  # scenes per split (train gets the same)
+MIN_VISIBLE = 0.3
+
+
+def objects(root: str) -> list[dict]:
+    """The 80 instances with ids 1..80, their split, and their view files. Instances are ranked
+    by their number within a category (the car numbers have gaps): ranks 1-6 train, 7-8 val, 9-10 test."""
+    out = []
+    for ci, cat in enumerate(CATEGORIES):
+        folders = [
+            Path(p).name
+            for p in glob.glob(os.path.join(root, f"{cat}*"))
+            if Path(p).name[len(cat) :].isdigit()
+        ]
+        for rank, name in enumerate(sorted(folders, key=lambda n: int(n[len(cat) :])), start=1):
+            views = sorted(
+                Path(p).stem[len(name) + 1 :]
+                for p in glob.glob(os.path.join(root, name, f"{name}-*.jpg"))
+            )
+            split = next(s for s, r in SPLITS.items() if rank in r)
+            out.append(
+                {
+                    "id": ci * 10 + rank,
+                    "name": name,
+                    "category": cat,
+                    "split": split,
+                    "views": views,
+                }
+            )
+    if len(out) != 80:
+        raise ValueError(f"expected 80 ETH-80 instances under {root}, found {len(out)}")
+    return out
+
+
+def _load_view(root: str, name: str, view: str) -> tuple[np.ndarray, np.ndarray]:
+    img = cv2.cvtColor(
+        cv2.imread(os.path.join(root, name, f"{name}-{view}.jpg")), cv2.COLOR_BGR2RGB
+    )
+    mask = (
+        cv2.imread(
+            os.path.join(root, name, "masks", f"{name}-{view}-map.png"), cv2.IMREAD_GRAYSCALE
+        )
+        > 127
+    )
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    return img[y0:y1, x0:x1], mask[y0:y1, x0:x1]
+
+
+def write_templates(root: str, out: Path, objs: list[dict]) -> None:
+    """Template images (object on white) and masks, and one template list per split."""
+    (out / "templates").mkdir(parents=True, exist_ok=True)
+    lists: dict[str, list] = {s: [] for s in SPLITS}
+    for o in objs:
+        files, masks = [], []
+        for v in TEMPLATE_VIEWS:
+            img = cv2.imread(os.path.join(root, o["name"], f"{o['name']}-{v}.jpg"))
+            m = cv2.imread(
+                os.path.join(root, o["name"], "masks", f"{o['name']}-{v}-map.png"),
+                cv2.IMREAD_GRAYSCALE,
+            )
+            img[m <= 127] = 255
+            f, mf = f"templates/{o['name']}-{v}.png", f"templates/{o['name']}-{v}-mask.png"
+            cv2.imwrite(str(out / f), img)
+            cv2.imwrite(str(out / mf), ((m > 127) * 255).astype(np.uint8))
+            files.append(f)
+            masks.append(mf)
+        lists[o["split"]].append(
+            {
+                "category_id": o["id"],
+                "category_name": o["name"],
+                "image_files": files,
+                "mask_files": masks,
+                "vp_names": list(TEMPLATE_VIEWS),
+                "split": o["split"],
+            }
+        )
+    for split, entries in lists.items():
+        write_json_atomic(out / f"objects_{split}.json", entries, indent=1)
+
+
+def make_scene(
+    rng: np.random.Generator,
+    root: str,
+    catalogue: list[dict],
+    distractors: list[dict],
+    backgrounds: list[str],
+):
+    scene = background(rng, backgrounds)
+    owner = np.full((HEIGHT, WIDTH), -1, np.int32)
+    placed = []
+    chosen = [
+        catalogue[int(i)]
+        for i in rng.choice(len(catalogue), int(rng.integers(1, 7)), replace=False)
+    ]
+    extra = [
+        distractors[int(i)]
+        for i in rng.choice(len(distractors), int(rng.integers(0, 3)), replace=False)
+    ]
+    items = [(o, True) for o in chosen] + [(o, False) for o in extra]
+    order = rng.permutation(len(items))
+    for k in order:
+        o, annotated = items[int(k)]
+        views = [v for v in o["views"] if v not in TEMPLATE_VIEWS]
+        view = views[int(rng.integers(len(views)))]
+        img, mask = _load_view(root, o["name"], view)
+        size = float(np.exp(rng.uniform(np.log(40), np.log(400))))
+        s = size / max(mask.shape)
+        img = cv2.resize(
+            img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+        )
+        mask = (
+            cv2.resize(
+                mask.astype(np.uint8), (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST
+            )
+            > 0
+        )
+        h, w = mask.shape
+        x = int(rng.integers(-w // 4, WIDTH - 3 * w // 4 + 1))
+        y = int(rng.integers(-h // 4, HEIGHT - 3 * h // 4 + 1))
+        index = len(placed)
+        paste(scene, owner, index, object_photometric(img, rng), mask, x, y)
+        placed.append((o, annotated, view, int(mask.sum())))
+    anns = []
+    for index, (o, annotated, view, full) in enumerate(placed):
+        if not annotated:
+            continue
+        ys, xs = np.nonzero(owner == index)
+        if len(xs) == 0:
+            continue
+        visible = len(xs) / full
+        box = [
+            float(xs.min()),
+            float(ys.min()),
+            float(xs.max() + 1 - xs.min()),
+            float(ys.max() + 1 - ys.min()),
+        ]
+        elevation, azimuth = (int(v) for v in view.split("-"))
+        anns.append(
+            {
+                "category_id": o["id"],
+                "bbox": box,
+                "area": float(len(xs)),
+                "iscrowd": int(visible < MIN_VISIBLE),
+                "visible_fraction": round(visible, 4),
+                "occlusion": round(1 - visible, 4),
+                "pose": {"elevation": elevation, "azimuth": azimuth},
+                "view": f"{o['name']}-{view}",
+            }
+        )
+    return finish(scene, rng), anns
+
+
+def generate(
+    root: str,
+    backgrounds_by_split: dict[str, list[str]],
+    out: str | os.PathLike,
+    preset: str = "tiny",
+    seed: int = 0,
+    progress=None,
+) -> dict:
+    """Write the benchmark; return a summary. Same seed, same bytes."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}: {sorted(PRESETS)}")
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    objs = objects(root)
+    write_templates(root, out, objs)
+    summary = {"family": "eth80", "preset": preset, "seed": seed, "splits": {}}
+    categories = [{"id": o["id"], "name": o["name"], "supercategory": o["category"]} for o in objs]
+    for si, split in enumerate(SPLITS):
+        catalogue = [o for o in objs if o["split"] == split]
+        distractors = [o for o in objs if o["split"] == "train" and o not in catalogue] or catalogue
+        images, anns = [], []
+        for k in range(PRESETS[preset]):
+            rng = np.random.default_rng([seed, si, k])
+            jpg, scene_anns = make_scene(
+                rng, root, catalogue, distractors, backgrounds_by_split[split]
+            )
+            name = f"{split}/images/{split}_{k:05d}.jpg"
+            write_bytes_atomic(out / name, jpg)
+            images.append(
+                {"id": f"{split}_{k:05d}", "file_name": name, "width": WIDTH, "height": HEIGHT}
+            )
+            for a in scene_anns:
+                anns.append({"id": len(anns) + 1, "image_id": images[-1]["id"], **a})
+            if progress:
+                progress(split, k + 1, PRESETS[preset])
+        split_cats = [c for c in categories if any(o["id"] == c["id"] for o in catalogue)]
+        write_json_atomic(
+            out / f"{split}/gt.json",
+            {"images": images, "annotations": anns, "categories": split_cats},
+        )
+        summary["splits"][split] = {
+            "scenes": len(images),
+            "objects": len(catalogue),
+            "boxes": len(anns),
+            "crowd": sum(a["iscrowd"] for a in anns),
+        }
+    write_json_atomic(out / "summary.json", summary, indent=2)
+    return summary
+
+
+__all__ = ["generate"]

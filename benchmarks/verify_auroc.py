@@ -57,9 +57,19 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--viewpoints", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--images", type=int, default=None, help="use the first N scenes of the split"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gt = json.loads((args.bench / args.split / "gt.json").read_text())
+    if args.images:
+        keep = {im["id"] for im in gt["images"][: args.images]}
+        gt = {
+            **gt,
+            "images": gt["images"][: args.images],
+            "annotations": [a for a in gt["annotations"] if a["image_id"] in keep],
+        }
     objs = json.loads((args.bench / f"objects_{args.split}.json").read_text())
     cats = {o["category_id"]: o["category_name"].rstrip("0123456789") for o in objs}
     probes = make_probes(gt, cats, seed=0)

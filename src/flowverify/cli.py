@@ -457,6 +457,13 @@ def cmd_bench_generate(args) -> int:
     return 0
 
 
+def cmd_bench_stats(args) -> int:
+    from flowverify.bench.stats import bench_stats
+
+    print(bench_stats(args.dir), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -714,6 +721,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", default=_default_data(), help="folder with eth80/, bsds500/, coco128/")
     p.set_defaults(func=cmd_bench_generate)
+    p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_bench_stats)
     return parser
 
 

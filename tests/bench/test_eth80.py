@@ -18,40 +18,20 @@ def bench(tmp_path_factory):
     if not (data / "eth80").exists():
         pytest.skip(f"ETH-80 not found under {data}")
     out = tmp_path_factory.mktemp("bench")
-    assert (
-        main(
-            [
-                "bench",
-                "generate",
-                "--family",
-                "eth80",
-                "--preset",
-                "tiny",
-                "--out",
-                str(out / "a"),
-                "--data",
-                str(data),
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "bench",
-                "generate",
-                "--family",
-                "eth80",
-                "--preset",
-                "tiny",
-                "--out",
-                str(out / "b"),
-                "--data",
-                str(data),
-            ]
-        )
-        == 0
-    )
+    for name in ("a", "b"):  # twice, to compare bytes
+        args = [
+            "bench",
+            "generate",
+            "--family",
+            "eth80",
+            "--preset",
+            "tiny",
+            "--out",
+            str(out / name),
+            "--data",
+            str(data),
+        ]
+        assert main(args) == 0
     return out
 
 

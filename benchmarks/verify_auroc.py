@@ -60,6 +60,16 @@ def main() -> None:
     parser.add_argument(
         "--images", type=int, default=None, help="use the first N scenes of the split"
     )
+    parser.add_argument(
+        "--refine-top-k",
+        type=int,
+        default=None,
+        help="FlowMatchNet: refine only the k best viewpoints",
+    )
+    parser.add_argument(
+        "--rigidity", nargs="*", default=list(METHODS), help="rigidity estimators to compare"
+    )
+    parser.add_argument("--no-sift", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gt = json.loads((args.bench / args.split / "gt.json").read_text())
@@ -77,9 +87,14 @@ def main() -> None:
     print(f"{args.bench.name}/{args.split}: probes {counts}")
     print("| matcher | test | AUROC vs lookalike | vs other | vs background | mean (true) |")
     print("|---|---|---|---|---|---|")
-    setups = [("sift", "sift", VerifyConfig())] + [
-        (f"flowmatchnet, FRigid {m}", "flowmatchnet", VerifyConfig(rigidity_method=m))
-        for m in METHODS
+    setups = [] if args.no_sift else [("sift", "sift", VerifyConfig())]
+    setups += [
+        (
+            f"flowmatchnet, FRigid {m}",
+            "flowmatchnet",
+            VerifyConfig(rigidity_method=m, refine_top_k=args.refine_top_k),
+        )
+        for m in args.rigidity
     ]
     for label, matcher, config in setups:
         t0 = time.perf_counter()

@@ -62,6 +62,14 @@ def coord_channels(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, g], dim=1)
 
 
+def project(proj: nn.Module, f: torch.Tensor) -> torch.Tensor:
+    """L2-normalised projection of CoordConv features; a batch that repeats one crop's features
+    (an ``expand``, as when one crop meets V templates) is projected once."""
+    if f.shape[0] > 1 and f.stride(0) == 0:
+        return project(proj, f[:1]).expand(f.shape[0], -1, -1, -1)
+    return F.normalize(proj(coord_channels(f)), dim=1)
+
+
 def conv_block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
 
@@ -147,7 +155,7 @@ class Refine(nn.Module):
     def forward(self, ft, fc, xy, mask, hidden, stride):
         b, _, h, w = ft.shape
         t = F.normalize(self.proj(coord_channels(ft)), dim=1)
-        c = F.normalize(self.proj(coord_channels(fc)), dim=1)
+        c = project(self.proj, fc)
         r = self.radius
         d = torch.arange(-r, r + 1, dtype=xy.dtype, device=xy.device) * stride
         dy, dx = torch.meshgrid(d, d, indexing="ij")
@@ -198,7 +206,7 @@ class FlowMatchNetModule(nn.Module):
         """Stride-16 level: all-pairs correlation and its decoder -> (xy16, conf16, hidden)."""
         b, _, h, w = t16.shape
         t = F.normalize(self.proj16(coord_channels(t16)), dim=1).flatten(2)  # [B x D x HW]
-        c = F.normalize(self.proj16(coord_channels(c16)), dim=1).flatten(2)
+        c = project(self.proj16, c16).flatten(2)
         corr = torch.bmm(t.transpose(1, 2), c) * self.temperature  # [B x HWt x HWc]
         prob = corr.softmax(dim=-1)
         centres = coord_grid(1, h, w, SIZE / h, t16.device).flatten(2)[0].t()  # [HWc x 2]

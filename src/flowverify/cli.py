@@ -310,10 +310,7 @@ def cmd_apply(args) -> int:
 
 def cmd_train_flow(args) -> int:
     from flowverify.match.training.loop import TrainConfig, train
-    from flowverify.match.training.stage1_data import Stage1Pairs
 
-    if args.stage != 1:
-        raise InputError("stage 2 needs the built-in benchmark, which does not exist yet")
     config = TrainConfig(
         stage=args.stage,
         steps=args.steps,
@@ -325,10 +322,17 @@ def cmd_train_flow(args) -> int:
         init=args.init,
     )
     data = Path(args.data)
-    pairs = {
-        s: Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), s, args.seed)
-        for s in ("train", "val")
-    }
+    if args.stage == 1:
+        from flowverify.match.training.stage1_data import Stage1Pairs
+
+        pairs = {
+            s: Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), s, args.seed)
+            for s in ("train", "val")
+        }
+    else:
+        from flowverify.bench.synthetic import SyntheticPairs
+
+        pairs = {s: SyntheticPairs(data, s, args.seed) for s in ("train", "val")}
     figures = train(config, args.out, pairs["train"], pairs["val"])
     print(json.dumps({"run": args.out, "val": figures}))
     return 0
@@ -344,24 +348,36 @@ def cmd_export_flow(args) -> int:
 def cmd_flow_eval(args) -> int:
     from flowverify.formats import write_json_atomic
     from flowverify.match.api import FlowMatchNet
-    from flowverify.match.flow_eval import evaluate_flow
-    from flowverify.match.training.stage1_data import Stage1Pairs
+    from flowverify.match.flow_eval import AZIMUTH_BINS, BINS, evaluate_flow
 
     data = Path(args.data)
-    pairs = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "val", seed=args.seed)
+    if args.source == "synthetic":
+        from flowverify.bench.synthetic import SyntheticPairs
+
+        pairs, key, bins, what = (
+            SyntheticPairs(data, "test", seed=args.seed),
+            "azimuth_diff",
+            AZIMUTH_BINS,
+            "azimuth difference",
+        )
+        title = "built-in benchmark, synthetic family, test objects (3-D viewpoint change)"
+    else:
+        from flowverify.match.training.stage1_data import Stage1Pairs
+
+        pairs = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "val", seed=args.seed)
+        key, bins, what = "rotation_deg", BINS, "in-plane rotation"
+        title = "stage-1 validation pairs (real photos, random homographies)"
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
-    table = evaluate_flow(net, pairs, args.pairs)
+    table = evaluate_flow(net, pairs, args.pairs, key, bins)
     methods = ("flowmatchnet", "sift_homography", "identity")
-    bins = list(table["flowmatchnet"])
-    print(
-        f"stage-1 validation pairs (real photos, random homographies), {args.pairs} pairs, 256-px crops"
-    )
+    names = list(table["flowmatchnet"])
+    print(f"{title}, {args.pairs} pairs, 256-px crops")
     for metric in ("pck5", "pck3", "pck1", "epe"):
-        rows = [[m] + [table[m][b].get(metric, float("nan")) for b in bins] for m in methods]
-        print(f"\n{metric.upper()} by in-plane rotation")
+        rows = [[m] + [table[m][b].get(metric, float("nan")) for b in names] for m in methods]
+        print(f"\n{metric.upper()} by {what}")
         print(
             _markdown_table(
-                ["method"] + [f"{b} (n={table['identity'][b]['pairs']})" for b in bins], rows
+                ["method"] + [f"{b} (n={table['identity'][b]['pairs']})" for b in names], rows
             ),
             end="",
         )
@@ -423,24 +439,9 @@ def cmd_show(args) -> int:
 def cmd_bench_generate(args) -> int:
     import glob
 
-    from flowverify.bench import eth80
+    from flowverify.bench import eth80, synthetic
 
-    if args.family != "eth80":
-        raise InputError(
-            "the 'synthetic' family (rendered objects) is not built yet; use --family eth80"
-        )
     data = Path(args.data)
-    bsds = data / "bsds500" / "images"
-    backgrounds = {
-        "train": sorted(glob.glob(str(bsds / "train" / "*.jpg"))),
-        "val": sorted(glob.glob(str(bsds / "val" / "*.jpg"))),
-        "test": sorted(
-            glob.glob(str(bsds / "test" / "*.jpg"))
-            + glob.glob(str(data / "coco128" / "images" / "val2017" / "*.jpg"))
-        ),
-    }
-    if not all(backgrounds.values()) or not (data / "eth80").exists():
-        raise InputError(f"ETH-80 or BSDS500 not found under {data}")
 
     def progress(split, k, n):
         print(
@@ -450,9 +451,23 @@ def cmd_bench_generate(args) -> int:
             flush=True,
         )
 
-    summary = eth80.generate(
-        str(data / "eth80"), backgrounds, args.out, args.preset, args.seed, progress
-    )
+    bsds = data / "bsds500" / "images"
+    if not bsds.exists():
+        raise InputError(f"BSDS500 not found under {data}")
+    if args.family == "synthetic":
+        summary = synthetic.generate(data, args.out, args.preset, args.seed, progress)
+    else:
+        if not (data / "eth80").exists():
+            raise InputError(f"ETH-80 not found under {data}")
+        coco_val = glob.glob(str(data / "coco128" / "images" / "val2017" / "*.jpg"))
+        backgrounds = {
+            "train": sorted(glob.glob(str(bsds / "train" / "*.jpg"))),
+            "val": sorted(glob.glob(str(bsds / "val" / "*.jpg"))),
+            "test": sorted(glob.glob(str(bsds / "test" / "*.jpg")) + coco_val),
+        }
+        summary = eth80.generate(
+            str(data / "eth80"), backgrounds, args.out, args.preset, args.seed, progress
+        )
     print(json.dumps(summary["splits"]))
     return 0
 
@@ -612,7 +627,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_apply)
 
     p = sub.add_parser("train-flow", help="train FlowMatchNet (resumes from OUT/last.pt)")
-    p.add_argument("--stage", type=int, default=1, help="1: real photos under random warps")
+    p.add_argument(
+        "--stage",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="1: real photos under random warps; 2: the synthetic benchmark's training objects",
+    )
     p.add_argument("--out", required=True, help="run folder (checkpoints, log.jsonl)")
     p.add_argument(
         "--data",
@@ -646,6 +667,12 @@ def build_parser() -> argparse.ArgumentParser:
         "flow-eval", help="EPE and PCK of FlowMatchNet against SIFT + homography and identity"
     )
     p.add_argument("--weights", default="flowmatchnet-s1", help="shipped weights name or a file")
+    p.add_argument(
+        "--source",
+        choices=("synthetic", "stage1"),
+        default="synthetic",
+        help="pairs with exact flow (default: synthetic test objects)",
+    )
     p.add_argument("--pairs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)

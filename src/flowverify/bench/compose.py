@@ -69,3 +69,52 @@ def finish(scene: np.ndarray, rng: np.random.Generator) -> bytes:
         [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(60, 95))],
     )
     return buf.tobytes()
+
+
+MIN_VISIBLE = 0.3
+
+
+def visible_annotations(owner: np.ndarray, placed: list[dict]) -> list[dict]:
+    """COCO annotations of the annotated pasted objects from the exact ownership map.
+
+    ``placed[i]``: ``{"category_id", "annotated", "full_pixels", **extra}`` for the object pasted
+    with index i; extra fields are copied. The box is the visible extent; objects less than
+    ``MIN_VISIBLE`` visible are ``iscrowd`` (neither right nor wrong to detect).
+    """
+    anns = []
+    for index, item in enumerate(placed):
+        if not item["annotated"]:
+            continue
+        ys, xs = np.nonzero(owner == index)
+        if len(xs) == 0:
+            continue
+        visible = len(xs) / item["full_pixels"]
+        box = [
+            float(xs.min()),
+            float(ys.min()),
+            float(xs.max() + 1 - xs.min()),
+            float(ys.max() + 1 - ys.min()),
+        ]
+        extra = {
+            k: v for k, v in item.items() if k not in ("category_id", "annotated", "full_pixels")
+        }
+        anns.append(
+            {
+                "category_id": item["category_id"],
+                "bbox": box,
+                "area": float(len(xs)),
+                "iscrowd": int(visible < MIN_VISIBLE),
+                "visible_fraction": round(visible, 4),
+                "occlusion": round(1 - visible, 4),
+                **extra,
+            }
+        )
+    return anns
+
+
+def place(rng: np.random.Generator, mask: np.ndarray) -> tuple[int, int]:
+    """Top-left corner for a pasted object: anywhere, up to a quarter of it past the border."""
+    h, w = mask.shape
+    return int(rng.integers(-w // 4, WIDTH - 3 * w // 4 + 1)), int(
+        rng.integers(-h // 4, HEIGHT - 3 * h // 4 + 1)
+    )

@@ -24,14 +24,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowverify.bench.compose import HEIGHT, WIDTH, background, finish, object_photometric, paste
+from flowverify.bench.compose import (
+    HEIGHT,
+    WIDTH,
+    background,
+    finish,
+    object_photometric,
+    paste,
+    place,
+    visible_annotations,
+)
 from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
 
 CATEGORIES = ("apple", "car", "cow", "cup", "dog", "horse", "pear", "tomato")
 TEMPLATE_VIEWS = tuple(f"090-{a:03d}" for a in (0, 45, 90, 135, 180, 225, 270, 315))
 SPLITS = {"train": range(1, 7), "val": range(7, 9), "test": range(9, 11)}
 PRESETS = {"tiny": 8, "small": 100, "full": 2000}  # scenes per split (train gets the same)
-MIN_VISIBLE = 0.3
 
 
 def objects(root: str) -> list[dict]:
@@ -147,39 +155,20 @@ def make_scene(
             )
             > 0
         )
-        h, w = mask.shape
-        x = int(rng.integers(-w // 4, WIDTH - 3 * w // 4 + 1))
-        y = int(rng.integers(-h // 4, HEIGHT - 3 * h // 4 + 1))
+        x, y = place(rng, mask)
         index = len(placed)
         paste(scene, owner, index, object_photometric(img, rng), mask, x, y)
-        placed.append((o, annotated, view, int(mask.sum())))
-    anns = []
-    for index, (o, annotated, view, full) in enumerate(placed):
-        if not annotated:
-            continue
-        ys, xs = np.nonzero(owner == index)
-        if len(xs) == 0:
-            continue
-        visible = len(xs) / full
-        box = [
-            float(xs.min()),
-            float(ys.min()),
-            float(xs.max() + 1 - xs.min()),
-            float(ys.max() + 1 - ys.min()),
-        ]
         elevation, azimuth = (int(v) for v in view.split("-"))
-        anns.append(
+        placed.append(
             {
                 "category_id": o["id"],
-                "bbox": box,
-                "area": float(len(xs)),
-                "iscrowd": int(visible < MIN_VISIBLE),
-                "visible_fraction": round(visible, 4),
-                "occlusion": round(1 - visible, 4),
+                "annotated": annotated,
+                "full_pixels": int(mask.sum()),
                 "pose": {"elevation": elevation, "azimuth": azimuth},
                 "view": f"{o['name']}-{view}",
             }
         )
+    anns = visible_annotations(owner, placed)
     return finish(scene, rng), anns
 
 

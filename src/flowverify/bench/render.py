@@ -220,3 +220,40 @@ def correspondences(
         ok[inside] = owner_b[yi[inside], xi[inside]] == i
         valid[sel] = ok
     return flow, valid
+
+
+def revolution(
+    profile: list[tuple[float, float]], tex_w: int, tex_h: int, segments: int = 24
+) -> list[Face]:
+    """A rounded product (jar, bottle body) as a solid of revolution: ``profile`` is
+    ``[(y, radius), ...]`` from top to bottom; it must be concave in y for the body to be convex
+    (a shoulder tapering to the top, no neck). Side bands share the texture's middle 84 %; caps
+    as in :func:`cylinder`."""
+    ys = np.array([p[0] for p in profile], float)
+    rs = np.array([p[1] for p in profile], float)
+    v = 0.08 * tex_h + (ys[0] - ys) / (ys[0] - ys[-1]) * 0.84 * tex_h
+    a = np.linspace(0, 2 * np.pi, segments + 1)
+    faces = []
+    for k in range(len(ys) - 1):
+        for i in range(segments):
+            s0, c0, s1, c1 = np.sin(a[i]), np.cos(a[i]), np.sin(a[i + 1]), np.cos(a[i + 1])
+            corners = np.array(
+                [
+                    (rs[k] * s0, ys[k], rs[k] * c0),
+                    (rs[k] * s1, ys[k], rs[k] * c1),
+                    (rs[k + 1] * s1, ys[k + 1], rs[k + 1] * c1),
+                    (rs[k + 1] * s0, ys[k + 1], rs[k + 1] * c0),
+                ]
+            )
+            u0, u1 = tex_w * i / segments, tex_w * (i + 1) / segments
+            faces.append(
+                Face(corners, np.array([[u0, v[k]], [u1, v[k]], [u1, v[k + 1]], [u0, v[k + 1]]]))
+            )
+    band = 0.08 * tex_h
+    ring = a[:-1]
+    for y, r, v_c, order in ((ys[0], rs[0], band / 2, -1), (ys[-1], rs[-1], tex_h - band / 2, 1)):
+        ang = ring[::order]
+        corners = np.stack([r * np.sin(ang), np.full_like(ang, y), r * np.cos(ang)], 1)
+        uv = np.stack([band + band / 2 * np.sin(ang), v_c + band / 2 * np.cos(ang)], 1)
+        faces.append(Face(corners, uv))
+    return faces

@@ -1,9 +1,9 @@
 """``flow-eval``: end-point error and PCK of FlowMatchNet against baselines, in one run.
 
-Pairs come from a source with exact flow; today that is the stage-1 *validation* pairs (real
-photos from coco128 val2017 and BSDS val, never used in training, under random homographies),
-binned by the in-plane rotation of the warp. The built-in benchmark's test objects (true 3-D
-viewpoint changes, binned by azimuth difference) will plug in here when that benchmark exists.
+Pairs come from a source with exact flow: the built-in benchmark's synthetic *test* objects
+(true 3-D viewpoint change, binned by azimuth difference), or the stage-1 *validation* pairs
+(real photos from coco128 val2017 and BSDS val under random homographies, binned by in-plane
+rotation). Neither was used in training.
 Metrics at 256-px crop resolution over valid template pixels: EPE, PCK@1/3/5 px. Baselines: SIFT
 matches + RANSAC homography applied densely (a pair where it fails counts as identity), and
 identity (crop position = template position).
@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-BINS = ((0, 10), (10, 20), (20, 30), (30, 180))
+BINS = ((0, 10), (10, 20), (20, 30), (30, 180))  # in-plane rotation (stage-1 pairs)
+AZIMUTH_BINS = ((0, 15), (15, 30), (30, 45), (45, 180))  # viewpoint change (synthetic pairs)
 
 
 def _metrics(errors: list[np.ndarray]) -> dict:
@@ -27,13 +28,14 @@ def _metrics(errors: list[np.ndarray]) -> dict:
     }
 
 
-def evaluate_flow(net, pairs, n: int, refine_top_k: int | None = None) -> dict:
-    """Evaluate on ``pairs.sample(0..n-1)``; returns ``{method: {bin: metrics}}`` (and "all")."""
+def evaluate_flow(net, pairs, n: int, key: str = "rotation_deg", bins=BINS) -> dict:
+    """Evaluate on ``pairs.sample(0..n-1)``, binned by ``abs(sample[key])``; returns
+    ``{method: {bin: metrics}}`` (and "all")."""
     from flowverify.match.baselines import SiftMatcher
 
     sift = SiftMatcher()
     errs: dict = {
-        m: {b: [] for b in [*BINS, "all"]} for m in ("flowmatchnet", "sift_homography", "identity")
+        m: {b: [] for b in [*bins, "all"]} for m in ("flowmatchnet", "sift_homography", "identity")
     }
     sift_failures = 0
     for i in range(n):
@@ -52,15 +54,17 @@ def evaluate_flow(net, pairs, n: int, refine_top_k: int | None = None) -> dict:
         if dense is None:
             sift_failures += 1
             dense = pts
-        rot = abs(s["rotation_deg"])
-        b = next(bb for bb in BINS if bb[0] <= rot < bb[1])
+        value = abs(s[key])
+        b = next(bb for bb in bins if bb[0] <= value < bb[1])
         for method, p in (("flowmatchnet", pred), ("sift_homography", dense), ("identity", pts)):
             e = np.linalg.norm(p - gt, axis=1)
             errs[method][b].append(e)
             errs[method]["all"].append(e)
     table = {
-        m: {("all" if b == "all" else f"{b[0]}-{b[1]} deg"): _metrics(v) for b, v in bins.items()}
-        for m, bins in errs.items()
+        m: {
+            ("all" if b == "all" else f"{b[0]}-{b[1]} deg"): _metrics(v) for b, v in per_bin.items()
+        }
+        for m, per_bin in errs.items()
     }
     table["sift_failures"] = sift_failures
     return table

@@ -1,0 +1,89 @@
+"""The synthetic family: determinism, splits by look-alike family, templates and boxes."""
+
+import json
+
+import pytest
+
+from flowverify.cli import main
+
+from conftest import shared_data_dir
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    data = shared_data_dir()
+    if not (data / "bsds500").exists():
+        pytest.skip(f"BSDS500 not found under {data}")
+    out = tmp_path_factory.mktemp("synthetic")
+    for name in ("a", "b"):  # twice, to compare bytes
+        args = [
+            "bench",
+            "generate",
+            "--family",
+            "synthetic",
+            "--preset",
+            "tiny",
+            "--out",
+            str(out / name),
+            "--data",
+            str(data),
+        ]
+        assert main(args) == 0
+    return out / "a", out / "b"
+
+
+def test_same_seed_same_bytes(bench):
+    a, b = bench
+    for f in (
+        "test/gt.json",
+        "val/images/val_00002.jpg",
+        "objects_val.json",
+        "templates/"
+        + json.loads((a / "objects_val.json").read_text())[0]["image_files"][3].split("/")[-1],
+    ):
+        assert (a / f).read_bytes() == (b / f).read_bytes()
+
+
+def test_catalogue_and_splits(bench):
+    a, _ = bench
+    splits = {
+        s: json.loads((a / f"objects_{s}.json").read_text()) for s in ("train", "val", "test")
+    }
+    assert sum(len(v) for v in splits.values()) >= 60
+    families = {s: {o["family"] for o in v} for s, v in splits.items()}
+    assert (
+        not (families["train"] & families["val"])
+        and not (families["train"] & families["test"])
+        and not (families["val"] & families["test"])
+    )
+    for entries in splits.values():  # every family has look-alike members in its own split
+        counts = {}
+        for o in entries:
+            counts[o["family"]] = counts.get(o["family"], 0) + 1
+        assert min(counts.values()) >= 2
+        assert all(len(o["image_files"]) == 15 == len(o["mask_files"]) for o in entries)
+    gt = json.loads((a / "val" / "gt.json").read_text())
+    ids = {o["category_id"] for o in splits["val"]}
+    assert gt["annotations"] and {x["category_id"] for x in gt["annotations"]} <= ids
+    for x in gt["annotations"]:
+        bx, by, bw, bh = x["bbox"]
+        assert bw > 0 and bh > 0 and bx >= 0 and by >= 0 and bx + bw <= 960 and by + bh <= 540
+        assert 5 <= x["pose"]["elevation"] <= 45
+
+
+def test_training_pairs_have_exact_flow():
+    from flowverify.bench.synthetic import SyntheticPairs
+
+    data = shared_data_dir()
+    if not (data / "bsds500").exists():
+        pytest.skip("BSDS500 not found")
+    pairs = SyntheticPairs(data, "val", seed=0)
+    a, b = pairs.sample(3), pairs.sample(3)
+    assert all((a[k] == b[k]).all() for k in ("template", "crop", "flow", "valid"))  # seeded
+    for i in range(3):
+        s = pairs.sample(i)
+        assert s["template"].shape == s["crop"].shape == (256, 256, 3)
+        assert s["valid"].any() and not (s["valid"] & (s["mask"] == 0)).any()
+        f = s["flow"][s["valid"]]
+        assert (f >= 0).all() and (f < 256).all()  # visible points land inside the crop
+        assert abs(s["azimuth_diff"]) <= 60

@@ -33,9 +33,10 @@ def run(
     viewpoints: int | None,
     probes: list,
     gt: dict,
+    net=None,
 ) -> dict:
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
-    verifier = Verifier(objects, matcher, config)
+    verifier = Verifier(objects, matcher, config, net=net if matcher == "flowmatchnet" else None)
     files = {im["id"]: bench / im["file_name"] for im in gt["images"]}
     scores: dict[str, dict[str, list]] = {k: {} for k in KINDS}
     by_image: dict = {}
@@ -70,6 +71,9 @@ def main() -> None:
         "--rigidity", nargs="*", default=list(METHODS), help="rigidity estimators to compare"
     )
     parser.add_argument("--no-sift", action="store_true")
+    parser.add_argument(
+        "--weights", default="flowmatchnet-s1", help="FlowMatchNet weights (name or file)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gt = json.loads((args.bench / args.split / "gt.json").read_text())
@@ -81,7 +85,11 @@ def main() -> None:
             "annotations": [a for a in gt["annotations"] if a["image_id"] in keep],
         }
     objs = json.loads((args.bench / f"objects_{args.split}.json").read_text())
-    cats = {o["category_id"]: o["category_name"].rstrip("0123456789") for o in objs}
+    # look-alikes: the same family (synthetic) or the same category (eth80)
+    cats = {
+        o["category_id"]: str(o.get("family", o["category_name"].rstrip("0123456789")))
+        for o in objs
+    }
     probes = make_probes(gt, cats, seed=0)
     counts = {k: sum(p["probe"] == k for p in probes) for k in KINDS}
     print(f"{args.bench.name}/{args.split}: probes {counts}")
@@ -96,9 +104,12 @@ def main() -> None:
         )
         for m in args.rigidity
     ]
+    from flowverify.match.api import FlowMatchNet
+
+    net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
     for label, matcher, config in setups:
         t0 = time.perf_counter()
-        s = run(args.bench, args.split, matcher, config, args.viewpoints, probes, gt)
+        s = run(args.bench, args.split, matcher, config, args.viewpoints, probes, gt, net)
         tests = [
             t
             for t in s["true"]

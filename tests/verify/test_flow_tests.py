@@ -34,3 +34,12 @@ def test_precision_and_recall():
     assert flow_precision(xy, (5, 5, 30, 30)) == 0.75
     assert flow_recall(xy[:3], 100, (10, 10, 20, 20)) == pytest.approx(1.0)
     assert box_iou_xywh((0, 0, 10, 10), (5, 0, 10, 10)) == pytest.approx(50 / 150)
+
+
+def test_flow_color_with_more_points_than_opencv_maps_allow():
+    # 40,000 correspondences: more than remap's 32,767-pixel limit on one side
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 255, (256, 256, 3)).astype(np.uint8)
+    ys, xs = np.mgrid[0:200, 0:200]
+    xy = np.c_[xs.ravel() + 0.5, ys.ravel() + 0.5].astype(np.float32)
+    assert flow_color(img, img, xy, xy) == pytest.approx(1.0, abs=1e-6)

@@ -24,16 +24,19 @@ def _inside(xy: np.ndarray, x: float, y: float, w: float, h: float) -> np.ndarra
 
 
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear colours ``[N x 3]`` at pixel-centre coordinates ``xy``."""
-    maps = (xy - 0.5).astype(np.float32)
+    """Bilinear colours ``[N x 3]`` at pixel-centre coordinates ``xy``. The points are laid out
+    as rows of 1024 (OpenCV's remap takes maps of at most 32767 pixels a side)."""
+    n = len(xy)
+    width = 1024
+    rows = max(1, -(-n // width))
+    maps = np.zeros((rows * width, 2), np.float32)
+    maps[:n] = xy - 0.5
+    maps = maps.reshape(rows, width, 2)
     out = cv2.remap(
-        image,
-        maps[:, 0].reshape(-1, 1),
-        maps[:, 1].reshape(-1, 1),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
+        image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
-    return out.reshape(-1, image.shape[2] if image.ndim == 3 else 1).astype(np.float64)
+    channels = image.shape[2] if image.ndim == 3 else 1
+    return out.reshape(-1, channels)[:n].astype(np.float64)
 
 
 def flow_color(

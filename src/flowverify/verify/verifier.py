@@ -216,16 +216,20 @@ class Verifier:
             except InputError as exc:
                 return Verdict(empty, -1, False, [str(exc)])
             for i, m in enumerate(matches):
-                s, reason = flow_scores(
-                    obj.images[i],
-                    crop,
-                    m.template_xy,
-                    m.crop_xy,
-                    frame.box_in_crop,
-                    self.config.rigidity_method,
-                    self.config.rigidity_threshold_px,
-                    self.config.seed,
-                )
+                try:
+                    s, reason = flow_scores(
+                        obj.images[i],
+                        crop,
+                        m.template_xy,
+                        m.crop_xy,
+                        frame.box_in_crop,
+                        self.config.rigidity_method,
+                        self.config.rigidity_threshold_px,
+                        self.config.seed,
+                    )
+                except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:  # never crash a batch
+                    notes.append(f"viewpoint {i}: scoring failed ({type(exc).__name__})")
+                    continue
                 for k, val in s.items():
                     scores[k][i] = val
                 pairs[i] = (m.template_xy, m.crop_xy)

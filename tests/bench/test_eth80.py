@@ -88,3 +88,11 @@ def test_probes_kinds():
     ix = max(0.0, min(bg[0] + bg[2], 110) - max(bg[0], 10))
     iy = max(0.0, min(bg[1] + bg[3], 110) - max(bg[1], 10))
     assert ix * iy / (bg[2] * bg[3] + 100 * 100 - ix * iy) < 0.1 and np.isfinite(bg).all()
+
+
+def test_ground_truth_loads_with_unique_ids(bench):
+    from flowverify.formats import load_ground_truth
+
+    for split in ("train", "val", "test"):
+        gt = load_ground_truth(bench / "a" / split / "gt.json")
+        assert len(set(gt.ann_ids.tolist())) == len(gt.ann_ids) > 0

@@ -87,3 +87,11 @@ def test_training_pairs_have_exact_flow():
         f = s["flow"][s["valid"]]
         assert (f >= 0).all() and (f < 256).all()  # visible points land inside the crop
         assert abs(s["azimuth_diff"]) <= 60
+
+
+def test_ground_truth_loads_with_unique_ids(bench):
+    from flowverify.formats import load_ground_truth
+
+    for split in ("train", "val", "test"):
+        gt = load_ground_truth(bench[0] / split / "gt.json")  # refuses duplicate annotation ids
+        assert len(set(gt.ann_ids.tolist())) == len(gt.ann_ids) > 0

@@ -118,3 +118,44 @@ def place(rng: np.random.Generator, mask: np.ndarray) -> tuple[int, int]:
     return int(rng.integers(-w // 4, WIDTH - 3 * w // 4 + 1)), int(
         rng.integers(-h // 4, HEIGHT - 3 * h // 4 + 1)
     )
+
+
+def scene_items(rng: np.random.Generator, catalogue: list, distractors: list) -> list[tuple]:
+    """The objects of one scene in paste order: 1-6 of the split's catalogue (annotated) and 0-2
+    distractors (not annotated), as ``(object, annotated)``."""
+    chosen = [
+        catalogue[int(i)]
+        for i in rng.choice(len(catalogue), int(rng.integers(1, 7)), replace=False)
+    ]
+    extra = [
+        distractors[int(i)]
+        for i in rng.choice(len(distractors), int(rng.integers(0, 3)), replace=False)
+    ]
+    items = [(o, True) for o in chosen] + [(o, False) for o in extra]
+    return [items[int(k)] for k in rng.permutation(len(items))]
+
+
+def write_split(out, split: str, n: int, make_scene, categories: list[dict], progress=None) -> dict:
+    """Write ``n`` scenes of a split (``make_scene(k) -> (jpeg bytes, annotations)``) and its
+    COCO ground truth; return the split's summary."""
+    from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
+
+    images, anns = [], []
+    for k in range(n):
+        jpg, scene_anns = make_scene(k)
+        name = f"{split}/images/{split}_{k:05d}.jpg"
+        write_bytes_atomic(out / name, jpg)
+        images.append(
+            {"id": f"{split}_{k:05d}", "file_name": name, "width": WIDTH, "height": HEIGHT}
+        )
+        start = len(anns)
+        anns += [
+            {"id": start + j + 1, "image_id": images[-1]["id"], **a}
+            for j, a in enumerate(scene_anns)
+        ]
+        if progress:
+            progress(split, k + 1, n)
+    write_json_atomic(
+        out / f"{split}/gt.json", {"images": images, "annotations": anns, "categories": categories}
+    )
+    return {"scenes": len(images), "boxes": len(anns), "crowd": sum(a["iscrowd"] for a in anns)}

@@ -32,9 +32,11 @@ from flowverify.bench.compose import (
     object_photometric,
     paste,
     place,
+    scene_items,
     visible_annotations,
+    write_split,
 )
-from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
+from flowverify.formats.atomic import write_json_atomic
 
 CATEGORIES = ("apple", "car", "cow", "cup", "dog", "horse", "pear", "tomato")
 TEMPLATE_VIEWS = tuple(f"090-{a:03d}" for a in (0, 45, 90, 135, 180, 225, 270, 315))
@@ -129,18 +131,7 @@ def make_scene(
     scene = background(rng, backgrounds)
     owner = np.full((HEIGHT, WIDTH), -1, np.int32)
     placed = []
-    chosen = [
-        catalogue[int(i)]
-        for i in rng.choice(len(catalogue), int(rng.integers(1, 7)), replace=False)
-    ]
-    extra = [
-        distractors[int(i)]
-        for i in rng.choice(len(distractors), int(rng.integers(0, 3)), replace=False)
-    ]
-    items = [(o, True) for o in chosen] + [(o, False) for o in extra]
-    order = rng.permutation(len(items))
-    for k in order:
-        o, annotated = items[int(k)]
+    for o, annotated in scene_items(rng, catalogue, distractors):
         views = [v for v in o["views"] if v not in TEMPLATE_VIEWS]
         view = views[int(rng.integers(len(views)))]
         img, mask = _load_view(root, o["name"], view)
@@ -193,31 +184,23 @@ def generate(
     for si, split in enumerate(SPLITS):
         catalogue = [o for o in objs if o["split"] == split]
         distractors = [o for o in objs if o["split"] == "train" and o not in catalogue] or catalogue
-        images, anns = [], []
-        for k in range(PRESETS[preset]):
-            rng = np.random.default_rng([seed, si, k])
-            jpg, scene_anns = make_scene(
-                rng, root, catalogue, distractors, backgrounds_by_split[split]
-            )
-            name = f"{split}/images/{split}_{k:05d}.jpg"
-            write_bytes_atomic(out / name, jpg)
-            images.append(
-                {"id": f"{split}_{k:05d}", "file_name": name, "width": WIDTH, "height": HEIGHT}
-            )
-            for a in scene_anns:
-                anns.append({"id": len(anns) + 1, "image_id": images[-1]["id"], **a})
-            if progress:
-                progress(split, k + 1, PRESETS[preset])
         split_cats = [c for c in categories if any(o["id"] == c["id"] for o in catalogue)]
-        write_json_atomic(
-            out / f"{split}/gt.json",
-            {"images": images, "annotations": anns, "categories": split_cats},
-        )
+
+        def make(k, si=si, split=split, catalogue=catalogue, distractors=distractors):
+            return make_scene(
+                np.random.default_rng([seed, si, k]),
+                root,
+                catalogue,
+                distractors,
+                backgrounds_by_split[split],
+            )
+
+        stats = write_split(out, split, PRESETS[preset], make, split_cats, progress)
         summary["splits"][split] = {
-            "scenes": len(images),
+            "scenes": stats["scenes"],
             "objects": len(catalogue),
-            "boxes": len(anns),
-            "crowd": sum(a["iscrowd"] for a in anns),
+            "boxes": stats["boxes"],
+            "crowd": stats["crowd"],
         }
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary

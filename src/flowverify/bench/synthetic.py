@@ -27,11 +27,13 @@ from flowverify.bench.compose import (
     object_photometric,
     paste,
     place,
+    scene_items,
     visible_annotations,
+    write_split,
 )
 from flowverify.bench.packaging import TEX_H, TEX_W, family_spec, texture
 from flowverify.bench.render import View, box, cylinder, render, revolution, rotation
-from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
+from flowverify.formats.atomic import write_json_atomic
 
 PRESETS = {"tiny": 8, "small": 100, "full": 2000}
 SPLIT_FAMILIES = {"train": 12, "val": 4, "test": 4}
@@ -159,18 +161,8 @@ def make_scene(
 ):
     scene = background(rng, backgrounds)
     owner = np.full((HEIGHT, WIDTH), -1, np.int32)
-    chosen = [
-        catalogue_objs[int(i)]
-        for i in rng.choice(len(catalogue_objs), int(rng.integers(1, 7)), replace=False)
-    ]
-    extra = [
-        distractors[int(i)]
-        for i in rng.choice(len(distractors), int(rng.integers(0, 3)), replace=False)
-    ]
-    items = [(o, True) for o in chosen] + [(o, False) for o in extra]
     placed = []
-    for k in rng.permutation(len(items)):
-        o, annotated = items[int(k)]
+    for o, annotated in scene_items(rng, catalogue_objs, distractors):
         az, el, roll = (
             float(rng.uniform(0, 360)),
             float(rng.uniform(5, 45)),
@@ -224,27 +216,23 @@ def generate(
     for si, split in enumerate(SPLIT_FAMILIES):
         cat = [o for o in objs if o["split"] == split]
         distractors = [o for o in objs if o["split"] == "train" and o not in cat] or cat
-        images, anns = [], []
-        for k in range(PRESETS[preset]):
-            rng = np.random.default_rng([seed, 10 + si, k])
-            jpg, scene_anns = make_scene(rng, cat, distractors, textures, backgrounds[split])
-            name = f"{split}/images/{split}_{k:05d}.jpg"
-            write_bytes_atomic(out / name, jpg)
-            images.append(
-                {"id": f"{split}_{k:05d}", "file_name": name, "width": WIDTH, "height": HEIGHT}
-            )
-            anns += [{"id": len(anns) + 1, "image_id": images[-1]["id"], **a} for a in scene_anns]
-            if progress:
-                progress(split, k + 1, PRESETS[preset])
         cats = [{"id": o["id"], "name": o["name"], "supercategory": o["kind"]} for o in cat]
-        write_json_atomic(
-            out / f"{split}/gt.json", {"images": images, "annotations": anns, "categories": cats}
-        )
+
+        def make(k, si=si, split=split, cat=cat, distractors=distractors):
+            return make_scene(
+                np.random.default_rng([seed, 10 + si, k]),
+                cat,
+                distractors,
+                textures,
+                backgrounds[split],
+            )
+
+        stats = write_split(out, split, PRESETS[preset], make, cats, progress)
         summary["splits"][split] = {
-            "scenes": len(images),
+            "scenes": stats["scenes"],
             "objects": len(cat),
-            "boxes": len(anns),
-            "crowd": sum(a["iscrowd"] for a in anns),
+            "boxes": stats["boxes"],
+            "crowd": stats["crowd"],
         }
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary

@@ -159,3 +159,27 @@ def write_split(out, split: str, n: int, make_scene, categories: list[dict], pro
         out / f"{split}/gt.json", {"images": images, "annotations": anns, "categories": categories}
     )
     return {"scenes": len(images), "boxes": len(anns), "crowd": sum(a["iscrowd"] for a in anns)}
+
+
+def write_splits(
+    out, objs: list[dict], splits, n: int, make_scene, category, progress=None
+) -> dict:
+    """Every split's scenes and ground truth. ``make_scene(split_index, split, catalogue,
+    distractors, k)`` makes scene k; distractors come from the train split (unannotated);
+    ``category(obj)`` is the COCO category entry of a catalogue object. Returns the summaries."""
+    summary = {}
+    for si, split in enumerate(splits):
+        catalogue = [o for o in objs if o["split"] == split]
+        distractors = [o for o in objs if o["split"] == "train" and o not in catalogue] or catalogue
+
+        def make(k, si=si, split=split, catalogue=catalogue, distractors=distractors):
+            return make_scene(si, split, catalogue, distractors, k)
+
+        stats = write_split(out, split, n, make, [category(o) for o in catalogue], progress)
+        summary[split] = {
+            "scenes": stats["scenes"],
+            "objects": len(catalogue),
+            "boxes": stats["boxes"],
+            "crowd": stats["crowd"],
+        }
+    return summary

@@ -34,7 +34,7 @@ from flowverify.bench.compose import (
     place,
     scene_items,
     visible_annotations,
-    write_split,
+    write_splits,
 )
 from flowverify.formats.atomic import write_json_atomic
 
@@ -181,27 +181,15 @@ def generate(
     write_templates(root, out, objs)
     summary = {"family": "eth80", "preset": preset, "seed": seed, "splits": {}}
     categories = [{"id": o["id"], "name": o["name"], "supercategory": o["category"]} for o in objs]
-    for si, split in enumerate(SPLITS):
-        catalogue = [o for o in objs if o["split"] == split]
-        distractors = [o for o in objs if o["split"] == "train" and o not in catalogue] or catalogue
-        split_cats = [c for c in categories if any(o["id"] == c["id"] for o in catalogue)]
+    by_id = {c["id"]: c for c in categories}
 
-        def make(k, si=si, split=split, catalogue=catalogue, distractors=distractors):
-            return make_scene(
-                np.random.default_rng([seed, si, k]),
-                root,
-                catalogue,
-                distractors,
-                backgrounds_by_split[split],
-            )
+    def make(si, split, catalogue, distractors, k):
+        rng = np.random.default_rng([seed, si, k])
+        return make_scene(rng, root, catalogue, distractors, backgrounds_by_split[split])
 
-        stats = write_split(out, split, PRESETS[preset], make, split_cats, progress)
-        summary["splits"][split] = {
-            "scenes": stats["scenes"],
-            "objects": len(catalogue),
-            "boxes": stats["boxes"],
-            "crowd": stats["crowd"],
-        }
+    summary["splits"] = write_splits(
+        out, objs, SPLITS, PRESETS[preset], make, lambda o: by_id[o["id"]], progress
+    )
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary
 

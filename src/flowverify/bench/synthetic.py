@@ -29,7 +29,7 @@ from flowverify.bench.compose import (
     place,
     scene_items,
     visible_annotations,
-    write_split,
+    write_splits,
 )
 from flowverify.bench.packaging import TEX_H, TEX_W, family_spec, texture
 from flowverify.bench.render import View, box, cylinder, render, revolution, rotation
@@ -213,27 +213,17 @@ def generate(
     write_templates(out, objs)
     textures = {o["id"]: _texture(o) for o in objs}
     summary = {"family": "synthetic", "preset": preset, "seed": seed, "splits": {}}
-    for si, split in enumerate(SPLIT_FAMILIES):
-        cat = [o for o in objs if o["split"] == split]
-        distractors = [o for o in objs if o["split"] == "train" and o not in cat] or cat
-        cats = [{"id": o["id"], "name": o["name"], "supercategory": o["kind"]} for o in cat]
 
-        def make(k, si=si, split=split, cat=cat, distractors=distractors):
-            return make_scene(
-                np.random.default_rng([seed, 10 + si, k]),
-                cat,
-                distractors,
-                textures,
-                backgrounds[split],
-            )
+    def make(si, split, catalogue_objs, distractors, k):
+        rng = np.random.default_rng([seed, 10 + si, k])
+        return make_scene(rng, catalogue_objs, distractors, textures, backgrounds[split])
 
-        stats = write_split(out, split, PRESETS[preset], make, cats, progress)
-        summary["splits"][split] = {
-            "scenes": stats["scenes"],
-            "objects": len(cat),
-            "boxes": stats["boxes"],
-            "crowd": stats["crowd"],
-        }
+    def category(o):
+        return {"id": o["id"], "name": o["name"], "supercategory": o["kind"]}
+
+    summary["splits"] = write_splits(
+        out, objs, SPLIT_FAMILIES, PRESETS[preset], make, category, progress
+    )
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary
 

@@ -27,3 +27,28 @@ def wrgbd() -> Path:
     if not (path / "WRGBD_GT.json").exists():
         pytest.skip(f"published W-RGBD data not found at {path} (set FLOWVERIFY_SHARED_DATA)")
     return path
+
+
+def generate_twice(tmp_path_factory, family: str, needs: str) -> Path:
+    """Generate the tiny preset of a benchmark family twice (``a`` and ``b``, to compare bytes)."""
+    from flowverify.cli import main
+
+    data = shared_data_dir()
+    if not (data / needs).exists():
+        pytest.skip(f"{needs} not found under {data}")
+    out = tmp_path_factory.mktemp(family)
+    for name in ("a", "b"):
+        args = [
+            "bench",
+            "generate",
+            "--family",
+            family,
+            "--preset",
+            "tiny",
+            "--out",
+            str(out / name),
+            "--data",
+            str(data),
+        ]
+        assert main(args) == 0
+    return out

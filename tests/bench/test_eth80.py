@@ -7,31 +7,13 @@ import numpy as np
 import pytest
 
 from flowverify.bench.probes import make_probes
-from flowverify.cli import main
 
-from conftest import shared_data_dir
+from conftest import generate_twice
 
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    data = shared_data_dir()
-    if not (data / "eth80").exists():
-        pytest.skip(f"ETH-80 not found under {data}")
-    out = tmp_path_factory.mktemp("bench")
-    for name in ("a", "b"):  # twice, to compare bytes
-        args = [
-            "bench",
-            "generate",
-            "--family",
-            "eth80",
-            "--preset",
-            "tiny",
-            "--out",
-            str(out / name),
-            "--data",
-            str(data),
-        ]
-        assert main(args) == 0
+    out = generate_twice(tmp_path_factory, "eth80", "eth80")
     return out
 
 

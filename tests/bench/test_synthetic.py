@@ -4,31 +4,12 @@ import json
 
 import pytest
 
-from flowverify.cli import main
-
-from conftest import shared_data_dir
+from conftest import generate_twice, shared_data_dir
 
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    data = shared_data_dir()
-    if not (data / "bsds500").exists():
-        pytest.skip(f"BSDS500 not found under {data}")
-    out = tmp_path_factory.mktemp("synthetic")
-    for name in ("a", "b"):  # twice, to compare bytes
-        args = [
-            "bench",
-            "generate",
-            "--family",
-            "synthetic",
-            "--preset",
-            "tiny",
-            "--out",
-            str(out / name),
-            "--data",
-            str(data),
-        ]
-        assert main(args) == 0
+    out = generate_twice(tmp_path_factory, "synthetic", "bsds500")
     return out / "a", out / "b"
 
 

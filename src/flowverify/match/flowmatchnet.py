@@ -21,7 +21,7 @@ The paper's encoder (three convolutions) is :class:`ConvEncoder`, for the compar
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -137,7 +137,6 @@ class Refine(nn.Module):
             c = width
         self.decoder = nn.Sequential(*layers)
         self.head = nn.Conv2d(c, 3, 3, padding=1)
-        self.hidden_out = c
 
     @staticmethod
     def _lookup(t: torch.Tensor, c: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -262,6 +261,3 @@ class FlowMatchNetModule(nn.Module):
 
     def forward(self, template: torch.Tensor, mask: torch.Tensor, crop: torch.Tensor) -> dict:
         return self.forward_features(self.encode(template), self.encode(crop), mask)
-
-    def config_dict(self) -> dict:
-        return asdict(self.config)

@@ -436,6 +436,59 @@ def cmd_show(args) -> int:
     return 0
 
 
+def cmd_train_detector(args) -> int:
+    from flowverify.detect.training.cache import Cache, build
+    from flowverify.detect.training.loop import DetectTrainConfig, train
+
+    caches = []
+    for bench in args.bench:
+        root = Path(args.out) / "cache" / Path(bench).name
+        if not (root / "scenes.json").exists():
+            build(bench, root)
+        caches.append(Cache(root))
+    config = DetectTrainConfig(
+        steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads
+    )
+    figures = train(config, args.out, caches)
+    print(json.dumps({"run": args.out, "last": figures}))
+    return 0
+
+
+def cmd_export_detector(args) -> int:
+    from flowverify.detect.training.export import export_detector
+
+    print(f"wrote {export_detector(args.checkpoint, args.output)}")
+    return 0
+
+
+def cmd_detect(args) -> int:
+    import torch
+
+    from flowverify.detect.api import Detector
+    from flowverify.detect.batch import detect_images
+    from flowverify.formats import load_templates, write_json_atomic
+    from flowverify.formats.atomic import read_json
+    from flowverify.verify.verifier import load_objects
+
+    torch.set_num_threads(args.threads)
+    templates = load_templates(args.objects)
+    if not templates:
+        raise InputError("the object list is empty: enroll at least one object", args.objects)
+    objects = load_objects(templates, Path(args.objects).parent, args.viewpoints)
+    detector = Detector.from_pretrained(args.weights, top_k=args.top_k)
+    detector.enroll(objects)
+    images = read_json(args.coco).get("images", [])
+    records, skipped, sec = detect_images(detector, images, args.image_root)
+    write_json_atomic(args.output, records)
+    print(
+        f"{len(records)} detections of {len(objects)} objects in {len(images) - len(skipped)} "
+        f"images ({sec * 1000:.0f} ms per image); wrote {args.output}"
+    )
+    for image_id, reason in skipped:
+        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
+    return 1 if skipped else 0
+
+
 def cmd_bench_generate(args) -> int:
     import glob
 
@@ -455,7 +508,9 @@ def cmd_bench_generate(args) -> int:
     if not bsds.exists():
         raise InputError(f"BSDS500 not found under {data}")
     if args.family == "synthetic":
-        summary = synthetic.generate(data, args.out, args.preset, args.seed, progress)
+        summary = synthetic.generate(
+            data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
+        )
     else:
         if not (data / "eth80").exists():
             raise InputError(f"ETH-80 not found under {data}")
@@ -466,7 +521,14 @@ def cmd_bench_generate(args) -> int:
             "test": sorted(glob.glob(str(bsds / "test" / "*.jpg")) + coco_val),
         }
         summary = eth80.generate(
-            str(data / "eth80"), backgrounds, args.out, args.preset, args.seed, progress
+            str(data / "eth80"),
+            backgrounds,
+            args.out,
+            args.preset,
+            args.seed,
+            progress,
+            args.splits,
+            args.scenes,
         )
     print(json.dumps(summary["splits"]))
     return 0
@@ -685,6 +747,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_flow_eval)
 
     p = sub.add_parser(
+        "train-detector", help="train the one-shot detector's heads on benchmark training scenes"
+    )
+    p.add_argument(
+        "--bench",
+        nargs="+",
+        required=True,
+        help="benchmark folders (bench generate --splits train); their train split is used",
+    )
+    p.add_argument("--out", required=True, help="run folder (feature cache, checkpoints, log)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_train_detector)
+
+    p = sub.add_parser("export-detector", help="write a training checkpoint as shipped weights")
+    p.add_argument("checkpoint", help="run folder's last.pt")
+    p.add_argument(
+        "-o", "--output", required=True, help="e.g. src/flowverify/detect/weights/detector_s1.pt"
+    )
+    p.set_defaults(func=cmd_export_detector)
+
+    p = sub.add_parser("detect", help="one-shot detection of enrolled objects; COCO results")
+    p.add_argument("--objects", required=True, help="template list (OBJECTS.json)")
+    p.add_argument("--coco", required=True, help="COCO JSON whose 'images' to detect in")
+    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    p.add_argument("-o", "--output", required=True, help="COCO results JSON to write")
+    p.add_argument("--top-k", type=int, default=100, help="detections kept per image")
+    p.add_argument("--viewpoints", type=int, default=None, help="use this many viewpoints")
+    p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser(
         "verify", help="FlowVerify or SIFTVerify every detection; writes score files"
     )
     p.add_argument(
@@ -747,6 +844,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", default=_default_data(), help="folder with eth80/, bsds500/, coco128/")
+    p.add_argument(
+        "--splits",
+        nargs="+",
+        choices=("train", "val", "test"),
+        help="only these splits (scene k is the same as in a full run)",
+    )
+    p.add_argument("--scenes", type=int, help="scenes per split (overrides the preset's)")
     p.set_defaults(func=cmd_bench_generate)
     p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
     p.add_argument("dir")

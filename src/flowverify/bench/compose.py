@@ -122,7 +122,9 @@ def place(rng: np.random.Generator, mask: np.ndarray) -> tuple[int, int]:
 
 def scene_items(rng: np.random.Generator, catalogue: list, distractors: list) -> list[tuple]:
     """The objects of one scene in paste order: 1-6 of the split's catalogue (annotated) and 0-2
-    distractors (not annotated), as ``(object, annotated)``."""
+    distractors, as ``(object, annotated)``. A distractor is annotated when it belongs to the
+    catalogue (the train split draws its distractors from itself): a detector trained on the
+    scenes must never see an object that is present but unlabelled."""
     chosen = [
         catalogue[int(i)]
         for i in rng.choice(len(catalogue), int(rng.integers(1, 7)), replace=False)
@@ -131,7 +133,7 @@ def scene_items(rng: np.random.Generator, catalogue: list, distractors: list) ->
         distractors[int(i)]
         for i in rng.choice(len(distractors), int(rng.integers(0, 3)), replace=False)
     ]
-    items = [(o, True) for o in chosen] + [(o, False) for o in extra]
+    items = [(o, True) for o in chosen] + [(o, o in catalogue) for o in extra]
     return [items[int(k)] for k in rng.permutation(len(items))]
 
 
@@ -162,13 +164,16 @@ def write_split(out, split: str, n: int, make_scene, categories: list[dict], pro
 
 
 def write_splits(
-    out, objs: list[dict], splits, n: int, make_scene, category, progress=None
+    out, objs: list[dict], splits, n: int, make_scene, category, progress=None, only=None
 ) -> dict:
-    """Every split's scenes and ground truth. ``make_scene(split_index, split, catalogue,
-    distractors, k)`` makes scene k; distractors come from the train split (unannotated);
-    ``category(obj)`` is the COCO category entry of a catalogue object. Returns the summaries."""
+    """Every split's scenes and ground truth (or the splits in ``only``). ``make_scene(
+    split_index, split, catalogue, distractors, k)`` makes scene k; distractors come from the
+    train split; ``category(obj)`` is the COCO category entry of a catalogue object. Returns the
+    summaries. Scene k of a split is the same whatever ``n`` and ``only`` are."""
     summary = {}
     for si, split in enumerate(splits):
+        if only is not None and split not in only:
+            continue
         catalogue = [o for o in objs if o["split"] == split]
         distractors = [o for o in objs if o["split"] == "train" and o not in catalogue] or catalogue
 

@@ -170,6 +170,8 @@ def generate(
     preset: str = "tiny",
     seed: int = 0,
     progress=None,
+    splits: tuple[str, ...] | None = None,
+    scenes: int | None = None,
 ) -> dict:
     """Write the benchmark; return a summary. Same seed, same bytes."""
     if preset not in PRESETS:
@@ -188,7 +190,14 @@ def generate(
         return make_scene(rng, root, catalogue, distractors, backgrounds_by_split[split])
 
     summary["splits"] = write_splits(
-        out, objs, SPLITS, PRESETS[preset], make, lambda o: by_id[o["id"]], progress
+        out,
+        objs,
+        SPLITS,
+        scenes or PRESETS[preset],
+        make,
+        lambda o: by_id[o["id"]],
+        progress,
+        splits,
     )
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary

@@ -195,6 +195,8 @@ def generate(
     preset: str = "tiny",
     seed: int = 0,
     progress=None,
+    splits: tuple[str, ...] | None = None,
+    scenes: int | None = None,
 ) -> dict:
     """Write the family; return a summary. Same seed, same bytes."""
     if preset not in PRESETS:
@@ -222,7 +224,7 @@ def generate(
         return {"id": o["id"], "name": o["name"], "supercategory": o["kind"]}
 
     summary["splits"] = write_splits(
-        out, objs, SPLIT_FAMILIES, PRESETS[preset], make, category, progress
+        out, objs, SPLIT_FAMILIES, scenes or PRESETS[preset], make, category, progress, splits
     )
     write_json_atomic(out / "summary.json", summary, indent=2)
     return summary

@@ -9,7 +9,6 @@ function of (seed, step), so an interrupted run continues with the batches it wo
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -18,9 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowverify.formats.atomic import torch_save_atomic
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.training.loss import flow_loss, pck
+from flowverify.runs import claim_run, cosine_lr, resume
 
 FROZEN_BLOCKS = 5  # stem and blocks 0-4 (strides 2-8) keep their ImageNet weights
 
@@ -76,14 +77,7 @@ def _frozen(model: FlowMatchNetModule) -> list[torch.nn.Module]:
 
 
 def _lr(config: TrainConfig, step: int) -> float:
-    warm = min(1.0, (step + 1) / config.warmup)
-    return config.lr * warm * 0.5 * (1 + math.cos(math.pi * min(step, config.steps) / config.steps))
-
-
-def _save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    return cosine_lr(config.lr, config.warmup, config.steps, step)
 
 
 def validate(model: FlowMatchNetModule, batches: list[dict]) -> dict:
@@ -109,26 +103,17 @@ def _set_frozen_eval(model: FlowMatchNetModule) -> None:
 def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pairs) -> dict:
     """Train (or resume) until ``config.steps``; return the last validation figures."""
     run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    cfg_path = run / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != asdict(config):
-        raise ValueError(f"{cfg_path} holds another configuration; use a new run folder")
-    cfg_path.write_text(json.dumps(asdict(config), indent=2))
+    claim_run(run, asdict(config))
     model = build_model(config)
     for module in _frozen(model):
         for p in module.parameters():
             p.requires_grad = False
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=1e-4)
-    step, elapsed = 0, 0.0
     last = run / "last.pt"
-    if last.exists():
-        state = torch.load(last, map_location="cpu", weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        step, elapsed = int(state["step"]), float(state["elapsed"])
+    step, elapsed = resume(last, model, opt)
     model.train()
     _set_frozen_eval(model)
     val = [
@@ -172,7 +157,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pair
             log.write(json.dumps({"step": step, "val": figures, "elapsed_s": elapsed}) + "\n")
             log.flush()
         if step % config.ckpt_every == 0 or step == config.steps:
-            _save_atomic(
+            torch_save_atomic(
                 {
                     "model": model.state_dict(),
                     "optimizer": opt.state_dict(),

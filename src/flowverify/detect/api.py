@@ -1,0 +1,136 @@
+"""The public face of the one-shot detector.
+
+``det = Detector.from_pretrained()`` loads the shipped head weights (the encoder is the
+ImageNet EfficientNet-Lite0 from its PyPI package; no network); ``det.enroll(objects)`` caches
+each object's template features once; ``det.detect(image_rgb)`` returns COCO-style
+``{"bbox": [x, y, w, h], "category_id", "score"}`` records for every enrolled object, after
+per-object NMS at IoU 0.5 and a top-k per image. Images of any size are resized so that their
+longer side is 960 px (the training scenes' size) and the boxes mapped back.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
+from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
+from flowverify.errors import InputError
+from flowverify.match.api import as_rgb
+from flowverify.match.backbone import load_checkpoint
+
+WEIGHTS = {"detector-s1": "detector_s1.pt"}
+DEFAULT_WEIGHTS = "detector-s1"
+MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Indices kept by greedy non-maximum suppression (boxes ``[N x 4]`` x0 y0 x1 y1), best
+    first; ties keep the lower index."""
+    order = np.lexsort((np.arange(len(scores)), -scores))
+    area = (boxes[:, 2] - boxes[:, 0]).clip(0) * (boxes[:, 3] - boxes[:, 1]).clip(0)
+    keep = []
+    while len(order):
+        i, rest = order[0], order[1:]
+        keep.append(i)
+        ix0 = np.maximum(boxes[i, 0], boxes[rest, 0])
+        iy0 = np.maximum(boxes[i, 1], boxes[rest, 1])
+        ix1 = np.minimum(boxes[i, 2], boxes[rest, 2])
+        iy1 = np.minimum(boxes[i, 3], boxes[rest, 3])
+        inter = (ix1 - ix0).clip(0) * (iy1 - iy0).clip(0)
+        union = area[i] + area[rest] - inter
+        overlap = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+        order = rest[overlap <= iou]
+    return np.asarray(keep, dtype=int)
+
+
+class Detector:
+    """TDID-style one-shot detector over enrolled objects (see :mod:`flowverify.detect.model`)."""
+
+    def __init__(
+        self,
+        head: DetectorHead,
+        nms_iou: float = 0.5,
+        top_k: int = 100,
+        score_floor: float = 0.01,
+        per_object: int = 50,
+    ):
+        self.head = head.eval()
+        self.encoder = Encoder()
+        self.nms_iou, self.top_k = nms_iou, top_k
+        self.score_floor, self.per_object = score_floor, per_object
+        self._queries: dict[int, QueryFeatures] = {}
+
+    @classmethod
+    def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
+        """Load shipped weights by name (``WEIGHTS``) or a file written by ``export-detector``."""
+        if str(weights) in WEIGHTS:
+            path = resources.files("flowverify.detect") / "weights" / WEIGHTS[str(weights)]
+        else:
+            path = Path(weights)
+        if not Path(str(path)).is_file():
+            raise InputError(f"detector weights not found: {weights}", str(path))
+        state = load_checkpoint(str(path))
+        head = DetectorHead(DetectorConfig(**state["config"]))
+        head.load_state_dict(state["model"])
+        return cls(head, **kwargs)
+
+    @property
+    def enrolled(self) -> list[int]:
+        return sorted(self._queries)
+
+    @torch.no_grad()
+    def enroll(self, objects: dict) -> None:
+        """Cache the template features of ``{category_id: EnrolledObject}`` (from
+        :func:`flowverify.verify.verifier.load_objects`); objects with one view work too."""
+        for cat, obj in objects.items():
+            if not obj.images:
+                raise InputError(f"object {cat} has no templates")
+            feats, cells = self.encoder.templates(obj.images, obj.masks)
+            self._queries[int(cat)] = self.head.query(feats, cells)
+
+    @torch.no_grad()
+    def detect(self, image: np.ndarray, object_ids: list[int] | None = None) -> list[dict]:
+        """Detections of the enrolled objects (or ``object_ids``) in one image, best first."""
+        ids = self.enrolled if object_ids is None else [int(i) for i in object_ids]
+        if not ids:
+            raise InputError("no objects enrolled: enroll at least one object before detecting")
+        unknown = [i for i in ids if i not in self._queries]
+        if unknown:
+            raise InputError(f"object ids not enrolled: {unknown[:5]}")
+        rgb, _ = as_rgb(image, "image")
+        h, w = rgb.shape[:2]
+        if min(h, w) < MIN_SIDE:
+            raise InputError(f"image is {w} x {h} px; at least {MIN_SIDE} px on each side needed")
+        scaled, s = resize_scene(rgb, SCENE_LONG_SIDE)
+        unit, base = self.head.scene(self.encoder(scaled))
+        records = []
+        for start in range(0, len(ids), 16):
+            chunk = ids[start : start + 16]
+            score, boxes = decode(self.head(unit, base, [self._queries[i] for i in chunk]))
+            for cat, sc, bx in zip(chunk, score, boxes, strict=True):
+                records += self._object_records(cat, sc.flatten().numpy(), bx.view(-1, 4), s, w, h)
+        records.sort(key=lambda r: -r["score"])
+        return records[: self.top_k]
+
+    def _object_records(self, cat, score, boxes, s, w, h) -> list[dict]:
+        order = np.argsort(-score, kind="stable")[: self.per_object * 4]
+        order = order[score[order] >= self.score_floor]
+        if not len(order):
+            return []
+        b = (boxes[order].numpy() / s).clip([0, 0, 0, 0], [w, h, w, h])
+        sc = score[order]
+        ok = (b[:, 2] - b[:, 0] >= 1) & (b[:, 3] - b[:, 1] >= 1)
+        b, sc = b[ok], sc[ok]
+        keep = nms(b, sc, self.nms_iou)[: self.per_object]
+        return [
+            {
+                "bbox": [float(x0), float(y0), float(x1 - x0), float(y1 - y0)],
+                "category_id": cat,
+                "score": float(v),
+            }
+            for (x0, y0, x1, y1), v in zip(b[keep], sc[keep], strict=True)
+        ]

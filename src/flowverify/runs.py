@@ -1,0 +1,36 @@
+"""What every resumable training run shares: its folder's config check, resuming, the schedule."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from flowverify.match.backbone import load_checkpoint
+
+
+def claim_run(run: Path, config: dict) -> None:
+    """Create ``run`` and record ``config``; refuse a folder that holds another config."""
+    run.mkdir(parents=True, exist_ok=True)
+    path = run / "config.json"
+    if path.exists() and json.loads(path.read_text()) != config:
+        raise ValueError(f"{path} holds another configuration; use a new run folder")
+    path.write_text(json.dumps(config, indent=2))
+
+
+def resume(last: Path, model: torch.nn.Module, opt: torch.optim.Optimizer) -> tuple[int, float]:
+    """Load ``last`` into model and optimiser when it exists; return (step, elapsed seconds)."""
+    if not last.exists():
+        return 0, 0.0
+    state = load_checkpoint(last)
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    return int(state["step"]), float(state["elapsed"])
+
+
+def cosine_lr(base: float, warmup: int, steps: int, step: int) -> float:
+    """Linear warm-up, then cosine decay to 0 at ``steps``."""
+    warm = min(1.0, (step + 1) / warmup)
+    return base * warm * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))

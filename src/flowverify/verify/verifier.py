@@ -108,6 +108,16 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return img
 
 
+def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
+    """Indices of ``wanted`` equally spaced viewpoints out of ``available`` (all when None or
+    not fewer)."""
+    if not wanted or wanted >= available:
+        return list(range(available))
+    return np.unique(
+        np.round(np.linspace(0, available, wanted, endpoint=False)).astype(int)
+    ).tolist()
+
+
 def load_objects(
     objects: list[TemplateObject], root: str | os.PathLike, viewpoints: int | None = None
 ) -> dict[int, EnrolledObject]:
@@ -115,11 +125,7 @@ def load_objects(
     ``viewpoints``, keep that many equally spaced viewpoints."""
     out = {}
     for obj in objects:
-        idx = list(range(obj.num_viewpoints))
-        if viewpoints and viewpoints < len(idx):
-            idx = np.unique(
-                np.round(np.linspace(0, len(idx), viewpoints, endpoint=False)).astype(int)
-            ).tolist()
+        idx = viewpoint_subset(obj.num_viewpoints, viewpoints)
         images, masks = [], []
         for i in idx:
             images.append(read_image(Path(root) / obj.image_files[i]))
@@ -179,6 +185,12 @@ class Verifier:
                     self.sift.describe(i, m) for i, m in zip(obj.images, obj.masks, strict=True)
                 ]
         return self._cache[cat]
+
+    def prepare(self, category_ids) -> None:
+        """Compute and cache the templates of these objects now (otherwise on first use)."""
+        for cat in category_ids:
+            if cat in self.objects:
+                self._templates(int(cat))
 
     def verify(self, image: np.ndarray, detections: list[dict]) -> list[Verdict]:
         """Verify the detections of one image (``{bbox [x,y,w,h], category_id, score}`` dicts)."""

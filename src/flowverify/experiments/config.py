@@ -1,0 +1,75 @@
+"""What determines an experiment run (``flowverify demo`` / ``flowverify experiment``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+from flowverify.errors import InputError
+from flowverify.formats.atomic import read_json
+
+FAMILIES = ("synthetic", "eth80")
+PRESETS = ("tiny", "small", "full")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Every setting of a run; the defaults are the demo's.
+
+    ``top_k``: detections per image handed to the verifiers (all three rows of Table 1 are
+    measured on the same detections). ``flow_weights``: FlowMatchNet weights per family, chosen
+    on the *val* split's per-test AUROC (``benchmarks/verify_auroc.py``): stage 2 on the
+    rendered family, stage 1 on the real photos of eth80 (stage 2 forgot real photos).
+    ``grids``: the threshold grid of each test for ``tune`` on val (objective mAP).
+    """
+
+    preset: str = "small"
+    families: tuple[str, ...] = FAMILIES
+    seed: int = 0
+    top_k: int = 10
+    detector_weights: str = "detector-s1"
+    flow_weights: dict = field(
+        default_factory=lambda: {"synthetic": "flowmatchnet-s2", "eth80": "flowmatchnet-s1"}
+    )
+    refine_top_k: int = 3
+    viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
+    timing_detections: int = 24
+    jobs: int = 2
+    grids: dict = field(
+        default_factory=lambda: {
+            "SimObj": (0.0, 0.25, 0.5),
+            "FColor": (0.0, 0.2, 0.4, 0.6, 0.8),
+            "FRigid": (0.0, 0.2, 0.4, 0.5, 0.6, 0.7),
+            "FPrec": (0.0, 0.2, 0.4, 0.6, 0.8),
+            "FRec": (0.0, 0.1, 0.2, 0.3, 0.5),
+            "SMatches": tuple(round(0.05 * i, 2) for i in range(11)),
+            "SPrecision": tuple(round(0.1 * i, 1) for i in range(11)),
+        }
+    )
+    panels: int = 4
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise InputError(f"unknown preset {self.preset!r}: {PRESETS}")
+        bad = [f for f in self.families if f not in FAMILIES]
+        if bad or not self.families:
+            raise InputError(f"families must be among {FAMILIES}, got {list(self.families)}")
+        if self.top_k < 1:
+            raise InputError("top_k must be at least 1")
+
+    @classmethod
+    def from_file(cls, path: str) -> ExperimentConfig:
+        """A JSON object of settings over the defaults (unknown keys are refused)."""
+        data = read_json(path)
+        if not isinstance(data, dict):
+            raise InputError("an experiment config must be a JSON object", path)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"unknown settings {unknown}; known: {sorted(known)}", path)
+        for key in ("families", "viewpoints"):
+            if key in data:
+                data[key] = tuple(data[key])
+        return cls(**data)
+
+    def to_json(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,109 @@
+"""``report.md`` from an experiment's ``summary.json`` (every number comes from the summary)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from flowverify.formats.atomic import write_text_atomic
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    def cell(v):
+        if isinstance(v, float):
+            return f"{v:.3f}"
+        return "" if v is None else str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def table1(fam: dict) -> str:
+    rows = [
+        [name, r["map"], r["max_precision"], f"{r['seconds_per_image'] * 1000:.0f} ms"]
+        for name, r in fam["table1"].items()
+    ]
+    return _table(["Method", "mAP", "max Precision", "time per image"], rows)
+
+
+def _family(name: str, fam: dict, config: dict) -> str:
+    out = [f"## {name}\n", f"Benchmark `{fam['bench']}`, test split; thresholds tuned on val.\n"]
+    out.append("### Table 1: base detector, SIFTVerify, FlowVerify\n")
+    out.append(table1(fam))
+    thr = "; ".join(
+        f"{label}: " + ", ".join(f"{k} > {v:g}" for k, v in t.items())
+        for label, t in fam["thresholds"].items()
+    )
+    out.append(f"\nThresholds (tuned on val, objective mAP): {thr}.\n")
+    out.append(f"\n![PR curves]({fam['pr_figure']})\n")
+    out.append("\n### Table 2: template viewpoints (FlowVerify)\n")
+    out.append(
+        _table(
+            ["viewpoints", "mAP", "max Precision", "verify per detection", "time per image"],
+            [
+                [
+                    r["viewpoints"],
+                    r["map"],
+                    r["max_precision"],
+                    f"{r['verify_seconds_per_detection'] * 1000:.0f} ms",
+                    f"{r['seconds_per_image'] * 1000:.0f} ms",
+                ]
+                for r in fam["viewpoints"]
+            ],
+        )
+    )
+    out.append(
+        f"\nTime per detection measured by re-verifying {config['timing_detections']} test "
+        "detections in one process; time per image = detector + that x detections per image.\n"
+    )
+    out.append("\n### Table 3: ablation (FlowVerify minus each test)\n")
+    out.append(
+        _table(
+            ["Method", "mAP", "max Precision"],
+            [[r["method"], r["map"], r["max_precision"]] for r in fam["ablation"]],
+        )
+    )
+    fps = fam["false_positives"]
+    kinds = [k for k in fps["Base detector"]]
+    out.append(
+        "\n### False positives among the confident half of the detections "
+        f"(detector score >= {fps['confident_score']:.3f}), and how many each verifier passes\n"
+    )
+    out.append(
+        _table(
+            ["", *kinds],
+            [[m, *[fps[m][k] for k in kinds]] for m in fps if m != "confident_score"],
+        )
+    )
+    out.append("\n### Pass rates per test (true positives / false positives)\n")
+    rows = []
+    for label, rates in fam["pass_rates"].items():
+        for test, r in rates.items():
+            rows.append([label, test, r["threshold"], r["true_positives"], r["false_positives"]])
+    out.append(_table(["method", "test", "threshold", "TP pass", "FP pass"], rows))
+    out.append("\n### Examples\n")
+    for key, q in fam["qualitative"].items():
+        title = key.replace("_", " ")
+        if q["figure"]:
+            out.append(
+                f"\n**{title}** ({q['count']} in the test split)\n\n![{title}]({q['figure']})\n"
+            )
+        else:
+            out.append(f"\n**{title}**: none in the test split.\n")
+    out.append("\n### The paper's claims on this run\n")
+    for c in fam["claims"]:
+        verdict = "holds" if c["holds"] else "**does not hold**"
+        out.append(f"- {c['claim']}: {verdict} ({c['numbers']})\n")
+    return "".join(out)
+
+
+def write_report(summary: dict, path: str | Path) -> Path:
+    config = summary["config"]
+    head = [
+        f"# FlowVerify experiment report (preset `{config['preset']}`)\n\n",
+        f"Wall time {summary['wall_seconds'] / 60:.1f} min, peak resident memory "
+        f"{summary['peak_memory_mb']:.0f} MB; versions {summary['versions']}.\n\n",
+        "Every number below is in `summary.json`, with the resolved configuration.\n\n",
+    ]
+    body = [_family(name, fam, config) for name, fam in summary["families"].items()]
+    return write_text_atomic(path, "".join(head) + "\n".join(body))

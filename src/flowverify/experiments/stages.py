@@ -1,0 +1,151 @@
+"""The expensive stages of an experiment, each written to disk and reused when its settings
+have not changed (so an interrupted run resumes): benchmark, detection, verification."""
+
+from __future__ import annotations
+
+import glob
+import time
+from pathlib import Path
+
+from flowverify.experiments.config import ExperimentConfig
+from flowverify.formats import load_detections, load_ground_truth, load_templates
+from flowverify.formats.atomic import read_json, write_json_atomic
+from flowverify.formats.scores import ScoreTable, load_scores
+
+
+def _fresh(stamp_path: Path, stamp: dict) -> bool:
+    return stamp_path.exists() and read_json(stamp_path).get("stamp") == stamp
+
+
+def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
+    """The family's benchmark (val and test splits) under ``root``, generated when missing."""
+    from flowverify.bench import eth80, synthetic
+
+    out = root / f"{family}-{config.preset}"
+    summary = out / "summary.json"
+    want = {"family": family, "preset": config.preset, "seed": config.seed}
+    if summary.exists() and all(read_json(summary).get(k) == v for k, v in want.items()):
+        if all((out / s / "gt.json").exists() for s in ("val", "test")):
+            return out
+
+    def progress(split, k, n):
+        if k == n or k % 10 == 0:
+            print(f"\rbenchmark {family} {split}: {k}/{n} scenes", end="", flush=True)
+            if k == n:
+                print()
+
+    splits = ("val", "test")
+    if family == "synthetic":
+        synthetic.generate(data, out, config.preset, config.seed, progress, splits)
+    else:
+        bsds = data / "bsds500" / "images"
+        coco_val = glob.glob(str(data / "coco128" / "images" / "val2017" / "*.jpg"))
+        backgrounds = {
+            "train": sorted(glob.glob(str(bsds / "train" / "*.jpg"))),
+            "val": sorted(glob.glob(str(bsds / "val" / "*.jpg"))),
+            "test": sorted(glob.glob(str(bsds / "test" / "*.jpg")) + coco_val),
+        }
+        eth80.generate(
+            str(data / "eth80"), backgrounds, out, config.preset, config.seed, progress, splits
+        )
+    return out
+
+
+def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, objects) -> dict:
+    """Run the detector on a split (top_k per image); returns ``{"dets", "gt", "seconds"}``."""
+    dets_path = out / "detections.json"
+    stamp_path = out / "detect_timing.json"
+    stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
+    gt_path = bench / split / "gt.json"
+    if not _fresh(stamp_path, stamp):
+        import torch
+
+        from flowverify.detect.api import Detector
+        from flowverify.detect.batch import detect_images
+
+        torch.set_num_threads(config.jobs)
+        detector = Detector.from_pretrained(config.detector_weights, top_k=config.top_k)
+        detector.enroll(objects)
+        images = read_json(gt_path)["images"]
+        print(f"detect {bench.name} {split}: {len(images)} images, {len(objects)} objects")
+        records, skipped, sec = detect_images(detector, images, bench)
+        if skipped:
+            raise RuntimeError(f"detection skipped images: {skipped[:3]}")
+        write_json_atomic(dets_path, records)
+        write_json_atomic(stamp_path, {"stamp": stamp, "seconds_per_image": sec})
+    gt = load_ground_truth(gt_path)
+    return {
+        "dets": load_detections(dets_path, gt),
+        "gt": gt,
+        "seconds": read_json(stamp_path)["seconds_per_image"],
+    }
+
+
+def verify_split(
+    config: ExperimentConfig,
+    family: str,
+    split: str,
+    matcher: str,
+    objects,
+    dets,
+    bench: Path,
+    out: Path,
+) -> dict:
+    """Verify every detection with one matcher; returns ``{"tables", "passed_paper",
+    "seconds"}`` (tables by test name, aligned with ``dets``)."""
+    from flowverify.verify.verifier import FLOW_TESTS, SIFT_TESTS
+
+    tests = FLOW_TESTS if matcher == "flowmatchnet" else SIFT_TESTS
+    stamp = {
+        "matcher": matcher,
+        "weights": config.flow_weights.get(family) if matcher == "flowmatchnet" else None,
+        "refine_top_k": config.refine_top_k,
+        "detections": len(dets),
+        "top_k": config.top_k,
+    }
+    stamp_path = out / "verify_timing.json"
+    if not _fresh(stamp_path, stamp):
+        from flowverify.verify.batch import image_paths_from_coco, verify_detections, write_outputs
+
+        verifier = make_verifier(config, family, matcher, objects)
+        paths = image_paths_from_coco(
+            {"images": read_json(bench / split / "gt.json")["images"]}, bench
+        )
+        print(f"verify {family} {split} with {matcher}: {len(dets)} detections")
+        t0 = time.perf_counter()
+        verdicts, skipped = verify_detections(verifier, dets, paths, jobs=config.jobs)
+        wall = time.perf_counter() - t0
+        if skipped:
+            raise RuntimeError(f"verification skipped images: {skipped[:3]}")
+        write_outputs(out, dets, verdicts, tests, {"matcher": matcher, **stamp})
+        images = len(set(dets.image_ids))
+        write_json_atomic(
+            stamp_path, {"stamp": stamp, "seconds_per_image": wall / max(images, 1), "wall": wall}
+        )
+    tables = {t: load_scores(out / f"{t}.json", dets, t) for t in tests}
+    return {"tables": tables, "seconds": read_json(stamp_path)["seconds_per_image"]}
+
+
+def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
+    from flowverify.verify.verifier import Verifier, VerifyConfig
+
+    net = None
+    if matcher == "flowmatchnet":
+        from flowverify.match.api import FlowMatchNet
+
+        net = FlowMatchNet.from_pretrained(config.flow_weights.get(family, "flowmatchnet-s1"))
+    vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)
+    return Verifier(objects, matcher, vconfig, net=net, **kwargs)
+
+
+def load_split_objects(bench: Path, split: str, viewpoints: int | None = None) -> dict:
+    from flowverify.verify.verifier import load_objects
+
+    return load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
+
+
+def subset_table(table: ScoreTable, idx: list[int]) -> ScoreTable:
+    """The table restricted to viewpoint columns ``idx`` (one-column tables broadcast)."""
+    if table.num_viewpoints == 1:
+        return table
+    return ScoreTable(table.name, table.path, table.values[:, idx])

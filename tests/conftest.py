@@ -52,3 +52,17 @@ def generate_twice(tmp_path_factory, family: str, needs: str) -> Path:
         ]
         assert main(args) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_eth80(tmp_path_factory) -> Path:
+    """The tiny eth80 benchmark's val and test splits, generated once per session."""
+    from flowverify.cli import main
+
+    data = shared_data_dir()
+    if not (data / "eth80").exists():
+        pytest.skip(f"eth80 not found under {data}")
+    out = tmp_path_factory.mktemp("bench") / "eth80-tiny"
+    args = ["bench", "generate", "--family", "eth80", "--preset", "tiny", "--out", str(out)]
+    assert main([*args, "--data", str(data), "--splits", "val", "test"]) == 0
+    return out

@@ -320,6 +320,7 @@ def cmd_train_flow(args) -> int:
         threads=args.threads,
         encoder=args.encoder,
         init=args.init,
+        mix_stage1=args.mix_stage1,
     )
     data = Path(args.data)
     if args.stage == 1:
@@ -333,6 +334,12 @@ def cmd_train_flow(args) -> int:
         from flowverify.bench.synthetic import SyntheticPairs
 
         pairs = {s: SyntheticPairs(data, s, args.seed) for s in ("train", "val")}
+        if args.mix_stage1 > 0:
+            from flowverify.match.training.mix import MixedPairs
+            from flowverify.match.training.stage1_data import Stage1Pairs
+
+            real = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "train", args.seed)
+            pairs["train"] = MixedPairs(pairs["train"], real, args.mix_stage1, args.seed)
     figures = train(config, args.out, pairs["train"], pairs["val"])
     print(json.dumps({"run": args.out, "val": figures}))
     return 0
@@ -740,6 +747,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--encoder", choices=("efficientnet_lite0", "conv3"), default="efficientnet_lite0"
     )
     p.add_argument("--init", default=None, help="checkpoint to start from")
+    p.add_argument(
+        "--mix-stage1",
+        type=float,
+        default=0.0,
+        help="stage 2: share of pairs from stage 1 (real photos), against forgetting",
+    )
     p.set_defaults(func=cmd_train_flow)
 
     p = sub.add_parser(
@@ -844,7 +857,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out-dir", required=True, help="score files, verified.json and config.json go here"
     )
-    p.add_argument("--matcher", choices=("flowmatchnet", "sift"), default="flowmatchnet")
+    p.add_argument("--matcher", choices=("flowmatchnet", "sift", "xfeat"), default="flowmatchnet")
     p.add_argument(
         "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
     )
@@ -876,7 +889,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=lambda t: [v for v in t.split(",") if v],
         help="detection ids, e.g. 3,17",
     )
-    p.add_argument("--matcher", choices=("flowmatchnet", "sift"), default="flowmatchnet")
+    p.add_argument("--matcher", choices=("flowmatchnet", "sift", "xfeat"), default="flowmatchnet")
     p.add_argument("--viewpoints", type=int, default=None)
     p.add_argument("--config", help="JSON of verify settings")
     p.add_argument("-o", "--output", required=True, help="PNG to write")

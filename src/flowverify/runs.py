@@ -10,12 +10,18 @@ import torch
 
 from flowverify.match.backbone import load_checkpoint
 
+RESUMABLE_CHANGES = ("threads",)  # settings a resumed run may change (speed, not the model)
+
 
 def claim_run(run: Path, config: dict) -> None:
     """Create ``run`` and record ``config``; refuse a folder that holds another config."""
     run.mkdir(parents=True, exist_ok=True)
     path = run / "config.json"
-    if path.exists() and json.loads(path.read_text()) != config:
+
+    def key(c: dict) -> dict:
+        return {k: v for k, v in c.items() if k not in RESUMABLE_CHANGES}
+
+    if path.exists() and key(json.loads(path.read_text())) != key(config):
         raise ValueError(f"{path} holds another configuration; use a new run folder")
     path.write_text(json.dumps(config, indent=2))
 

@@ -46,6 +46,7 @@ class ExperimentConfig:
         }
     )
     panels: int = 4
+    xfeat: bool = True  # add XFeatVerify when the optional extra is installed
 
     def __post_init__(self):
         if self.preset not in PRESETS:

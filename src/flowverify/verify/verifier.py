@@ -1,6 +1,6 @@
 """Verifying detections on images: FlowVerify (FlowMatchNet) and SIFTVerify (paper Appendix D).
 
-``Verifier(objects, matcher="flowmatchnet" | "sift", config=...)``; ``verifier.verify(image,
+``Verifier(objects, matcher="flowmatchnet" | "sift" | "xfeat", config=...)``; ``verifier.verify(image,
 detections)`` gives one :class:`Verdict` per detection: per-test scores per viewpoint, the best
 viewpoint, the verdict and the reasons. A detection that cannot be verified (box outside the
 image, unknown object, too few correspondences) gets ``passed=False`` and a reason, never an
@@ -30,6 +30,7 @@ from flowverify.verify.simobj import SimObjConfig, simobj_scores
 FLOW_TESTS = ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
 SIFT_TESTS = ("SimObj", "SMatches", "SPrecision")
 SIFT_MATCH_NORMALISER = 300
+SPARSE_MATCHERS = ("sift", "xfeat")  # verified with the SIFTVerify tests
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ class VerifyConfig:
         return cls(**overrides)
 
     def thresholds(self, matcher: str) -> dict[str, float]:
-        if matcher == "sift":
+        if matcher in SPARSE_MATCHERS:
             return {"SimObj": self.simobj, "SMatches": self.smatches, "SPrecision": self.sprecision}
         return {
             "SimObj": self.simobj,
@@ -156,8 +157,8 @@ class Verifier:
         net=None,
         keep_matches: bool = False,
     ):
-        if matcher not in ("flowmatchnet", "sift"):
-            raise InputError(f"unknown matcher {matcher!r}: use flowmatchnet or sift")
+        if matcher not in ("flowmatchnet", *SPARSE_MATCHERS):
+            raise InputError(f"unknown matcher {matcher!r}: use flowmatchnet, sift or xfeat")
         self.objects, self.matcher, self.config = objects, matcher, config
         self.keep_matches = keep_matches
         self.tests = FLOW_TESTS if matcher == "flowmatchnet" else SIFT_TESTS
@@ -167,10 +168,14 @@ class Verifier:
             from flowverify.match.api import FlowMatchNet
 
             self.net = net or FlowMatchNet.from_pretrained()
-        else:
+        elif matcher == "sift":
             from flowverify.match.baselines import SiftMatcher
 
-            self.sift = SiftMatcher(seed=config.seed)
+            self.sparse = SiftMatcher(seed=config.seed)
+        else:
+            from flowverify.match.baselines import XFeatMatcher
+
+            self.sparse = XFeatMatcher()
 
     def _templates(self, cat: int) -> list:
         if cat not in self._cache:
@@ -182,7 +187,7 @@ class Verifier:
                 ]
             else:
                 self._cache[cat] = [
-                    self.sift.describe(i, m) for i, m in zip(obj.images, obj.masks, strict=True)
+                    self.sparse.describe(i, m) for i, m in zip(obj.images, obj.masks, strict=True)
                 ]
         return self._cache[cat]
 
@@ -248,10 +253,10 @@ class Verifier:
                 if reason:
                     notes.append(f"viewpoint {i}: {reason}")
         else:
-            crop_desc = self.sift.describe(crop)
+            crop_desc = self.sparse.describe(crop)
             bx, by, bw, bh = frame.box_in_crop
             for i, t in enumerate(templates):
-                a, b = self.sift.match(t, crop_desc)
+                a, b = self.sparse.match(t, crop_desc)
                 pairs[i] = (a, b)
                 scores["SMatches"][i] = min(len(b) / SIFT_MATCH_NORMALISER, 1.0)
                 inside = (

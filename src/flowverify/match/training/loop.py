@@ -39,6 +39,7 @@ class TrainConfig:
     threads: int = 2
     encoder: str = "efficientnet_lite0"
     init: str | None = None  # weights to start from (stage 2 starts from stage 1)
+    mix_stage1: float = 0.0  # stage 2: share of training pairs drawn from stage 1
     val_pairs: int = 48
     val_every: int = 250
     ckpt_every: int = 50

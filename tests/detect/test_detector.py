@@ -1,0 +1,94 @@
+"""The shipped one-shot detector: end to end on the tiny benchmark, and its bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from flowverify.cli import main
+from flowverify.detect.api import Detector
+from flowverify.errors import InputError
+from flowverify.formats import load_templates
+from flowverify.verify.verifier import load_objects, read_image
+
+
+@pytest.fixture(scope="module")
+def detector(tiny_eth80):
+    det = Detector.from_pretrained()
+    det.enroll(load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80))
+    return det
+
+
+def test_detect_then_evaluate_on_the_tiny_test_split(tiny_eth80, tmp_path, capsys):
+    out = tmp_path / "dets.json"
+    args = ["detect", "--objects", str(tiny_eth80 / "objects_test.json")]
+    args += ["--coco", str(tiny_eth80 / "test" / "gt.json"), "--image-root", str(tiny_eth80)]
+    assert main([*args, "-o", str(out), "--top-k", "20"]) == 0
+    dets = json.loads(out.read_text())
+    gt = json.loads((tiny_eth80 / "test" / "gt.json").read_text())
+    cats = {c["id"] for c in gt["categories"]}
+    assert len({d["id"] for d in dets}) == len(dets) > 0
+    assert {d["category_id"] for d in dets} <= cats
+    per_image: dict = {}
+    for d in dets:
+        per_image[d["image_id"]] = per_image.get(d["image_id"], 0) + 1
+        x, y, w, h = d["bbox"]
+        assert w >= 1 and h >= 1 and x >= 0 and y >= 0 and x + w <= 960 and y + h <= 540
+    assert max(per_image.values()) <= 20
+    capsys.readouterr()
+    evaluate = ["evaluate", "--gt", str(tiny_eth80 / "test" / "gt.json"), "--dets", str(out)]
+    assert main([*evaluate, "--json", str(tmp_path / "eval.json")]) == 0
+    figures = json.loads((tmp_path / "eval.json").read_text())
+    # A detector that had learnt nothing scores ~0 here; the trained one is far above.
+    assert figures["map"] > 0.2
+
+
+def test_boxes_follow_the_image_when_it_is_resized(tiny_eth80, detector):
+    image = read_image(tiny_eth80 / "test" / "images" / "test_00000.jpg")
+    small = detector.detect(image)[0]
+    big_image = cv2.resize(image, (1920, 1080), interpolation=cv2.INTER_LINEAR)
+    big = next(d for d in detector.detect(big_image) if d["category_id"] == small["category_id"])
+    np.testing.assert_allclose(np.array(big["bbox"]) / 2, small["bbox"], atol=3.0)
+
+
+def test_one_template_objects_and_unknown_ids(tiny_eth80):
+    objects = load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80, 1)
+    det = Detector.from_pretrained()
+    det.enroll(objects)
+    image = read_image(tiny_eth80 / "test" / "images" / "test_00001.jpg")
+    assert det.detect(image)
+    with pytest.raises(InputError, match="not enrolled"):
+        det.detect(image, object_ids=[987654])
+    with pytest.raises(InputError, match="at least 32 px"):
+        det.detect(image[:20, :20])
+
+
+def test_nothing_enrolled_is_refused():
+    with pytest.raises(InputError, match="no objects enrolled"):
+        Detector.from_pretrained().detect(np.zeros((100, 100, 3), np.uint8))
+
+
+def test_corrupt_image_is_reported_and_the_rest_detected(tiny_eth80, tmp_path, capsys):
+    root = tmp_path / "bench"
+    shutil.copytree(tiny_eth80, root)
+    (root / "test" / "images" / "test_00002.jpg").write_bytes(b"not a jpeg")
+    out = tmp_path / "dets.json"
+    args = ["detect", "--objects", str(root / "objects_test.json")]
+    args += ["--coco", str(root / "test" / "gt.json"), "--image-root", str(root)]
+    assert main([*args, "-o", str(out)]) == 1
+    assert "test_00002" in capsys.readouterr().err
+    images = {d["image_id"] for d in json.loads(out.read_text())}
+    assert "test_00002" not in images and len(images) == 7
+
+
+def test_empty_object_list_exits_2(tiny_eth80, tmp_path, capsys):
+    empty = tmp_path / "objects.json"
+    empty.write_text("[]")
+    args = ["detect", "--objects", str(empty), "--coco", str(tiny_eth80 / "test" / "gt.json")]
+    assert main([*args, "--image-root", str(tiny_eth80), "-o", str(tmp_path / "d.json")]) == 2
+    assert "empty" in capsys.readouterr().err
+    assert not (tmp_path / "d.json").exists()

@@ -1,0 +1,85 @@
+"""The main job end to end on the tiny benchmark (one family, few viewpoints): every table,
+figure and claim is produced from real detector and verifier outputs, and a re-run reuses
+the stages it has already written."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from flowverify.cli import main
+from flowverify.experiments.config import ExperimentConfig
+
+from conftest import shared_data_dir
+
+
+@pytest.fixture(scope="module")
+def run(tiny_eth80, tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiment")
+    (out / "bench").mkdir()
+    (out / "bench" / "eth80-tiny").symlink_to(tiny_eth80)
+    config = out / "config.json"
+    settings = {
+        "preset": "tiny",
+        "families": ["eth80"],
+        "top_k": 4,
+        "viewpoints": [2, 8],
+        "timing_detections": 4,
+        "panels": 2,
+    }
+    config.write_text(json.dumps(settings))
+    args = ["experiment", "--config", str(config), "--out", str(out)]
+    t0 = time.perf_counter()
+    assert main([*args, "--data", str(shared_data_dir())]) == 0
+    return out, args, time.perf_counter() - t0
+
+
+def test_report_has_every_table_and_figure(run):
+    out, _, _ = run
+    summary = json.loads((out / "summary.json").read_text())
+    fam = summary["families"]["eth80"]
+    assert set(fam["table1"]) == {"Base detector", "SIFTVerify", "FlowVerify"}
+    for row in fam["table1"].values():
+        assert 0 <= row["map"] <= 1 and 0 <= row["max_precision"] <= 1
+        assert row["seconds_per_image"] > 0
+    assert [r["viewpoints"] for r in fam["viewpoints"]] == [2, 8]
+    assert [r["method"] for r in fam["ablation"]][:2] == ["Base detector", "All tests"]
+    assert len(fam["ablation"]) == 2 + 5
+    assert (out / fam["pr_figure"]).stat().st_size > 0
+    for q in fam["qualitative"].values():
+        assert q["figure"] is None or (out / q["figure"]).exists()
+    assert len(fam["claims"]) == 3
+    report = (out / "report.md").read_text()
+    assert "Table 1" in report and "Table 2" in report and "Table 3" in report
+    assert summary["versions"]["torch"] and summary["peak_memory_mb"] > 0
+    # The base row is the detector's own results file, evaluated independently.
+    base = fam["table1"]["Base detector"]
+    gt = out / "bench" / "eth80-tiny" / "test" / "gt.json"
+    dets = out / "eth80" / "test" / "detections.json"
+    assert (
+        main(["evaluate", "--gt", str(gt), "--dets", str(dets), "--json", str(out / "e.json")]) == 0
+    )
+    assert json.loads((out / "e.json").read_text())["map"] == pytest.approx(base["map"])
+
+
+def test_rerun_reuses_stages_and_gives_the_same_numbers(run):
+    out, args, first_seconds = run
+    before = json.loads((out / "summary.json").read_text())["families"]["eth80"]["table1"]
+    t0 = time.perf_counter()
+    assert main([*args, "--data", str(shared_data_dir())]) == 0
+    after = json.loads((out / "summary.json").read_text())["families"]["eth80"]["table1"]
+    assert {k: v["map"] for k, v in after.items()} == {k: v["map"] for k, v in before.items()}
+    assert time.perf_counter() - t0 < first_seconds
+
+
+def test_config_rejects_unknown_settings(tmp_path):
+    from flowverify.errors import InputError
+
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"preset": "tiny", "colour": 3}))
+    with pytest.raises(InputError, match="unknown settings"):
+        ExperimentConfig.from_file(str(path))
+    with pytest.raises(InputError, match="families"):
+        ExperimentConfig(families=("kitchen",))

@@ -462,9 +462,17 @@ def cmd_train_detector(args) -> int:
 
 
 def cmd_export_detector(args) -> int:
+    from flowverify.detect.training.cache import Cache
     from flowverify.detect.training.export import export_detector
 
-    print(f"wrote {export_detector(args.checkpoint, args.output)}")
+    caches = []
+    if args.rescore:
+        roots = sorted((Path(args.checkpoint).parent / "cache").glob("*/scenes.json"))
+        if not roots:
+            raise InputError("no feature caches beside the checkpoint", args.checkpoint)
+        caches = [Cache(r.parent) for r in roots]
+    path, meta = export_detector(args.checkpoint, args.output, caches)
+    print(f"wrote {path}: {json.dumps(meta)}")
     return 0
 
 
@@ -827,6 +835,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", help="run folder's last.pt")
     p.add_argument(
         "-o", "--output", required=True, help="e.g. src/flowverify/detect/weights/detector_s1.pt"
+    )
+    p.add_argument(
+        "--rescore",
+        action="store_true",
+        help="fit the box re-scoring on the run's cached training scenes (RUN/cache)",
     )
     p.set_defaults(func=cmd_export_detector)
 

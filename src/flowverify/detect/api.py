@@ -15,9 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
 from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
+from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
 from flowverify.errors import InputError
 from flowverify.match.api import as_rgb
 from flowverify.match.backbone import load_checkpoint
@@ -48,21 +50,25 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
 
 
 class Detector:
-    """TDID-style one-shot detector over enrolled objects (see :mod:`flowverify.detect.model`)."""
+    """TDID-style one-shot detector over enrolled objects (see :mod:`flowverify.detect.model`),
+    with the box re-scoring of :mod:`flowverify.detect.rescore` when the weights carry one."""
 
     def __init__(
         self,
         head: DetectorHead,
+        rescorer: Rescorer | None = None,
         nms_iou: float = 0.5,
         top_k: int = 100,
         score_floor: float = 0.01,
         per_object: int = 50,
     ):
         self.head = head.eval()
+        self.rescorer = rescorer
         self.encoder = Encoder()
         self.nms_iou, self.top_k = nms_iou, top_k
         self.score_floor, self.per_object = score_floor, per_object
         self._queries: dict[int, QueryFeatures] = {}
+        self._raw: dict[int, RawQuery] = {}
 
     @classmethod
     def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
@@ -76,7 +82,8 @@ class Detector:
         state = load_checkpoint(str(path))
         head = DetectorHead(DetectorConfig(**state["config"]))
         head.load_state_dict(state["model"])
-        return cls(head, **kwargs)
+        rescorer = Rescorer.from_json(state["rescore"]) if state.get("rescore") else None
+        return cls(head, rescorer, **kwargs)
 
     @property
     def enrolled(self) -> list[int]:
@@ -89,48 +96,66 @@ class Detector:
         for cat, obj in objects.items():
             if not obj.images:
                 raise InputError(f"object {cat} has no templates")
-            feats, cells = self.encoder.templates(obj.images, obj.masks)
-            self._queries[int(cat)] = self.head.query(feats, cells)
+            self.enroll_features(int(cat), *self.encoder.templates(obj.images, obj.masks))
+
+    @torch.no_grad()
+    def enroll_features(self, cat: int, feats: list, cells: list) -> None:
+        """Enroll from template features and cell masks per scale (``Encoder.templates``)."""
+        feats = [f.float() for f in feats]
+        cells = [c.float() for c in cells]
+        self._queries[cat] = self.head.query(feats, cells)
+        self._raw[cat] = raw_query(feats, cells)
 
     @torch.no_grad()
     def detect(self, image: np.ndarray, object_ids: list[int] | None = None) -> list[dict]:
         """Detections of the enrolled objects (or ``object_ids``) in one image, best first."""
+        ids = self._check_ids(object_ids)
+        rgb, _ = as_rgb(image, "image")
+        h, w = rgb.shape[:2]
+        if min(h, w) < MIN_SIDE:
+            raise InputError(f"image is {w} x {h} px; at least {MIN_SIDE} px on each side needed")
+        scaled, s = resize_scene(rgb, SCENE_LONG_SIDE)
+        records = []
+        for cat, boxes, head_score, feats in self.candidates(self.encoder(scaled), ids):
+            score = self.rescorer(head_score, feats) if self.rescorer else head_score
+            b = (boxes / s).clip([0, 0, 0, 0], [w, h, w, h])
+            records += [
+                {
+                    "bbox": [float(x0), float(y0), float(x1 - x0), float(y1 - y0)],
+                    "category_id": cat,
+                    "score": float(v),
+                }
+                for (x0, y0, x1, y1), v in zip(b, score, strict=True)
+                if x1 - x0 >= 1 and y1 - y0 >= 1
+            ]
+        records.sort(key=lambda r: -r["score"])
+        return records[: self.top_k]
+
+    def _check_ids(self, object_ids) -> list[int]:
         ids = self.enrolled if object_ids is None else [int(i) for i in object_ids]
         if not ids:
             raise InputError("no objects enrolled: enroll at least one object before detecting")
         unknown = [i for i in ids if i not in self._queries]
         if unknown:
             raise InputError(f"object ids not enrolled: {unknown[:5]}")
-        rgb, _ = as_rgb(image, "image")
-        h, w = rgb.shape[:2]
-        if min(h, w) < MIN_SIDE:
-            raise InputError(f"image is {w} x {h} px; at least {MIN_SIDE} px on each side needed")
-        scaled, s = resize_scene(rgb, SCENE_LONG_SIDE)
-        unit, base = self.head.scene(self.encoder(scaled))
-        records = []
+        return ids
+
+    @torch.no_grad()
+    def candidates(self, feat: torch.Tensor, ids: list[int]):
+        """Per object: NMS-kept boxes ``[n x 4]`` (pixels of the encoded image), head scores
+        ``[n]`` and re-scoring features ``[n x 3]``, from encoder features ``[1 x C x H x W]``."""
+        unit, base = self.head.scene(feat)
+        raw_unit = F.normalize(feat[0].float(), dim=0)
+        integral = integral_image(feat[0].float())
         for start in range(0, len(ids), 16):
             chunk = ids[start : start + 16]
             score, boxes = decode(self.head(unit, base, [self._queries[i] for i in chunk]))
             for cat, sc, bx in zip(chunk, score, boxes, strict=True):
-                records += self._object_records(cat, sc.flatten().numpy(), bx.view(-1, 4), s, w, h)
-        records.sort(key=lambda r: -r["score"])
-        return records[: self.top_k]
-
-    def _object_records(self, cat, score, boxes, s, w, h) -> list[dict]:
-        order = np.argsort(-score, kind="stable")[: self.per_object * 4]
-        order = order[score[order] >= self.score_floor]
-        if not len(order):
-            return []
-        b = (boxes[order].numpy() / s).clip([0, 0, 0, 0], [w, h, w, h])
-        sc = score[order]
-        ok = (b[:, 2] - b[:, 0] >= 1) & (b[:, 3] - b[:, 1] >= 1)
-        b, sc = b[ok], sc[ok]
-        keep = nms(b, sc, self.nms_iou)[: self.per_object]
-        return [
-            {
-                "bbox": [float(x0), float(y0), float(x1 - x0), float(y1 - y0)],
-                "category_id": cat,
-                "score": float(v),
-            }
-            for (x0, y0, x1, y1), v in zip(b[keep], sc[keep], strict=True)
-        ]
+                sc, bx = sc.flatten().numpy(), bx.reshape(-1, 4).numpy()
+                order = np.argsort(-sc, kind="stable")[: self.per_object * 4]
+                order = order[sc[order] >= self.score_floor]
+                keep = order[nms(bx[order], sc[order], self.nms_iou)[: self.per_object]]
+                if not len(keep):
+                    continue
+                feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
+                yield cat, bx[keep], sc[keep], feats

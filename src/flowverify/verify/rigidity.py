@@ -75,9 +75,9 @@ def eight_point_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def sampson(f: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Sampson distances ``[K x N]`` (pixels) of homogeneous points ``a, b [N x 3]`` under ``f [K x 3 x 3]``."""
-    fa = np.einsum("kij,nj->kni", f, a)
-    ftb = np.einsum("kji,nj->kni", f, b)
-    num = np.einsum("ni,kni->kn", b, fa) ** 2
+    fa = a @ f.transpose(0, 2, 1)  # [K x N x 3]: F a (matrix products, far faster than einsum)
+    ftb = b @ f  # F^T b
+    num = (fa * b).sum(-1) ** 2
     den = fa[..., 0] ** 2 + fa[..., 1] ** 2 + ftb[..., 0] ** 2 + ftb[..., 1] ** 2
     return np.sqrt(num / np.maximum(den, 1e-12))
 

@@ -1,11 +1,12 @@
 """Validation of certified precision over random calibration/test splits by image.
 
 (a) the authors' published W-RGBD files, verification = FPrec > 0.9 and SimObj > 0 (the paper's
-thresholds for the two published FlowVerify scores); (c) a synthetic COCO world from the tests'
-generator, whose scores separate true from false detections, for high targets. (b), the
-built-in benchmark, waits for that benchmark.
+thresholds for the two published FlowVerify scores); (b) the built-in benchmark: our detector's
+test-split results with FlowVerify at the thresholds the demo tuned on val (read from a demo or
+experiment folder, ``--run``); (c) a synthetic COCO world from the tests' generator, whose scores
+separate true from false detections, for high targets.
 
-    python benchmarks/certify_validation.py [--splits 200] [--out certify_validation.md]
+    python benchmarks/certify_validation.py [--splits 200] [--run demo] [--out certify_validation.md]
 """
 
 from __future__ import annotations
@@ -46,6 +47,20 @@ def wrgbd_data(root: Path):
     return prepare(gt, dets, crit, EvalConfig(cat_ids=WRGBD_CATS))
 
 
+def benchmark_data(run: Path, family: str):
+    """The demo's test split of one family: detector results, FlowVerify at its tuned thresholds."""
+    summary = json.loads((run / "summary.json").read_text())
+    fam = summary["families"][family]
+    gt = load_ground_truth(Path(fam["bench"]) / "test" / "gt.json")
+    folder = run / family / "test"
+    dets = load_detections(folder / "detections.json", gt)
+    crit = [
+        Criterion(load_scores(folder / "flowmatchnet" / f"{name}.json", dets), threshold)
+        for name, threshold in fam["thresholds"]["FlowVerify"].items()
+    ]
+    return prepare(gt, dets, crit)
+
+
 def synthetic_data(seed: int = 0):
     """A 3,000-image random world with a verification score that is informative but noisy."""
     gt_dict, records = random_world(seed, n_images=3000)
@@ -72,6 +87,9 @@ def main() -> None:
         "--data", type=Path, default=HERE.parent / "shared" / "data" / "wrgbd-published"
     )
     parser.add_argument("--splits", type=int, default=200)
+    parser.add_argument(
+        "--run", type=Path, default=None, help="a demo/experiment folder for row (b)"
+    )
     parser.add_argument("--delta", type=float, default=0.05)
     parser.add_argument(
         "--out", type=Path, default=None, help="also write the table here (Markdown)"
@@ -83,10 +101,11 @@ def main() -> None:
         "| data | target | bound | max/image | share holding | share certified | mean test precision (certified) | mean recall | oracle recall | p_correct test ECE |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    setups = [
-        ("W-RGBD published (a)", wrgbd_data(args.data), (0.15, 0.2)),
-        ("synthetic world (c)", synthetic_data(), (0.8, 0.9, 0.95)),
-    ]
+    setups = [("W-RGBD published (a)", wrgbd_data(args.data), (0.15, 0.2))]
+    if args.run:
+        for family in json.loads((args.run / "summary.json").read_text())["families"]:
+            setups.append((f"built-in {family} (b)", benchmark_data(args.run, family), (0.5, 0.7)))
+    setups.append(("synthetic world (c)", synthetic_data(), (0.8, 0.9, 0.95)))
     for name, data, targets in setups:
         for target in targets:
             for bound in ("wsr", "hb"):

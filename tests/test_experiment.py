@@ -36,7 +36,7 @@ def run(tiny_eth80, tmp_path_factory):
     return out, args, time.perf_counter() - t0
 
 
-def test_report_has_every_table_and_figure(run):
+def test_report_has_every_table_and_figure(run, capsys):
     out, _, _ = run
     summary = json.loads((out / "summary.json").read_text())
     fam = summary["families"]["eth80"]
@@ -61,12 +61,11 @@ def test_report_has_every_table_and_figure(run):
     assert summary["versions"]["torch"] and summary["peak_memory_mb"] > 0
     # The base row is the detector's own results file, evaluated independently.
     base = fam["table1"]["Base detector"]
+    capsys.readouterr()
     gt = out / "bench" / "eth80-tiny" / "test" / "gt.json"
     dets = out / "eth80" / "test" / "detections.json"
-    assert (
-        main(["evaluate", "--gt", str(gt), "--dets", str(dets), "--json", str(out / "e.json")]) == 0
-    )
-    assert json.loads((out / "e.json").read_text())["map"] == pytest.approx(base["map"])
+    assert main(["evaluate", str(gt), str(dets), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["map"] == pytest.approx(base["map"])
 
 
 def test_rerun_reuses_stages_and_gives_the_same_numbers(run):

@@ -40,9 +40,8 @@ def test_detect_then_evaluate_on_the_tiny_test_split(tiny_eth80, tmp_path, capsy
         assert w >= 1 and h >= 1 and x >= 0 and y >= 0 and x + w <= 960 and y + h <= 540
     assert max(per_image.values()) <= 20
     capsys.readouterr()
-    evaluate = ["evaluate", "--gt", str(tiny_eth80 / "test" / "gt.json"), "--dets", str(out)]
-    assert main([*evaluate, "--json", str(tmp_path / "eval.json")]) == 0
-    figures = json.loads((tmp_path / "eval.json").read_text())
+    assert main(["evaluate", str(tiny_eth80 / "test" / "gt.json"), str(out), "--json"]) == 0
+    figures = json.loads(capsys.readouterr().out)
     # A detector that had learnt nothing scores ~0 here; the trained one is far above.
     assert figures["map"] > 0.2
 
@@ -52,7 +51,10 @@ def test_boxes_follow_the_image_when_it_is_resized(tiny_eth80, detector):
     small = detector.detect(image)[0]
     big_image = cv2.resize(image, (1920, 1080), interpolation=cv2.INTER_LINEAR)
     big = next(d for d in detector.detect(big_image) if d["category_id"] == small["category_id"])
-    np.testing.assert_allclose(np.array(big["bbox"]) / 2, small["bbox"], atol=3.0)
+    # The same box, up to the resampling of the image: IoU of the halved box with the original.
+    (x, y, w, h), (u, v, p, q) = np.array(big["bbox"]) / 2, small["bbox"]
+    inter = max(0.0, min(x + w, u + p) - max(x, u)) * max(0.0, min(y + h, v + q) - max(y, v))
+    assert inter / (w * h + p * q - inter) > 0.9
 
 
 def test_one_template_objects_and_unknown_ids(tiny_eth80):

@@ -519,7 +519,7 @@ def cmd_demo(args) -> int:
     from flowverify.experiments.config import ExperimentConfig
     from flowverify.experiments.runner import run_experiment
 
-    config = ExperimentConfig(preset=args.preset, jobs=args.jobs)
+    config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs)
     _print_table1(run_experiment(config, args.out, args.data), args.out)
     return 0
 

@@ -81,7 +81,7 @@ def test_loss_decreases_when_the_head_is_fitted_to_one_scene():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < 0.5 * losses[0]
     score, boxes = decode(raw.detach()[None])
     i = int(score.flatten().argmax())

@@ -58,6 +58,15 @@ class ExperimentConfig:
             raise InputError("top_k must be at least 1")
 
     @classmethod
+    def for_preset(cls, preset: str, **overrides) -> ExperimentConfig:
+        """The demo's settings: ``tiny`` is the quick look (5 detections per image, 3 / 9 / 15
+        viewpoints, a small timing sample), the others use the defaults."""
+        if preset == "tiny":
+            light = {"top_k": 5, "viewpoints": (3, 9, 15), "timing_detections": 8, "panels": 2}
+            overrides = {**light, **overrides}
+        return cls(preset=preset, **overrides)
+
+    @classmethod
     def from_file(cls, path: str) -> ExperimentConfig:
         """A JSON object of settings over the defaults (unknown keys are refused)."""
         data = read_json(path)

@@ -142,7 +142,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pair
                 json.dumps(
                     {
                         "step": step,
-                        "loss": float(loss),
+                        "loss": float(loss.detach()),
                         **stats,
                         "lr": _lr(config, step - 1),
                         "sec_per_step": (time.perf_counter() - t_last) / config.log_every,

@@ -87,3 +87,10 @@ def test_config_rejects_unknown_settings(tmp_path):
         ExperimentConfig.from_file(str(path))
     with pytest.raises(InputError, match="families"):
         ExperimentConfig(families=("kitchen",))
+
+
+def test_tiny_preset_is_the_light_one_and_small_the_default():
+    tiny, small = ExperimentConfig.for_preset("tiny"), ExperimentConfig.for_preset("small")
+    assert tiny.top_k < small.top_k and len(tiny.viewpoints) < len(small.viewpoints)
+    assert small == ExperimentConfig(preset="small")
+    assert ExperimentConfig.for_preset("tiny", top_k=7).top_k == 7

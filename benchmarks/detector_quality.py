@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowverify.bench.family import look_alike_groups
 from flowverify.detect.api import Detector
 from flowverify.detect.batch import detect_images
-from flowverify.detect.training.cache import object_group
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.fp_kinds import count_kinds, fp_kinds
 from flowverify.formats import load_detections, load_ground_truth, load_templates
@@ -50,7 +50,7 @@ def main() -> None:
     evaluator = CocoEvaluator(gt, dets)
     result = evaluator.evaluate()
     flags = evaluator.match()
-    groups = {o["category_id"]: object_group(o) for o in read_json(objects_file)}
+    groups = look_alike_groups(objects_file)
     kinds = fp_kinds(gt, dets, flags, groups)
     n_gt = int((gt.ann_iscrowd == 0).sum())
     confident = np.zeros(len(dets), bool)

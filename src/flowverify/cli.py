@@ -534,11 +534,7 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_bench_generate(args) -> int:
-    import glob
-
-    from flowverify.bench import eth80, synthetic
-
-    data = Path(args.data)
+    from flowverify.bench.family import generate_family
 
     def progress(split, k, n):
         print(
@@ -548,32 +544,9 @@ def cmd_bench_generate(args) -> int:
             flush=True,
         )
 
-    bsds = data / "bsds500" / "images"
-    if not bsds.exists():
-        raise InputError(f"BSDS500 not found under {data}")
-    if args.family == "synthetic":
-        summary = synthetic.generate(
-            data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
-        )
-    else:
-        if not (data / "eth80").exists():
-            raise InputError(f"ETH-80 not found under {data}")
-        coco_val = glob.glob(str(data / "coco128" / "images" / "val2017" / "*.jpg"))
-        backgrounds = {
-            "train": sorted(glob.glob(str(bsds / "train" / "*.jpg"))),
-            "val": sorted(glob.glob(str(bsds / "val" / "*.jpg"))),
-            "test": sorted(glob.glob(str(bsds / "test" / "*.jpg")) + coco_val),
-        }
-        summary = eth80.generate(
-            str(data / "eth80"),
-            backgrounds,
-            args.out,
-            args.preset,
-            args.seed,
-            progress,
-            args.splits,
-            args.scenes,
-        )
+    summary = generate_family(
+        args.family, args.data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
+    )
     print(json.dumps(summary["splits"]))
     return 0
 

@@ -70,21 +70,8 @@ class DetectorHead(nn.Module):
     def query(self, template_feats: list[torch.Tensor], template_masks: list[torch.Tensor]):
         """One object's :class:`QueryFeatures` from its template features per scale
         (``[V x C x h x w]``) and cell masks (``[V x h x w]`` fractions in 0..1)."""
-        cells, views = [], None
-        for feat, mask in zip(template_feats, template_masks, strict=True):
-            p = self.project(feat)
-            keep = mask > 0.5
-            empty = ~keep.flatten(1).any(1)
-            if empty.any():  # tiny masks: keep each view's most covered cell
-                best = mask.flatten(1).argmax(1)
-                keep = keep.flatten(1).clone()
-                keep[empty, best[empty]] = True
-                keep = keep.view_as(mask)
-            cells.append(F.normalize(p.permute(0, 2, 3, 1)[keep], dim=1))
-            if views is None:  # the largest scale gives the view embeddings
-                w = mask.unsqueeze(1)
-                views = F.normalize((p * w).sum((2, 3)) / w.sum((2, 3)).clamp_min(1e-6), dim=1)
-        return QueryFeatures(torch.cat(cells), views)
+        cells, views = template_cells([self.project(f) for f in template_feats], template_masks)
+        return QueryFeatures(cells, views)
 
     def scene(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per image: unit matching features and the object-independent first-layer term."""
@@ -113,6 +100,26 @@ class DetectorHead(nn.Module):
             )
         match = torch.stack(match).view(len(queries), d + 3, h, w)
         return self.out(self.tower(base + self.match_in(match)))
+
+
+def template_cells(
+    feats: list[torch.Tensor], masks: list[torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit masked template cells of every view and scale ``[K x C]`` (cells more than half
+    covered by the mask; a view with none keeps its most covered cell) and unit per-view masked
+    means of the first (largest) scale ``[V x C]``."""
+    cells = []
+    for feat, mask in zip(feats, masks, strict=True):
+        keep = mask > 0.5
+        empty = ~keep.flatten(1).any(1)
+        if empty.any():
+            keep = keep.flatten(1).clone()
+            keep[empty, mask.flatten(1).argmax(1)[empty]] = True
+            keep = keep.view_as(mask)
+        cells.append(F.normalize(feat.permute(0, 2, 3, 1)[keep], dim=1))
+    w = masks[0].unsqueeze(1)
+    views = F.normalize((feats[0] * w).sum((2, 3)) / w.sum((2, 3)).clamp_min(1e-6), dim=1)
+    return torch.cat(cells), views
 
 
 def decode(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from flowverify.detect.model import STRIDE
+from flowverify.detect.model import STRIDE, template_cells
 
 FEATURES = ("head_logit", "part", "view", "roi")
 
@@ -36,19 +36,14 @@ class RawQuery:
 
 
 def raw_query(feats: list[torch.Tensor], cells: list[torch.Tensor]) -> RawQuery:
-    out, views = [], None
-    for f, m in zip(feats, cells, strict=True):
-        keep = m > 0.5
-        empty = ~keep.flatten(1).any(1)
-        if empty.any():
-            keep = keep.flatten(1).clone()
-            keep[empty, m.flatten(1).argmax(1)[empty]] = True
-            keep = keep.view_as(m)
-        out.append(F.normalize(f.permute(0, 2, 3, 1)[keep].float(), dim=1))
-        if views is None:
-            w = m.unsqueeze(1)
-            views = F.normalize((f.float() * w).sum((2, 3)) / w.sum((2, 3)).clamp_min(1e-6), dim=1)
-    return RawQuery(torch.cat(out), views)
+    """An object's :class:`RawQuery` from its template features and cell masks per scale."""
+    return RawQuery(*template_cells([f.float() for f in feats], [m.float() for m in cells]))
+
+
+def logit(p: np.ndarray) -> np.ndarray:
+    """The head's score as a logit (the re-scoring's first feature)."""
+    p = np.clip(p, 1e-6, 1 - 1e-6)
+    return np.log(p / (1 - p))
 
 
 def integral_image(x: torch.Tensor) -> np.ndarray:
@@ -98,8 +93,7 @@ class Rescorer:
     bias: float
 
     def __call__(self, head_score: np.ndarray, feats: np.ndarray) -> np.ndarray:
-        logit = np.log(np.clip(head_score, 1e-6, 1 - 1e-6) / np.clip(1 - head_score, 1e-6, 1))
-        x = np.concatenate([logit[:, None], feats], 1)
+        x = np.concatenate([logit(head_score)[:, None], feats], 1)
         return 1 / (1 + np.exp(-(x @ self.weights + self.bias)))
 
     def to_json(self) -> dict:

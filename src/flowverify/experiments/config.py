@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
+from flowverify.bench.family import FAMILIES
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 
-FAMILIES = ("synthetic", "eth80")
 PRESETS = ("tiny", "small", "full")
 
 

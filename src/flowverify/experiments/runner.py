@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flowverify.bench.family import look_alike_groups
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.fp_kinds import count_kinds, fp_kinds
 from flowverify.evaluate.pr_plot import plot_pr_curves
@@ -22,7 +23,7 @@ from flowverify.evaluate.search import Objective, ablation, evaluate_criteria, g
 from flowverify.experiments import stages
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.report import write_report
-from flowverify.formats.atomic import read_json, write_json_atomic
+from flowverify.formats.atomic import write_json_atomic
 from flowverify.verify.rerank import Criterion, passes
 from flowverify.verify.verifier import viewpoint_subset
 
@@ -43,12 +44,6 @@ def _figures(result) -> dict:
 
 def _criteria(tables: dict, thresholds: dict) -> list[Criterion]:
     return [Criterion(tables[name], thr) for name, thr in thresholds.items()]
-
-
-def _groups(bench: Path, split: str) -> dict[int, str]:
-    from flowverify.detect.training.cache import object_group
-
-    return {o["category_id"]: object_group(o) for o in read_json(bench / f"objects_{split}.json")}
 
 
 def run_family(config: ExperimentConfig, family: str, out: Path, data: Path) -> dict:
@@ -107,7 +102,9 @@ def run_family(config: ExperimentConfig, family: str, out: Path, data: Path) -> 
         for label in methods(config)
     }
     res["pass_rates"] = _pass_rates(test, thresholds, flags)
-    kinds = fp_kinds(test["gt"], test["dets"], flags, _groups(bench, "test"))
+    kinds = fp_kinds(
+        test["gt"], test["dets"], flags, look_alike_groups(bench / "objects_test.json")
+    )
     res["false_positives"] = _fp_table(test["dets"], kinds, passed)
     res["ablation"] = [
         {"method": name, **_figures(r)}

@@ -3,7 +3,6 @@ have not changed (so an interrupted run resumes): benchmark, detection, verifica
 
 from __future__ import annotations
 
-import glob
 import time
 from pathlib import Path
 
@@ -19,7 +18,7 @@ def _fresh(stamp_path: Path, stamp: dict) -> bool:
 
 def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
     """The family's benchmark (val and test splits) under ``root``, generated when missing."""
-    from flowverify.bench import eth80, synthetic
+    from flowverify.bench.family import generate_family
 
     out = root / f"{family}-{config.preset}"
     summary = out / "summary.json"
@@ -34,20 +33,7 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
             if k == n:
                 print()
 
-    splits = ("val", "test")
-    if family == "synthetic":
-        synthetic.generate(data, out, config.preset, config.seed, progress, splits)
-    else:
-        bsds = data / "bsds500" / "images"
-        coco_val = glob.glob(str(data / "coco128" / "images" / "val2017" / "*.jpg"))
-        backgrounds = {
-            "train": sorted(glob.glob(str(bsds / "train" / "*.jpg"))),
-            "val": sorted(glob.glob(str(bsds / "val" / "*.jpg"))),
-            "test": sorted(glob.glob(str(bsds / "test" / "*.jpg")) + coco_val),
-        }
-        eth80.generate(
-            str(data / "eth80"), backgrounds, out, config.preset, config.seed, progress, splits
-        )
+    generate_family(family, data, out, config.preset, config.seed, progress, ("val", "test"))
     return out
 
 

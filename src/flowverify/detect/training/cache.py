@@ -4,25 +4,18 @@ first missing shard."""
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from flowverify.bench.family import look_alike_group
 from flowverify.detect.features import Encoder, resize_scene
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.verify.verifier import read_image
 
 SHARD = 100
-
-
-def object_group(entry: dict) -> str:
-    """Look-alike group of a benchmark object: its family (synthetic) or category (eth80)."""
-    if "family" in entry:
-        return f"family{entry['family']}"
-    return re.sub(r"\d+$", "", entry["category_name"])
 
 
 def build(bench: str | Path, out: str | Path, split: str = "train", progress: bool = True) -> Path:
@@ -46,7 +39,7 @@ def build(bench: str | Path, out: str | Path, split: str = "train", progress: bo
             templates[o["category_id"]] = {
                 "feats": [f.half() for f in feats],
                 "cells": cells,
-                "group": object_group(o),
+                "group": look_alike_group(o),
             }
         torch.save(templates, out / "templates.pt")
     for s0 in range(0, len(images), SHARD):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from flowverify.detect.api import Detector
-from flowverify.detect.rescore import Rescorer, fit
+from flowverify.detect.rescore import Rescorer, fit, logit
 from flowverify.detect.training.cache import Cache
 from flowverify.evaluate.coco_eval import box_iou_coco
 
@@ -40,8 +40,7 @@ def collect(
                 xywh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], 1)
                 g = np.concatenate([mine[:, :2], mine[:, 2:] - mine[:, :2]], 1)
                 label = box_iou_coco(xywh, g, np.zeros(len(g), bool)).max(1) >= 0.5
-            logit = np.log(np.clip(head_score, 1e-6, 1 - 1e-6) / np.clip(1 - head_score, 1e-6, 1))
-            xs.append(np.concatenate([logit[:, None], feats], 1))
+            xs.append(np.concatenate([logit(head_score)[:, None], feats], 1))
             ys.append(label)
     return np.concatenate(xs), np.concatenate(ys)
 

@@ -319,6 +319,7 @@ def cmd_train_flow(args) -> int:
         seed=args.seed,
         threads=args.threads,
         encoder=args.encoder,
+        context=args.context,
         init=args.init,
         mix_stage1=args.mix_stage1,
     )
@@ -733,6 +734,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="stage 2: share of pairs from stage 1 (real photos), against forgetting",
+    )
+    p.add_argument(
+        "--context",
+        action="store_true",
+        help="add dilated context blocks to every decoder level (new blocks start as identity)",
     )
     p.set_defaults(func=cmd_train_flow)
 

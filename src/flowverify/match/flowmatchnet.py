@@ -15,6 +15,10 @@ Architecture (coarse to fine, FlowNetC-style, every level with CoordConv channel
    absolute crop coordinates as a correction of the soft-argmax.
 3. Strides 8 and 4: the coordinates are upsampled, crop features are sampled in a (2r+1)^2 window
    around them (local correlation), and a decoder predicts a residual and the confidence.
+4. Optionally (``FlowMatchConfig.context``, beyond the paper), each level's decoder ends in a
+   residual stack of dilated convolutions (:class:`Context`) whose receptive field spans the
+   object: most remaining errors lie inside textureless regions, where only far-away texture and
+   the outline say where a pixel went.
 
 The paper's encoder (three convolutions) is :class:`ConvEncoder`, for the comparison.
 """
@@ -44,6 +48,7 @@ class FlowMatchConfig:
     dim4: int = 16
     radius8: int = 3
     radius4: int = 2
+    context: bool = False  # dilated context blocks at every level (see Context)
 
 
 def coord_grid(b: int, h: int, w: int, stride: float, device=None) -> torch.Tensor:
@@ -72,6 +77,29 @@ def project(proj: nn.Module, f: torch.Tensor) -> torch.Tensor:
 
 def conv_block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
+
+
+class Context(nn.Module):
+    """A residual stack of dilated 3x3 convolutions on a decoder's hidden state: it lets a cell
+    in a textureless region see the object's textured parts and outline far away. The last
+    convolution starts at zero, so adding it to trained weights leaves their output unchanged."""
+
+    def __init__(self, width: int, dilations: tuple[int, ...]):
+        super().__init__()
+        layers = []
+        for d in dilations:
+            layers += [nn.Conv2d(width, width, 3, padding=d, dilation=d), nn.LeakyReLU(0.1, True)]
+        self.body = nn.Sequential(*layers)
+        self.out = nn.Conv2d(width, width, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return z + self.out(self.body(z))
+
+
+def context(enabled: bool, width: int, dilations: tuple[int, ...]) -> nn.Module:
+    return Context(width, dilations) if enabled else nn.Identity()
 
 
 class ConvEncoder(nn.Module):
@@ -125,7 +153,15 @@ class Refine(nn.Module):
     looked up in it, which costs far less than sampling every channel (same numbers).
     """
 
-    def __init__(self, c_feat: int, dim: int, radius: int, hidden_in: int, widths: tuple[int, ...]):
+    def __init__(
+        self,
+        c_feat: int,
+        dim: int,
+        radius: int,
+        hidden_in: int,
+        widths: tuple[int, ...],
+        ctx: nn.Module,
+    ):
         super().__init__()
         self.proj = nn.Conv2d(c_feat + 2, dim, 1)
         self.squeeze = nn.Conv2d(hidden_in, widths[-1], 1)
@@ -136,6 +172,7 @@ class Refine(nn.Module):
             layers.append(conv_block(c, width))
             c = width
         self.decoder = nn.Sequential(*layers)
+        self.context = ctx
         self.head = nn.Conv2d(c, 3, 3, padding=1)
 
     @staticmethod
@@ -174,7 +211,7 @@ class Refine(nn.Module):
         hidden = self.squeeze(
             F.interpolate(hidden, size=(h, w), mode="bilinear", align_corners=False)
         )
-        z = self.decoder(torch.cat([corr, t, xy / SIZE * 2 - 1, mask, hidden], 1))
+        z = self.context(self.decoder(torch.cat([corr, t, xy / SIZE * 2 - 1, mask, hidden], 1)))
         out = self.head(z)
         return xy + out[:, :2] * stride, out[:, 2:3], z
 
@@ -192,10 +229,15 @@ class FlowMatchNetModule(nn.Module):
         self.temperature = nn.Parameter(torch.tensor(10.0))
         n16 = (SIZE // 16) ** 2
         self.corr_proj = nn.Conv2d(n16, 96, 1)
-        self.dec16 = nn.Sequential(conv_block(96 + d + 2 + 2 + 1, 96), conv_block(96, 64))
+        self.dec16 = nn.Sequential(
+            conv_block(96 + d + 2 + 2 + 1, 96),
+            conv_block(96, 64),
+            context(config.context, 64, (2, 4, 8)),
+        )
         self.head16 = nn.Conv2d(64, 3, 3, padding=1)
-        self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=(64, 32))
-        self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=32, widths=(24,))
+        ctx8, ctx4 = context(config.context, 32, (2, 4, 8)), context(config.context, 24, (2, 4, 8))
+        self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=(64, 32), ctx=ctx8)
+        self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=32, widths=(24,), ctx=ctx4)
 
     def encode(self, rgb: torch.Tensor) -> list[torch.Tensor]:
         """Encoder features ``[s4, s8, s16]`` of normalised images (cache these for templates)."""

@@ -15,7 +15,9 @@ def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike) -> Pat
     """Write ``{"model", "config", "meta"}`` (float32) atomically; return the path."""
     state = load_checkpoint(checkpoint)
     train_cfg = state["config"]
-    config = FlowMatchConfig(encoder=train_cfg["encoder"])
+    config = FlowMatchConfig(
+        encoder=train_cfg["encoder"], context=bool(train_cfg.get("context", False))
+    )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")

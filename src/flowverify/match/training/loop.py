@@ -38,6 +38,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     encoder: str = "efficientnet_lite0"
+    context: bool = False  # FlowMatchConfig.context: dilated context blocks
     init: str | None = None  # weights to start from (stage 2 starts from stage 1)
     mix_stage1: float = 0.0  # stage 2: share of training pairs drawn from stage 1
     val_pairs: int = 48
@@ -62,11 +63,17 @@ def to_batch(samples: list[dict]) -> dict[str, torch.Tensor]:
 
 
 def build_model(config: TrainConfig) -> FlowMatchNetModule:
-    model = FlowMatchNetModule(FlowMatchConfig(encoder=config.encoder))
+    model = FlowMatchNetModule(FlowMatchConfig(encoder=config.encoder, context=config.context))
     if config.init:
-        model.load_state_dict(
-            torch.load(config.init, map_location="cpu", weights_only=True)["model"]
-        )
+        state = torch.load(config.init, map_location="cpu", weights_only=True)["model"]
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        # Only new context blocks may be absent from the weights we start from (they start as
+        # the identity); anything else is a mismatch.
+        new = [k for k in missing if ".context." not in k and not k.startswith("dec16.2.")]
+        if new or unexpected:
+            raise ValueError(
+                f"--init {config.init} does not fit: missing {new}, unexpected {unexpected}"
+            )
     return model
 
 

@@ -356,7 +356,7 @@ def cmd_export_flow(args) -> int:
 def cmd_flow_eval(args) -> int:
     from flowverify.formats import write_json_atomic
     from flowverify.match.api import FlowMatchNet
-    from flowverify.match.flow_eval import AZIMUTH_BINS, BINS, evaluate_flow
+    from flowverify.match.flow_eval import AZIMUTH_BINS, AZIMUTH_TARGET, BINS, evaluate_flow
 
     data = Path(args.data)
     if args.source == "synthetic":
@@ -368,15 +368,16 @@ def cmd_flow_eval(args) -> int:
             AZIMUTH_BINS,
             "azimuth difference",
         )
+        extra = (AZIMUTH_TARGET,)
         title = "built-in benchmark, synthetic family, test objects (3-D viewpoint change)"
     else:
         from flowverify.match.training.stage1_data import Stage1Pairs
 
         pairs = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "val", seed=args.seed)
-        key, bins, what = "rotation_deg", BINS, "in-plane rotation"
+        key, bins, what, extra = "rotation_deg", BINS, "in-plane rotation", ()
         title = "stage-1 validation pairs (real photos, random homographies)"
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
-    table = evaluate_flow(net, pairs, args.pairs, key, bins)
+    table = evaluate_flow(net, pairs, args.pairs, key, bins, extra)
     methods = ("flowmatchnet", "sift_homography", "identity")
     names = list(table["flowmatchnet"])
     print(f"{title}, {args.pairs} pairs, 256-px crops")

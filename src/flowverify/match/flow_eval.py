@@ -15,6 +15,7 @@ import numpy as np
 
 BINS = ((0, 10), (10, 20), (20, 30), (30, 180))  # in-plane rotation (stage-1 pairs)
 AZIMUTH_BINS = ((0, 15), (15, 30), (30, 45), (45, 180))  # viewpoint change (synthetic pairs)
+AZIMUTH_TARGET = (0, 30)  # the issue's target range ("pairs within 30 degrees azimuth")
 
 
 def _metrics(errors: list[np.ndarray]) -> dict:
@@ -28,14 +29,17 @@ def _metrics(errors: list[np.ndarray]) -> dict:
     }
 
 
-def evaluate_flow(net, pairs, n: int, key: str = "rotation_deg", bins=BINS) -> dict:
+def evaluate_flow(
+    net, pairs, n: int, key: str = "rotation_deg", bins=BINS, extra: tuple = ()
+) -> dict:
     """Evaluate on ``pairs.sample(0..n-1)``, binned by ``abs(sample[key])``; returns
-    ``{method: {bin: metrics}}`` (and "all")."""
+    ``{method: {bin: metrics}}`` (and "all"); ``extra`` ranges may span several bins."""
     from flowverify.match.baselines import SiftMatcher
 
     sift = SiftMatcher()
     errs: dict = {
-        m: {b: [] for b in [*bins, "all"]} for m in ("flowmatchnet", "sift_homography", "identity")
+        m: {b: [] for b in [*bins, *extra, "all"]}
+        for m in ("flowmatchnet", "sift_homography", "identity")
     }
     sift_failures = 0
     for i in range(n):
@@ -56,10 +60,11 @@ def evaluate_flow(net, pairs, n: int, key: str = "rotation_deg", bins=BINS) -> d
             dense = pts
         value = abs(s[key])
         b = next(bb for bb in bins if bb[0] <= value < bb[1])
+        within = [b, *(r for r in extra if r[0] <= value < r[1]), "all"]
         for method, p in (("flowmatchnet", pred), ("sift_homography", dense), ("identity", pts)):
             e = np.linalg.norm(p - gt, axis=1)
-            errs[method][b].append(e)
-            errs[method]["all"].append(e)
+            for k in within:
+                errs[method][k].append(e)
     table = {
         m: {
             ("all" if b == "all" else f"{b[0]}-{b[1]} deg"): _metrics(v) for b, v in per_bin.items()

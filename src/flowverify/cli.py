@@ -322,6 +322,7 @@ def cmd_train_flow(args) -> int:
         context=args.context,
         init=args.init,
         mix_stage1=args.mix_stage1,
+        max_azimuth=args.max_azimuth,
     )
     data = Path(args.data)
     if args.stage == 1:
@@ -334,7 +335,10 @@ def cmd_train_flow(args) -> int:
     else:
         from flowverify.bench.synthetic import SyntheticPairs
 
-        pairs = {s: SyntheticPairs(data, s, args.seed) for s in ("train", "val")}
+        pairs = {
+            "train": SyntheticPairs(data, "train", args.seed, max_azimuth=args.max_azimuth),
+            "val": SyntheticPairs(data, "val", args.seed),
+        }
         if args.mix_stage1 > 0:
             from flowverify.match.training.mix import MixedPairs
             from flowverify.match.training.stage1_data import Stage1Pairs
@@ -735,6 +739,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="stage 2: share of pairs from stage 1 (real photos), against forgetting",
+    )
+    p.add_argument(
+        "--max-azimuth",
+        type=float,
+        default=60.0,
+        help="stage 2: largest azimuth change between template and crop in training pairs "
+        "(validation pairs keep 60)",
     )
     p.add_argument(
         "--context",

@@ -41,6 +41,7 @@ class TrainConfig:
     context: bool = False  # FlowMatchConfig.context: dilated context blocks
     init: str | None = None  # weights to start from (stage 2 starts from stage 1)
     mix_stage1: float = 0.0  # stage 2: share of training pairs drawn from stage 1
+    max_azimuth: float = 60.0  # stage 2: largest training viewpoint change (validation keeps 60)
     val_pairs: int = 48
     val_every: int = 250
     ckpt_every: int = 50

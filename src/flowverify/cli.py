@@ -345,7 +345,7 @@ def cmd_train_flow(args) -> int:
 
             real = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "train", args.seed)
             pairs["train"] = MixedPairs(pairs["train"], real, args.mix_stage1, args.seed)
-    figures = train(config, args.out, pairs["train"], pairs["val"])
+    figures = train(config, args.out, pairs["train"], pairs["val"], stop_after=args.stop_after)
     print(json.dumps({"run": args.out, "val": figures}))
     return 0
 
@@ -739,6 +739,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="stage 2: share of pairs from stage 1 (real photos), against forgetting",
+    )
+    p.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        help="pause after this step (checkpoint written; the schedule still ends at --steps)",
     )
     p.add_argument(
         "--max-azimuth",

@@ -49,12 +49,16 @@ def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         train(config, tmp_path / "cut", Pairs(stop_at=2), Pairs())  # dies in its third step
     assert torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["step"] == 2
+    train(config, tmp_path / "paused", Pairs(), Pairs(), stop_after=1)  # a planned pause
+    assert torch.load(tmp_path / "paused" / "last.pt", weights_only=True)["step"] == 1
     train(config, tmp_path / "cut", Pairs(), Pairs())
+    train(config, tmp_path / "paused", Pairs(), Pairs())
     a = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)
-    assert a["step"] == b["step"] == 3
-    for k, v in a["model"].items():
-        assert torch.allclose(v.float(), b["model"][k].float(), atol=1e-6), k
+    for other in ("cut", "paused"):
+        b = torch.load(tmp_path / other / "last.pt", weights_only=True)
+        assert a["step"] == b["step"] == 3
+        for k, v in a["model"].items():
+            assert torch.allclose(v.float(), b["model"][k].float(), atol=1e-6), (other, k)
     steps = [json.loads(line)["step"] for line in open(tmp_path / "whole" / "log.jsonl")]
     assert steps[-1] == 3
     with pytest.raises(ValueError, match="another configuration"):

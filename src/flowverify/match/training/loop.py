@@ -109,8 +109,16 @@ def _set_frozen_eval(model: FlowMatchNetModule) -> None:
             module.eval()
 
 
-def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pairs) -> dict:
-    """Train (or resume) until ``config.steps``; return the last validation figures."""
+def train(
+    config: TrainConfig,
+    run_dir: str | os.PathLike,
+    train_pairs,
+    val_pairs,
+    stop_after: int | None = None,
+) -> dict:
+    """Train (or resume) until ``config.steps``, or pause after step ``stop_after`` (the
+    schedule is unchanged, so resuming later gives the run that never paused); return the last
+    validation figures."""
     run = Path(run_dir)
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -132,7 +140,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pair
     log = open(run / "log.jsonl", "a")
     figures: dict = {}
     t_last = time.perf_counter()
-    while step < config.steps:
+    end = config.steps if stop_after is None else min(config.steps, stop_after)
+    while step < end:
         t0 = time.perf_counter()
         batch = to_batch([train_pairs.sample(step * config.batch + i) for i in range(config.batch)])
         for group in opt.param_groups:
@@ -165,7 +174,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike, train_pairs, val_pair
             figures = validate(model, val)
             log.write(json.dumps({"step": step, "val": figures, "elapsed_s": elapsed}) + "\n")
             log.flush()
-        if step % config.ckpt_every == 0 or step == config.steps:
+        if step % config.ckpt_every == 0 or step == end:
             torch_save_atomic(
                 {
                     "model": model.state_dict(),

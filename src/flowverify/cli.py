@@ -367,16 +367,20 @@ def cmd_flow_eval(args) -> int:
         from flowverify.bench.synthetic import SyntheticPairs
 
         pairs, key, bins, what = (
-            SyntheticPairs(data, "test", seed=args.seed),
+            SyntheticPairs(data, args.split, seed=args.seed),
             "azimuth_diff",
             AZIMUTH_BINS,
             "azimuth difference",
         )
         extra = (AZIMUTH_TARGET,)
-        title = "built-in benchmark, synthetic family, test objects (3-D viewpoint change)"
+        title = f"built-in benchmark, synthetic family, {args.split} objects (3-D viewpoint change)"
     else:
         from flowverify.match.training.stage1_data import Stage1Pairs
 
+        if args.split != "test":
+            raise InputError(
+                "--split applies to --source synthetic; stage-1 pairs are always its val pairs"
+            )
         pairs = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "val", seed=args.seed)
         key, bins, what, extra = "rotation_deg", BINS, "in-plane rotation", ()
         title = "stage-1 validation pairs (real photos, random homographies)"
@@ -783,6 +787,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="pairs with exact flow (default: synthetic test objects)",
     )
     p.add_argument("--pairs", type=int, default=200)
+    p.add_argument(
+        "--split",
+        choices=("test", "val"),
+        default="test",
+        help="synthetic source: test objects (report) or val objects (choose weights on these)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument(

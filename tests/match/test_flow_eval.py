@@ -33,3 +33,15 @@ def test_flow_eval_tables(tmp_path, capsys, source, target_bin):
         inside = table["identity"][target_bin]["pairs"]
         parts = [v["pairs"] for k, v in table["identity"].items() if k in ("0-15 deg", "15-30 deg")]
         assert inside == sum(parts)
+
+
+def test_flow_eval_val_split_and_refusal(tmp_path, capsys):
+    data = shared_data_dir()
+    if not (data / "bsds500").is_dir():
+        pytest.skip(f"bsds500 not found under {data}")
+    args = ["flow-eval", "--pairs", "1", "--threads", "1", "--data", str(data)]
+    assert main([*args, "--split", "val"]) == 0
+    assert "synthetic family, val objects" in capsys.readouterr().out
+    assert main([*args, "--source", "stage1", "--split", "val"]) == 2
+    assert "--split applies to --source synthetic" in capsys.readouterr().err
+

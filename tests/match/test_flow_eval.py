@@ -44,4 +44,3 @@ def test_flow_eval_val_split_and_refusal(tmp_path, capsys):
     assert "synthetic family, val objects" in capsys.readouterr().out
     assert main([*args, "--source", "stage1", "--split", "val"]) == 2
     assert "--split applies to --source synthetic" in capsys.readouterr().err
-

@@ -61,6 +61,17 @@ def test_learned_flow_beats_identity_and_is_accurate(net):
     assert (err < 5).mean() > 0.3
 
 
+@pytest.mark.parametrize("name", ["flowmatchnet-s2", "flowmatchnet-s2c"])
+def test_every_shipped_weights_file_loads_and_matches(name):
+    # stage-2 weights (s2c with context blocks, its config read from the file) on real photos
+    net = FlowMatchNet.from_pretrained(name, threads=2)
+    assert net.module.config.context == (name == "flowmatchnet-s2c")
+    img, mask, crop, h = _pair()
+    m = net.match(img, mask, crop)
+    err = np.linalg.norm(m.crop_xy - _gt(h, m.template_xy), axis=1)
+    assert (err < 5).mean() > 0.5 and np.isfinite(m.confidence).all()
+
+
 def test_batched_equals_single_and_non_square_crop(net):
     img, mask, crop, _ = _pair()
     img2, mask2, _, _ = _pair(angle=-20, seed=1)

@@ -26,7 +26,11 @@ from flowverify.match.backbone import load_checkpoint, normalise
 from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
 
 # The weights this package ships, by name (files beside this module, in weights/).
-WEIGHTS = {"flowmatchnet-s1": "flowmatchnet_s1.pt", "flowmatchnet-s2": "flowmatchnet_s2.pt"}
+WEIGHTS = {
+    "flowmatchnet-s1": "flowmatchnet_s1.pt",
+    "flowmatchnet-s2": "flowmatchnet_s2.pt",
+    "flowmatchnet-s2c": "flowmatchnet_s2c.pt",
+}
 DEFAULT_WEIGHTS = "flowmatchnet-s1"
 MIN_CROP = 8
 

@@ -9,19 +9,16 @@ warm-up runs, and the process's peak resident memory.
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
+from flowverify.bench.family import shared_data_dir
 from flowverify.match.api import FlowMatchNet
 from flowverify.match.baselines import SiftMatcher
 from flowverify.match.training.stage1_data import Stage1Pairs
-
-HERE = Path(__file__).resolve().parents[1]
 
 
 def _median_ms(func, runs: int) -> float:
@@ -42,7 +39,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--data",
-        default=os.environ.get("FLOWVERIFY_SHARED_DATA", str(HERE.parent / "shared" / "data")),
+        default=shared_data_dir(),
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

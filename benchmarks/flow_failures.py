@@ -17,20 +17,18 @@ seed, same pairs) whose azimuth difference is below 30 degrees:
 from __future__ import annotations
 
 import argparse
-import os
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from flowverify.bench.family import shared_data_dir
 from flowverify.bench.synthetic import SyntheticPairs
 from flowverify.match.api import FlowMatchNet
 from flowverify.match.backbone import normalise
 from flowverify.match.flow_eval import AZIMUTH_TARGET
 from flowverify.match.training.loss import pool_targets
 
-HERE = Path(__file__).resolve().parents[1]
 TEXTURE = (("flat", 0, 4), ("weak", 4, 12), ("textured", 12, 1e9))
 OUTLINE = (("< 8 px", 0, 8), ("8-24 px", 8, 24), ("> 24 px", 24, 1e9))
 
@@ -67,7 +65,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--data",
-        default=os.environ.get("FLOWVERIFY_SHARED_DATA", str(HERE.parent / "shared" / "data")),
+        default=shared_data_dir(),
     )
     args = parser.parse_args()
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)

@@ -9,7 +9,6 @@ import argparse
 import csv
 import io
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -97,9 +96,9 @@ def _load_tables(dets, specs: list[str], need_threshold: bool, default_grid=None
 
 
 def _default_data() -> str:
-    """The shared data folder: $FLOWVERIFY_SHARED_DATA, else ../shared/data beside the checkout."""
-    here = Path(__file__).resolve().parents[2].parent
-    return os.environ.get("FLOWVERIFY_SHARED_DATA", str(here / "shared" / "data"))
+    from flowverify.bench.family import shared_data_dir
+
+    return shared_data_dir()
 
 
 def _markdown_table(header: list[str], rows: list[list]) -> str:

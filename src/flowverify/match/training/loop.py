@@ -19,7 +19,7 @@ import torch
 
 from flowverify.formats.atomic import torch_save_atomic
 from flowverify.match.backbone import normalise
-from flowverify.match.flowmatchnet import FlowMatchConfig, FlowMatchNetModule
+from flowverify.match.flowmatchnet import Context, FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.training.loss import flow_loss, pck
 from flowverify.runs import claim_run, cosine_lr, resume
 
@@ -70,7 +70,13 @@ def build_model(config: TrainConfig) -> FlowMatchNetModule:
         missing, unexpected = model.load_state_dict(state, strict=False)
         # Only new context blocks may be absent from the weights we start from (they start as
         # the identity); anything else is a mismatch.
-        new = [k for k in missing if ".context." not in k and not k.startswith("dec16.2.")]
+        context_keys = {
+            f"{name}.{key}"
+            for name, module in model.named_modules()
+            if isinstance(module, Context)
+            for key in module.state_dict()
+        }
+        new = [k for k in missing if k not in context_keys]
         if new or unexpected:
             raise ValueError(
                 f"--init {config.init} does not fit: missing {new}, unexpected {unexpected}"

@@ -22,7 +22,8 @@ import torch
 from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects, read_image
+from flowverify.io import read_image
+from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
 
 def _median_ms(values: list[float]) -> float:

@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from flowverify.bench.family import shared_data_dir
+from flowverify.io import shared_data_dir
 from flowverify.match.api import FlowMatchNet
 from flowverify.match.baselines import SiftMatcher
 from flowverify.match.training.stage1_data import Stage1Pairs

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 import torch
 
-from flowverify.bench.family import shared_data_dir
 from flowverify.bench.synthetic import SyntheticPairs
+from flowverify.io import shared_data_dir
 from flowverify.match.api import FlowMatchNet
 from flowverify.match.backbone import normalise
 from flowverify.match.flow_eval import AZIMUTH_TARGET

@@ -21,8 +21,9 @@ import torch
 from flowverify.bench.probes import KINDS, make_probes
 from flowverify.evaluate.auroc import auroc
 from flowverify.formats.templates import load_templates
+from flowverify.io import read_image
 from flowverify.verify.rigidity import METHODS
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects, read_image
+from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
 
 def run(

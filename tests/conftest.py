@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -12,13 +11,10 @@ WRGBD_CATS = (1004, 1005, 1007, 1053, 1055, 1050, 1052, 1054, 1252)
 
 
 def shared_data_dir() -> Path:
-    """``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the repository, else /work/shared/data."""
-    if "FLOWVERIFY_SHARED_DATA" in os.environ:
-        return Path(os.environ["FLOWVERIFY_SHARED_DATA"])
-    for candidate in (REPO.parent / "shared" / "data", Path("/work/shared/data")):
-        if candidate.exists():
-            return candidate
-    return REPO.parent / "shared" / "data"
+    """``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the repository."""
+    from flowverify.io import shared_data_dir as default
+
+    return Path(default())
 
 
 @pytest.fixture(scope="session")

@@ -96,7 +96,7 @@ def _load_tables(dets, specs: list[str], need_threshold: bool, default_grid=None
 
 
 def _default_data() -> str:
-    from flowverify.bench.family import shared_data_dir
+    from flowverify.io import shared_data_dir
 
     return shared_data_dir()
 

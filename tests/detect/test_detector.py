@@ -13,7 +13,8 @@ from flowverify.cli import main
 from flowverify.detect.api import Detector
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
-from flowverify.verify.verifier import load_objects, read_image
+from flowverify.io import read_image
+from flowverify.verify.verifier import load_objects
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from flowverify.bench.compose import scene_items
-from flowverify.detect.api import nms
 from flowverify.detect.model import STRIDE, DetectorHead, decode
 from flowverify.detect.training.targets import detection_loss, giou_loss, targets
+from flowverify.geometry import nms
 
 
 def _iou(a, b):

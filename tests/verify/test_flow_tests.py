@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
+from flowverify.geometry import iou_xywh
 from flowverify.verify.crop import CropError, square_crop
-from flowverify.verify.flow_tests import box_iou_xywh, flow_color, flow_precision, flow_recall
+from flowverify.verify.flow_tests import flow_color, flow_precision, flow_recall
 
 
 def test_square_crop_pads_and_records_the_frame():
@@ -33,7 +34,7 @@ def test_precision_and_recall():
     xy = np.array([[10, 10], [20, 20], [30, 30], [90, 90]], dtype=np.float32)
     assert flow_precision(xy, (5, 5, 30, 30)) == 0.75
     assert flow_recall(xy[:3], 100, (10, 10, 20, 20)) == pytest.approx(1.0)
-    assert box_iou_xywh((0, 0, 10, 10), (5, 0, 10, 10)) == pytest.approx(50 / 150)
+    assert iou_xywh((0, 0, 10, 10), (5, 0, 10, 10)) == pytest.approx(50 / 150)
 
 
 def test_flow_color_with_more_points_than_opencv_maps_allow():

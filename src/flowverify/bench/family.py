@@ -14,13 +14,6 @@ from flowverify.formats.atomic import read_json
 FAMILIES = ("synthetic", "eth80")
 
 
-def shared_data_dir() -> str:
-    """The shared data folder (``eth80/``, ``bsds500/``, ``coco128/``, ...):
-    ``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the checkout."""
-    checkout = Path(__file__).resolve().parents[3]
-    return os.environ.get("FLOWVERIFY_SHARED_DATA", str(checkout.parent / "shared" / "data"))
-
-
 def generate_family(
     family: str,
     data: str | os.PathLike,

@@ -10,13 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from flowverify.geometry import iou_xywh
+
 KINDS = ("true", "lookalike", "other", "background")
-
-
-def _iou(a, b) -> float:
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    return ix * iy / (a[2] * a[3] + b[2] * b[3] - ix * iy)
 
 
 def make_probes(gt: dict, categories: dict[int, str], seed: int = 0) -> list[dict]:
@@ -61,7 +57,7 @@ def make_probes(gt: dict, categories: dict[int, str], seed: int = 0) -> list[dic
                 w,
                 h,
             ]
-            if all(_iou(box, a["bbox"]) < 0.1 for a in anns):
+            if all(iou_xywh(box, a["bbox"]) < 0.1 for a in anns):
                 oid = int(rng.choice(list(categories)))
                 out.append(
                     {

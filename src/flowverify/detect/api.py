@@ -10,7 +10,6 @@ longer side is 960 px (the training scenes' size) and the boxes mapped back.
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -21,32 +20,13 @@ from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
 from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
 from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
 from flowverify.errors import InputError
-from flowverify.match.api import as_rgb
+from flowverify.geometry import nms
+from flowverify.io import as_rgb, resolve_weights
 from flowverify.match.backbone import load_checkpoint
 
 WEIGHTS = {"detector-s1": "detector_s1.pt"}
 DEFAULT_WEIGHTS = "detector-s1"
 MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
-
-
-def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
-    """Indices kept by greedy non-maximum suppression (boxes ``[N x 4]`` x0 y0 x1 y1), best
-    first; ties keep the lower index."""
-    order = np.lexsort((np.arange(len(scores)), -scores))
-    area = (boxes[:, 2] - boxes[:, 0]).clip(0) * (boxes[:, 3] - boxes[:, 1]).clip(0)
-    keep = []
-    while len(order):
-        i, rest = order[0], order[1:]
-        keep.append(i)
-        ix0 = np.maximum(boxes[i, 0], boxes[rest, 0])
-        iy0 = np.maximum(boxes[i, 1], boxes[rest, 1])
-        ix1 = np.minimum(boxes[i, 2], boxes[rest, 2])
-        iy1 = np.minimum(boxes[i, 3], boxes[rest, 3])
-        inter = (ix1 - ix0).clip(0) * (iy1 - iy0).clip(0)
-        union = area[i] + area[rest] - inter
-        overlap = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-        order = rest[overlap <= iou]
-    return np.asarray(keep, dtype=int)
 
 
 class Detector:
@@ -73,13 +53,7 @@ class Detector:
     @classmethod
     def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
         """Load shipped weights by name (``WEIGHTS``) or a file written by ``export-detector``."""
-        if str(weights) in WEIGHTS:
-            path = resources.files("flowverify.detect") / "weights" / WEIGHTS[str(weights)]
-        else:
-            path = Path(weights)
-        if not Path(str(path)).is_file():
-            raise InputError(f"detector weights not found: {weights}", str(path))
-        state = load_checkpoint(str(path))
+        state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
         head = DetectorHead(DetectorConfig(**state["config"]))
         head.load_state_dict(state["model"])
         rescorer = Rescorer.from_json(state["rescore"]) if state.get("rescore") else None

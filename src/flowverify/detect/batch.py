@@ -9,7 +9,7 @@ from pathlib import Path
 
 from flowverify.detect.api import Detector
 from flowverify.errors import InputError
-from flowverify.verify.verifier import read_image
+from flowverify.io import read_image
 
 
 def detect_images(

@@ -23,6 +23,7 @@ import numpy as np
 
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections, GroundTruth
+from flowverify.geometry import iou_matrix_coco
 
 RECALL_THRESHOLDS = np.linspace(0.0, 1.0, 101)
 _AREA_ALL = (0.0, 1e5**2)
@@ -77,21 +78,6 @@ def _sort_key(value):
     # pycocotools sorts image ids with sorted(); this key agrees on homogeneous ids and does not
     # fail on a mix of ints and strings.
     return (isinstance(value, str), value)
-
-
-def box_iou_coco(dt: np.ndarray, gt: np.ndarray, crowd: np.ndarray) -> np.ndarray:
-    """IoU ``[D x G]`` of xywh boxes as pycocotools computes it (crowd: divide by the det's area)."""
-    dx1, dy1 = dt[:, 0:1], dt[:, 1:2]
-    dx2, dy2 = dx1 + dt[:, 2:3], dy1 + dt[:, 3:4]
-    gx1, gy1 = gt[None, :, 0], gt[None, :, 1]
-    gx2, gy2 = gx1 + gt[None, :, 2], gy1 + gt[None, :, 3]
-    iw = np.minimum(dx2, gx2) - np.maximum(dx1, gx1)
-    ih = np.minimum(dy2, gy2) - np.maximum(dy1, gy1)
-    inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
-    da = dt[:, 2:3] * dt[:, 3:4]
-    ga = gt[None, :, 2] * gt[None, :, 3]
-    union = np.where(crowd[None, :], da, da + ga - inter)
-    return inter / union
 
 
 @dataclass(frozen=True)
@@ -201,7 +187,7 @@ class CocoEvaluator:
             )
             slots = np.flatnonzero(group == g)
             crowd = gt.ann_iscrowd[g_idx]
-            ious = box_iou_coco(boxes[slots], gt.ann_boxes_xywh[g_idx], crowd)
+            ious = iou_matrix_coco(boxes[slots], gt.ann_boxes_xywh[g_idx], crowd)
             if (ious >= self._thr).any():
                 matchable[g] = _Group(slots, ious, g_ign, crowd, gt.ann_ids[g_idx] == 0)
         return _Class(

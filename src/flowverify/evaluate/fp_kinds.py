@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowverify.evaluate.coco_eval import MatchFlags, box_iou_coco
+from flowverify.evaluate.coco_eval import MatchFlags
 from flowverify.formats.coco import Detections, GroundTruth
+from flowverify.geometry import iou_matrix_coco
 
 KINDS = ("look-alike", "other object", "poor box", "background")
 
@@ -35,7 +36,7 @@ def fp_kinds(
             out[i] = "background"
             continue
         boxes = gt.ann_boxes_xywh[anns]
-        iou = box_iou_coco(dets.boxes_xywh[i : i + 1], boxes, np.zeros(len(anns), bool))[0]
+        iou = iou_matrix_coco(dets.boxes_xywh[i : i + 1], boxes, np.zeros(len(anns), bool))[0]
         cats = gt.ann_category_ids[anns]
         cat = int(dets.category_ids[i])
         mine = cats == cat

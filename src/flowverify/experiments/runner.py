@@ -180,7 +180,7 @@ def _viewpoint_tradeoff(config, family, bench, test, ev_test, thresholds) -> lis
 def _time_verify(config, family, bench, test, v, sample) -> float:
     import torch
 
-    from flowverify.verify.verifier import read_image
+    from flowverify.io import read_image
 
     torch.set_num_threads(config.jobs)
     objects = stages.load_split_objects(bench, "test", v)

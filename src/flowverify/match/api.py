@@ -13,7 +13,6 @@ original images with pixel centres at +0.5.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import cv2
@@ -22,6 +21,7 @@ import torch
 from torch.nn import functional as F
 
 from flowverify.errors import InputError
+from flowverify.io import as_rgb, resolve_weights
 from flowverify.match.backbone import load_checkpoint, normalise
 from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
 
@@ -61,23 +61,6 @@ class PreparedTemplate:
     net_xy: torch.Tensor  # [N x 2] the same points in the 256-px network frame
 
 
-def as_rgb(image: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """Return ``(rgb uint8 [H x W x 3], alpha or None)``; refuse what cannot be an image."""
-    img = np.asarray(image)
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    if img.ndim != 3 or img.shape[2] not in (3, 4):
-        raise InputError(
-            f"{what} must be H x W (gray), H x W x 3 (RGB) or H x W x 4 (RGBA), got shape {img.shape}"
-        )
-    if img.dtype != np.uint8:
-        if np.issubdtype(img.dtype, np.floating) and np.nanmax(img) <= 1.0:
-            img = img * 255.0
-        img = np.clip(np.nan_to_num(img), 0, 255).astype(np.uint8)
-    alpha = img[..., 3] if img.shape[2] == 4 else None
-    return np.ascontiguousarray(img[..., :3]), alpha
-
-
 def _square_transform(h: int, w: int) -> tuple[float, float, float]:
     """Scale and offsets that centre an h x w image in a SIZE x SIZE square (pad, then resize)."""
     side = max(h, w)
@@ -107,13 +90,9 @@ class FlowMatchNet:
         cls, weights: str | Path = DEFAULT_WEIGHTS, threads: int | None = None
     ) -> FlowMatchNet:
         """Load shipped weights by name (``WEIGHTS``) or a user's file by path (``weights_only``)."""
-        if str(weights) in WEIGHTS:
-            path = resources.files("flowverify.match") / "weights" / WEIGHTS[str(weights)]
-        else:
-            path = Path(weights)
-        if not Path(str(path)).exists():
-            raise InputError(f"FlowMatchNet weights not found: {path}")
-        state = load_checkpoint(str(path))
+        state = load_checkpoint(
+            resolve_weights(weights, "flowverify.match", WEIGHTS, "FlowMatchNet")
+        )
         module = FlowMatchNetModule(FlowMatchConfig(**state["config"]))
         module.load_state_dict(state["model"])
         return cls(module, threads)

@@ -5,11 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from flowverify.io import to_gray
+
 RATIO = 0.7  # Lowe's ratio test, as in the paper's SIFTVerify (Appendix D)
-
-
-def _gray(rgb: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
 
 
 class SiftMatcher:
@@ -24,7 +22,7 @@ class SiftMatcher:
     def describe(self, rgb: np.ndarray, mask: np.ndarray | None = None):
         """Keypoints ``[K x 2]`` (pixel centres at +0.5) and descriptors ``[K x 128]``."""
         m = None if mask is None else (mask > 0).astype(np.uint8) * 255
-        kps, desc = self.sift.detectAndCompute(_gray(rgb), m)
+        kps, desc = self.sift.detectAndCompute(to_gray(rgb), m)
         pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2) + 0.5
         return pts, desc
 

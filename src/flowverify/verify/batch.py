@@ -15,7 +15,8 @@ import numpy as np
 
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
-from flowverify.verify.verifier import Verdict, Verifier, read_image
+from flowverify.io import read_image
+from flowverify.verify.verifier import Verdict, Verifier
 
 _STATE: dict = {}
 

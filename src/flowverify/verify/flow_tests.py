@@ -16,11 +16,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from flowverify.geometry import inside, iou_xywh
 from flowverify.verify.rigidity import rigidity
-
-
-def _inside(xy: np.ndarray, x: float, y: float, w: float, h: float) -> np.ndarray:
-    return (xy[:, 0] >= x) & (xy[:, 0] <= x + w) & (xy[:, 1] >= y) & (xy[:, 1] <= y + h)
 
 
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -43,7 +40,7 @@ def flow_color(
     template: np.ndarray, crop: np.ndarray, template_xy: np.ndarray, crop_xy: np.ndarray
 ) -> float:
     side_h, side_w = crop.shape[:2]
-    ok = _inside(crop_xy, 0, 0, side_w, side_h)
+    ok = inside(crop_xy, (0, 0, side_w, side_h))
     if ok.sum() < 8:
         return 0.0
     a = _sample(template, template_xy[ok]).ravel()
@@ -56,24 +53,16 @@ def flow_color(
 
 
 def flow_precision(crop_xy: np.ndarray, box_in_crop) -> float:
-    return float(_inside(crop_xy, *box_in_crop).mean()) if len(crop_xy) else 0.0
-
-
-def box_iou_xywh(a, b) -> float:
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return float(inter / union) if union > 0 else 0.0
+    return float(inside(crop_xy, box_in_crop).mean()) if len(crop_xy) else 0.0
 
 
 def flow_recall(crop_xy: np.ndarray, crop_side: float, box_in_crop) -> float:
-    ok = _inside(crop_xy, 0, 0, crop_side, crop_side)
+    ok = inside(crop_xy, (0, 0, crop_side, crop_side))
     if ok.sum() < 2:
         return 0.0
     p = crop_xy[ok]
     lo, hi = p.min(0), p.max(0)
-    return box_iou_xywh((lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]), box_in_crop)
+    return iou_xywh((lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]), box_in_crop)
 
 
 def flow_scores(

@@ -11,7 +11,8 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.atomic import write_bytes_atomic
 from flowverify.formats.coco import Detections
-from flowverify.verify.verifier import EnrolledObject, Verdict, Verifier, read_image
+from flowverify.io import read_image
+from flowverify.verify.verifier import EnrolledObject, Verdict, Verifier
 
 PANEL = 256
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowverify.formats.coco import Detections
+from flowverify.geometry import iou_matrix_pixel
 
 
 @dataclass(frozen=True)
@@ -37,17 +38,6 @@ class SimObjConfig:
             raise ValueError(f"SimObj isolated must be 'score' or 'one', got {self.isolated!r}")
 
 
-def box_iou_pixel(boxes_xywh: np.ndarray) -> np.ndarray:
-    """Pairwise IoU ``[N x N]`` of xywh boxes in the pixel convention (each box w+1 by h+1)."""
-    x1, y1 = boxes_xywh[:, 0], boxes_xywh[:, 1]
-    x2, y2 = x1 + boxes_xywh[:, 2], y1 + boxes_xywh[:, 3]
-    iw = np.minimum(x2[:, None], x2[None]) - np.maximum(x1[:, None], x1[None]) + 1
-    ih = np.minimum(y2[:, None], y2[None]) - np.maximum(y1[:, None], y1[None]) + 1
-    inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
-    area = (boxes_xywh[:, 2] + 1) * (boxes_xywh[:, 3] + 1)
-    return inter / (area[:, None] + area[None] - inter)
-
-
 def simobj_scores(dets: Detections, config: SimObjConfig = SimObjConfig()) -> np.ndarray:
     """Return SimObj per detection, ``[N] float64``, aligned with ``dets``."""
     out = np.empty(len(dets), dtype=np.float64)
@@ -59,7 +49,9 @@ def simobj_scores(dets: Detections, config: SimObjConfig = SimObjConfig()) -> np
         idx = np.asarray(members)
         s = dets.scores[idx]
         cats = dets.category_ids[idx]
-        rival = (box_iou_pixel(dets.boxes_xywh[idx]) > config.iou) & (cats[:, None] != cats[None])
+        rival = (iou_matrix_pixel(dets.boxes_xywh[idx]) > config.iou) & (
+            cats[:, None] != cats[None]
+        )
         diff = np.where(rival, np.maximum(0.0, s[:, None] - s[None]), np.inf)
         best = diff.min(axis=1)
         out[idx] = np.where(rival.any(axis=1), best, isolated[idx])

@@ -23,6 +23,7 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.coco import detections_from_records
 from flowverify.formats.templates import TemplateObject
+from flowverify.io import read_image, read_mask
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.flow_tests import flow_scores
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
@@ -93,22 +94,6 @@ class EnrolledObject:
     masks: list[np.ndarray]
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """RGB ``uint8`` image; grayscale is repeated to three channels; unreadable raises InputError."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError("cannot read image", str(path))
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    elif img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    else:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if img.dtype != np.uint8:
-        img = (img / max(1, img.max()) * 255).astype(np.uint8)
-    return img
-
-
 def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
     """Indices of ``wanted`` equally spaced viewpoints out of ``available`` (all when None or
     not fewer)."""
@@ -130,7 +115,7 @@ def load_objects(
         images, masks = [], []
         for i in idx:
             images.append(read_image(Path(root) / obj.image_files[i]))
-            m = cv2.imread(str(Path(root) / obj.mask_files[i]), cv2.IMREAD_GRAYSCALE)
+            m = read_mask(Path(root) / obj.mask_files[i])
             if m is None:
                 raise InputError(
                     f"object {obj.category_id} ({obj.category_name}): cannot read mask",

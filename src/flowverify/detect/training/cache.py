@@ -13,7 +13,7 @@ import torch
 from flowverify.bench.family import look_alike_group
 from flowverify.detect.features import Encoder, resize_scene
 from flowverify.formats.atomic import read_json, write_json_atomic
-from flowverify.verify.verifier import read_image
+from flowverify.io import read_image
 
 SHARD = 100
 

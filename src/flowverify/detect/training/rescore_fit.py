@@ -9,7 +9,7 @@ import numpy as np
 from flowverify.detect.api import Detector
 from flowverify.detect.rescore import Rescorer, fit, logit
 from flowverify.detect.training.cache import Cache
-from flowverify.evaluate.coco_eval import box_iou_coco
+from flowverify.geometry import iou_matrix_coco
 
 
 def collect(
@@ -39,7 +39,7 @@ def collect(
             if len(mine):
                 xywh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], 1)
                 g = np.concatenate([mine[:, :2], mine[:, 2:] - mine[:, :2]], 1)
-                label = box_iou_coco(xywh, g, np.zeros(len(g), bool)).max(1) >= 0.5
+                label = iou_matrix_coco(xywh, g, np.zeros(len(g), bool)).max(1) >= 0.5
             xs.append(np.concatenate([logit(head_score)[:, None], feats], 1))
             ys.append(label)
     return np.concatenate(xs), np.concatenate(ys)

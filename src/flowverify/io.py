@@ -1,0 +1,78 @@
+"""Images, weights and the shared data folder: where files and arrays enter the library.
+
+Images inside the library are ``[H x W x 3] uint8`` RGB; masks are ``[H x W] bool``.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flowverify.errors import InputError
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """RGB ``uint8`` image; grayscale is repeated to three channels; unreadable raises InputError."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError("cannot read image", str(path))
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    else:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.dtype != np.uint8:
+        img = (img / max(1, img.max()) * 255).astype(np.uint8)
+    return img
+
+
+def read_mask(path: str | os.PathLike) -> np.ndarray | None:
+    """A mask file as ``[H x W] uint8`` gray (None when unreadable; the caller names the object)."""
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+
+
+def as_rgb(image: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return ``(rgb uint8 [H x W x 3], alpha or None)`` from a gray, RGB or RGBA array (float
+    images in [0, 1] are scaled to 255); refuse what cannot be an image."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise InputError(
+            f"{what} must be H x W (gray), H x W x 3 (RGB) or H x W x 4 (RGBA), got shape {img.shape}"
+        )
+    if img.dtype != np.uint8:
+        if np.issubdtype(img.dtype, np.floating) and np.nanmax(img) <= 1.0:
+            img = img * 255.0
+        img = np.clip(np.nan_to_num(img), 0, 255).astype(np.uint8)
+    alpha = img[..., 3] if img.shape[2] == 4 else None
+    return np.ascontiguousarray(img[..., :3]), alpha
+
+
+def to_gray(rgb: np.ndarray) -> np.ndarray:
+    """``[H x W] uint8`` gray from RGB (a gray image is returned as it is)."""
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+
+
+def resolve_weights(weights: str | os.PathLike, package: str, shipped: dict[str, str], what: str):
+    """The file of shipped weights by name (``shipped``: name -> file in ``package``/weights/)
+    or a user's file by path; a missing file raises InputError."""
+    if str(weights) in shipped:
+        path = resources.files(package) / "weights" / shipped[str(weights)]
+    else:
+        path = Path(weights)
+    if not Path(str(path)).is_file():
+        raise InputError(f"{what} weights not found: {weights}", str(path))
+    return str(path)
+
+
+def shared_data_dir() -> str:
+    """The shared data folder (``eth80/``, ``bsds500/``, ``coco128/``, ``wrgbd-published/``):
+    ``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the checkout."""
+    checkout = Path(__file__).resolve().parents[2]
+    return os.environ.get("FLOWVERIFY_SHARED_DATA", str(checkout.parent / "shared" / "data"))

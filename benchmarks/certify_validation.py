@@ -29,7 +29,7 @@ from flowverify.certify.workflow import prepare  # noqa: E402
 from flowverify.evaluate import EvalConfig  # noqa: E402
 from flowverify.evaluate.coco_eval import CocoEvaluator  # noqa: E402
 from flowverify.formats import ScoreTable, load_detections, load_ground_truth, load_scores  # noqa: E402
-from flowverify.formats.coco import detections_from_records  # noqa: E402
+from flowverify.formats.coco import Detections  # noqa: E402
 from flowverify.verify import Criterion  # noqa: E402
 
 from cocogen import random_world  # noqa: E402
@@ -68,7 +68,7 @@ def synthetic_data(seed: int = 0):
         path = Path(tmp) / "gt.json"
         path.write_text(json.dumps(gt_dict))
         gt = load_ground_truth(path)
-    dets = detections_from_records(records, "synthetic", gt)
+    dets = Detections.from_records(records, "synthetic", gt)
     truth = CocoEvaluator(gt, dets).match().tp
     rng = np.random.default_rng(seed)
     # a verifier on 3 viewpoints that passes (> 0.75) about 88 % of true and 1 % of false detections

@@ -20,6 +20,7 @@ import torch
 
 from flowverify.bench.probes import KINDS, make_probes
 from flowverify.evaluate.auroc import auroc
+from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
 from flowverify.verify.rigidity import METHODS
@@ -34,17 +35,17 @@ def run(
     viewpoints: int | None,
     probes: list,
     gt: dict,
-    net=None,
+    weights: str | None = None,
 ) -> dict:
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
-    verifier = Verifier(objects, matcher, config, net=net if matcher == "flowmatchnet" else None)
+    verifier = Verifier(objects, matcher, config, weights=weights)
     files = {im["id"]: bench / im["file_name"] for im in gt["images"]}
     scores: dict[str, dict[str, list]] = {k: {} for k in KINDS}
     by_image: dict = {}
     for p in probes:
         by_image.setdefault(p["image_id"], []).append(p)
     for img, ps in by_image.items():
-        verdicts = verifier.verify(read_image(files[img]), ps)
+        verdicts = verifier.verify(read_image(files[img]), Detections.from_records(ps))
         for p, v in zip(ps, verdicts, strict=True):
             for test, vals in v.scores.items():
                 if test != "SimObj" and vals:
@@ -96,21 +97,20 @@ def main() -> None:
     print(f"{args.bench.name}/{args.split}: probes {counts}")
     print("| matcher | test | AUROC vs lookalike | vs other | vs background | mean (true) |")
     print("|---|---|---|---|---|---|")
-    setups = [] if args.no_sift else [("sift", "sift", VerifyConfig())]
+    setups = [] if args.no_sift else [("sift", "sift", VerifyConfig(), None)]
     setups += [
         (
             f"flowmatchnet, FRigid {m}",
             "flowmatchnet",
             VerifyConfig(rigidity_method=m, refine_top_k=args.refine_top_k),
+            args.weights,
         )
         for m in args.rigidity
     ]
-    from flowverify.match.api import FlowMatchNet
-
-    net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
-    for label, matcher, config in setups:
+    torch.set_num_threads(args.threads)
+    for label, matcher, config, weights in setups:
         t0 = time.perf_counter()
-        s = run(args.bench, args.split, matcher, config, args.viewpoints, probes, gt, net)
+        s = run(args.bench, args.split, matcher, config, args.viewpoints, probes, gt, weights)
         tests = [
             t
             for t in s["true"]

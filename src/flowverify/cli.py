@@ -417,7 +417,12 @@ def cmd_verify(args) -> int:
     paths = image_paths_from_coco(read_json(args.coco), args.image_root)
     verifier = Verifier(objects, args.matcher, config)
     verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
-    settings = {"matcher": args.matcher, "viewpoints": args.viewpoints, **config.__dict__}
+    settings = {
+        "matcher": args.matcher,
+        "viewpoints": args.viewpoints,
+        **config.__dict__,
+        "thresholds": verifier.thresholds,
+    }
     n_pass = write_outputs(args.out_dir, dets, verdicts, verifier.tests, settings)
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     for image_id, reason in skipped:
@@ -568,6 +573,8 @@ def cmd_bench_stats(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from flowverify.verify.registry import MATCHERS
+
     parser = argparse.ArgumentParser(prog="flowverify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -876,7 +883,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out-dir", required=True, help="score files, verified.json and config.json go here"
     )
-    p.add_argument("--matcher", choices=("flowmatchnet", "sift", "xfeat"), default="flowmatchnet")
+    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
     p.add_argument(
         "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
     )
@@ -908,7 +915,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=lambda t: [v for v in t.split(",") if v],
         help="detection ids, e.g. 3,17",
     )
-    p.add_argument("--matcher", choices=("flowmatchnet", "sift", "xfeat"), default="flowmatchnet")
+    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
     p.add_argument("--viewpoints", type=int, default=None)
     p.add_argument("--config", help="JSON of verify settings")
     p.add_argument("-o", "--output", required=True, help="PNG to write")

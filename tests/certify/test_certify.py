@@ -11,7 +11,7 @@ from flowverify.certify.validation import validate_splits
 from flowverify.certify.workflow import calibrate_files, prepare
 from flowverify.cli import main
 from flowverify.evaluate.coco_eval import CocoEvaluator
-from flowverify.formats.coco import detections_from_records, load_ground_truth
+from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion
 
@@ -24,7 +24,7 @@ def _world(tmp_path, seed=0, n_images=600, false_pass=0.7525):
     path = tmp_path / f"gt{seed}.json"
     path.write_text(json.dumps(gt_dict))
     gt = load_ground_truth(path)
-    dets = detections_from_records(records, "dets", gt)
+    dets = Detections.from_records(records, "dets", gt)
     truth = CocoEvaluator(gt, dets).match().tp
     rng = np.random.default_rng(seed)
     shape = (len(dets), 3)
@@ -66,7 +66,7 @@ def test_tied_scores_enter_together_and_cap_breaks_ties_by_file_order():
 
 def test_calibrate_with_all_scores_tied(tmp_path):
     gt, dets, crit, *_ = _world(tmp_path, seed=3, n_images=300)
-    tied = detections_from_records([dict(r, score=0.5) for r in dets.records], "tied", gt)
+    tied = Detections.from_records([dict(r, score=0.5) for r in dets.records], "tied", gt)
     crit = [Criterion(c.table, c.threshold) for c in crit]
     cert, out = calibrate_files(
         prepare(gt, tied, crit), AcceptanceFamily(max_per_image=3), 0.8, 0.1

@@ -49,9 +49,11 @@ def test_detect_then_evaluate_on_the_tiny_test_split(tiny_eth80, tmp_path, capsy
 
 def test_boxes_follow_the_image_when_it_is_resized(tiny_eth80, detector):
     image = read_image(tiny_eth80 / "test" / "images" / "test_00000.jpg")
-    small = detector.detect(image)[0]
+    small = detector.detect(image).records[0]
     big_image = cv2.resize(image, (1920, 1080), interpolation=cv2.INTER_LINEAR)
-    big = next(d for d in detector.detect(big_image) if d["category_id"] == small["category_id"])
+    big = next(
+        d for d in detector.detect(big_image).records if d["category_id"] == small["category_id"]
+    )
     # The same box, up to the resampling of the image: IoU of the halved box with the original.
     (x, y, w, h), (u, v, p, q) = np.array(big["bbox"]) / 2, small["bbox"]
     inter = max(0.0, min(x + w, u + p) - max(x, u)) * max(0.0, min(y + h, v + q) - max(y, v))
@@ -63,7 +65,7 @@ def test_one_template_objects_and_unknown_ids(tiny_eth80):
     det = Detector.from_pretrained()
     det.enroll(objects)
     image = read_image(tiny_eth80 / "test" / "images" / "test_00001.jpg")
-    assert det.detect(image)
+    assert len(det.detect(image))
     with pytest.raises(InputError, match="not enrolled"):
         det.detect(image, object_ids=[987654])
     with pytest.raises(InputError, match="at least 32 px"):

@@ -9,7 +9,7 @@ sv = pytest.importorskip("supervision")
 
 from flowverify.detect.supervision_adapter import from_supervision, to_supervision  # noqa: E402
 from flowverify.errors import InputError  # noqa: E402
-from flowverify.formats.coco import detections_from_records  # noqa: E402
+from flowverify.formats.coco import Detections  # noqa: E402
 
 
 def test_round_trip_keeps_every_field():
@@ -23,11 +23,10 @@ def test_round_trip_keeps_every_field():
         },
         {"id": 9, "image_id": "a", "category_id": 5, "bbox": [0.5, 1.5, 2.0, 3.0], "score": 0.1},
     ]
-    d = to_supervision(records)
+    d = to_supervision(Detections.from_records(records))
     np.testing.assert_allclose(d.xyxy[0], [10, 20, 40, 60])
     back = from_supervision(d, "a")
-    assert back == records
-    assert len(detections_from_records(back)) == 2  # readable by every --dets option
+    assert back.to_records() == records
 
 
 def test_foreign_detections_without_scores_are_refused():

@@ -7,7 +7,7 @@ import pytest
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator, EvalConfig
 from flowverify.evaluate.reference import pycocotools_figures
-from flowverify.formats.coco import detections_from_records, load_ground_truth
+from flowverify.formats.coco import Detections, load_ground_truth
 
 from cocogen import random_world
 
@@ -16,7 +16,7 @@ def _ours(tmp_path, gt_dict, dets, config):
     path = tmp_path / "gt.json"
     path.write_text(json.dumps(gt_dict))
     gt = load_ground_truth(path)
-    return CocoEvaluator(gt, detections_from_records(dets, "dets", gt), config).evaluate()
+    return CocoEvaluator(gt, Detections.from_records(dets, "dets", gt), config).evaluate()
 
 
 @pytest.mark.parametrize(
@@ -49,7 +49,7 @@ def test_rescored_matches_pycocotools_on_rescored_file(tmp_path):
     path = tmp_path / "gt.json"
     path.write_text(json.dumps(gt_dict))
     gt = load_ground_truth(path)
-    ev = CocoEvaluator(gt, detections_from_records(dets, "dets", gt))
+    ev = CocoEvaluator(gt, Detections.from_records(dets, "dets", gt))
     rng = np.random.default_rng(0)
     for _ in range(3):
         new = np.round(rng.uniform(size=len(dets)), 1)  # coarse: many ties

@@ -6,7 +6,7 @@ import pytest
 
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.search import Objective, ablation, evaluate_criteria, grid_search
-from flowverify.formats.coco import detections_from_records, load_ground_truth
+from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion
 
@@ -19,7 +19,7 @@ def world(tmp_path):
     path = tmp_path / "gt.json"
     path.write_text(json.dumps(gt_dict))
     gt = load_ground_truth(path)
-    d = detections_from_records(dets, "dets", gt)
+    d = Detections.from_records(dets, "dets", gt)
     rng = np.random.default_rng(0)
     tables = [ScoreTable(n, f"{n}.json", rng.uniform(size=(len(d), 3))) for n in ("a", "b")]
     return CocoEvaluator(gt, d), tables

@@ -86,11 +86,10 @@ def test_ids_all_or_none(tmp_path):
 
 
 def test_extra_fields_preserved_and_input_untouched(tmp_path):
-    from flowverify.formats import detections_to_records
 
     rec = dict(DET, correct=None, gt_bbox=[1, 2, 3, 4])
     dets = load_detections(_write(tmp_path, "d.json", [rec]))
-    out = detections_to_records(dets, score=np.array([0.25]))
+    out = dets.to_records(score=np.array([0.25]))
     assert out[0]["gt_bbox"] == [1, 2, 3, 4] and out[0]["score"] == 0.25
     assert dets.records[0]["score"] == 0.5  # the loaded record is not changed
 

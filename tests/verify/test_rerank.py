@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from flowverify.formats.coco import detections_from_records
+from flowverify.formats.coco import Detections
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion, passes, rerank, rerank_scores
 
@@ -44,14 +44,14 @@ def test_rerank_records_keep_everything():
         {"id": i, "image_id": 1, "category_id": 1, "bbox": [0, 0, 1, 1], "score": s, "extra": i}
         for i, s in enumerate([0.9, 0.5, 0.7])
     ]
-    dets = detections_from_records(recs)
+    dets = Detections.from_records(recs)
     out = rerank(dets, [Criterion(_table("t", [[0.0], [1.0], [0.0]]), 0.5)])
     assert [r["id"] for r in out] == [0, 1, 2]  # nothing removed or reordered in the file
     assert [r["verified"] for r in out] == [False, True, False]
     assert [r["detector_score"] for r in out] == [0.9, 0.5, 0.7]
     assert out[1]["score"] > out[0]["score"] > out[2]["score"]
     assert [r["extra"] for r in out] == [0, 1, 2]
-    again = rerank(detections_from_records(out), [])
+    again = rerank(Detections.from_records(out), [])
     assert [r["detector_score"] for r in again] == [
         0.9,
         0.5,

@@ -3,12 +3,12 @@ import json
 import numpy as np
 import pytest
 
-from flowverify.formats.coco import detections_from_records
+from flowverify.formats.coco import Detections
 from flowverify.verify import SimObjConfig, simobj_scores
 
 
 def _dets(rows):
-    return detections_from_records(
+    return Detections.from_records(
         [
             {"id": i, "image_id": img, "category_id": c, "bbox": b, "score": s}
             for i, (img, c, b, s) in enumerate(rows)

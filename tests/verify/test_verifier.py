@@ -10,7 +10,7 @@ skimage_data = pytest.importorskip("skimage.data")
 pytest.importorskip("torch")
 
 from flowverify.cli import main  # noqa: E402
-from flowverify.formats import load_detections, load_scores  # noqa: E402
+from flowverify.formats import Detections, load_detections, load_scores  # noqa: E402
 from flowverify.formats.templates import load_templates  # noqa: E402
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects  # noqa: E402
 
@@ -91,7 +91,7 @@ def test_sift_verify_accepts_the_true_detection_only(world):
     root, dets = world
     objects = load_objects(load_templates(root / "objects.json"), root)
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
-    verdicts = Verifier(objects, "sift").verify(scene, [dict(d) for d in dets[:5]])
+    verdicts = Verifier(objects, "sift").verify(scene, Detections.from_records(dets[:5]))
     assert [v.passed for v in verdicts] == [True, False, False, False, False]
     assert "outside" in verdicts[3].reasons[0] and "unknown object id 7" in verdicts[4].reasons[0]
     assert verdicts[1].reasons  # says which tests failed
@@ -104,7 +104,9 @@ def test_sparse_matchers_find_more_matches_on_the_true_object(world, matcher):
     root, dets = world
     objects = load_objects(load_templates(root / "objects.json"), root)
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
-    true, wrong, background = Verifier(objects, matcher).verify(scene, [dict(d) for d in dets[:3]])
+    true, wrong, background = Verifier(objects, matcher).verify(
+        scene, Detections.from_records(dets[:3])
+    )
     assert max(true.scores["SMatches"]) > 3 * max(
         max(wrong.scores["SMatches"]), max(background.scores["SMatches"]), 1e-3
     )
@@ -116,7 +118,7 @@ def test_flow_verify_runs_and_explains(world):
     objects = load_objects(load_templates(root / "objects.json"), root)
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
     v = Verifier(objects, "flowmatchnet", VerifyConfig(rigidity_method="gric")).verify(
-        scene, [dict(d) for d in dets[:5]]
+        scene, Detections.from_records(dets[:5])
     )
     assert all(len(v[i].scores["FRigid"]) == 3 for i in range(3))
     assert not v[3].passed and not v[4].passed

@@ -16,7 +16,7 @@ from flowverify.certify.ltt import Certificate, LevelCounts, calibrate, level_co
 from flowverify.certify.rule import AcceptanceFamily, apply_rule
 from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalConfig
-from flowverify.formats.coco import Detections, GroundTruth, detections_to_records
+from flowverify.formats.coco import Detections, GroundTruth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify.rerank import Criterion, passes, rerank_scores
 
@@ -161,8 +161,7 @@ def apply_thresholds(
     p_correct = model.predict(x)
     score = rerank_scores(rerank_scores(dets.scores, passed), accepted)
     original = [rec.get("detector_score", rec["score"]) for rec in dets.records]
-    return detections_to_records(
-        dets,
+    return dets.to_records(
         score=score,
         accepted=accepted.tolist(),
         verified=passed.tolist(),

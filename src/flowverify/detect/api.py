@@ -2,8 +2,8 @@
 
 ``det = Detector.from_pretrained()`` loads the shipped head weights (the encoder is the
 ImageNet EfficientNet-Lite0 from its PyPI package; no network); ``det.enroll(objects)`` caches
-each object's template features once; ``det.detect(image_rgb)`` returns COCO-style
-``{"bbox": [x, y, w, h], "category_id", "score"}`` records for every enrolled object, after
+each object's template features once; ``det.detect(image_rgb)`` returns :class:`flowverify.formats.coco.Detections` of every
+enrolled object, after
 per-object NMS at IoU 0.5 and a top-k per image. Images of any size are resized so that their
 longer side is 960 px (the training scenes' size) and the boxes mapped back.
 """
@@ -20,6 +20,7 @@ from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
 from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
 from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
 from flowverify.errors import InputError
+from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
 from flowverify.io import as_rgb, resolve_weights
 from flowverify.match.backbone import load_checkpoint
@@ -81,8 +82,11 @@ class Detector:
         self._raw[cat] = raw_query(feats, cells)
 
     @torch.no_grad()
-    def detect(self, image: np.ndarray, object_ids: list[int] | None = None) -> list[dict]:
-        """Detections of the enrolled objects (or ``object_ids``) in one image, best first."""
+    def detect(
+        self, image: np.ndarray, object_ids: list[int] | None = None, image_id: int | str = 0
+    ) -> Detections:
+        """Detections of the enrolled objects (or ``object_ids``) in one image, best first
+        (ids ``0..N-1``, ``image_id`` as given)."""
         ids = self._check_ids(object_ids)
         rgb, _ = as_rgb(image, "image")
         h, w = rgb.shape[:2]
@@ -98,12 +102,13 @@ class Detector:
                     "bbox": [float(x0), float(y0), float(x1 - x0), float(y1 - y0)],
                     "category_id": cat,
                     "score": float(v),
+                    "image_id": image_id,
                 }
                 for (x0, y0, x1, y1), v in zip(b, score, strict=True)
                 if x1 - x0 >= 1 and y1 - y0 >= 1
             ]
         records.sort(key=lambda r: -r["score"])
-        return records[: self.top_k]
+        return Detections.from_records(records[: self.top_k], "<detector>")
 
     def _check_ids(self, object_ids) -> list[int]:
         ids = self.enrolled if object_ids is None else [int(i) for i in object_ids]

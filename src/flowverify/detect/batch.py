@@ -21,14 +21,12 @@ def detect_images(
     t0, done = time.perf_counter(), 0
     for k, img in enumerate(images, 1):
         try:
-            dets = detector.detect(read_image(Path(root) / img["file_name"]))
+            dets = detector.detect(read_image(Path(root) / img["file_name"]), image_id=img["id"])
         except InputError as exc:
             skipped.append((img["id"], str(exc)))
             continue
         done += 1
-        records += [
-            dict(d, image_id=img["id"], id=len(records) + j + 1) for j, d in enumerate(dets)
-        ]
+        records += dets.to_records(id=range(len(records) + 1, len(records) + len(dets) + 1))
         if progress:
             rate = k / max(time.perf_counter() - t0, 1e-9)
             print(

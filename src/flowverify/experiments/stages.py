@@ -79,12 +79,12 @@ def verify_split(
 ) -> dict:
     """Verify every detection with one matcher; returns ``{"tables", "passed_paper",
     "seconds"}`` (tables by test name, aligned with ``dets``)."""
-    from flowverify.verify.verifier import FLOW_TESTS, SIFT_TESTS
+    from flowverify.verify.registry import verifier_tests
 
-    tests = FLOW_TESTS if matcher == "flowmatchnet" else SIFT_TESTS
+    tests = verifier_tests(matcher)
     stamp = {
         "matcher": matcher,
-        "weights": config.flow_weights.get(family) if matcher == "flowmatchnet" else None,
+        "weights": _weights(config, family, matcher),
         "refine_top_k": config.refine_top_k,
         "detections": len(dets),
         "top_k": config.top_k,
@@ -112,16 +112,19 @@ def verify_split(
     return {"tables": tables, "seconds": read_json(stamp_path)["seconds_per_image"]}
 
 
+def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:
+    """The run's weights for a matcher with learned weights (``flow_weights`` per family)."""
+    from flowverify.verify.registry import matcher_spec
+
+    return config.flow_weights.get(family) if matcher_spec(matcher).default_weights else None
+
+
 def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
     from flowverify.verify.verifier import Verifier, VerifyConfig
 
-    net = None
-    if matcher == "flowmatchnet":
-        from flowverify.match.api import FlowMatchNet
-
-        net = FlowMatchNet.from_pretrained(config.flow_weights.get(family, "flowmatchnet-s1"))
     vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)
-    return Verifier(objects, matcher, vconfig, net=net, **kwargs)
+    weights = _weights(config, family, matcher)
+    return Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
 
 
 def load_split_objects(bench: Path, split: str, viewpoints: int | None = None) -> dict:

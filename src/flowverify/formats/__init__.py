@@ -8,7 +8,6 @@ from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic, wri
 from flowverify.formats.coco import (
     Detections,
     GroundTruth,
-    detections_to_records,
     load_detections,
     load_ground_truth,
 )
@@ -20,7 +19,6 @@ __all__ = [
     "GroundTruth",
     "ScoreTable",
     "TemplateObject",
-    "detections_to_records",
     "load_detections",
     "load_ground_truth",
     "load_scores",

@@ -29,6 +29,7 @@ import numpy as np
 
 from flowverify.errors import InputError, entry_label
 from flowverify.formats.atomic import read_json
+from flowverify.geometry import xywh_to_xyxy
 
 
 def _is_int(value: Any) -> bool:
@@ -164,7 +165,8 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
 
 @dataclass
 class Detections:
-    """A detector's results, validated (see the module docstring for the fields)."""
+    """Detections of one or many images, the one detection type of every stage (see the module
+    docstring for the fields); modelled on ``supervision.Detections``."""
 
     path: str
     records: list[dict]
@@ -182,85 +184,116 @@ class Detections:
     def __len__(self) -> int:
         return len(self.ids)
 
+    @property
+    def xyxy(self) -> np.ndarray:
+        """Boxes ``[N x 4] float64`` as corners ``x0, y0, x1, y1`` (image pixels)."""
+        return xywh_to_xyxy(self.boxes_xywh)
 
-def detections_from_records(
-    records: list, path: str = "<detections>", gt: GroundTruth | None = None
-) -> Detections:
-    """Validate a list of COCO result dicts; with ``gt``, images and categories must be known to it."""
-    if not isinstance(records, list):
-        raise InputError("a detections file must be a JSON list of results", path)
-    n = len(records)
-    with_id = sum(1 for r in records if isinstance(r, dict) and "id" in r)
-    if 0 < with_id < n:
-        raise InputError(
-            f"{with_id} of {n} detections have an 'id': give every detection one or none", path
+    def select(self, index) -> Detections:
+        """The detections at ``index`` (positions or a boolean mask), in that order; records
+        and ids are kept."""
+        idx = np.arange(len(self))[np.asarray(index, dtype=None if len(index) else int)]
+        return Detections(
+            self.path,
+            [self.records[i] for i in idx],
+            [self.ids[i] for i in idx],
+            [self.image_ids[i] for i in idx],
+            self.category_ids[idx],
+            self.boxes_xywh[idx],
+            self.scores[idx],
+            self.ids_assigned,
         )
-    ids_assigned = with_id == 0
-    ids: list = []
-    image_ids: list = []
-    cats = np.zeros(n, dtype=np.int64)
-    boxes = np.zeros((n, 4), dtype=np.float64)
-    scores = np.zeros(n, dtype=np.float64)
-    seen: set = set()
-    for i, rec in enumerate(records):
-        entry = entry_label(i, rec)
-        _require(rec, ("image_id", "category_id", "bbox", "score"), path, entry)
-        det_id = i if ids_assigned else rec["id"]
-        if not _hashable_id(det_id):
-            raise InputError(f"'id' must be an int or a string, got {det_id!r}", path, entry)
-        if det_id in seen:
-            raise InputError(f"duplicate detection id {det_id!r}", path, entry)
-        seen.add(det_id)
-        if not _hashable_id(rec["image_id"]):
+
+    def by_image(self) -> dict:
+        """``{image_id: [positions]}`` in order of first appearance."""
+        groups: dict = {}
+        for i, img in enumerate(self.image_ids):
+            groups.setdefault(img, []).append(i)
+        return groups
+
+    def for_image(self, image_id) -> Detections:
+        """The detections of one image."""
+        return self.select([i for i, img in enumerate(self.image_ids) if img == image_id])
+
+    @classmethod
+    def from_records(
+        cls, records: list, path: str = "<detections>", gt: GroundTruth | None = None
+    ) -> Detections:
+        """Validate a list of COCO result dicts; with ``gt``, images and categories must be
+        known to it."""
+        if not isinstance(records, list):
+            raise InputError("a detections file must be a JSON list of results", path)
+        n = len(records)
+        with_id = sum(1 for r in records if isinstance(r, dict) and "id" in r)
+        if 0 < with_id < n:
             raise InputError(
-                f"'image_id' must be an int or a string, got {rec['image_id']!r}", path, entry
+                f"{with_id} of {n} detections have an 'id': give every detection one or none", path
             )
-        if not _is_int(rec["category_id"]):
-            raise InputError(
-                f"'category_id' must be an int, got {rec['category_id']!r}", path, entry
-            )
-        score = rec["score"]
-        if not _is_real(score) or not math.isfinite(score):
-            raise InputError(f"'score' must be a finite number, got {score!r}", path, entry)
-        boxes[i] = check_box_xywh(rec["bbox"], path, entry)
-        if gt is not None:
-            if rec["image_id"] not in gt.image_index:
+        ids_assigned = with_id == 0
+        ids: list = []
+        image_ids: list = []
+        cats = np.zeros(n, dtype=np.int64)
+        boxes = np.zeros((n, 4), dtype=np.float64)
+        scores = np.zeros(n, dtype=np.float64)
+        seen: set = set()
+        for i, rec in enumerate(records):
+            entry = entry_label(i, rec)
+            _require(rec, ("image_id", "category_id", "bbox", "score"), path, entry)
+            det_id = i if ids_assigned else rec["id"]
+            if not _hashable_id(det_id):
+                raise InputError(f"'id' must be an int or a string, got {det_id!r}", path, entry)
+            if det_id in seen:
+                raise InputError(f"duplicate detection id {det_id!r}", path, entry)
+            seen.add(det_id)
+            if not _hashable_id(rec["image_id"]):
                 raise InputError(
-                    f"image_id {rec['image_id']!r} is not in the ground truth {gt.path}",
-                    path,
-                    entry,
+                    f"'image_id' must be an int or a string, got {rec['image_id']!r}", path, entry
                 )
-            if int(rec["category_id"]) not in gt.category_ids:
+            if not _is_int(rec["category_id"]):
                 raise InputError(
-                    f"category_id {rec['category_id']} is unknown to the ground truth {gt.path}",
-                    path,
-                    entry,
+                    f"'category_id' must be an int, got {rec['category_id']!r}", path, entry
                 )
-        ids.append(det_id)
-        image_ids.append(rec["image_id"])
-        cats[i] = rec["category_id"]
-        scores[i] = score
-    return Detections(path, records, ids, image_ids, cats, boxes, scores, ids_assigned)
+            score = rec["score"]
+            if not _is_real(score) or not math.isfinite(score):
+                raise InputError(f"'score' must be a finite number, got {score!r}", path, entry)
+            boxes[i] = check_box_xywh(rec["bbox"], path, entry)
+            if gt is not None:
+                if rec["image_id"] not in gt.image_index:
+                    raise InputError(
+                        f"image_id {rec['image_id']!r} is not in the ground truth {gt.path}",
+                        path,
+                        entry,
+                    )
+                if int(rec["category_id"]) not in gt.category_ids:
+                    raise InputError(
+                        f"category_id {rec['category_id']} is unknown to the ground truth {gt.path}",
+                        path,
+                        entry,
+                    )
+            ids.append(det_id)
+            image_ids.append(rec["image_id"])
+            cats[i] = rec["category_id"]
+            scores[i] = score
+        return cls(path, records, ids, image_ids, cats, boxes, scores, ids_assigned)
+
+    def to_records(self, **columns: np.ndarray | list) -> list[dict]:
+        """Copies of the input records with ``id`` filled in and ``columns`` set per detection.
+
+        The input records are never modified; each keyword gives one value per detection (numpy
+        scalars become plain Python numbers so the result serialises as JSON).
+        """
+        out = []
+        for i, rec in enumerate(self.records):
+            new = copy.deepcopy(rec)
+            new["id"] = self.ids[i]
+            for name, values in columns.items():
+                value = values[i]
+                new[name] = value.item() if isinstance(value, np.generic) else value
+            out.append(new)
+        return out
 
 
 def load_detections(path: str | os.PathLike, gt: GroundTruth | None = None) -> Detections:
     """Read and validate a COCO results file (``[{id, image_id, category_id, bbox, score}, ...]``)."""
     path = str(path)
-    return detections_from_records(read_json(path), path, gt)
-
-
-def detections_to_records(dets: Detections, **columns: np.ndarray | list) -> list[dict]:
-    """Return copies of the input records with ``id`` filled in and ``columns`` set per detection.
-
-    The input records are never modified; each keyword gives one value per detection (numpy
-    scalars become plain Python numbers so the result serialises as JSON).
-    """
-    out = []
-    for i, rec in enumerate(dets.records):
-        new = copy.deepcopy(rec)
-        new["id"] = dets.ids[i]
-        for name, values in columns.items():
-            value = values[i]
-            new[name] = value.item() if isinstance(value, np.generic) else value
-        out.append(new)
-    return out
+    return Detections.from_records(read_json(path), path, gt)

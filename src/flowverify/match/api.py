@@ -24,6 +24,7 @@ from flowverify.errors import InputError
 from flowverify.io import as_rgb, resolve_weights
 from flowverify.match.backbone import load_checkpoint, normalise
 from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
+from flowverify.match.matches import Matches
 
 # The weights this package ships, by name (files beside this module, in weights/).
 WEIGHTS = {
@@ -33,22 +34,6 @@ WEIGHTS = {
 }
 DEFAULT_WEIGHTS = "flowmatchnet-s1"
 MIN_CROP = 8
-
-
-@dataclass(frozen=True)
-class Matches:
-    """Correspondences of one template with one crop.
-
-    ``template_xy [N x 2] float32``: template pixel centres of the masked pixels;
-    ``crop_xy [N x 2] float32``: their predicted positions in the crop (crop pixels, may fall
-    outside the crop); ``confidence [N] float32``: predicted probability that each is within 3 px
-    (at 256-px crop resolution); ``stride``: the level the flow comes from.
-    """
-
-    template_xy: np.ndarray
-    crop_xy: np.ndarray
-    confidence: np.ndarray
-    stride: int = 4  # the network level the flow comes from (16: coarse only, see refine_top_k)
 
 
 @dataclass
@@ -205,3 +190,17 @@ class FlowMatchNet:
         return self.match_prepared([self.prepare_template(template_rgb, template_mask)], crop_rgb)[
             0
         ]
+
+
+class FlowMatcher:
+    """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
+    :meth:`FlowMatchNet.match_prepared`)."""
+
+    def __init__(self, net: FlowMatchNet, refine_top_k: int | None = None):
+        self.net, self.refine_top_k = net, refine_top_k
+
+    def prepare(self, template: np.ndarray, mask: np.ndarray) -> PreparedTemplate:
+        return self.net.prepare_template(template, mask)
+
+    def match(self, prepared: list[PreparedTemplate], crop: np.ndarray) -> list[Matches]:
+        return self.net.match_prepared(prepared, crop, refine_top_k=self.refine_top_k)

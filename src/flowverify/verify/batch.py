@@ -29,24 +29,14 @@ def _verify_image(job: tuple) -> tuple:
         image = read_image(path)
     except InputError as exc:
         return image_id, indices, None, str(exc)
-    records = [
-        {
-            "bbox": dets.boxes_xywh[i].tolist(),
-            "category_id": int(dets.category_ids[i]),
-            "score": float(dets.scores[i]),
-        }
-        for i in indices
-    ]
-    return image_id, indices, verifier.verify(image, records), ""
+    return image_id, indices, verifier.verify(image, dets.select(indices)), ""
 
 
 def verify_detections(
     verifier: Verifier, dets: Detections, image_paths: dict, jobs: int = 1, progress: bool = True
 ) -> tuple[list[Verdict], list[tuple]]:
     """Verdicts aligned with ``dets`` and the skipped images ``[(image_id, reason)]``."""
-    by_image: dict = {}
-    for i, img in enumerate(dets.image_ids):
-        by_image.setdefault(img, []).append(i)
+    by_image = dets.by_image()
     missing = [img for img in by_image if img not in image_paths]
     if missing:
         raise InputError(
@@ -119,15 +109,14 @@ def write_outputs(
 ) -> int:
     """Write one score file per test, ``verified.json`` (re-ranked results with ``passed``,
     ``best_viewpoint``, ``failed_tests``) and ``config.json``; return how many passed."""
-    from flowverify.formats import detections_to_records, write_json_atomic, write_scores
+    from flowverify.formats import write_json_atomic, write_scores
     from flowverify.verify.rerank import rerank_scores
 
     out = Path(out_dir)
     for test in tests:
         write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
     passed = np.array([v.passed for v in verdicts], dtype=bool)
-    records = detections_to_records(
-        dets,
+    records = dets.to_records(
         score=rerank_scores(dets.scores, passed),
         detector_score=[r.get("detector_score", r["score"]) for r in dets.records],
         passed=passed.tolist(),

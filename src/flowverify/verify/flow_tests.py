@@ -65,24 +65,25 @@ def flow_recall(crop_xy: np.ndarray, crop_side: float, box_in_crop) -> float:
     return iou_xywh((lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]), box_in_crop)
 
 
-def flow_scores(
-    template: np.ndarray,
-    crop: np.ndarray,
-    template_xy: np.ndarray,
-    crop_xy: np.ndarray,
-    box_in_crop,
-    rigidity_method: str = "plain",
-    rigidity_threshold: float = 2.0,
-    seed: int = 0,
-) -> tuple[dict[str, float], str]:
-    """The four flow tests for one viewpoint: ``({"FColor", "FRigid", "FPrec", "FRec"}, reason)``."""
+# The tests as the verifier calls them (see flowverify.verify.registry): (template, crop, matches,
+# box_in_crop, config) -> score, or (score, reason).
+
+
+def fcolor(template, crop, matches, box_in_crop, config) -> float:
+    return flow_color(template, crop, matches.template_xy, matches.crop_xy)
+
+
+def frigid(template, crop, matches, box_in_crop, config) -> tuple[float, str]:
+    threshold = config.rigidity_threshold_px * crop.shape[0] / 256  # set at 256-px crops
     rig = rigidity(
-        template_xy, crop_xy, rigidity_method, rigidity_threshold * crop.shape[0] / 256, seed=seed
+        matches.template_xy, matches.crop_xy, config.rigidity_method, threshold, seed=config.seed
     )
-    scores = {
-        "FColor": flow_color(template, crop, template_xy, crop_xy),
-        "FRigid": rig.score,
-        "FPrec": flow_precision(crop_xy, box_in_crop),
-        "FRec": flow_recall(crop_xy, crop.shape[0], box_in_crop),
-    }
-    return scores, rig.reason
+    return rig.score, rig.reason
+
+
+def fprec(template, crop, matches, box_in_crop, config) -> float:
+    return flow_precision(matches.crop_xy, box_in_crop)
+
+
+def frec(template, crop, matches, box_in_crop, config) -> float:
+    return flow_recall(matches.crop_xy, crop.shape[0], box_in_crop)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowverify.formats.coco import Detections, detections_to_records
+from flowverify.formats.coco import Detections
 from flowverify.formats.scores import ScoreTable
 
 
@@ -78,4 +78,4 @@ def rerank(dets: Detections, criteria: list[Criterion]) -> list[dict]:
     passed = passes(criteria, len(dets))
     new = rerank_scores(dets.scores, passed)
     original = [rec.get("detector_score", rec["score"]) for rec in dets.records]
-    return detections_to_records(dets, score=new, verified=passed.tolist(), detector_score=original)
+    return dets.to_records(score=new, verified=passed.tolist(), detector_score=original)

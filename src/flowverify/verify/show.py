@@ -99,17 +99,8 @@ def write_sheet(
                 f"detection {det_id}: unknown object id {int(dets.category_ids[i])}", dets.path
             )
         same = [j for j, img in enumerate(dets.image_ids) if img == dets.image_ids[i]]
-        records = [
-            {
-                "bbox": dets.boxes_xywh[j].tolist(),
-                "category_id": int(dets.category_ids[j]),
-                "score": float(dets.scores[j]),
-            }
-            for j in same
-        ]
-        verdict = verifier.verify(read_image(image_paths[dets.image_ids[i]]), records)[
-            same.index(i)
-        ]
+        image = read_image(image_paths[dets.image_ids[i]])
+        verdict = verifier.verify(image, dets.select(same))[same.index(i)]
         panels.append(draw_verdict(obj, verdict, verifier.thresholds, f"det {det_id}: {obj.name}"))
     width = max(p.shape[1] for p in panels)
     sheet = np.concatenate(

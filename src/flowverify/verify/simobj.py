@@ -41,9 +41,7 @@ class SimObjConfig:
 def simobj_scores(dets: Detections, config: SimObjConfig = SimObjConfig()) -> np.ndarray:
     """Return SimObj per detection, ``[N] float64``, aligned with ``dets``."""
     out = np.empty(len(dets), dtype=np.float64)
-    by_image: dict = {}
-    for i, img in enumerate(dets.image_ids):
-        by_image.setdefault(img, []).append(i)
+    by_image = dets.by_image()
     isolated = dets.scores if config.isolated == "score" else np.ones(len(dets))
     for members in by_image.values():
         idx = np.asarray(members)

@@ -1,14 +1,13 @@
-"""Verifying detections on images: FlowVerify (FlowMatchNet) and SIFTVerify (paper Appendix D).
+"""Verifying detections on images: FlowVerify (FlowMatchNet), SIFTVerify and XFeatVerify
+(paper §4.1, Appendix D).
 
-``Verifier(objects, matcher="flowmatchnet" | "sift" | "xfeat", config=...)``; ``verifier.verify(image,
-detections)`` gives one :class:`Verdict` per detection: per-test scores per viewpoint, the best
+``Verifier(objects, matcher="flowmatchnet" | "sift" | "xfeat", config=...)``;
+``verifier.verify(image, detections)`` takes the :class:`flowverify.formats.coco.Detections` of
+one image and gives one :class:`Verdict` per detection: per-test scores per viewpoint, the best
 viewpoint, the verdict and the reasons. A detection that cannot be verified (box outside the
 image, unknown object, too few correspondences) gets ``passed=False`` and a reason, never an
-exception.
-
-FlowVerify tests: SimObj, FColor, FRigid, FPrec, FRec (paper thresholds 0.0, 0.5, 0.9, 0.9, 0.3).
-SIFTVerify tests: SimObj, SMatches = min(#ratio-test matches / 300, 1), SPrecision = share of
-matched crop keypoints inside the box (thresholds 0.0, 0.1, 0.9).
+exception. The tests each matcher feeds, and their default thresholds, are declared in
+:mod:`flowverify.verify.registry`.
 """
 
 from __future__ import annotations
@@ -21,35 +20,30 @@ import cv2
 import numpy as np
 
 from flowverify.errors import InputError
-from flowverify.formats.coco import detections_from_records
+from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import read_image, read_mask
 from flowverify.verify.crop import CropError, square_crop
-from flowverify.verify.flow_tests import flow_scores
+from flowverify.verify.registry import TESTS, matcher_spec, verifier_tests
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
-
-FLOW_TESTS = ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
-SIFT_TESTS = ("SimObj", "SMatches", "SPrecision")
-SIFT_MATCH_NORMALISER = 300
-SPARSE_MATCHERS = ("sift", "xfeat")  # verified with the SIFTVerify tests
 
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    """Thresholds (pass: strictly above) and method settings; the paper's values by default."""
+    """Threshold overrides by test name (pass: strictly above; the defaults are the paper's, in
+    :data:`flowverify.verify.registry.TESTS`) and the methods' settings."""
 
-    simobj: float = 0.0
-    color: float = 0.5
-    rigidity: float = 0.9
-    precision: float = 0.9
-    recall: float = 0.3
-    smatches: float = 0.1
-    sprecision: float = 0.9
+    thresholds: dict[str, float] = field(default_factory=dict)
     simobj_iou: float = 0.5
     rigidity_method: str = "plain"
     rigidity_threshold_px: float = 2.0  # at 256-px crop resolution
     refine_top_k: int | None = None
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.thresholds) - set(TESTS))
+        if unknown:
+            raise InputError(f"unknown tests {unknown} in thresholds; known: {list(TESTS)}")
 
     @classmethod
     def from_dict(cls, overrides: dict) -> VerifyConfig:
@@ -59,16 +53,8 @@ class VerifyConfig:
             raise InputError(f"unknown verify settings {unknown}; known: {sorted(known)}")
         return cls(**overrides)
 
-    def thresholds(self, matcher: str) -> dict[str, float]:
-        if matcher in SPARSE_MATCHERS:
-            return {"SimObj": self.simobj, "SMatches": self.smatches, "SPrecision": self.sprecision}
-        return {
-            "SimObj": self.simobj,
-            "FColor": self.color,
-            "FRigid": self.rigidity,
-            "FPrec": self.precision,
-            "FRec": self.recall,
-        }
+    def threshold(self, test: str) -> float:
+        return float(self.thresholds.get(test, TESTS[test].threshold))
 
 
 @dataclass
@@ -132,48 +118,34 @@ def load_objects(
 
 
 class Verifier:
-    """FlowVerify or SIFTVerify over enrolled objects; template features are cached."""
+    """A verifier over enrolled objects with one registered matcher; templates are prepared
+    once per object and cached."""
 
     def __init__(
         self,
         objects: dict[int, EnrolledObject],
         matcher: str = "flowmatchnet",
         config: VerifyConfig = VerifyConfig(),
-        net=None,
+        weights: str | None = None,
         keep_matches: bool = False,
     ):
-        if matcher not in ("flowmatchnet", *SPARSE_MATCHERS):
-            raise InputError(f"unknown matcher {matcher!r}: use flowmatchnet, sift or xfeat")
+        spec = matcher_spec(matcher)
+        if weights is not None and spec.default_weights is None:
+            raise InputError(f"the {matcher} matcher takes no weights, got {weights!r}")
         self.objects, self.matcher, self.config = objects, matcher, config
         self.keep_matches = keep_matches
-        self.tests = FLOW_TESTS if matcher == "flowmatchnet" else SIFT_TESTS
-        self.thresholds = config.thresholds(matcher)
+        self.tests = verifier_tests(matcher)
+        self.fed = spec.tests  # the tests scored from the matches
+        self.thresholds = {t: config.threshold(t) for t in self.tests}
+        self.backend = spec.make(config, weights or spec.default_weights)
         self._cache: dict[int, list] = {}
-        if matcher == "flowmatchnet":
-            from flowverify.match.api import FlowMatchNet
-
-            self.net = net or FlowMatchNet.from_pretrained()
-        elif matcher == "sift":
-            from flowverify.match.baselines import SiftMatcher
-
-            self.sparse = SiftMatcher(seed=config.seed)
-        else:
-            from flowverify.match.baselines import XFeatMatcher
-
-            self.sparse = XFeatMatcher()
 
     def _templates(self, cat: int) -> list:
         if cat not in self._cache:
             obj = self.objects[cat]
-            if self.matcher == "flowmatchnet":
-                self._cache[cat] = [
-                    self.net.prepare_template(i, m)
-                    for i, m in zip(obj.images, obj.masks, strict=True)
-                ]
-            else:
-                self._cache[cat] = [
-                    self.sparse.describe(i, m) for i, m in zip(obj.images, obj.masks, strict=True)
-                ]
+            self._cache[cat] = [
+                self.backend.prepare(i, m) for i, m in zip(obj.images, obj.masks, strict=True)
+            ]
         return self._cache[cat]
 
     def prepare(self, category_ids) -> None:
@@ -182,25 +154,29 @@ class Verifier:
             if cat in self.objects:
                 self._templates(int(cat))
 
-    def verify(self, image: np.ndarray, detections: list[dict]) -> list[Verdict]:
-        """Verify the detections of one image (``{bbox [x,y,w,h], category_id, score}`` dicts)."""
-        if not detections:
+    def verify(self, image: np.ndarray, detections: Detections) -> list[Verdict]:
+        """Verify the detections of one image (RGB ``uint8``); one verdict per detection."""
+        if not len(detections):
             return []
-        records = [dict(d, image_id=0, id=i) for i, d in enumerate(detections)]
-        simobj = simobj_scores(
-            detections_from_records(records, "<image>"), SimObjConfig(iou=self.config.simobj_iou)
-        )
+        if len(set(detections.image_ids)) > 1:
+            raise InputError("verify takes the detections of one image; use Detections.for_image")
+        simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
         return [
-            self._verify_one(image, d, float(s)) for d, s in zip(detections, simobj, strict=True)
+            self._verify_one(
+                image,
+                detections.boxes_xywh[i].tolist(),
+                int(detections.category_ids[i]),
+                float(simobj[i]),
+            )
+            for i in range(len(detections))
         ]
 
-    def _verify_one(self, image: np.ndarray, det: dict, simobj: float) -> Verdict:
-        cat = int(det["category_id"])
+    def _verify_one(self, image: np.ndarray, box_xywh: list, cat: int, simobj: float) -> Verdict:
         empty = {t: [] for t in self.tests}
         if cat not in self.objects:
             return Verdict(empty, -1, False, [f"unknown object id {cat}"])
         try:
-            crop, frame = square_crop(image, det["bbox"])
+            crop, frame = square_crop(image, box_xywh)
         except CropError as exc:
             return Verdict(empty, -1, False, [str(exc)])
         templates = self._templates(cat)
@@ -210,44 +186,25 @@ class Verifier:
         scores["SimObj"] = [simobj] * v
         notes: list[str] = []
         pairs: list = [None] * v
-        if self.matcher == "flowmatchnet":
+        try:
+            matches = self.backend.match(templates, crop)
+        except InputError as exc:
+            return Verdict(empty, -1, False, [str(exc)])
+        for i, m in enumerate(matches):
             try:
-                matches = self.net.match_prepared(
-                    templates, crop, refine_top_k=self.config.refine_top_k
-                )
-            except InputError as exc:
-                return Verdict(empty, -1, False, [str(exc)])
-            for i, m in enumerate(matches):
-                try:
-                    s, reason = flow_scores(
-                        obj.images[i],
-                        crop,
-                        m.template_xy,
-                        m.crop_xy,
-                        frame.box_in_crop,
-                        self.config.rigidity_method,
-                        self.config.rigidity_threshold_px,
-                        self.config.seed,
-                    )
-                except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:  # never crash a batch
-                    notes.append(f"viewpoint {i}: scoring failed ({type(exc).__name__})")
-                    continue
-                for k, val in s.items():
-                    scores[k][i] = val
-                pairs[i] = (m.template_xy, m.crop_xy)
+                results = [
+                    (t, TESTS[t].score(obj.images[i], crop, m, frame.box_in_crop, self.config))
+                    for t in self.fed
+                ]
+            except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:  # never crash a batch
+                notes.append(f"viewpoint {i}: scoring failed ({type(exc).__name__})")
+                continue
+            for t, result in results:
+                value, reason = result if isinstance(result, tuple) else (result, "")
+                scores[t][i] = value
                 if reason:
                     notes.append(f"viewpoint {i}: {reason}")
-        else:
-            crop_desc = self.sparse.describe(crop)
-            bx, by, bw, bh = frame.box_in_crop
-            for i, t in enumerate(templates):
-                a, b = self.sparse.match(t, crop_desc)
-                pairs[i] = (a, b)
-                scores["SMatches"][i] = min(len(b) / SIFT_MATCH_NORMALISER, 1.0)
-                inside = (
-                    (b[:, 0] >= bx) & (b[:, 0] <= bx + bw) & (b[:, 1] >= by) & (b[:, 1] <= by + bh)
-                )
-                scores["SPrecision"][i] = float(inside.mean()) if len(b) else 0.0
+            pairs[i] = (m.template_xy, m.crop_xy)
         margins = np.array(
             [[scores[t][i] - self.thresholds[t] for t in self.tests] for i in range(v)]
         )

@@ -71,6 +71,13 @@ def resolve_weights(weights: str | os.PathLike, package: str, shipped: dict[str,
     return str(path)
 
 
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """The one checkpoint loader of the package: CPU, tensors only (``weights_only``)."""
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def shared_data_dir() -> str:
     """The shared data folder (``eth80/``, ``bsds500/``, ``coco128/``, ``wrgbd-published/``):
     ``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the checkout."""

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import torch
 
-from flowverify.match.backbone import load_checkpoint
+from flowverify.errors import InputError
+from flowverify.io import load_checkpoint
 
 RESUMABLE_CHANGES = ("threads",)  # settings a resumed run may change (speed, not the model)
 
@@ -22,7 +23,7 @@ def claim_run(run: Path, config: dict) -> None:
         return {k: v for k, v in c.items() if k not in RESUMABLE_CHANGES}
 
     if path.exists() and key(json.loads(path.read_text())) != key(config):
-        raise ValueError(f"{path} holds another configuration; use a new run folder")
+        raise InputError(f"{path} holds another configuration; use a new run folder")
     path.write_text(json.dumps(config, indent=2))
 
 

@@ -36,6 +36,7 @@ from flowverify.bench.compose import (
     visible_annotations,
     write_splits,
 )
+from flowverify.errors import InputError
 from flowverify.formats.atomic import write_json_atomic
 
 CATEGORIES = ("apple", "car", "cow", "cup", "dog", "horse", "pear", "tomato")
@@ -70,7 +71,7 @@ def objects(root: str) -> list[dict]:
                 }
             )
     if len(out) != 80:
-        raise ValueError(f"expected 80 ETH-80 instances under {root}, found {len(out)}")
+        raise InputError(f"expected 80 ETH-80 instances under {root}, found {len(out)}")
     return out
 
 

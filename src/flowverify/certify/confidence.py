@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowverify.errors import InputError
+
 
 def features(scores: np.ndarray, passed: np.ndarray, tables: list[np.ndarray]) -> np.ndarray:
     """Feature matrix ``[N x (2 + T)]``: detector score, verified, best score of each ``[N x V]`` table."""
@@ -61,7 +63,7 @@ def fit_logistic(
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     if len(y) == 0:
-        raise ValueError("no detections to fit p_correct on")
+        raise InputError("no detections to fit p_correct on")
     mean, std = x.mean(axis=0), x.std(axis=0)
     std = np.where(std > 1e-12, std, 1.0)
     z = np.c_[np.ones(len(y)), (x - mean) / std]

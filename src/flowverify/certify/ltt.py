@@ -24,6 +24,7 @@ import numpy as np
 
 from flowverify.certify.bounds import PVALUES
 from flowverify.certify.rule import AcceptanceFamily
+from flowverify.errors import InputError
 from flowverify.verify.rerank import rerank_scores
 
 
@@ -106,11 +107,11 @@ def fixed_sequence(
 ) -> LTTResult:
     """Multi-start fixed-sequence testing over the levels (strict to loose); see module docs."""
     if not 0.0 < target < 1.0:
-        raise ValueError(f"target precision must be in (0, 1), got {target}")
+        raise InputError(f"target precision must be in (0, 1), got {target}")
     if not 0.0 < delta < 1.0:
-        raise ValueError(f"delta must be in (0, 1), got {delta}")
+        raise InputError(f"delta must be in (0, 1), got {delta}")
     if bound not in PVALUES:
-        raise ValueError(f"unknown bound {bound!r}: use one of {sorted(PVALUES)}")
+        raise InputError(f"unknown bound {bound!r}: use one of {sorted(PVALUES)}")
     pvalue = PVALUES[bound]
     a = 1.0 - target
     k_total = counts.accepted.shape[1]

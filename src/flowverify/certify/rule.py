@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowverify.errors import InputError
 from flowverify.verify.rerank import rerank_scores
 
 # 101 cuts evenly spaced in logit between sigmoid(10) = 0.99995 and sigmoid(-10): fixed before
@@ -37,9 +38,9 @@ class AcceptanceFamily:
         if len(self.cuts) < 1 or any(
             b >= a for a, b in zip(self.cuts, self.cuts[1:], strict=False)
         ):
-            raise ValueError("cuts must be a non-empty, strictly decreasing sequence")
+            raise InputError("cuts must be a non-empty, strictly decreasing sequence")
         if self.max_per_image < 1:
-            raise ValueError(f"max_per_image must be >= 1, got {self.max_per_image}")
+            raise InputError(f"max_per_image must be >= 1, got {self.max_per_image}")
 
     @property
     def num_levels(self) -> int:

@@ -22,8 +22,7 @@ from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
-from flowverify.io import as_rgb, resolve_weights
-from flowverify.match.backbone import load_checkpoint
+from flowverify.io import as_rgb, load_checkpoint, resolve_weights
 
 WEIGHTS = {"detector-s1": "detector_s1.pt"}
 DEFAULT_WEIGHTS = "detector-s1"

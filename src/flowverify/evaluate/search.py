@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalResult
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify.rerank import Criterion, common_viewpoints, passes, rerank_scores
@@ -41,7 +42,7 @@ class Objective:
                 recall = -1.0
             if 0.0 <= recall <= 1.0:
                 return cls("precision_at_recall", recall)
-        raise ValueError(
+        raise InputError(
             f"unknown objective {text!r}: use map, max_precision or precision@R with R in [0, 1]"
         )
 

@@ -5,17 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from flowverify.formats.atomic import write_text_atomic
-
-
-def _table(header: list[str], rows: list[list]) -> str:
-    def cell(v):
-        if isinstance(v, float):
-            return f"{v:.3f}"
-        return "" if v is None else str(v)
-
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
+from flowverify.formats.tables import markdown_table
 
 
 def table1(fam: dict) -> str:
@@ -23,7 +13,7 @@ def table1(fam: dict) -> str:
         [name, r["map"], r["max_precision"], f"{r['seconds_per_image'] * 1000:.0f} ms"]
         for name, r in fam["table1"].items()
     ]
-    return _table(["Method", "mAP", "max Precision", "time per image"], rows)
+    return markdown_table(["Method", "mAP", "max Precision", "time per image"], rows)
 
 
 def _family(name: str, fam: dict, config: dict) -> str:
@@ -38,7 +28,7 @@ def _family(name: str, fam: dict, config: dict) -> str:
     out.append(f"\n![PR curves]({fam['pr_figure']})\n")
     out.append("\n### Table 2: template viewpoints (FlowVerify)\n")
     out.append(
-        _table(
+        markdown_table(
             ["viewpoints", "mAP", "max Precision", "verify per detection", "time per image"],
             [
                 [
@@ -58,7 +48,7 @@ def _family(name: str, fam: dict, config: dict) -> str:
     )
     out.append("\n### Table 3: ablation (FlowVerify minus each test)\n")
     out.append(
-        _table(
+        markdown_table(
             ["Method", "mAP", "max Precision"],
             [[r["method"], r["map"], r["max_precision"]] for r in fam["ablation"]],
         )
@@ -70,7 +60,7 @@ def _family(name: str, fam: dict, config: dict) -> str:
         f"(detector score >= {fps['confident_score']:.3f}), and how many each verifier passes\n"
     )
     out.append(
-        _table(
+        markdown_table(
             ["", *kinds],
             [[m, *[fps[m][k] for k in kinds]] for m in fps if m != "confident_score"],
         )
@@ -80,7 +70,7 @@ def _family(name: str, fam: dict, config: dict) -> str:
     for label, rates in fam["pass_rates"].items():
         for test, r in rates.items():
             rows.append([label, test, r["threshold"], r["true_positives"], r["false_positives"]])
-    out.append(_table(["method", "test", "threshold", "TP pass", "FP pass"], rows))
+    out.append(markdown_table(["method", "test", "threshold", "TP pass", "FP pass"], rows))
     out.append("\n### Examples\n")
     for key, q in fam["qualitative"].items():
         title = key.replace("_", " ")

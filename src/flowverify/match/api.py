@@ -21,8 +21,8 @@ import torch
 from torch.nn import functional as F
 
 from flowverify.errors import InputError
-from flowverify.io import as_rgb, resolve_weights
-from flowverify.match.backbone import load_checkpoint, normalise
+from flowverify.io import as_rgb, load_checkpoint, resolve_weights
+from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.matches import Matches
 

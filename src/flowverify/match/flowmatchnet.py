@@ -31,7 +31,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from flowverify.match.backbone import EfficientNetLite0, load_checkpoint, pretrained_path
+from flowverify.io import load_checkpoint
+from flowverify.match.backbone import EfficientNetLite0, pretrained_path
 
 SIZE = 256  # network input size (template and crop)
 TAP_S4, TAP_S8, LAST_S16 = 2, 4, 10  # EfficientNet-Lite0 block indices

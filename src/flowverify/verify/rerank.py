@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.formats.scores import ScoreTable
 
@@ -37,7 +38,7 @@ def common_viewpoints(tables: list[ScoreTable]) -> int:
     widths = {t.num_viewpoints for t in tables} - {1}
     if len(widths) > 1:
         names = ", ".join(f"{t.name} (V={t.num_viewpoints})" for t in tables)
-        raise ValueError(f"score files disagree on the number of viewpoints: {names}")
+        raise InputError(f"score files disagree on the number of viewpoints: {names}")
     return widths.pop() if widths else 1
 
 

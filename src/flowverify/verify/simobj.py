@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import iou_matrix_pixel
 
@@ -33,9 +34,9 @@ class SimObjConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.iou <= 1.0:
-            raise ValueError(f"SimObj iou must be in [0, 1], got {self.iou}")
+            raise InputError(f"SimObj iou must be in [0, 1], got {self.iou}")
         if self.isolated not in ("score", "one"):
-            raise ValueError(f"SimObj isolated must be 'score' or 'one', got {self.isolated!r}")
+            raise InputError(f"SimObj isolated must be 'score' or 'one', got {self.isolated!r}")
 
 
 def simobj_scores(dets: Detections, config: SimObjConfig = SimObjConfig()) -> np.ndarray:

@@ -41,9 +41,13 @@ class VerifyConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        from flowverify.verify.rigidity import METHODS
+
         unknown = sorted(set(self.thresholds) - set(TESTS))
         if unknown:
             raise InputError(f"unknown tests {unknown} in thresholds; known: {list(TESTS)}")
+        if self.rigidity_method not in METHODS:
+            raise InputError(f"unknown rigidity_method {self.rigidity_method!r}: use {METHODS}")
 
     @classmethod
     def from_dict(cls, overrides: dict) -> VerifyConfig:

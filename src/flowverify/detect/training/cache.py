@@ -12,6 +12,7 @@ import torch
 
 from flowverify.bench.family import look_alike_group
 from flowverify.detect.features import Encoder, resize_scene
+from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.io import read_image
 
@@ -50,7 +51,7 @@ def build(bench: str | Path, out: str | Path, split: str = "train", progress: bo
         for img in images[s0 : s0 + SHARD]:
             rgb, scale = resize_scene(read_image(bench / img["file_name"]))
             if scale != 1.0:
-                raise ValueError("training scenes must be 960 px wide")
+                raise InputError("training scenes must be 960 px wide")
             feats.append(enc(rgb)[0].half().numpy())
         tmp = path.with_suffix(".tmp.npy")
         np.save(tmp, np.stack(feats))
@@ -75,7 +76,7 @@ class Cache:
         shards = sorted(root.glob("scenes_[0-9][0-9][0-9].npy"))
         self.feats = np.concatenate([np.load(p) for p in shards])
         if len(self.feats) != len(self.boxes):
-            raise ValueError(f"{root}: {len(self.feats)} cached scenes for {len(self.boxes)} boxes")
+            raise InputError(f"{root}: {len(self.feats)} cached scenes for {len(self.boxes)} boxes")
         self.templates = torch.load(root / "templates.pt", weights_only=True)
         self.object_ids = sorted(self.templates)
         groups: dict = {}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from flowverify.detect.model import DetectorConfig, DetectorHead
 from flowverify.formats.atomic import torch_save_atomic
-from flowverify.match.backbone import load_checkpoint
+from flowverify.io import load_checkpoint
 
 
 def export_detector(

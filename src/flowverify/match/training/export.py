@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from flowverify.match.backbone import load_checkpoint
+from flowverify.io import load_checkpoint
 from flowverify.match.flowmatchnet import FlowMatchConfig
 
 

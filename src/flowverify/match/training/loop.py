@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowverify.errors import InputError
 from flowverify.formats.atomic import torch_save_atomic
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import Context, FlowMatchConfig, FlowMatchNetModule
@@ -78,7 +79,7 @@ def build_model(config: TrainConfig) -> FlowMatchNetModule:
         }
         new = [k for k in missing if k not in context_keys]
         if new or unexpected:
-            raise ValueError(
+            raise InputError(
                 f"--init {config.init} does not fit: missing {new}, unexpected {unexpected}"
             )
     return model

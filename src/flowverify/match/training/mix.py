@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from flowverify.errors import InputError
+
 
 class MixedPairs:
     """``sample(i)`` is ``other.sample(i)`` for a seeded ``share`` of the indices, else
@@ -12,7 +14,7 @@ class MixedPairs:
 
     def __init__(self, main, other, share: float, seed: int = 0):
         if not 0.0 <= share <= 1.0:
-            raise ValueError(f"share must be in [0, 1], got {share}")
+            raise InputError(f"share must be in [0, 1], got {share}")
         self.main, self.other, self.share, self.seed = main, other, share, seed
 
     def sample(self, index: int) -> dict:

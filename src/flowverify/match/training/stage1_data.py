@@ -21,13 +21,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from flowverify.errors import InputError
+
 SIZE = 256
 
 
 def _read_rgb(path: str) -> np.ndarray:
     img = cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None:
-        raise ValueError(f"cannot read image {path}")
+        raise InputError(f"cannot read image {path}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -79,8 +81,6 @@ def find_sources(
     objects += [ObjectSource(p, None) for p in photos]
     backgrounds = photos + sorted(glob.glob(os.path.join(coco_root, "images", coco_split, "*.jpg")))
     if not objects or not backgrounds:
-        from flowverify.errors import InputError
-
         raise InputError(f"no stage-1 images under {coco_root} and {bsds_root}")
     return objects, backgrounds
 

@@ -1,0 +1,57 @@
+"""The built-in benchmark: ``bench generate``, ``bench stats``."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from flowverify.cli.options import default_data
+
+
+def cmd_bench_generate(args) -> int:
+    from flowverify.bench.family import generate_family
+
+    def progress(split, k, n):
+        print(
+            f"\rgenerate {split}: {k}/{n} scenes",
+            end="" if k < n else "\n",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    summary = generate_family(
+        args.family, args.data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
+    )
+    print(json.dumps(summary["splits"]))
+    return 0
+
+
+def cmd_bench_stats(args) -> int:
+    from flowverify.bench.stats import bench_stats
+
+    print(bench_stats(args.dir), end="")
+    return 0
+
+
+def register(sub) -> None:
+
+    bench = sub.add_parser("bench", help="the built-in benchmark").add_subparsers(
+        dest="bench_command", required=True
+    )
+    p = bench.add_parser("generate", help="generate a benchmark family")
+    p.add_argument("--family", choices=("eth80", "synthetic"), default="eth80")
+    p.add_argument("--preset", choices=("tiny", "small", "full"), default="tiny")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default=default_data(), help="folder with eth80/, bsds500/, coco128/")
+    p.add_argument(
+        "--splits",
+        nargs="+",
+        choices=("train", "val", "test"),
+        help="only these splits (scene k is the same as in a full run)",
+    )
+    p.add_argument("--scenes", type=int, help="scenes per split (overrides the preset's)")
+    p.set_defaults(func=cmd_bench_generate)
+    p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_bench_stats)

@@ -1,0 +1,113 @@
+"""The base detector: ``detect``, ``train-detector``, ``export-detector``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from flowverify.errors import InputError
+
+
+def cmd_detect(args) -> int:
+    import torch
+
+    from flowverify.detect.api import Detector
+    from flowverify.detect.batch import detect_images
+    from flowverify.formats import load_templates, write_json_atomic
+    from flowverify.formats.atomic import read_json
+    from flowverify.verify.verifier import load_objects
+
+    torch.set_num_threads(args.threads)
+    templates = load_templates(args.objects)
+    if not templates:
+        raise InputError("the object list is empty: enroll at least one object", args.objects)
+    objects = load_objects(templates, Path(args.objects).parent, args.viewpoints)
+    detector = Detector.from_pretrained(args.weights, top_k=args.top_k)
+    detector.enroll(objects)
+    images = read_json(args.coco).get("images", [])
+    records, skipped, sec = detect_images(detector, images, args.image_root)
+    write_json_atomic(args.output, records)
+    print(
+        f"{len(records)} detections of {len(objects)} objects in {len(images) - len(skipped)} "
+        f"images ({sec * 1000:.0f} ms per image); wrote {args.output}"
+    )
+    for image_id, reason in skipped:
+        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
+    return 1 if skipped else 0
+
+
+def cmd_train_detector(args) -> int:
+    from flowverify.detect.training.cache import Cache, build
+    from flowverify.detect.training.loop import DetectTrainConfig, train
+
+    caches = []
+    for bench in args.bench:
+        root = Path(args.out) / "cache" / Path(bench).name
+        if not (root / "scenes.json").exists():
+            build(bench, root)
+        caches.append(Cache(root))
+    config = DetectTrainConfig(
+        steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads
+    )
+    figures = train(config, args.out, caches)
+    print(json.dumps({"run": args.out, "last": figures}))
+    return 0
+
+
+def cmd_export_detector(args) -> int:
+    from flowverify.detect.training.cache import Cache
+    from flowverify.detect.training.export import export_detector
+
+    caches = []
+    if args.rescore:
+        roots = sorted((Path(args.checkpoint).parent / "cache").glob("*/scenes.json"))
+        if not roots:
+            raise InputError("no feature caches beside the checkpoint", args.checkpoint)
+        caches = [Cache(r.parent) for r in roots]
+    path, meta = export_detector(args.checkpoint, args.output, caches)
+    print(f"wrote {path}: {json.dumps(meta)}")
+    return 0
+
+
+def register(sub) -> None:
+
+    p = sub.add_parser("detect", help="one-shot detection of enrolled objects; COCO results")
+    p.add_argument("--objects", required=True, help="template list (OBJECTS.json)")
+    p.add_argument("--coco", required=True, help="COCO JSON whose 'images' to detect in")
+    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    p.add_argument("-o", "--output", required=True, help="COCO results JSON to write")
+    p.add_argument("--top-k", type=int, default=100, help="detections kept per image")
+    p.add_argument("--viewpoints", type=int, default=None, help="use this many viewpoints")
+    p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser(
+        "train-detector", help="train the one-shot detector's heads on benchmark training scenes"
+    )
+    p.add_argument(
+        "--bench",
+        nargs="+",
+        required=True,
+        help="benchmark folders (bench generate --splits train); their train split is used",
+    )
+    p.add_argument("--out", required=True, help="run folder (feature cache, checkpoints, log)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=cmd_train_detector)
+
+    p = sub.add_parser("export-detector", help="write a training checkpoint as shipped weights")
+    p.add_argument("checkpoint", help="run folder's last.pt")
+    p.add_argument(
+        "-o", "--output", required=True, help="e.g. src/flowverify/detect/weights/detector_s1.pt"
+    )
+    p.add_argument(
+        "--rescore",
+        action="store_true",
+        help="fit the box re-scoring on the run's cached training scenes (RUN/cache)",
+    )
+    p.set_defaults(func=cmd_export_detector)

@@ -1,0 +1,91 @@
+"""Options and argument types shared by the command groups."""
+
+from __future__ import annotations
+
+import argparse
+
+from flowverify.errors import InputError
+
+
+def cat_ids(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--cat-ids must be comma-separated integers, got {text!r}"
+        ) from None
+    if not ids:
+        raise argparse.ArgumentTypeError("--cat-ids is empty")
+    return ids
+
+
+def floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+
+
+def split_spec(spec: str) -> tuple[str, str | None]:
+    """'path/to/FILE.json:0.9' -> ('path/to/FILE.json', '0.9'); the last colon separates."""
+    path, sep, rest = spec.rpartition(":")
+    if not sep or not path:
+        return spec, None
+    return path, rest
+
+
+def add_eval_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cat-ids",
+        type=cat_ids,
+        default=None,
+        help="categories to evaluate, e.g. 1004,1005 (default: all with ground truth)",
+    )
+    p.add_argument(
+        "--iou", type=float, default=0.5, help="IoU threshold for a true positive (default 0.5)"
+    )
+    p.add_argument(
+        "--max-dets",
+        type=int,
+        default=100,
+        help="detections kept per image and category (default 100)",
+    )
+
+
+def eval_config(args):
+    from flowverify.evaluate import EvalConfig
+
+    return EvalConfig(iou=args.iou, max_dets=args.max_dets, cat_ids=args.cat_ids)
+
+
+def load_score_tables(dets, specs: list[str], need_threshold: bool, default_grid=None):
+    """Score files with their threshold (rerank, ablate) or threshold grid (tune)."""
+    from flowverify.formats import load_scores
+
+    tables, thresholds = [], []
+    for spec in specs:
+        path, rest = split_spec(spec)
+        if rest is None and need_threshold:
+            raise InputError(f"--score needs FILE:THRESHOLD, got {spec!r}")
+        try:
+            values = floats(rest) if rest is not None else default_grid
+        except argparse.ArgumentTypeError as exc:
+            raise InputError(f"--score {spec!r}: {exc}") from None
+        if need_threshold and len(values) != 1:
+            raise InputError(f"--score {spec!r}: give exactly one threshold")
+        tables.append(load_scores(path, dets))
+        thresholds.append(values[0] if need_threshold else values)
+    names = [t.name for t in tables]
+    if len(set(names)) != len(names):
+        raise InputError(
+            f"score files need distinct file names (their stem names the test), got {names}"
+        )
+    return tables, thresholds
+
+
+def default_data() -> str:
+    from flowverify.io import shared_data_dir
+
+    return shared_data_dir()

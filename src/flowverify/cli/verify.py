@@ -1,0 +1,179 @@
+"""Verification: ``simobj``, ``rerank``, ``verify``, ``enroll``, ``show``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from flowverify.cli.options import load_score_tables
+from flowverify.errors import InputError
+
+
+def cmd_simobj(args) -> int:
+    import numpy as np
+
+    from flowverify.formats import load_detections, write_scores
+    from flowverify.verify import SimObjConfig, simobj_scores
+
+    if args.viewpoints < 1:
+        raise InputError(f"--viewpoints must be >= 1, got {args.viewpoints}")
+    dets = load_detections(args.dets)
+    values = simobj_scores(dets, SimObjConfig(iou=args.iou, isolated=args.isolated))
+    write_scores(args.output, dets, np.repeat(values[:, None], args.viewpoints, axis=1))
+    print(f"wrote SimObj for {len(dets)} detections to {args.output}")
+    return 0
+
+
+def cmd_rerank(args) -> int:
+    from flowverify.formats import load_detections, write_json_atomic
+    from flowverify.verify import Criterion, rerank
+
+    dets = load_detections(args.dets)
+    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
+    records = rerank(dets, [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)])
+    write_json_atomic(args.output, records)
+    n_pass = sum(1 for r in records if r["verified"])
+    print(f"{n_pass} of {len(records)} detections pass; wrote {args.output}")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from flowverify.formats import load_detections, load_templates
+    from flowverify.formats.atomic import read_json
+    from flowverify.verify.batch import image_paths_from_coco, verify_detections, write_outputs
+    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+
+    config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
+    dets = load_detections(args.dets)
+    objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
+    paths = image_paths_from_coco(read_json(args.coco), args.image_root)
+    verifier = Verifier(objects, args.matcher, config)
+    verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
+    settings = {
+        "matcher": args.matcher,
+        "viewpoints": args.viewpoints,
+        **config.__dict__,
+        "thresholds": verifier.thresholds,
+    }
+    n_pass = write_outputs(args.out_dir, dets, verdicts, verifier.tests, settings)
+    print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
+    for image_id, reason in skipped:
+        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
+    return 1 if skipped else 0
+
+
+def cmd_enroll(args) -> int:
+    from flowverify.verify.enroll import enroll
+
+    entry = enroll(args.out, args.name, args.images, args.category_id)
+    print(
+        f"enrolled {entry['category_name']} (category {entry['category_id']}, {len(entry['image_files'])} views; "
+        f"masks: {', '.join(entry['mask_sources'])}) in {args.out}; inspect the masks in {Path(args.out).parent / 'masks'}"
+    )
+    return 0
+
+
+def cmd_show(args) -> int:
+    from flowverify.formats import load_detections, load_templates
+    from flowverify.formats.atomic import read_json
+    from flowverify.verify.batch import image_paths_from_coco
+    from flowverify.verify.show import write_sheet
+    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+
+    dets = load_detections(args.dets)
+    objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
+    paths = image_paths_from_coco(read_json(args.coco), args.image_root)
+    config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
+    verifier = Verifier(objects, args.matcher, config, keep_matches=True)
+    print(f"wrote {write_sheet(verifier, dets, paths, args.ids, args.output)}")
+    return 0
+
+
+def register(sub) -> None:
+    from flowverify.verify.registry import MATCHERS
+
+    p = sub.add_parser("simobj", help="SimObj (similar-object test) per detection, as a score file")
+    p.add_argument("dets", help="COCO results JSON")
+    p.add_argument("-o", "--output", required=True, help="score file to write")
+    p.add_argument(
+        "--iou",
+        type=float,
+        default=0.5,
+        help="eta_iou: overlap above which another object competes",
+    )
+    p.add_argument(
+        "--viewpoints", type=int, default=1, help="repeat the value V times (default 1; broadcasts)"
+    )
+    p.add_argument(
+        "--isolated",
+        choices=("score", "one"),
+        default="score",
+        help="value with no competitor (default: the detector score, as published)",
+    )
+    p.set_defaults(func=cmd_simobj)
+
+    p = sub.add_parser("rerank", help="rank detections that pass all tests above those that fail")
+    p.add_argument("dets", help="COCO results JSON")
+    p.add_argument(
+        "--score",
+        action="append",
+        required=True,
+        metavar="FILE:THRESH",
+        help="a score file and its threshold (pass: strictly above); repeat",
+    )
+    p.add_argument("-o", "--output", required=True, help="re-ranked results JSON")
+    p.set_defaults(func=cmd_rerank)
+
+    p = sub.add_parser(
+        "verify", help="FlowVerify or SIFTVerify every detection; writes score files"
+    )
+    p.add_argument(
+        "--coco",
+        required=True,
+        help="COCO file whose images (id, file_name) resolve the detections",
+    )
+    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    p.add_argument("--dets", required=True, help="COCO results JSON")
+    p.add_argument(
+        "--objects", required=True, help="template list (published schema); paths relative to it"
+    )
+    p.add_argument(
+        "--out-dir", required=True, help="score files, verified.json and config.json go here"
+    )
+    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
+    p.add_argument(
+        "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
+    )
+    p.add_argument("--config", help="JSON of verify settings over the paper's defaults")
+    p.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("enroll", help="add an object to a template list from a few photos")
+    p.add_argument("--out", required=True, help="template list to create or update (OBJECTS.json)")
+    p.add_argument("--category-id", type=int, default=None, help="default: the next free id")
+    p.add_argument("name", help="object name")
+    p.add_argument(
+        "images",
+        nargs="+",
+        help="photos: RGBA, or with <stem>_mask.png beside, or on a plain background",
+    )
+    p.set_defaults(func=cmd_enroll)
+
+    p = sub.add_parser(
+        "show", help="draw the verification of chosen detections (paper appendix figure)"
+    )
+    p.add_argument("--coco", required=True)
+    p.add_argument("--image-root", required=True)
+    p.add_argument("--dets", required=True)
+    p.add_argument("--objects", required=True)
+    p.add_argument(
+        "--ids",
+        required=True,
+        type=lambda t: [v for v in t.split(",") if v],
+        help="detection ids, e.g. 3,17",
+    )
+    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
+    p.add_argument("--viewpoints", type=int, default=None)
+    p.add_argument("--config", help="JSON of verify settings")
+    p.add_argument("-o", "--output", required=True, help="PNG to write")
+    p.set_defaults(func=cmd_show)

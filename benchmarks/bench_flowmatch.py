@@ -18,7 +18,7 @@ import torch
 from flowverify.io import shared_data_dir
 from flowverify.match.api import FlowMatchNet
 from flowverify.match.baselines import SiftMatcher
-from flowverify.match.training.stage1_data import Stage1Pairs
+from flowverify.match.training.pairs import stage1_pairs
 
 
 def _median_ms(func, runs: int) -> float:
@@ -43,7 +43,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    pairs = Stage1Pairs(f"{args.data}/coco128", f"{args.data}/bsds500", "val", seed=0)
+    pairs = stage1_pairs(args.data, "val", seed=0)
     samples = [pairs.sample(i) for i in range(16)]
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
     templates = [net.prepare_template(s["template"], s["mask"]) for s in samples[:15]]

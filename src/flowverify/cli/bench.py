@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from flowverify.cli.options import default_data
+from flowverify.cli.options import add_data_option
 
 
 def cmd_bench_generate(args) -> int:
@@ -43,7 +43,7 @@ def register(sub) -> None:
     p.add_argument("--preset", choices=("tiny", "small", "full"), default="tiny")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data", default=default_data(), help="folder with eth80/, bsds500/, coco128/")
+    add_data_option(p)
     p.add_argument(
         "--splits",
         nargs="+",

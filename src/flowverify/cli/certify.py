@@ -5,7 +5,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from flowverify.cli.options import add_eval_options, eval_config, floats, load_score_tables
+from flowverify.cli.options import (
+    add_eval_options,
+    add_score_option,
+    eval_config,
+    floats,
+    load_score_tables,
+)
 from flowverify.errors import InputError
 
 
@@ -77,11 +83,11 @@ def register(sub) -> None:
     )
     p.add_argument("--gt", required=True, help="COCO ground truth of the calibration images")
     p.add_argument("--dets", required=True, help="COCO results on the calibration images")
-    p.add_argument(
-        "--score",
-        action="append",
-        metavar="FILE:THRESH",
-        help="pass-rule score file and threshold; repeat (none: detector score only)",
+    add_score_option(
+        p,
+        "FILE:THRESH",
+        "pass-rule score file and threshold (none: detector score only)",
+        required=False,
     )
     p.add_argument(
         "--target-precision", type=float, default=0.95, help="precision to certify (default 0.95)"
@@ -124,11 +130,6 @@ def register(sub) -> None:
     )
     p.add_argument("thresholds", help="thresholds file from 'flowverify calibrate'")
     p.add_argument("--dets", required=True, help="COCO results JSON")
-    p.add_argument(
-        "--score",
-        action="append",
-        metavar="FILE",
-        help="score files named as in the thresholds file; repeat",
-    )
+    add_score_option(p, "FILE", "score files named as in the thresholds file", required=False)
     p.add_argument("-o", "--output", required=True, help="results JSON with accepted / p_correct")
     p.set_defaults(func=cmd_apply)

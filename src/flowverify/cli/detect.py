@@ -38,15 +38,10 @@ def cmd_detect(args) -> int:
 
 
 def cmd_train_detector(args) -> int:
-    from flowverify.detect.training.cache import Cache, build
+    from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.loop import DetectTrainConfig, train
 
-    caches = []
-    for bench in args.bench:
-        root = Path(args.out) / "cache" / Path(bench).name
-        if not (root / "scenes.json").exists():
-            build(bench, root)
-        caches.append(Cache(root))
+    caches = run_caches(args.out, args.bench)
     config = DetectTrainConfig(
         steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads
     )
@@ -56,15 +51,12 @@ def cmd_train_detector(args) -> int:
 
 
 def cmd_export_detector(args) -> int:
-    from flowverify.detect.training.cache import Cache
+    from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.export import export_detector
 
-    caches = []
-    if args.rescore:
-        roots = sorted((Path(args.checkpoint).parent / "cache").glob("*/scenes.json"))
-        if not roots:
-            raise InputError("no feature caches beside the checkpoint", args.checkpoint)
-        caches = [Cache(r.parent) for r in roots]
+    caches = run_caches(Path(args.checkpoint).parent) if args.rescore else []
+    if args.rescore and not caches:
+        raise InputError("no feature caches beside the checkpoint", args.checkpoint)
     path, meta = export_detector(args.checkpoint, args.output, caches)
     print(f"wrote {path}: {json.dumps(meta)}")
     return 0

@@ -5,7 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from flowverify.cli.options import add_eval_options, eval_config, floats, load_score_tables
+from flowverify.cli.options import (
+    add_eval_options,
+    add_jobs_option,
+    add_score_option,
+    eval_config,
+    floats,
+    load_score_tables,
+)
 from flowverify.formats.tables import csv_text, markdown_table
 
 
@@ -51,46 +58,18 @@ def cmd_tune(args) -> int:
     tables, grids = load_score_tables(
         dets, args.score, need_threshold=False, default_grid=args.grid
     )
-    config = eval_config(args)
-    evaluator = CocoEvaluator(gt, dets, config)
+    evaluator = CocoEvaluator(gt, dets, eval_config(args))
     result = grid_search(evaluator, tables, grids, objective, jobs=args.jobs)
-    header = [*result.names, "map", "max_precision", "objective"]
-    rows = [[row[k] for k in header] for row in result.rows]
-    write_text_atomic(args.csv, csv_text(header, rows))
-    best = result.best
-    summary = {
-        "objective": objective.label,
-        "best": {
-            "thresholds": {t.name: {"file": t.path, "threshold": best[t.name]} for t in tables},
-            "map": best["map"],
-            "max_precision": best["max_precision"],
-            "objective": best["objective"],
-            "rerank_args": [f"--score {t.path}:{best[t.name]:g}" for t in tables],
-        },
-        "base_detector": {"map": result.base.map, "max_precision": result.base.max_precision},
-        "config": {
-            "gt": args.gt,
-            "dets": args.dets,
-            "cat_ids": list(evaluator.cat_ids),
-            "iou": config.iou,
-            "max_dets": config.max_dets,
-            "grid": {t.name: list(g) for t, g in zip(tables, grids, strict=True)},
-            "settings": len(result.rows),
-        },
-    }
-    write_json_atomic(args.output, summary, indent=2)
-    thr = ", ".join(f"{t.name} > {best[t.name]:g}" for t in tables)
-    print(
-        f"best {objective.label} = {best['objective']:.4f} at {thr} (mAP {best['map']:.4f}, max precision "
-        f"{best['max_precision']:.4f}); base detector mAP {result.base.map:.4f}, max precision "
-        f"{result.base.max_precision:.4f}; {len(rows)} settings in {args.csv}"
-    )
+    write_text_atomic(args.csv, result.csv())
+    inputs = {"gt": args.gt, "dets": args.dets}
+    write_json_atomic(args.output, result.summary(tables, evaluator, inputs), indent=2)
+    print(f"{result.line()} in {args.csv}")
     return 0
 
 
 def cmd_ablate(args) -> int:
     from flowverify.evaluate import CocoEvaluator
-    from flowverify.evaluate.search import ablation
+    from flowverify.evaluate.search import ablation, ablation_table
     from flowverify.formats import load_detections, load_ground_truth, write_text_atomic
     from flowverify.verify import Criterion
 
@@ -99,8 +78,7 @@ def cmd_ablate(args) -> int:
     tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
     criteria = [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)]
     rows = ablation(CocoEvaluator(gt, dets, eval_config(args)), criteria, jobs=args.jobs)
-    header = ["Method", "mAP", "max Precision"]
-    body = [[label, r.map, r.max_precision] for label, r in rows]
+    header, body = ablation_table(rows)
     md = markdown_table(header, body)
     tests = ", ".join(f"{c.name} > {c.threshold:g}" for c in criteria)
     md = f"Ablation on {Path(args.dets).name}; all tests: {tests}\n\n{md}"
@@ -125,13 +103,7 @@ def register(sub) -> None:
     p = sub.add_parser("tune", help="grid search of thresholds on a validation set")
     p.add_argument("gt", help="COCO ground-truth JSON of the validation set")
     p.add_argument("dets", help="COCO results JSON")
-    p.add_argument(
-        "--score",
-        action="append",
-        required=True,
-        metavar="FILE[:T1,T2,...]",
-        help="a score file and its threshold grid (default --grid); repeat",
-    )
+    add_score_option(p, "FILE[:T1,T2,...]", "a score file and its threshold grid (default --grid)")
     p.add_argument(
         "--grid",
         type=floats,
@@ -144,21 +116,15 @@ def register(sub) -> None:
     add_eval_options(p)
     p.add_argument("--csv", required=True, help="write the full grid here")
     p.add_argument("-o", "--output", required=True, help="write the best setting here (JSON)")
-    p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    add_jobs_option(p)
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("ablate", help="drop each test in turn (paper appendix table)")
     p.add_argument("gt", help="COCO ground-truth JSON")
     p.add_argument("dets", help="COCO results JSON")
-    p.add_argument(
-        "--score",
-        action="append",
-        required=True,
-        metavar="FILE:THRESH",
-        help="a score file and its threshold; repeat",
-    )
+    add_score_option(p, "FILE:THRESH", "a score file and its threshold")
     add_eval_options(p)
     p.add_argument("--md", help="write the table as Markdown")
     p.add_argument("--csv", help="write the table as CSV")
-    p.add_argument("--jobs", type=int, default=None, help="processes (default: all cores)")
+    add_jobs_option(p)
     p.set_defaults(func=cmd_ablate)

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-from flowverify.cli.options import default_data
-from flowverify.errors import InputError
-from flowverify.formats.tables import markdown_table
+from flowverify.cli.options import add_data_option
 
 
 def cmd_train_flow(args) -> int:
     from flowverify.match.training.loop import TrainConfig, train
+    from flowverify.match.training.pairs import training_pairs
 
     config = TrainConfig(
         stage=args.stage,
@@ -26,28 +24,10 @@ def cmd_train_flow(args) -> int:
         mix_stage1=args.mix_stage1,
         max_azimuth=args.max_azimuth,
     )
-    data = Path(args.data)
-    if args.stage == 1:
-        from flowverify.match.training.stage1_data import Stage1Pairs
-
-        pairs = {
-            s: Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), s, args.seed)
-            for s in ("train", "val")
-        }
-    else:
-        from flowverify.bench.synthetic import SyntheticPairs
-
-        pairs = {
-            "train": SyntheticPairs(data, "train", args.seed, max_azimuth=args.max_azimuth),
-            "val": SyntheticPairs(data, "val", args.seed),
-        }
-        if args.mix_stage1 > 0:
-            from flowverify.match.training.mix import MixedPairs
-            from flowverify.match.training.stage1_data import Stage1Pairs
-
-            real = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "train", args.seed)
-            pairs["train"] = MixedPairs(pairs["train"], real, args.mix_stage1, args.seed)
-    figures = train(config, args.out, pairs["train"], pairs["val"], stop_after=args.stop_after)
+    train_pairs, val_pairs = training_pairs(
+        args.stage, args.data, args.seed, args.max_azimuth, args.mix_stage1
+    )
+    figures = train(config, args.out, train_pairs, val_pairs, stop_after=args.stop_after)
     print(json.dumps({"run": args.out, "val": figures}))
     return 0
 
@@ -62,47 +42,13 @@ def cmd_export_flow(args) -> int:
 def cmd_flow_eval(args) -> int:
     from flowverify.formats import write_json_atomic
     from flowverify.match.api import FlowMatchNet
-    from flowverify.match.flow_eval import AZIMUTH_BINS, AZIMUTH_TARGET, BINS, evaluate_flow
+    from flowverify.match.flow_eval import evaluate_flow, flow_eval_report
+    from flowverify.match.training.pairs import eval_pairs
 
-    data = Path(args.data)
-    if args.source == "synthetic":
-        from flowverify.bench.synthetic import SyntheticPairs
-
-        pairs, key, bins, what = (
-            SyntheticPairs(data, args.split, seed=args.seed),
-            "azimuth_diff",
-            AZIMUTH_BINS,
-            "azimuth difference",
-        )
-        extra = (AZIMUTH_TARGET,)
-        title = f"built-in benchmark, synthetic family, {args.split} objects (3-D viewpoint change)"
-    else:
-        from flowverify.match.training.stage1_data import Stage1Pairs
-
-        if args.split != "test":
-            raise InputError(
-                "--split applies to --source synthetic; stage-1 pairs are always its val pairs"
-            )
-        pairs = Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), "val", seed=args.seed)
-        key, bins, what, extra = "rotation_deg", BINS, "in-plane rotation", ()
-        title = "stage-1 validation pairs (real photos, random homographies)"
+    source = eval_pairs(args.source, args.split, args.data, args.seed)
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
-    table = evaluate_flow(net, pairs, args.pairs, key, bins, extra)
-    methods = ("flowmatchnet", "sift_homography", "identity")
-    names = list(table["flowmatchnet"])
-    print(f"{title}, {args.pairs} pairs, 256-px crops")
-    for metric in ("pck5", "pck3", "pck1", "epe"):
-        rows = [[m] + [table[m][b].get(metric, float("nan")) for b in names] for m in methods]
-        print(f"\n{metric.upper()} by {what}")
-        print(
-            markdown_table(
-                ["method"] + [f"{b} (n={table['identity'][b]['pairs']})" for b in names], rows
-            ),
-            end="",
-        )
-    print(
-        f"\nSIFT + homography failed (fewer than 4 matches) on {table['sift_failures']} pairs (scored as identity)"
-    )
+    table = evaluate_flow(net, source.pairs, args.pairs, source.key, source.bins, source.extra)
+    print(flow_eval_report(table, source.title, source.what, args.pairs), end="")
     if args.json:
         write_json_atomic(args.json, table, indent=2)
     return 0
@@ -119,11 +65,7 @@ def register(sub) -> None:
         help="1: real photos under random warps; 2: the synthetic benchmark's training objects",
     )
     p.add_argument("--out", required=True, help="run folder (checkpoints, log.jsonl)")
-    p.add_argument(
-        "--data",
-        default=default_data(),
-        help="folder with coco128/ and bsds500/ (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
-    )
+    add_data_option(p, "coco128/ and bsds500/")
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-4)
@@ -190,10 +132,6 @@ def register(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument(
-        "--data",
-        default=default_data(),
-        help="folder with coco128/ and bsds500/ (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
-    )
+    add_data_option(p, "coco128/ and bsds500/")
     p.add_argument("--json", help="also write the full table here")
     p.set_defaults(func=cmd_flow_eval)

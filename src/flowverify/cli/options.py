@@ -89,3 +89,23 @@ def default_data() -> str:
     from flowverify.io import shared_data_dir
 
     return shared_data_dir()
+
+
+def add_score_option(p, metavar: str, help: str, required: bool = True) -> None:
+    """``--score``, repeated: a score file with its threshold(s)."""
+    p.add_argument(
+        "--score", action="append", required=required, metavar=metavar, help=f"{help}; repeat"
+    )
+
+
+def add_jobs_option(p, default: int | None = None) -> None:
+    what = "all cores" if default is None else str(default)
+    p.add_argument("--jobs", type=int, default=default, help=f"processes (default: {what})")
+
+
+def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:
+    p.add_argument(
+        "--data",
+        default=default_data(),
+        help=f"folder with {holds} (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
+    )

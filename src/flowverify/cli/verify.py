@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from flowverify.cli.options import load_score_tables
+from flowverify.cli.options import add_jobs_option, add_score_option, load_score_tables
 from flowverify.errors import InputError
 
 
@@ -37,22 +37,29 @@ def cmd_rerank(args) -> int:
     return 0
 
 
-def cmd_verify(args) -> int:
+def _verify_inputs(args, keep_matches: bool = False):
+    """The detections, image paths and verifier of ``verify`` and ``show``."""
     from flowverify.formats import load_detections, load_templates
     from flowverify.formats.atomic import read_json
-    from flowverify.verify.batch import image_paths_from_coco, verify_detections, write_outputs
+    from flowverify.verify.batch import image_paths_from_coco
     from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
     config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
     dets = load_detections(args.dets)
     objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
     paths = image_paths_from_coco(read_json(args.coco), args.image_root)
-    verifier = Verifier(objects, args.matcher, config)
+    return dets, paths, Verifier(objects, args.matcher, config, keep_matches=keep_matches)
+
+
+def cmd_verify(args) -> int:
+    from flowverify.verify.batch import verify_detections, write_outputs
+
+    dets, paths, verifier = _verify_inputs(args)
     verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
     settings = {
         "matcher": args.matcher,
         "viewpoints": args.viewpoints,
-        **config.__dict__,
+        **verifier.config.__dict__,
         "thresholds": verifier.thresholds,
     }
     n_pass = write_outputs(args.out_dir, dets, verdicts, verifier.tests, settings)
@@ -74,24 +81,34 @@ def cmd_enroll(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from flowverify.formats import load_detections, load_templates
-    from flowverify.formats.atomic import read_json
-    from flowverify.verify.batch import image_paths_from_coco
     from flowverify.verify.show import write_sheet
-    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
-    dets = load_detections(args.dets)
-    objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
-    paths = image_paths_from_coco(read_json(args.coco), args.image_root)
-    config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
-    verifier = Verifier(objects, args.matcher, config, keep_matches=True)
+    dets, paths, verifier = _verify_inputs(args, keep_matches=True)
     print(f"wrote {write_sheet(verifier, dets, paths, args.ids, args.output)}")
     return 0
 
 
-def register(sub) -> None:
+def _add_verify_inputs(p) -> None:
     from flowverify.verify.registry import MATCHERS
 
+    p.add_argument(
+        "--coco",
+        required=True,
+        help="COCO file whose images (id, file_name) resolve the detections",
+    )
+    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    p.add_argument("--dets", required=True, help="COCO results JSON")
+    p.add_argument(
+        "--objects", required=True, help="template list (published schema); paths relative to it"
+    )
+    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
+    p.add_argument(
+        "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
+    )
+    p.add_argument("--config", help="JSON of verify settings over the paper's defaults")
+
+
+def register(sub) -> None:
     p = sub.add_parser("simobj", help="SimObj (similar-object test) per detection, as a score file")
     p.add_argument("dets", help="COCO results JSON")
     p.add_argument("-o", "--output", required=True, help="score file to write")
@@ -114,38 +131,18 @@ def register(sub) -> None:
 
     p = sub.add_parser("rerank", help="rank detections that pass all tests above those that fail")
     p.add_argument("dets", help="COCO results JSON")
-    p.add_argument(
-        "--score",
-        action="append",
-        required=True,
-        metavar="FILE:THRESH",
-        help="a score file and its threshold (pass: strictly above); repeat",
-    )
+    add_score_option(p, "FILE:THRESH", "a score file and its threshold (pass: strictly above)")
     p.add_argument("-o", "--output", required=True, help="re-ranked results JSON")
     p.set_defaults(func=cmd_rerank)
 
     p = sub.add_parser(
         "verify", help="FlowVerify or SIFTVerify every detection; writes score files"
     )
-    p.add_argument(
-        "--coco",
-        required=True,
-        help="COCO file whose images (id, file_name) resolve the detections",
-    )
-    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
-    p.add_argument("--dets", required=True, help="COCO results JSON")
-    p.add_argument(
-        "--objects", required=True, help="template list (published schema); paths relative to it"
-    )
+    _add_verify_inputs(p)
     p.add_argument(
         "--out-dir", required=True, help="score files, verified.json and config.json go here"
     )
-    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
-    p.add_argument(
-        "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
-    )
-    p.add_argument("--config", help="JSON of verify settings over the paper's defaults")
-    p.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
+    add_jobs_option(p, 2)
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("enroll", help="add an object to a template list from a few photos")
@@ -162,18 +159,12 @@ def register(sub) -> None:
     p = sub.add_parser(
         "show", help="draw the verification of chosen detections (paper appendix figure)"
     )
-    p.add_argument("--coco", required=True)
-    p.add_argument("--image-root", required=True)
-    p.add_argument("--dets", required=True)
-    p.add_argument("--objects", required=True)
+    _add_verify_inputs(p)
     p.add_argument(
         "--ids",
         required=True,
         type=lambda t: [v for v in t.split(",") if v],
         help="detection ids, e.g. 3,17",
     )
-    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
-    p.add_argument("--viewpoints", type=int, default=None)
-    p.add_argument("--config", help="JSON of verify settings")
     p.add_argument("-o", "--output", required=True, help="PNG to write")
     p.set_defaults(func=cmd_show)

@@ -19,6 +19,7 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalResult
 from flowverify.formats.scores import ScoreTable
+from flowverify.formats.tables import csv_text
 from flowverify.verify.rerank import Criterion, common_viewpoints, passes, rerank_scores
 
 DEFAULT_GRID = tuple(round(0.1 * i, 1) for i in range(11))
@@ -103,6 +104,48 @@ class GridResult:
     rows: list[dict]
     best: dict
     base: EvalResult
+    objective: Objective
+    grids: list[tuple[float, ...]]
+
+    def csv(self) -> str:
+        """Every setting: thresholds, mAP, max precision, objective."""
+        header = [*self.names, "map", "max_precision", "objective"]
+        return csv_text(header, [[row[k] for k in header] for row in self.rows])
+
+    def summary(self, tables: list[ScoreTable], evaluator: CocoEvaluator, inputs: dict) -> dict:
+        """The best setting, the base detector and the resolved configuration (``inputs``: the
+        files searched), as ``tune`` writes it."""
+        best = self.best
+        return {
+            "objective": self.objective.label,
+            "best": {
+                "thresholds": {t.name: {"file": t.path, "threshold": best[t.name]} for t in tables},
+                "map": best["map"],
+                "max_precision": best["max_precision"],
+                "objective": best["objective"],
+                "rerank_args": [f"--score {t.path}:{best[t.name]:g}" for t in tables],
+            },
+            "base_detector": {"map": self.base.map, "max_precision": self.base.max_precision},
+            "config": {
+                **inputs,
+                "cat_ids": list(evaluator.cat_ids),
+                "iou": evaluator.config.iou,
+                "max_dets": evaluator.config.max_dets,
+                "grid": {n: list(g) for n, g in zip(self.names, self.grids, strict=True)},
+                "settings": len(self.rows),
+            },
+        }
+
+    def line(self) -> str:
+        """One line: the best setting against the base detector."""
+        best = self.best
+        thr = ", ".join(f"{n} > {best[n]:g}" for n in self.names)
+        return (
+            f"best {self.objective.label} = {best['objective']:.4f} at {thr} (mAP "
+            f"{best['map']:.4f}, max precision {best['max_precision']:.4f}); base detector mAP "
+            f"{self.base.map:.4f}, max precision {self.base.max_precision:.4f}; "
+            f"{len(self.rows)} settings"
+        )
 
 
 def grid_search(
@@ -132,7 +175,8 @@ def grid_search(
         row["objective"] = {"map": m, "max_precision": mp_}.get(objective.kind, p_at_r)
         rows.append(row)
     best_index = int(np.argmax([r["objective"] for r in rows]))
-    return GridResult(names, rows, rows[best_index], evaluator.evaluate())
+    grids = [tuple(g) for g in grids]
+    return GridResult(names, rows, rows[best_index], evaluator.evaluate(), objective, grids)
 
 
 def _run_ablation(chunk: list[list[int]]) -> list[EvalResult]:
@@ -153,3 +197,8 @@ def ablation(
     finally:
         _STATE.clear()
     return list(zip(labels, results, strict=True))
+
+
+def ablation_table(rows: list[tuple[str, EvalResult]]) -> tuple[list[str], list[list]]:
+    """``(header, body)`` of the ablation table."""
+    return ["Method", "mAP", "max Precision"], [[n, r.map, r.max_precision] for n, r in rows]

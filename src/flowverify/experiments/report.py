@@ -97,3 +97,14 @@ def write_report(summary: dict, path: str | Path) -> Path:
     ]
     body = [_family(name, fam, config) for name, fam in summary["families"].items()]
     return write_text_atomic(path, "".join(head) + "\n".join(body))
+
+
+def console_summary(summary: dict, out: str | Path) -> str:
+    """What ``demo`` and ``experiment`` print: Table 1 per family, wall time and memory."""
+    text = "".join(
+        f"\n{family} (test split)\n{table1(fam)}" for family, fam in summary["families"].items()
+    )
+    return text + (
+        f"\nwall time {summary['wall_seconds'] / 60:.1f} min, peak memory "
+        f"{summary['peak_memory_mb']:.0f} MB; report: {Path(out) / 'report.md'}\n"
+    )

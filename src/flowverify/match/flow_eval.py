@@ -73,3 +73,21 @@ def evaluate_flow(
     }
     table["sift_failures"] = sift_failures
     return table
+
+
+def flow_eval_report(table: dict, title: str, what: str, pairs: int) -> str:
+    """The tables ``flow-eval`` prints: PCK@5/3/1 and EPE by bin, per method."""
+    from flowverify.formats.tables import markdown_table
+
+    methods = ("flowmatchnet", "sift_homography", "identity")
+    names = list(table["flowmatchnet"])
+    header = ["method"] + [f"{b} (n={table['identity'][b]['pairs']})" for b in names]
+    out = [f"{title}, {pairs} pairs, 256-px crops\n"]
+    for metric in ("pck5", "pck3", "pck1", "epe"):
+        rows = [[m] + [table[m][b].get(metric, float("nan")) for b in names] for m in methods]
+        out.append(f"\n{metric.upper()} by {what}\n{markdown_table(header, rows)}")
+    out.append(
+        f"\nSIFT + homography failed (fewer than 4 matches) on {table['sift_failures']} pairs "
+        "(scored as identity)\n"
+    )
+    return "".join(out)

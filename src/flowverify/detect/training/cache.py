@@ -83,3 +83,18 @@ class Cache:
         for oid in self.object_ids:
             groups.setdefault(self.templates[oid]["group"], []).append(oid)
         self.groups = groups
+
+
+def run_caches(run: str | Path, benches: list[str | Path] | None = None) -> list[Cache]:
+    """The feature caches of a training run (``RUN/cache/<bench name>``): with ``benches``,
+    built where missing; without, the ones already there."""
+    root = Path(run) / "cache"
+    if benches is None:
+        return [Cache(p.parent) for p in sorted(root.glob("*/scenes.json"))]
+    caches = []
+    for bench in benches:
+        folder = root / Path(bench).name
+        if not (folder / "scenes.json").exists():
+            build(bench, folder)
+        caches.append(Cache(folder))
+    return caches

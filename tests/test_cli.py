@@ -165,3 +165,23 @@ def test_console_script_on_published_files(wrgbd):
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     figures = json.loads(out)
     assert (round(figures["map"], 3), round(figures["max_precision"], 3)) == (0.222, 0.587)
+
+
+def test_an_os_error_on_a_user_file_exits_2(files, capsys):
+    blocker = files / "gt.json"  # a file where the plot's folder should be
+    rc = main(
+        ["evaluate", str(blocker), str(files / "dets.json"), "--pr-plot", f"{blocker}/pr.png"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("flowverify: error:") and err.count("\n") == 1
+
+
+def test_a_library_bug_is_not_reported_as_bad_input(files, monkeypatch):
+    from flowverify.evaluate import CocoEvaluator
+
+    def broken(self):
+        raise ValueError("a bug, not bad input")
+
+    monkeypatch.setattr(CocoEvaluator, "evaluate", broken)
+    with pytest.raises(ValueError, match="a bug"):
+        main(["evaluate", str(files / "gt.json"), str(files / "dets.json")])

@@ -195,3 +195,15 @@ def test_show_draws_a_panel_per_detection(world, tmp_path):
     img = cv2.imread(str(out))
     assert img.shape[1] == 512 and img.shape[0] > 2 * 256
     assert main([*args[:-4], "--ids", "99", "-o", str(out)]) == 2  # an unknown detection id
+
+
+def test_verify_takes_the_detections_of_one_image(world):
+    from flowverify.errors import InputError
+
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = np.zeros((360, 480, 3), np.uint8)
+    with pytest.raises(InputError, match="one image"):
+        Verifier(objects, "sift").verify(scene, Detections.from_records(dets))  # images s and b
+    with pytest.raises(InputError, match="takes no weights"):
+        Verifier(objects, "sift", weights="flowmatchnet-s2")

@@ -54,7 +54,7 @@ def cmd_flow_eval(args) -> int:
     return 0
 
 
-def register(sub) -> None:
+def _add_train_flow(sub) -> None:
 
     p = sub.add_parser("train-flow", help="train FlowMatchNet (resumes from OUT/last.pt)")
     p.add_argument(
@@ -100,6 +100,10 @@ def register(sub) -> None:
         help="add dilated context blocks to every decoder level (new blocks start as identity)",
     )
     p.set_defaults(func=cmd_train_flow)
+
+
+def register(sub) -> None:
+    _add_train_flow(sub)
 
     p = sub.add_parser(
         "export-flow", help="write a training checkpoint as shipped FlowMatchNet weights"

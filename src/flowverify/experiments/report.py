@@ -1,44 +1,45 @@
-"""``report.md`` from an experiment's ``summary.json`` (every number comes from the summary)."""
+"""``report.md`` from an experiment's result (every number is also in ``summary.json``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from flowverify.experiments.results import ExperimentResult, FamilyResult
 from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.tables import markdown_table
 
 
-def table1(fam: dict) -> str:
+def table1(fam: FamilyResult) -> str:
     rows = [
-        [name, r["map"], r["max_precision"], f"{r['seconds_per_image'] * 1000:.0f} ms"]
-        for name, r in fam["table1"].items()
+        [name, r.map, r.max_precision, f"{r.seconds_per_image * 1000:.0f} ms"]
+        for name, r in fam.table1.items()
     ]
     return markdown_table(["Method", "mAP", "max Precision", "time per image"], rows)
 
 
-def _family(name: str, fam: dict, config: dict) -> str:
-    out = [f"## {name}\n", f"Benchmark `{fam['bench']}`, test split; thresholds tuned on val.\n"]
+def _family(name: str, fam: FamilyResult, config: dict) -> str:
+    out = [f"## {name}\n", f"Benchmark `{fam.bench}`, test split; thresholds tuned on val.\n"]
     out.append("### Table 1: base detector, SIFTVerify, FlowVerify\n")
     out.append(table1(fam))
     thr = "; ".join(
         f"{label}: " + ", ".join(f"{k} > {v:g}" for k, v in t.items())
-        for label, t in fam["thresholds"].items()
+        for label, t in fam.thresholds.items()
     )
     out.append(f"\nThresholds (tuned on val, objective mAP): {thr}.\n")
-    out.append(f"\n![PR curves]({fam['pr_figure']})\n")
+    out.append(f"\n![PR curves]({fam.pr_figure})\n")
     out.append("\n### Table 2: template viewpoints (FlowVerify)\n")
     out.append(
         markdown_table(
             ["viewpoints", "mAP", "max Precision", "verify per detection", "time per image"],
             [
                 [
-                    r["viewpoints"],
-                    r["map"],
-                    r["max_precision"],
-                    f"{r['verify_seconds_per_detection'] * 1000:.0f} ms",
-                    f"{r['seconds_per_image'] * 1000:.0f} ms",
+                    r.viewpoints,
+                    r.map,
+                    r.max_precision,
+                    f"{r.verify_seconds_per_detection * 1000:.0f} ms",
+                    f"{r.seconds_per_image * 1000:.0f} ms",
                 ]
-                for r in fam["viewpoints"]
+                for r in fam.viewpoints
             ],
         )
     )
@@ -50,61 +51,56 @@ def _family(name: str, fam: dict, config: dict) -> str:
     out.append(
         markdown_table(
             ["Method", "mAP", "max Precision"],
-            [[r["method"], r["map"], r["max_precision"]] for r in fam["ablation"]],
+            [[r.method, r.map, r.max_precision] for r in fam.ablation],
         )
     )
-    fps = fam["false_positives"]
-    kinds = [k for k in fps["Base detector"]]
+    fps = fam.false_positives
+    kinds = list(fps.counts["Base detector"])
     out.append(
         "\n### False positives among the confident half of the detections "
-        f"(detector score >= {fps['confident_score']:.3f}), and how many each verifier passes\n"
+        f"(detector score >= {fps.confident_score:.3f}), and how many each verifier passes\n"
     )
     out.append(
-        markdown_table(
-            ["", *kinds],
-            [[m, *[fps[m][k] for k in kinds]] for m in fps if m != "confident_score"],
-        )
+        markdown_table(["", *kinds], [[m, *[c[k] for k in kinds]] for m, c in fps.counts.items()])
     )
     out.append("\n### Pass rates per test (true positives / false positives)\n")
     rows = []
-    for label, rates in fam["pass_rates"].items():
+    for label, rates in fam.pass_rates.items():
         for test, r in rates.items():
-            rows.append([label, test, r["threshold"], r["true_positives"], r["false_positives"]])
+            rows.append([label, test, r.threshold, r.true_positives, r.false_positives])
     out.append(markdown_table(["method", "test", "threshold", "TP pass", "FP pass"], rows))
     out.append("\n### Examples\n")
-    for key, q in fam["qualitative"].items():
+    for key, q in fam.qualitative.items():
         title = key.replace("_", " ")
-        if q["figure"]:
-            out.append(
-                f"\n**{title}** ({q['count']} in the test split)\n\n![{title}]({q['figure']})\n"
-            )
+        if q.figure:
+            out.append(f"\n**{title}** ({q.count} in the test split)\n\n![{title}]({q.figure})\n")
         else:
             out.append(f"\n**{title}**: none in the test split.\n")
     out.append("\n### The paper's claims on this run\n")
-    for c in fam["claims"]:
-        verdict = "holds" if c["holds"] else "**does not hold**"
-        out.append(f"- {c['claim']}: {verdict} ({c['numbers']})\n")
+    for c in fam.claims:
+        verdict = "holds" if c.holds else "**does not hold**"
+        out.append(f"- {c.claim}: {verdict} ({c.numbers})\n")
     return "".join(out)
 
 
-def write_report(summary: dict, path: str | Path) -> Path:
-    config = summary["config"]
+def write_report(result: ExperimentResult, path: str | Path) -> Path:
+    config = result.config
     head = [
         f"# FlowVerify experiment report (preset `{config['preset']}`)\n\n",
-        f"Wall time {summary['wall_seconds'] / 60:.1f} min, peak resident memory "
-        f"{summary['peak_memory_mb']:.0f} MB; versions {summary['versions']}.\n\n",
+        f"Wall time {result.wall_seconds / 60:.1f} min, peak resident memory "
+        f"{result.peak_memory_mb:.0f} MB; versions {result.versions}.\n\n",
         "Every number below is in `summary.json`, with the resolved configuration.\n\n",
     ]
-    body = [_family(name, fam, config) for name, fam in summary["families"].items()]
+    body = [_family(name, fam, config) for name, fam in result.families.items()]
     return write_text_atomic(path, "".join(head) + "\n".join(body))
 
 
-def console_summary(summary: dict, out: str | Path) -> str:
+def console_summary(result: ExperimentResult, out: str | Path) -> str:
     """What ``demo`` and ``experiment`` print: Table 1 per family, wall time and memory."""
     text = "".join(
-        f"\n{family} (test split)\n{table1(fam)}" for family, fam in summary["families"].items()
+        f"\n{family} (test split)\n{table1(fam)}" for family, fam in result.families.items()
     )
     return text + (
-        f"\nwall time {summary['wall_seconds'] / 60:.1f} min, peak memory "
-        f"{summary['peak_memory_mb']:.0f} MB; report: {Path(out) / 'report.md'}\n"
+        f"\nwall time {result.wall_seconds / 60:.1f} min, peak memory "
+        f"{result.peak_memory_mb:.0f} MB; report: {Path(out) / 'report.md'}\n"
     )

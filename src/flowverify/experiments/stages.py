@@ -4,12 +4,38 @@ have not changed (so an interrupted run resumes): benchmark, detection, verifica
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from flowverify.experiments.config import ExperimentConfig
-from flowverify.formats import load_detections, load_ground_truth, load_templates
+from flowverify.formats import (
+    Detections,
+    GroundTruth,
+    load_detections,
+    load_ground_truth,
+    load_templates,
+)
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.scores import ScoreTable, load_scores
+
+
+@dataclass
+class Verified:
+    """One verifier's score tables on a split (by test name, aligned with the detections)."""
+
+    tables: dict[str, ScoreTable]
+    seconds: float  # per image
+
+
+@dataclass
+class Split:
+    """A split's detections and what each verifier made of them (``verified`` by label)."""
+
+    dets: Detections
+    gt: GroundTruth
+    seconds: float  # detection, per image
+    objects: dict = field(default_factory=dict)
+    verified: dict[str, Verified] = field(default_factory=dict)
 
 
 def _fresh(stamp_path: Path, stamp: dict) -> bool:
@@ -37,8 +63,8 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
     return out
 
 
-def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, objects) -> dict:
-    """Run the detector on a split (top_k per image); returns ``{"dets", "gt", "seconds"}``."""
+def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, objects) -> Split:
+    """Run the detector on a split (top_k per image)."""
     dets_path = out / "detections.json"
     stamp_path = out / "detect_timing.json"
     stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
@@ -60,11 +86,8 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
         write_json_atomic(dets_path, records)
         write_json_atomic(stamp_path, {"stamp": stamp, "seconds_per_image": sec})
     gt = load_ground_truth(gt_path)
-    return {
-        "dets": load_detections(dets_path, gt),
-        "gt": gt,
-        "seconds": read_json(stamp_path)["seconds_per_image"],
-    }
+    seconds = read_json(stamp_path)["seconds_per_image"]
+    return Split(load_detections(dets_path, gt), gt, seconds, objects)
 
 
 def verify_split(
@@ -76,9 +99,8 @@ def verify_split(
     dets,
     bench: Path,
     out: Path,
-) -> dict:
-    """Verify every detection with one matcher; returns ``{"tables", "passed_paper",
-    "seconds"}`` (tables by test name, aligned with ``dets``)."""
+) -> Verified:
+    """Verify every detection with one matcher (score files reused when fresh)."""
     from flowverify.verify.registry import verifier_tests
 
     tests = verifier_tests(matcher)
@@ -109,7 +131,7 @@ def verify_split(
             stamp_path, {"stamp": stamp, "seconds_per_image": wall / max(images, 1), "wall": wall}
         )
     tables = {t: load_scores(out / f"{t}.json", dets, t) for t in tests}
-    return {"tables": tables, "seconds": read_json(stamp_path)["seconds_per_image"]}
+    return Verified(tables, read_json(stamp_path)["seconds_per_image"])
 
 
 def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:

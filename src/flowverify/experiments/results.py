@@ -1,0 +1,85 @@
+"""What an experiment finds, typed: one :class:`FamilyResult` per benchmark family and the
+:class:`ExperimentResult` around them. ``to_json()`` gives ``summary.json``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, is_dataclass
+
+from flowverify.evaluate.analysis import Claim, FalsePositives, PassRate
+
+
+@dataclass(frozen=True)
+class MethodRow:
+    """A row of Table 1 (test split); ``val_map``: the tuned setting's mAP on val (verifiers)."""
+
+    map: float
+    max_precision: float
+    val_map: float | None = None
+    seconds_per_image: float = 0.0
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    method: str
+    map: float
+    max_precision: float
+
+
+@dataclass(frozen=True)
+class ViewpointRow:
+    """FlowVerify with fewer template viewpoints (paper Table 2)."""
+
+    viewpoints: int
+    map: float
+    max_precision: float
+    verify_seconds_per_detection: float
+    seconds_per_image: float
+
+
+@dataclass(frozen=True)
+class Panel:
+    """A sheet of qualitative examples: how many detections qualify, and the figure (or None)."""
+
+    count: int
+    figure: str | None
+
+
+@dataclass(frozen=True)
+class FamilyResult:
+    bench: str
+    table1: dict[str, MethodRow]
+    thresholds: dict[str, dict[str, float]]  # tuned on val, per verifier and test
+    pr_figure: str
+    pass_rates: dict[str, dict[str, PassRate]]
+    false_positives: FalsePositives
+    ablation: list[AblationRow]
+    viewpoints: list[ViewpointRow]
+    qualitative: dict[str, Panel]
+    claims: list[Claim]
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    config: dict  # ExperimentConfig.to_json()
+    families: dict[str, FamilyResult]
+    wall_seconds: float
+    peak_memory_mb: float
+    versions: dict[str, str]
+
+    def to_json(self) -> dict:
+        return _json(self)
+
+
+def _json(obj):
+    if hasattr(obj, "to_json") and not isinstance(obj, ExperimentResult):
+        return obj.to_json()
+    if is_dataclass(obj):
+        out = {f.name: _json(getattr(obj, f.name)) for f in fields(obj)}
+        if isinstance(obj, MethodRow) and obj.val_map is None:
+            del out["val_map"]  # the base detector is not tuned
+        return out
+    if isinstance(obj, dict):
+        return {k: _json(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_json(v) for v in obj]
+    return obj

@@ -1,0 +1,39 @@
+"""The registry: every matcher's tests are registered, thresholds resolve by test name."""
+
+import pytest
+
+from flowverify.errors import InputError
+from flowverify.verify.registry import MATCHERS, TESTS, matcher_spec, verifier_tests
+from flowverify.verify.verifier import VerifyConfig
+
+
+def test_every_matcher_feeds_registered_tests_with_a_score_function():
+    for spec in MATCHERS.values():
+        assert spec.tests and all(TESTS[t].score is not None for t in spec.tests)
+    assert verifier_tests("flowmatchnet") == ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
+    assert verifier_tests("sift") == ("SimObj", "SMatches", "SPrecision")
+
+
+def test_paper_defaults_and_overrides_by_test_name():
+    defaults = {t: VerifyConfig().threshold(t) for t in verifier_tests("flowmatchnet")}
+    assert defaults == {"SimObj": 0.0, "FColor": 0.5, "FRigid": 0.9, "FPrec": 0.9, "FRec": 0.3}
+    config = VerifyConfig.from_dict({"thresholds": {"FColor": 0.6}})
+    assert config.threshold("FColor") == 0.6 and config.threshold("FRec") == 0.3
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"thresholds": {"FColour": 0.6}}, "unknown tests"),  # a misspelt test
+        ({"color": 0.6}, "unknown verify settings"),  # not a setting
+        ({"rigidity_method": "lmeds"}, "unknown rigidity_method"),
+    ],
+)
+def test_bad_settings_are_refused(settings, message):
+    with pytest.raises(InputError, match=message):
+        VerifyConfig.from_dict(settings)
+
+
+def test_unknown_matcher_is_refused():
+    with pytest.raises(InputError, match="unknown matcher 'orb'"):
+        matcher_spec("orb")

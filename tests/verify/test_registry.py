@@ -10,13 +10,18 @@ from flowverify.verify.verifier import VerifyConfig
 def test_every_matcher_feeds_registered_tests_with_a_score_function():
     for spec in MATCHERS.values():
         assert spec.tests and all(TESTS[t].score is not None for t in spec.tests)
-    assert verifier_tests("flowmatchnet") == ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
+    paper = ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
+    assert verifier_tests("flowmatchnet") == (*paper, "FFeat", "FTex", "FSame")
     assert verifier_tests("sift") == ("SimObj", "SMatches", "SPrecision")
 
 
 def test_paper_defaults_and_overrides_by_test_name():
     defaults = {t: VerifyConfig().threshold(t) for t in verifier_tests("flowmatchnet")}
-    assert defaults == {"SimObj": 0.0, "FColor": 0.5, "FRigid": 0.9, "FPrec": 0.9, "FRec": 0.3}
+    assert defaults == {"SimObj": 0.0, "FColor": 0.5, "FRigid": 0.9, "FPrec": 0.9, "FRec": 0.3} | {
+        "FFeat": None,  # beyond the paper: out of its rule
+        "FTex": None,
+        "FSame": None,
+    }
     config = VerifyConfig.from_dict({"thresholds": {"FColor": 0.6}})
     assert config.threshold("FColor") == 0.6 and config.threshold("FRec") == 0.3
 

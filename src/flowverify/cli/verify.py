@@ -44,7 +44,9 @@ def _verify_inputs(args, keep_matches: bool = False):
     from flowverify.verify.batch import image_paths_from_coco
     from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
-    config = VerifyConfig.from_dict(read_json(args.config) if args.config else {})
+    config = VerifyConfig.named(args.config)
+    if args.weights:
+        config = VerifyConfig.from_dict({"weights": args.weights}, config)
     dets = load_detections(args.dets)
     objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
     paths = image_paths_from_coco(read_json(args.coco), args.image_root)
@@ -88,6 +90,32 @@ def cmd_show(args) -> int:
     return 0
 
 
+def cmd_train_head(args) -> int:
+    import torch
+
+    from flowverify.formats.atomic import write_json_atomic
+    from flowverify.verify.head_training import train_head
+
+    torch.set_num_threads(args.threads)
+    report = train_head(
+        args.bench,
+        args.val_bench or [],
+        args.weights,
+        args.cache_dir,
+        args.out,
+        images=args.images,
+        seed=args.seed,
+        epochs=args.epochs,
+        hidden=args.hidden,
+    )
+    if args.json:
+        write_json_atomic(args.json, report, indent=2)
+    for name, row in report.items():
+        cells = ", ".join(f"{k} {v:.3f}" for k, v in row.items())
+        print(f"{name}: AUROC of the true object against {cells}")
+    return 0
+
+
 def _add_verify_inputs(p) -> None:
     from flowverify.verify.registry import MATCHERS
 
@@ -105,7 +133,13 @@ def _add_verify_inputs(p) -> None:
     p.add_argument(
         "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
     )
-    p.add_argument("--config", help="JSON of verify settings over the paper's defaults")
+    p.add_argument(
+        "--config",
+        help="verify settings: 'default' (the shipped thresholds tuned on the benchmark's val "
+        "splits; the default), 'paper' (the paper's rule) or a JSON file of settings over the "
+        "default",
+    )
+    p.add_argument("--weights", help="FlowMatchNet weights: a shipped name or a file")
 
 
 def register(sub) -> None:
@@ -144,6 +178,22 @@ def register(sub) -> None:
     )
     add_jobs_option(p, 2)
     p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser(
+        "train-head", help="train the FSame verification head with negative pairs (probes)"
+    )
+    p.add_argument("--bench", nargs="+", required=True, help="benchmark folders with a train split")
+    p.add_argument("--val-bench", nargs="*", help="benchmark folders whose val split is reported")
+    p.add_argument("--weights", default="flowmatchnet-s2c", help="FlowMatchNet weights")
+    p.add_argument("--cache-dir", required=True, help="point features are cached here per split")
+    p.add_argument("--images", type=int, default=None, help="only the first N scenes per split")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--hidden", type=int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", help="write the AUROC report here")
+    p.add_argument("-o", "--out", required=True, help="head weights file to write")
+    p.set_defaults(func=cmd_train_head)
 
     p = sub.add_parser("enroll", help="add an object to a template list from a few photos")
     p.add_argument("--out", required=True, help="template list to create or update (OBJECTS.json)")

@@ -202,3 +202,56 @@ def ablation(
 def ablation_table(rows: list[tuple[str, EvalResult]]) -> tuple[list[str], list[list]]:
     """``(header, body)`` of the ablation table."""
     return ["Method", "mAP", "max Precision"], [[n, r.map, r.max_precision] for n, r in rows]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One data set to tune on: its prepared evaluator and score tables by test name."""
+
+    evaluator: CocoEvaluator
+    tables: dict[str, ScoreTable]
+
+
+def coordinate_search(
+    problems: Sequence[Problem],
+    grids: dict[str, Sequence[float]],
+    objective: Objective,
+    passes_max: int = 4,
+) -> dict:
+    """Thresholds for many tests at once, where a full grid is too large: coordinate ascent.
+
+    Starting with every test out of the rule (None), each pass sweeps one test at a time over
+    ``None`` and its grid, keeping the others, and takes the value with the best objective
+    (averaged over ``problems``: tuning on several data sets at once); ties keep the current
+    value, then the earlier one. Stops after a pass without change. Deterministic. Returns
+    ``{"thresholds": {test: value or None}, "objective": float, "per_problem": [float],
+    "evaluations": int}``.
+    """
+    names = list(grids)
+    current: dict[str, float | None] = dict.fromkeys(names)
+    cache: dict[tuple, tuple[float, list[float]]] = {}
+
+    def score(setting: dict) -> tuple[float, list[float]]:
+        key = tuple(setting[n] for n in names)
+        if key not in cache:
+            values = []
+            for p in problems:
+                criteria = [
+                    Criterion(p.tables[n], float(v)) for n, v in setting.items() if v is not None
+                ]
+                values.append(objective.value(evaluate_criteria(p.evaluator, criteria)))
+            cache[key] = (float(np.mean(values)), values)
+        return cache[key]
+
+    best, per = score(current)
+    for _ in range(passes_max):
+        changed = False
+        for name in names:
+            for value in (None, *grids[name]):
+                trial = {**current, name: None if value is None else float(value)}
+                s, parts = score(trial)
+                if s > best + 1e-12:
+                    best, per, current, changed = s, parts, trial, True
+        if not changed:
+            break
+    return {"thresholds": current, "objective": best, "per_problem": per, "evaluations": len(cache)}

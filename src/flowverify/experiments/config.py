@@ -16,10 +16,10 @@ class ExperimentConfig:
     """Every setting of a run; the defaults are the demo's.
 
     ``top_k``: detections per image handed to the verifiers (all three rows of Table 1 are
-    measured on the same detections). ``flow_weights``: FlowMatchNet weights per family, chosen
-    on the *val* split's per-test AUROC (``benchmarks/verify_auroc.py``): stage 2 on the
-    rendered family, stage 1 on the real photos of eth80 (stage 2 forgot real photos).
-    ``grids``: the threshold grid of each test for ``tune`` on val (objective mAP).
+    measured on the same detections). ``flow_weights``: FlowMatchNet weights per family; one set
+    for both, ``flowmatchnet-s2c`` (the best flow on real photos, and the weights the FSame head
+    and the shipped thresholds belong to). ``grids``: the threshold grid of each test for
+    ``tune`` on val (objective mAP); FlowVerify+ searches them by coordinate ascent.
     """
 
     preset: str = "small"
@@ -28,7 +28,7 @@ class ExperimentConfig:
     top_k: int = 10
     detector_weights: str = "detector-s1"
     flow_weights: dict = field(
-        default_factory=lambda: {"synthetic": "flowmatchnet-s2", "eth80": "flowmatchnet-s1"}
+        default_factory=lambda: {"synthetic": "flowmatchnet-s2c", "eth80": "flowmatchnet-s2c"}
     )
     refine_top_k: int = 3
     viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
@@ -41,6 +41,9 @@ class ExperimentConfig:
             "FRigid": (0.0, 0.2, 0.4, 0.5, 0.6, 0.7),
             "FPrec": (0.0, 0.2, 0.4, 0.6, 0.8),
             "FRec": (0.0, 0.1, 0.2, 0.3, 0.5),
+            "FFeat": (0.6, 0.65, 0.7, 0.75, 0.8, 0.85),
+            "FTex": (0.55, 0.6, 0.65, 0.7, 0.75, 0.8),
+            "FSame": (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
             "SMatches": tuple(round(0.05 * i, 2) for i in range(11)),
             "SPrecision": tuple(round(0.1 * i, 1) for i in range(11)),
         }
@@ -56,6 +59,12 @@ class ExperimentConfig:
             raise InputError(f"families must be among {FAMILIES}, got {list(self.families)}")
         if self.top_k < 1:
             raise InputError("top_k must be at least 1")
+
+    def plus_grids(self) -> dict:
+        """FlowVerify+'s grids: every FlowVerify test, the paper's and those beyond it."""
+        from flowverify.verify.registry import verifier_tests
+
+        return {t: self.grids[t] for t in verifier_tests("flowmatchnet") if t in self.grids}
 
     @classmethod
     def for_preset(cls, preset: str, **overrides) -> ExperimentConfig:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from flowverify.experiments.results import ExperimentResult, FamilyResult
+from flowverify.experiments.results import ExperimentResult, FamilyResult, Transfer
 from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.tables import markdown_table
 
@@ -19,7 +19,10 @@ def table1(fam: FamilyResult) -> str:
 
 def _family(name: str, fam: FamilyResult, config: dict) -> str:
     out = [f"## {name}\n", f"Benchmark `{fam.bench}`, test split; thresholds tuned on val.\n"]
-    out.append("### Table 1: base detector, SIFTVerify, FlowVerify\n")
+    out.append(
+        "### Table 1: base detector, SIFTVerify, XFeatVerify, FlowVerify (the paper's five "
+        "tests), FlowVerify+ (with FFeat, FTex, FSame)\n"
+    )
     out.append(table1(fam))
     thr = "; ".join(
         f"{label}: " + ", ".join(f"{k} > {v:g}" for k, v in t.items())
@@ -47,11 +50,26 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
         f"\nTime per detection measured by re-verifying {config['timing_detections']} test "
         "detections in one process; time per image = detector + that x detections per image.\n"
     )
-    out.append("\n### Table 3: ablation (FlowVerify minus each test)\n")
+    out.append("\n### Table 3: ablation (FlowVerify and FlowVerify+ minus each test)\n")
     out.append(
         markdown_table(
             ["Method", "mAP", "max Precision"],
-            [[r.method, r.map, r.max_precision] for r in fam.ablation],
+            [
+                [f"{label}: {r.method}", r.map, r.max_precision]
+                for label, rows in fam.ablation.items()
+                for r in rows
+            ],
+        )
+    )
+    kinds = sorted({k for row in fam.auroc.values() for k in row})
+    out.append(
+        "\n### Per-test AUROC on test: the detector's true positives against each kind of its "
+        "false positives (each test's best viewpoint)\n"
+    )
+    out.append(
+        markdown_table(
+            ["verifier/test", *kinds],
+            [[name, *[row.get(k) for k in kinds]] for name, row in fam.auroc.items()],
         )
     )
     fps = fam.false_positives
@@ -92,7 +110,50 @@ def write_report(result: ExperimentResult, path: str | Path) -> Path:
         "Every number below is in `summary.json`, with the resolved configuration.\n\n",
     ]
     body = [_family(name, fam, config) for name, fam in result.families.items()]
+    body.append(transfer_table(result.transfer))
     return write_text_atomic(path, "".join(head) + "\n".join(body))
+
+
+def transfer_table(tr: Transfer) -> str:
+    out = [
+        "## Thresholds that transfer: FlowVerify+ tuned on one family's val split (or on all "
+        "together: the shipped default), tested on each family's test split\n\n"
+    ]
+    for source, thr in tr.thresholds.items():
+        rule = ", ".join(f"{k} > {v:g}" for k, v in thr.items() if v is not None)
+        out.append(f"- tuned on {source}: {rule}\n")
+    header = [
+        "tuned on",
+        "tested on",
+        "mAP",
+        "max Precision",
+        "base mAP",
+        "base max Precision",
+        "accepted",
+        "accepted: right",
+        "right: accepted",
+    ]
+    rows = [
+        [
+            r.tuned_on,
+            r.tested_on,
+            r.map,
+            r.max_precision,
+            r.base_map,
+            r.base_max_precision,
+            r.out_of_box.accepted,
+            r.out_of_box.precision,
+            r.out_of_box.recall,
+        ]
+        for r in tr.rows
+    ]
+    out.append("\n" + markdown_table(header, rows))
+    out.append(
+        "\n*accepted*: detections (the detector's top k per image) that pass; *accepted: right*: "
+        "the share of them that are true positives; *right: accepted*: the share of the true "
+        "positives that pass.\n"
+    )
+    return "".join(out)
 
 
 def console_summary(result: ExperimentResult, out: str | Path) -> str:

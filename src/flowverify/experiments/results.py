@@ -52,16 +52,48 @@ class FamilyResult:
     pr_figure: str
     pass_rates: dict[str, dict[str, PassRate]]
     false_positives: FalsePositives
-    ablation: list[AblationRow]
+    ablation: dict[str, list[AblationRow]]  # per FlowVerify row: all tests, minus each one
+    auroc: dict[str, dict[str, float]]  # "method/test" -> false-positive kind -> AUROC
     viewpoints: list[ViewpointRow]
     qualitative: dict[str, Panel]
     claims: list[Claim]
 
 
 @dataclass(frozen=True)
+class OutOfBox:
+    """Among the verified detections (the detector's top k): how many pass, the share of them
+    that are right, and the share of the right ones that pass."""
+
+    accepted: int
+    precision: float | None
+    recall: float | None
+
+
+@dataclass(frozen=True)
+class TransferRow:
+    """FlowVerify+ thresholds tuned on one family's val split ("all": every family's together,
+    the shipped default) and tested on one family's test split."""
+
+    tuned_on: str
+    tested_on: str
+    map: float
+    max_precision: float
+    base_map: float
+    base_max_precision: float
+    out_of_box: OutOfBox
+
+
+@dataclass(frozen=True)
+class Transfer:
+    thresholds: dict[str, dict[str, float | None]]  # tuned on -> test -> threshold
+    rows: list[TransferRow]
+
+
+@dataclass(frozen=True)
 class ExperimentResult:
     config: dict  # ExperimentConfig.to_json()
     families: dict[str, FamilyResult]
+    transfer: Transfer
     wall_seconds: float
     peak_memory_mb: float
     versions: dict[str, str]

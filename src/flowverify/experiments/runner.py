@@ -20,7 +20,14 @@ from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rates
 from flowverify.evaluate.fp_kinds import fp_kinds
 from flowverify.evaluate.pr_plot import plot_pr_curves
-from flowverify.evaluate.search import Objective, ablation, evaluate_criteria, grid_search
+from flowverify.evaluate.search import (
+    Objective,
+    Problem,
+    ablation,
+    coordinate_search,
+    evaluate_criteria,
+    grid_search,
+)
 from flowverify.experiments import stages
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.report import write_report
@@ -29,11 +36,14 @@ from flowverify.experiments.results import (
     ExperimentResult,
     FamilyResult,
     MethodRow,
+    OutOfBox,
     Panel,
+    Transfer,
+    TransferRow,
     ViewpointRow,
 )
 from flowverify.formats.atomic import write_json_atomic
-from flowverify.verify.registry import MATCHERS
+from flowverify.verify.registry import MATCHERS, PAPER_FLOW
 from flowverify.verify.rerank import Criterion, passes
 from flowverify.verify.verifier import viewpoint_subset
 
@@ -55,7 +65,18 @@ def _criteria(tables: dict, thresholds: dict) -> list[Criterion]:
     return [Criterion(tables[name], thr) for name, thr in thresholds.items()]
 
 
-def run_family(config: ExperimentConfig, family: str, out: Path, data: Path) -> FamilyResult:
+PLUS = "FlowVerify+"  # FlowVerify with the tests beyond the paper, on FlowVerify's scores
+
+
+def _tables(split: stages.Split, label: str) -> dict:
+    """The score tables a Table 1 row reads (FlowVerify+ reads FlowVerify's verification)."""
+    return split.verified["FlowVerify" if label == PLUS else label].tables
+
+
+def run_family(
+    config: ExperimentConfig, family: str, out: Path, data: Path
+) -> tuple[FamilyResult, dict]:
+    """The family's result, and what the cross-family tuning needs (evaluators and tables)."""
     bench = stages.ensure_bench(family, config, out / "bench", data)
     splits: dict[str, stages.Split] = {}
     for split in ("val", "test"):
@@ -79,7 +100,8 @@ def run_family(config: ExperimentConfig, family: str, out: Path, data: Path) -> 
     rows = {"Base detector": MethodRow(base.map, base.max_precision, None, test.seconds)}
     for label in methods(config):
         tables = val.verified[label].tables
-        names = list(tables)
+        # the FlowVerify row is the paper's rule: its five tests
+        names = [n for n in tables if label != "FlowVerify" or n in ("SimObj", *PAPER_FLOW)]
         print(f"tune {family} {label}: {np.prod([len(config.grids[n]) for n in names])} settings")
         best = grid_search(
             ev_val,
@@ -95,24 +117,35 @@ def run_family(config: ExperimentConfig, family: str, out: Path, data: Path) -> 
         curves.append((label, result))
         seconds = test.seconds + test.verified[label].seconds
         rows[label] = MethodRow(result.map, result.max_precision, best["map"], seconds)
+    # FlowVerify+: every test, the paper's and those beyond it, tuned on val
+    plus = coordinate_search(
+        [Problem(ev_val, _tables(val, PLUS))], config.plus_grids(), Objective("map")
+    )
+    thresholds[PLUS] = {k: v for k, v in plus["thresholds"].items() if v is not None}
+    result = evaluate_criteria(ev_test, _criteria(_tables(test, PLUS), thresholds[PLUS]))
+    curves.append((PLUS, result))
+    seconds = rows["FlowVerify"].seconds_per_image
+    rows[PLUS] = MethodRow(result.map, result.max_precision, plus["objective"], seconds)
     figures = out / "figures"
     plot_pr_curves(curves, figures / f"pr_{family}.png", f"{family} test split ({config.preset})")
 
     flags = ev_test.match()
     passed = {
-        label: passes(_criteria(test.verified[label].tables, thresholds[label]))
-        for label in methods(config)
+        label: passes(_criteria(_tables(test, label), thr)) for label, thr in thresholds.items()
     }
     rates = {
-        label: pass_rates(test.verified[label].tables, thr, flags)
-        for label, thr in thresholds.items()
+        label: pass_rates(_tables(test, label), thr, flags) for label, thr in thresholds.items()
     }
     kinds = fp_kinds(test.gt, test.dets, flags, look_alike_groups(bench / "objects_test.json"))
-    flow = _criteria(test.verified["FlowVerify"].tables, thresholds["FlowVerify"])
-    ablated = [
-        AblationRow(name, r.map, r.max_precision)
-        for name, r in ablation(ev_test, flow, jobs=config.jobs)
-    ]
+    ablated = {
+        label: [
+            AblationRow(name, r.map, r.max_precision)
+            for name, r in ablation(
+                ev_test, _criteria(_tables(test, label), thresholds[label]), jobs=config.jobs
+            )
+        ]
+        for label in ("FlowVerify", PLUS)
+    }
     viewpoints = _viewpoint_tradeoff(config, family, bench, test, ev_test, thresholds)
     return FamilyResult(
         bench=str(bench),
@@ -122,10 +155,89 @@ def run_family(config: ExperimentConfig, family: str, out: Path, data: Path) -> 
         pass_rates=rates,
         false_positives=false_positives(test.dets, kinds, passed),
         ablation=ablated,
+        auroc=_test_auroc(test, flags, kinds),
         viewpoints=viewpoints,
         qualitative=_qualitative(config, family, bench, test, flags, passed, figures),
         claims=paper_claims(rows, viewpoints),
+    ), {
+        "val": ev_val,
+        "test": ev_test,
+        "val_tables": _tables(val, PLUS),
+        "test_tables": _tables(test, PLUS),
+    }
+
+
+def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, float]]:
+    """Per test (best viewpoint): AUROC of the detector's true positives against each kind of
+    its false positives on the test split, for every verifier's tests."""
+    from flowverify.evaluate.auroc import auroc
+
+    tp = flags.tp & flags.evaluated
+    out = {}
+    for label, verified in test.verified.items():
+        for name, table in verified.tables.items():
+            best = table.values.max(axis=1)
+            row = {}
+            for kind in sorted({k for k in kinds if k}):
+                neg = np.array([k == kind for k in kinds])
+                if tp.any() and neg.any():
+                    row[kind] = auroc(best[tp], best[neg])
+            out[f"{label}/{name}"] = row
+    return out
+
+
+def _out_of_box(evaluator: CocoEvaluator, tables: dict, thresholds: dict) -> OutOfBox:
+    flags = evaluator.match()
+    ok = passes(_criteria(tables, thresholds))
+    tp = flags.tp & flags.evaluated
+    n = int(ok.sum())
+    right = int((ok & tp).sum())
+    return OutOfBox(n, right / n if n else None, right / int(tp.sum()) if tp.any() else None)
+
+
+def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
+    """FlowVerify+ thresholds tuned on the val splits of every family together (the shipped
+    default, written to ``OUT/default_config.json``) and on each family's alone, each tested on
+    every family's test split."""
+    problems = {f: Problem(t["val"], t["val_tables"]) for f, t in tuning.items()}
+    grids = config.plus_grids()
+    tuned = {"all": coordinate_search(list(problems.values()), grids, Objective("map"))}
+    if len(problems) > 1:
+        for family, problem in problems.items():
+            tuned[family] = coordinate_search([problem], grids, Objective("map"))
+    rows = []
+    for source, found in tuned.items():
+        thr = {k: v for k, v in found["thresholds"].items() if v is not None}
+        for target, t in tuning.items():
+            r = evaluate_criteria(t["test"], _criteria(t["test_tables"], thr))
+            base = t["test"].evaluate()
+            box = _out_of_box(t["test"], t["test_tables"], thr)
+            rows.append(
+                TransferRow(
+                    source, target, r.map, r.max_precision, base.map, base.max_precision, box
+                )
+            )
+    write_json_atomic(
+        out / "default_config.json", _shipped(config, tuned["all"]["thresholds"]), indent=2
     )
+    return Transfer({k: v["thresholds"] for k, v in tuned.items()}, rows)
+
+
+def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
+    """The verify settings file shipped as the default (``verify/weights/default_config.json``)."""
+    weights = sorted(set(config.flow_weights.values()))
+    return {
+        "config": {
+            "thresholds": thresholds,
+            "weights": weights[0] if len(weights) == 1 else None,
+            "refine_top_k": config.refine_top_k,
+        },
+        "made_by": (
+            f"flowverify demo --preset {config.preset}: FlowVerify+ thresholds tuned on the val "
+            f"splits of {' and '.join(config.families)} together (objective mAP, coordinate "
+            "search; OUT/default_config.json, copied here)"
+        ),
+    }
 
 
 def _viewpoint_tradeoff(config, family, bench, test, ev_test, thresholds) -> list[ViewpointRow]:
@@ -224,9 +336,14 @@ def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) 
     """Run every family; write ``summary.json`` and ``report.md`` under ``out``."""
     out, data = Path(out), Path(data)
     t0 = time.perf_counter()
-    families = {family: run_family(config, family, out, data) for family in config.families}
+    families, tuning = {}, {}
+    for family in config.families:
+        families[family], tuning[family] = run_family(config, family, out, data)
+    transfer = _transfer(config, tuning, out)
     wall = time.perf_counter() - t0
-    result = ExperimentResult(config.to_json(), families, wall, peak_memory_mb(), _versions())
+    result = ExperimentResult(
+        config.to_json(), families, transfer, wall, peak_memory_mb(), _versions()
+    )
     write_json_atomic(out / "summary.json", result.to_json(), indent=2)
     write_report(result, out / "report.md")
     return result

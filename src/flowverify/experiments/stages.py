@@ -101,12 +101,16 @@ def verify_split(
     out: Path,
 ) -> Verified:
     """Verify every detection with one matcher (score files reused when fresh)."""
+    from flowverify.match.head import head_for
     from flowverify.verify.registry import verifier_tests
 
-    tests = verifier_tests(matcher)
+    weights = _weights(config, family, matcher)
+    has_head = weights is not None and head_for(weights) is not None
+    tests = tuple(t for t in verifier_tests(matcher) if t != "FSame" or has_head)
     stamp = {
+        "tests": list(tests),
         "matcher": matcher,
-        "weights": _weights(config, family, matcher),
+        "weights": weights,
         "refine_top_k": config.refine_top_k,
         "detections": len(dets),
         "top_k": config.top_k,
@@ -144,7 +148,7 @@ def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:
 def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
     from flowverify.verify.verifier import Verifier, VerifyConfig
 
-    vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)
+    vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)  # scores only
     weights = _weights(config, family, matcher)
     return Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
 

@@ -32,8 +32,11 @@ WEIGHTS = {
     "flowmatchnet-s2": "flowmatchnet_s2.pt",
     "flowmatchnet-s2c": "flowmatchnet_s2c.pt",
 }
-DEFAULT_WEIGHTS = "flowmatchnet-s1"
+DEFAULT_WEIGHTS = "flowmatchnet-s2c"
 MIN_CROP = 8
+HEAD_POINTS = 256  # template points that carry feature products (extras["point_features"])
+FEATURE_CHANNELS = {4: (0, 24), 8: (24, 64), 16: (64, 176)}  # stride -> columns of those
+FEATURE_DIM = 177  # the feature products and the point's confidence
 
 
 @dataclass
@@ -44,6 +47,7 @@ class PreparedTemplate:
     mask: torch.Tensor  # [1 x 1 x 256 x 256]
     template_xy: np.ndarray  # [N x 2] original pixel centres
     net_xy: torch.Tensor  # [N x 2] the same points in the 256-px network frame
+    sample: np.ndarray  # [n] indices of the points that carry feature products (HEAD_POINTS)
 
 
 def _square_transform(h: int, w: int) -> tuple[float, float, float]:
@@ -62,11 +66,29 @@ def _to_network(
     )
 
 
+def _point_features(ft: list, fc: list, grid: torch.Tensor, xy: torch.Tensor, sample) -> np.ndarray:
+    """``extras["point_features"]`` of one template (see :meth:`FlowMatchNet.match_prepared`):
+    ``grid`` the normalised template coordinates of all points, ``xy [N x 2]`` their predicted
+    network-frame crop positions, ``sample`` the points to keep."""
+    idx = torch.from_numpy(sample)
+    tg = grid[:, :, idx]
+    cg = (xy[idx] / SIZE * 2 - 1).view(1, 1, -1, 2)
+    parts = []
+    for t, c in zip(ft, fc, strict=True):
+        a = F.grid_sample(t, tg, align_corners=False, padding_mode="border")[0, :, 0]
+        b = F.grid_sample(c, cg, align_corners=False, padding_mode="zeros")[0, :, 0]
+        parts.append(F.normalize(a, dim=0) * F.normalize(b, dim=0))
+    return torch.cat(parts).t().numpy().astype(np.float32)
+
+
 class FlowMatchNet:
     """Dense correspondences from template pixels to a detection crop (paper Appendix B)."""
 
-    def __init__(self, module: FlowMatchNetModule, threads: int | None = None):
+    def __init__(
+        self, module: FlowMatchNetModule, threads: int | None = None, weights: str = "custom"
+    ):
         self.module = module.eval()
+        self.weights = weights  # the shipped name or the file the weights came from
         if threads:
             torch.set_num_threads(threads)
 
@@ -80,7 +102,7 @@ class FlowMatchNet:
         )
         module = FlowMatchNetModule(FlowMatchConfig(**state["config"]))
         module.load_state_dict(state["model"])
-        return cls(module, threads)
+        return cls(module, threads, str(weights))
 
     def prepare_template(
         self, template_rgb: np.ndarray, template_mask: np.ndarray | None = None
@@ -111,7 +133,8 @@ class FlowMatchNet:
         with torch.inference_mode():
             feats = self.module.encode(normalise(torch.from_numpy(t).permute(2, 0, 1)[None]))
         mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
-        return PreparedTemplate(feats, mask_t, template_xy, net_xy)
+        sample = np.unique(np.linspace(0, len(template_xy) - 1, HEAD_POINTS).round().astype(int))
+        return PreparedTemplate(feats, mask_t, template_xy, net_xy, sample)
 
     def match_prepared(
         self,
@@ -173,14 +196,11 @@ class FlowMatchNet:
                     0, 0, 0
                 ]
                 crop_xy = (xy * scale).numpy().astype(np.float32)
-                result.append(
-                    Matches(
-                        t.template_xy,
-                        crop_xy,
-                        torch.sigmoid(conf).numpy().astype(np.float32),
-                        stride,
-                    )
-                )
+                prob = torch.sigmoid(conf).numpy().astype(np.float32)
+                products = _point_features([f[i : i + 1] for f in ft], fc, grid, xy, t.sample)
+                point_features = np.concatenate([products, prob[t.sample, None]], axis=1)
+                extras = {"point_features": point_features, "sample": t.sample}
+                result.append(Matches(t.template_xy, crop_xy, prob, stride, extras))
         return result
 
     def match(
@@ -192,15 +212,45 @@ class FlowMatchNet:
         ]
 
 
+@dataclass
+class FlowTemplate:
+    """What :class:`FlowMatcher` caches of a template viewpoint: the network's preparation and
+    the template's colours at the points that feed the verification head."""
+
+    net: PreparedTemplate
+    colours: np.ndarray  # [n x 3] (flowverify.match.head.template_colours)
+
+
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
-    :meth:`FlowMatchNet.match_prepared`)."""
+    :meth:`FlowMatchNet.match_prepared`). Every :class:`Matches` carries ``extras``
+    ``point_features``, ``sample``, ``head_inputs`` and, when the weights have a verification
+    head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on
+    the template's object."""
 
     def __init__(self, net: FlowMatchNet, refine_top_k: int | None = None):
+        from flowverify.match.head import head_for
+
         self.net, self.refine_top_k = net, refine_top_k
+        self.head = head_for(net.weights)
 
-    def prepare(self, template: np.ndarray, mask: np.ndarray) -> PreparedTemplate:
-        return self.net.prepare_template(template, mask)
+    def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
+        from flowverify.match.head import template_colours
 
-    def match(self, prepared: list[PreparedTemplate], crop: np.ndarray) -> list[Matches]:
-        return self.net.match_prepared(prepared, crop, refine_top_k=self.refine_top_k)
+        p = self.net.prepare_template(template, mask)
+        rgb, _ = as_rgb(template, "template")
+        return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample))
+
+    def match(self, prepared: list[FlowTemplate], crop: np.ndarray) -> list[Matches]:
+        from flowverify.match.head import head_inputs
+
+        matches = self.net.match_prepared(
+            [p.net for p in prepared], crop, refine_top_k=self.refine_top_k
+        )
+        rgb, _ = as_rgb(crop, "crop")
+        for p, m in zip(prepared, matches, strict=True):
+            x = head_inputs(p.colours, rgb, m)
+            m.extras["head_inputs"] = x
+            if self.head is not None:
+                m.extras["same"] = self.head.point_probabilities(x)
+        return matches

@@ -13,7 +13,7 @@ exception. The tests each matcher feeds, and their default thresholds, are decla
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import cv2
@@ -24,20 +24,27 @@ from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import read_image, read_mask
 from flowverify.verify.crop import CropError, square_crop
-from flowverify.verify.registry import TESTS, matcher_spec, verifier_tests
+from flowverify.verify.registry import TESTS, matcher_spec
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
+
+SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
 
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    """Threshold overrides by test name (pass: strictly above; the defaults are the paper's, in
-    :data:`flowverify.verify.registry.TESTS`) and the methods' settings."""
+    """Threshold overrides by test name (pass: strictly above; ``None`` leaves a test out of the
+    rule; the defaults are the paper's, in :data:`flowverify.verify.registry.TESTS`, where the
+    tests beyond the paper have none) and the methods' settings.
 
-    thresholds: dict[str, float] = field(default_factory=dict)
+    ``VerifyConfig()`` is the paper's rule; :meth:`shipped` (what :class:`Verifier` and the CLI
+    use when given none) the weights and thresholds tuned on the benchmark's val splits."""
+
+    thresholds: dict[str, float | None] = field(default_factory=dict)
     simobj_iou: float = 0.5
     rigidity_method: str = "plain"
     rigidity_threshold_px: float = 2.0  # at 256-px crop resolution
     refine_top_k: int | None = None
+    weights: str | None = None  # FlowMatchNet weights (name or file); None: the matcher's default
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -50,15 +57,49 @@ class VerifyConfig:
             raise InputError(f"unknown rigidity_method {self.rigidity_method!r}: use {METHODS}")
 
     @classmethod
-    def from_dict(cls, overrides: dict) -> VerifyConfig:
+    def from_dict(cls, overrides: dict, base: VerifyConfig | None = None) -> VerifyConfig:
+        """Settings over ``base`` (default: the paper's); thresholds are merged by test."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(overrides) - known)
         if unknown:
             raise InputError(f"unknown verify settings {unknown}; known: {sorted(known)}")
-        return cls(**overrides)
+        base = base or cls()
+        overrides = dict(overrides)
+        if "thresholds" in overrides:
+            if not isinstance(overrides["thresholds"], dict):
+                raise InputError("verify setting 'thresholds' must be an object {test: value}")
+            overrides["thresholds"] = {**base.thresholds, **overrides["thresholds"]}
+        return replace(base, **overrides)
 
-    def threshold(self, test: str) -> float:
-        return float(self.thresholds.get(test, TESTS[test].threshold))
+    @classmethod
+    def shipped(cls) -> VerifyConfig:
+        """The default configuration: weights and thresholds tuned on the benchmark's val splits
+        (``verify/weights/default_config.json``, which names the command that made it)."""
+        from importlib import resources
+
+        from flowverify.formats.atomic import read_json
+
+        path = resources.files("flowverify.verify") / "weights" / SHIPPED_CONFIG
+        return cls.from_dict(read_json(str(path))["config"])
+
+    @classmethod
+    def named(cls, name: str | None) -> VerifyConfig:
+        """``None`` or "default": :meth:`shipped`; "paper": the paper's rule; otherwise a JSON file
+        of settings over the shipped ones."""
+        from flowverify.formats.atomic import read_json
+
+        if name in (None, "default"):
+            return cls.shipped()
+        if name == "paper":
+            return cls()
+        data = read_json(name)
+        if not isinstance(data, dict):
+            raise InputError("a verify config must be a JSON object of settings", name)
+        return cls.from_dict(data, cls.shipped())
+
+    def threshold(self, test: str) -> float | None:
+        value = self.thresholds.get(test, TESTS[test].threshold)
+        return None if value is None else float(value)
 
 
 @dataclass
@@ -129,19 +170,32 @@ class Verifier:
         self,
         objects: dict[int, EnrolledObject],
         matcher: str = "flowmatchnet",
-        config: VerifyConfig = VerifyConfig(),
+        config: VerifyConfig | None = None,
         weights: str | None = None,
         keep_matches: bool = False,
     ):
+        """``config`` None: :meth:`VerifyConfig.shipped`; ``weights`` None: ``config.weights``,
+        else the matcher's default."""
         spec = matcher_spec(matcher)
         if weights is not None and spec.default_weights is None:
             raise InputError(f"the {matcher} matcher takes no weights, got {weights!r}")
+        config = VerifyConfig.shipped() if config is None else config
         self.objects, self.matcher, self.config = objects, matcher, config
         self.keep_matches = keep_matches
-        self.tests = verifier_tests(matcher)
-        self.fed = spec.tests  # the tests scored from the matches
-        self.thresholds = {t: config.threshold(t) for t in self.tests}
-        self.backend = spec.make(config, weights or spec.default_weights)
+        if spec.default_weights is not None:
+            weights = weights or config.weights or spec.default_weights
+        self.backend = spec.make(config, weights)
+        # FSame needs a verification head, which only some weights have
+        has_head = getattr(self.backend, "head", None) is not None
+        self.fed = tuple(t for t in spec.tests if t != "FSame" or has_head)
+        self.tests = ("SimObj", *self.fed)
+        if not has_head and "FSame" in spec.tests and config.threshold("FSame") is not None:
+            raise InputError(
+                f"FSame has a threshold but the weights {weights!r} have no verification head: "
+                "use weights with one (flowmatchnet-s2c) or leave FSame out (null)"
+            )
+        # the pass rule: the tests with a threshold
+        self.thresholds = {t: thr for t in self.tests if (thr := config.threshold(t)) is not None}
         self._cache: dict[int, list] = {}
 
     def _templates(self, cat: int) -> list:
@@ -209,9 +263,8 @@ class Verifier:
                 if reason:
                     notes.append(f"viewpoint {i}: {reason}")
             pairs[i] = (m.template_xy, m.crop_xy)
-        margins = np.array(
-            [[scores[t][i] - self.thresholds[t] for t in self.tests] for i in range(v)]
-        )
+        rule = list(self.thresholds)
+        margins = np.array([[scores[t][i] - self.thresholds[t] for t in rule] for i in range(v)])
         passing = (margins > 0).all(axis=1)
         best = (
             int(np.flatnonzero(passing)[0])
@@ -220,7 +273,7 @@ class Verifier:
         )
         reasons = [
             f"{t} {scores[t][best]:.3f} <= {self.thresholds[t]:g}"
-            for t in self.tests
+            for t in rule
             if scores[t][best] <= self.thresholds[t]
         ]
         if not passing.any() and notes:

@@ -1,0 +1,110 @@
+"""Appearance compared where the flow says it must agree (beyond the paper's five tests).
+
+The paper's FColor compares the colours of the whole masked template with the crop at the
+mapped positions: one global NCC, dominated by the colour layout that look-alikes share (two
+flavours of one product line, two apples). These tests compare *local* appearance along the same
+correspondences, which is where a look-alike differs (text, logos, texture, shape details):
+
+* ``FFeat`` = (mean cosine similarity + 1) / 2 of FlowMatchNet's encoder features of the template
+  at p and of the crop at flow(p) (``Matches.extras["point_features"]``, one stride, on an even
+  subsample of the template points); a point mapped outside the crop counts as 0 similarity.
+* ``FTex`` = (weighted mean local NCC + 1) / 2 of the gray template against the crop warped into
+  the template's frame by the flow: NCC in a Gaussian window, masked (normalised convolution),
+  both images at the coarser of the two resolutions, each pixel weighted by the template's local
+  contrast so that textured parts decide. A flat template gives 0.5 (no evidence).
+
+* ``FSame`` = the mean over the sampled points of the verification head's probability that the
+  point landed on the template's object (:mod:`flowverify.match.head`, ``extras["same"]``).
+
+All scores lie in [0, 1]; higher passes. ``ffeat``, ``ftex`` and ``fsame`` are the registry's
+score functions (:mod:`flowverify.verify.registry`).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from flowverify.geometry import inside
+from flowverify.verify.flow_tests import _sample
+
+FEATURE_STRIDE = 8  # the encoder level FFeat reads (chosen on val: benchmarks/verify_diagnose.py)
+NCC_WINDOW = 2.5  # Gaussian window sigma in pixels of the coarser image
+MIN_CONTRAST = 2.0  # grey levels: template texture below this carries no evidence
+
+
+def feature_score(point_features: np.ndarray, stride: int = FEATURE_STRIDE) -> float:
+    """FFeat from ``Matches.extras["point_features"]``."""
+    from flowverify.match.api import FEATURE_CHANNELS
+
+    if len(point_features) == 0:
+        return 0.0
+    lo, hi = FEATURE_CHANNELS[stride]
+    sim = point_features[:, lo:hi].sum(1)
+    return float(np.clip((sim.mean() + 1) / 2, 0.0, 1.0))
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    return img.astype(np.float32)
+
+
+def _scale(template_xy: np.ndarray, crop_xy: np.ndarray) -> float:
+    """Crop pixels per template pixel along the flow (square root of the ratio of spreads)."""
+    st = np.sqrt(max(np.linalg.det(np.cov(template_xy.T)), 1e-9))
+    sc = np.sqrt(max(np.linalg.det(np.cov(crop_xy.T)), 1e-9))
+    return float(np.sqrt(sc / st))
+
+
+def texture_score(
+    template: np.ndarray, crop: np.ndarray, template_xy: np.ndarray, crop_xy: np.ndarray
+) -> float:
+    h, w = template.shape[:2]
+    ok = inside(crop_xy, (0, 0, crop.shape[1], crop.shape[0]))
+    if ok.sum() < 16:
+        return 0.0
+    k = _scale(template_xy[ok], crop_xy[ok])
+    cols = np.clip(template_xy[:, 0].astype(int), 0, w - 1)
+    rows = np.clip(template_xy[:, 1].astype(int), 0, h - 1)
+    t = _gray(template)
+    if k < 1:  # the crop is coarser: bring the template to its resolution
+        t = cv2.GaussianBlur(t, (0, 0), 0.5 * np.sqrt(1 / k**2 - 1))
+    mask = np.zeros((h, w), np.float32)
+    warped = np.zeros((h, w), np.float32)
+    mask[rows[ok], cols[ok]] = 1.0
+    warped[rows[ok], cols[ok]] = _sample(_gray(crop)[..., None], crop_xy[ok])[:, 0]
+    sigma = NCC_WINDOW * max(1.0, 1.0 / k)
+
+    def blur(x):
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+
+    m = blur(mask)
+    valid = (mask > 0) & (m > 0.5)
+    if valid.sum() < 16:
+        return 0.0
+    den = np.maximum(m, 1e-6)
+    mt, mw = blur(mask * t) / den, blur(mask * warped) / den
+    vt = np.maximum(blur(mask * t * t) / den - mt**2, 0)
+    vw = np.maximum(blur(mask * warped * warped) / den - mw**2, 0)
+    cov = blur(mask * t * warped) / den - mt * mw
+    ncc = cov / np.sqrt(vt * vw + MIN_CONTRAST**4)
+    weight = np.sqrt(vt)[valid]
+    weight = np.where(weight > MIN_CONTRAST, weight, 0.0)
+    if weight.sum() < 1e-6:
+        return 0.5
+    return float(np.clip((np.dot(ncc[valid], weight) / weight.sum() + 1) / 2, 0.0, 1.0))
+
+
+def ffeat(template, crop, matches, box_in_crop, config) -> float:
+    return feature_score(matches.extras.get("point_features", np.zeros((0, 177))))
+
+
+def ftex(template, crop, matches, box_in_crop, config) -> float:
+    return texture_score(template, crop, matches.template_xy, matches.crop_xy)
+
+
+def fsame(template, crop, matches, box_in_crop, config) -> float:
+    same = matches.extras.get("same")
+    if same is None:
+        raise ValueError("FSame needs a matcher with a verification head")
+    return float(same.mean()) if len(same) else 0.0

@@ -934,6 +934,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
     p.add_argument("dir")
     p.set_defaults(func=cmd_bench_stats)
+    from flowverify.serve.cli import add_parser as add_serve_parser
+
+    add_serve_parser(sub)
     return parser
 
 

@@ -7,9 +7,9 @@ wait), so latency stays bounded under overload. Bodies are counted as they arriv
 ``max_body_bytes``, whatever ``Content-Length`` claims), images are checked for their pixel count
 before they are decoded. Every refusal is a 4xx (or 503) with ``{"error", "message"}``; an
 unexpected exception is a 500 with the same shape and a logged traceback, and the worker lives on.
-"""
 
-from __future__ import annotations
+No ``from __future__ import annotations`` here: FastAPI reads the routes' annotations at run time.
+"""
 
 import asyncio
 import hmac

@@ -177,6 +177,8 @@ BAD = [
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, bbox=[0, 0, 1e9, 1e9]))}, 422, "box_too_large"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, category_id=77))}, 422, "unknown_object"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, category_id=True))}, 422, "invalid_detections"),
+    ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, category_id=10**30))}, 422, "invalid_detections"),  # was an OverflowError
+    ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": {"detections": "[" * 100_000}}, 422, "invalid_json"),  # too deep
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": {"detections": "{}"}}, 422, "invalid_detections"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(*[BOX] * 101)}, 413, "too_many_boxes"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}}, 422, "missing_field"),
@@ -186,6 +188,7 @@ BAD = [
     ("POST", "/v1/objects", lambda w: {"files": {"photos": _scene(w)}, "data": {"name": "a\x07b"}}, 422, "invalid_name"),
     ("POST", "/v1/objects", lambda w: {"files": {"photos": _scene(w)}, "data": {"name": " "}}, 422, "invalid_name"),
     ("POST", "/v1/objects", lambda w: {"files": {"photos": b"GIF89a"}, "data": {"name": "x"}}, 415, "not_an_image"),
+    ("POST", "/v1/objects", lambda w: {"files": {"photos": png(np.zeros((3, 90, 3), np.uint8))}, "data": {"name": "x"}}, 422, "photo_too_small"),  # found by schemathesis: GrabCut raised
     ("POST", "/v1/objects", lambda w: {"files": {"photos": _scene(w)}, "data": {"name": "x", "category_id": "1.5"}}, 422, "invalid_parameter"),
     ("POST", "/v1/objects", lambda w: {"files": {"photos": _scene(w)}, "data": {"name": "x", "category_id": "2"}}, 409, "conflict"),
     ("POST", "/v1/objects", lambda w: {"files": {"photos": _scene(w), "masks": _bomb()}, "data": {"name": "x"}}, 413, "too_many_pixels"),

@@ -47,6 +47,7 @@ from flowverify.verify.verifier import (
 )
 
 MAX_TEMPLATE_SIDE = 1024  # enrolment photos are scaled down to this longer side first
+MIN_PHOTO_SIDE = 32  # as the detector's smallest image
 MAX_NAME = 100
 SUBSET_VERIFIERS = 4  # distinct ``viewpoints`` values kept encoded
 
@@ -248,6 +249,13 @@ class Engine:
     def _photo(self, i: int, data: bytes, mask_data: bytes | None):
         what = f"photo {i}"
         img = decode_rgba(data, self.settings.max_pixels, what)
+        if min(img.shape[:2]) < MIN_PHOTO_SIDE:  # GrabCut fails on tinier photos
+            raise ApiError(
+                422,
+                "photo_too_small",
+                f"{what} is {img.shape[1]} x {img.shape[0]} px; "
+                f"at least {MIN_PHOTO_SIDE} px on each side needed",
+            )
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGBA)
         given = None
@@ -301,6 +309,8 @@ class Engine:
             dets = detections_from_records(records, "detections")
         except InputError as exc:
             raise ApiError(422, "invalid_detections", str(exc)) from None
+        except OverflowError:  # an id beyond int64, which the records' arrays hold
+            raise ApiError(422, "invalid_detections", "a category_id is out of range") from None
         h, w = shape
         out = []
         for i, (cat, (x, y, bw, bh), s) in enumerate(

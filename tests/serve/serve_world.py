@@ -92,7 +92,7 @@ class Server:
                     return self
             except httpx.TransportError:
                 pass
-            time.sleep(0.25)
+            time.sleep(0.5)
         self.stop()
         pytest.fail(f"server not ready after {timeout} s:\n{self.log.read_text()[-3000:]}")
 

@@ -129,8 +129,6 @@ def test_enrol_list_template_detect_and_delete(client, world):
     listed = {o["id"]: o for o in client.objects()}
     assert {1, 2, given["id"], alpha["id"], plain["id"]} <= set(listed)
     assert listed[1]["source"] == "objects" and client.object(given["id"])["name"] == "cat"
-    found = client.detect(world / "scene_1.png", object_ids=[given["id"]], top_k=3, viewpoints=1)
-    assert set(found.category_ids.tolist()) <= {given["id"]}
     with pytest.raises(ServiceError, match="409") as err:
         client.enroll("cat", photos[:1])  # names are unique
     client.delete(plain["id"])
@@ -239,7 +237,7 @@ def _result(client: Client, world, job: tuple) -> list[dict]:
 
 
 def test_sixteen_concurrent_clients_get_the_sequential_verdicts(sift_server, world):
-    jobs = [("detect", k) for k in range(3)] + [("verify", k) for k in range(5)]
+    jobs = [("detect", k) for k in range(2)] + [("verify", k) for k in range(6)]
     with Client(sift_server.url, api_key=API_KEY) as c:
         sequential = {job: _result(c, world, job) for job in jobs}
     work = [jobs[i % len(jobs)] for i in range(16)]

@@ -10,7 +10,9 @@ The benchmark folder comes from ``flowverify bench generate --family synthetic -
 (or ``flowverify demo``). The Python API is ``Detector.detect`` then ``Verifier.verify`` on the
 RGB array; the service is ``flowverify.client.Client.detect`` on the same array (PNG encoding,
 HTTP, decoding and JSON included), against one ``flowverify serve`` worker with the same
-settings. The overhead is (service p50 - API p50) / API p50 at one client. The memory phase runs
+settings. At one client the two alternate image by image (both see the same load); the overhead
+is (service p50 - API p50) / API p50, and, less sensitive to a busy machine, the client's wall
+time minus the server's detect and verify time. The memory phase runs
 a second server with SIFTVerify and sends ``/v1/verify`` with one box (cheap, so that 1,000
 requests take a minute, through the same decode, queue, inference thread and response path).
 """
@@ -127,19 +129,27 @@ def main() -> None:
         return subsets.verify(rgb, dets)
 
     api(images[0])  # warm-up
-    lat = []
-    t0 = time.perf_counter()
-    for k in range(args.requests):
-        t = time.perf_counter()
-        api(images[k % len(images)])
-        lat.append(time.perf_counter() - t)
-    rows = [_row("Python API", 1, lat, time.perf_counter() - t0, 0)]
-
     proc, url = _serve(objects_file, args.matcher, args.threads, tmp / "serve.log")
+    rows, overhead_ms = [], []
     try:
         with Client(url) as c:
             c.detect(images[0], **ask)  # warm-up (encodes the viewpoint subset once)
-        for clients in (1, 4, 16):
+            # one client: the API and the service on the same image in turn, so that both
+            # see the same load on the machine
+            api_lat, served, t_api, t_served = [], [], 0.0, 0.0
+            for k in range(args.requests):
+                t = time.perf_counter()
+                api(images[k % len(images)])
+                api_lat.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                dets = c.detect(images[k % len(images)], **ask)
+                served.append(time.perf_counter() - t)
+                t_api, t_served = t_api + api_lat[-1], t_served + served[-1]
+                compute = dets.timings["detect_ms"] + dets.timings["verify_ms"]
+                overhead_ms.append(served[-1] * 1e3 - compute)
+        rows.append(_row("Python API", 1, api_lat, t_api, 0))
+        rows.append(_row("service", 1, served, t_served, 0))
+        for clients in (4, 16):
             n = args.requests * (2 if clients == 16 else 1)
 
             def call(k):
@@ -200,12 +210,18 @@ def main() -> None:
     print(
         f"service overhead at 1 client: {overhead * 100:+.1f} % of the API's p50 ({api_p50:.0f} ms)"
     )
+    wire = float(np.median(overhead_ms))
+    print(
+        f"time outside the models per request (client wall - server detect and verify): "
+        f"median {wire:.0f} ms = {wire / api_p50 * 100:.1f} % of the API's p50"
+    )
     print(
         f"server RSS after 10 requests {memory[10]:.0f} MB, after {args.memory_requests} "
         f"{memory[args.memory_requests]:.0f} MB ({memory['seconds']:.0f} s, /v1/verify, SIFTVerify)"
     )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "memory_mb": memory}, indent=1))
+        out = {"rows": rows, "memory_mb": memory, "outside_models_ms": overhead_ms}
+        Path(args.json).write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

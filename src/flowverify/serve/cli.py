@@ -22,7 +22,12 @@ def add_parser(sub) -> None:
     p.add_argument("--matcher", choices=("flowmatchnet", "sift", "xfeat"), default="flowmatchnet")
     p.add_argument("--config", help="JSON of verify settings over the library's defaults")
     p.add_argument("--weights", default="detector-s1", help="detector weights name or file")
-    p.add_argument("--threads", type=int, default=None, help="torch threads per worker")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads per worker (default: cores / workers)",
+    )
     p.add_argument("--queue-size", type=int, default=16, help="requests per worker before 503")
     p.add_argument("--max-body-mb", type=float, default=20.0)
     p.add_argument("--max-pixels", type=int, default=25_000_000, help="per decoded image")
@@ -52,7 +57,7 @@ def settings_from_args(args: argparse.Namespace):
         matcher=args.matcher,
         verify_config=read_json(args.config) if args.config else {},
         weights=args.weights,
-        threads=args.threads,
+        threads=args.threads or max(1, (os.cpu_count() or 1) // args.workers),
         queue_size=args.queue_size,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
         max_pixels=args.max_pixels,

@@ -55,7 +55,7 @@ def _png(image: ImageLike) -> tuple[bytes, str]:
     if arr.ndim == 3:
         order = cv2.COLOR_RGBA2BGRA if arr.shape[2] == 4 else cv2.COLOR_RGB2BGR
         arr = cv2.cvtColor(arr, order)
-    ok, buf = cv2.imencode(".png", arr)
+    ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 1])  # lossless, fast
     if not ok:
         raise InputError("the image could not be encoded as PNG")
     return buf.tobytes(), "image/png"

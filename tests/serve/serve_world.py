@@ -1,4 +1,7 @@
-"""Helpers of the service tests: photo objects, scenes, and real server processes.
+"""Helpers and fixtures of the service tests: photo objects, scenes, real server processes.
+
+Not a conftest.py: a second module named ``conftest`` would shadow tests/conftest.py for the
+tests that import from it. Test modules import the fixtures they use from here.
 
 Servers are ``python -m flowverify serve`` processes on 127.0.0.1 and a free port, stopped by
 the fixture that started them; their log is printed when a test fails to start one.
@@ -6,6 +9,7 @@ the fixture that started them; their log is printed when a test fails to start o
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -116,3 +120,52 @@ def running(args: list[str], log: Path, env: dict | None = None):
         yield server.wait_ready()
     finally:
         server.stop()
+
+
+@pytest.fixture(scope="session")
+def world(tmp_path_factory) -> Path:
+    """``objects.json`` with two objects of three views (ids 1, 2) and scenes ``scene_*.png``."""
+    root = tmp_path_factory.mktemp("serve_world")
+    entries = []
+    for cat, photo in ((1, "astronaut"), (2, "coffee")):
+        files, masks = [], []
+        for v, angle in enumerate((-15, 0, 15)):
+            img, mask = object_photo(photo, angle)
+            cv2.imwrite(str(root / f"{photo}_{v}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(root / f"{photo}_{v}_mask.png"), mask.astype(np.uint8) * 255)
+            files.append(f"{photo}_{v}.png")
+            masks.append(f"{photo}_{v}_mask.png")
+        entries.append(
+            {
+                "category_id": cat,
+                "category_name": photo,
+                "image_files": files,
+                "mask_files": masks,
+                "vp_names": ["a", "b", "c"],
+            }
+        )
+    (root / "objects.json").write_text(json.dumps(entries))
+    layouts = [("astronaut", 5, (150, 90)), ("coffee", -5, (60, 120)), ("astronaut", 10, (230, 40))]
+    for k, (photo, angle, at) in enumerate(layouts):
+        cv2.imwrite(
+            str(root / f"scene_{k}.png"), cv2.cvtColor(scene(photo, angle, at), cv2.COLOR_RGB2BGR)
+        )
+    return root
+
+
+@pytest.fixture(scope="module")
+def sift_server(world, tmp_path_factory):
+    """SIFTVerify (fast, deterministic) with a store, an API key and small limits."""
+    tmp = tmp_path_factory.mktemp("sift_server")
+    args = [
+        "--objects", str(world / "objects.json"),
+        "--store", str(tmp / "store"),
+        "--matcher", "sift",
+        "--api-key", API_KEY,
+        "--max-body-mb", "2",
+        "--max-pixels", "1000000",
+        "--max-photos", "4",
+        "--threads", "2",
+    ]  # fmt: skip
+    with running(args, tmp / "server.log") as server:
+        yield server

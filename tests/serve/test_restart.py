@@ -10,9 +10,12 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import serve_world
 from serve_world import object_photo, running, scene
 
 from flowverify.client import Client, ServiceError, ServiceUnavailable
+
+world = serve_world.world  # the fixture, for pytest
 
 
 def test_objects_survive_restart_and_kill_9_and_a_full_queue_says_503(world, tmp_path):

@@ -13,11 +13,13 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+import serve_world
 from serve_world import API_KEY, object_photo, png
 
 from flowverify.client import Client, ServiceError
 from flowverify.formats.coco import Detections
 
+world, sift_server = serve_world.world, serve_world.sift_server  # fixtures, for pytest
 AUTH = {"Authorization": f"Bearer {API_KEY}"}
 TRUE_BOX = [150.0, 90.0, 130.0, 130.0]  # where scene_0 has the astronaut (object 1)
 BOXES = [
@@ -57,12 +59,19 @@ def test_health_readiness_docs_and_schema(sift_server):
 
 
 def test_detect_returns_what_the_python_api_returns(client, local, world):
+    import torch
+
     from flowverify.verify.rerank import rerank_scores
     from flowverify.verify.verifier import read_image
 
     detector, verifier = local
     image = read_image(world / "scene_0.png")
-    mine = detector.detect(image)[:5]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # as the server's --threads 2: the same float sums, the same boxes
+    try:
+        mine = detector.detect(image)[:5]
+    finally:
+        torch.set_num_threads(threads)
     verdicts = verifier.verify(image, mine)
     remote = client.detect(world / "scene_0.png", top_k=5)  # the file's bytes
     assert isinstance(remote, Detections) and len(remote) == len(mine) == 5

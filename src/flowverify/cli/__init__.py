@@ -14,7 +14,7 @@ import sys
 from flowverify.errors import InputError
 
 EXIT_BAD_INPUT = 2
-GROUPS = ("evaluate", "verify", "certify", "match", "detect", "experiments", "bench")
+GROUPS = ("evaluate", "verify", "certify", "match", "detect", "experiments", "bench", "serve")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,12 +20,21 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError("cannot read image", str(path))
+    return rgb_from_decoded(img)
+
+
+def rgb_from_decoded(img: np.ndarray) -> np.ndarray:
+    """RGB ``uint8`` from what OpenCV decoded with ``IMREAD_UNCHANGED`` (gray, BGR or BGRA, of
+    any depth): gray repeated to three channels, alpha dropped, deeper than 8 bit scaled by its
+    maximum. The one conversion of :func:`read_image` and of the service's uploads."""
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     elif img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    else:
+    elif img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    else:  # gray with alpha, as some decoders give it
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., 0]), cv2.COLOR_GRAY2RGB)
     if img.dtype != np.uint8:
         img = (img / max(1, img.max()) * 255).astype(np.uint8)
     return img

@@ -1,9 +1,9 @@
 """Uploaded bytes to the library's image array, refusing bombs before they are decoded.
 
 The header is read with Pillow (width and height, no pixel data); only when ``w * h`` is within
-the limit are the bytes decoded, by OpenCV, with the conversions of
-:func:`flowverify.verify.verifier.read_image` (so an upload gives the same array as reading the
-same file from disk, and the same detections).
+the limit are the bytes decoded, by OpenCV, and converted by
+:func:`flowverify.io.rgb_from_decoded`, the conversion of :func:`flowverify.io.read_image` (so an
+upload gives the same array as reading the same file from disk, and the same detections).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import warnings
 import cv2
 import numpy as np
 
+from flowverify.io import rgb_from_decoded
 from flowverify.serve.errors import ApiError
 
 FORMATS = ("PNG", "JPEG", "BMP", "TIFF", "WEBP", "PPM")
@@ -42,15 +43,26 @@ def image_size(data: bytes, what: str = "image") -> tuple[int, int, str]:
 
 
 def decode_image(data: bytes, max_pixels: int, what: str = "image") -> np.ndarray:
-    """RGB ``uint8 [H x W x 3]``; grayscale repeated, alpha dropped, 16 bit scaled as read_image."""
-    rgba = decode_rgba(data, max_pixels, what)
-    if rgba.ndim == 2:
-        return cv2.cvtColor(rgba, cv2.COLOR_GRAY2RGB)
-    return np.ascontiguousarray(rgba[..., :3])
+    """RGB ``uint8 [H x W x 3]``, as :func:`flowverify.io.read_image` reads the same file."""
+    return rgb_from_decoded(_decode(data, max_pixels, what))
 
 
 def decode_rgba(data: bytes, max_pixels: int, what: str = "image") -> np.ndarray:
-    """The decoded image, RGB(A) channel order kept as sent: ``[H x W]`` gray, or 3 or 4 channels."""
+    """RGB ``uint8 [H x W x 3]`` as :func:`decode_image`, or RGBA ``[H x W x 4]`` when the image
+    has an alpha channel (scaled to 8 bit by its type's range)."""
+    img = _decode(data, max_pixels, what)
+    rgb = rgb_from_decoded(img)
+    if img.ndim == 2 or img.shape[2] not in (2, 4):
+        return rgb
+    alpha = img[..., -1]
+    if alpha.dtype != np.uint8:
+        top = np.iinfo(alpha.dtype).max if alpha.dtype.kind in "ui" else max(1.0, alpha.max())
+        alpha = (alpha.astype(np.float64) / top * 255).astype(np.uint8)
+    return np.dstack([rgb, alpha])
+
+
+def _decode(data: bytes, max_pixels: int, what: str) -> np.ndarray:
+    """OpenCV's array of the bytes (``IMREAD_UNCHANGED``), once the header is within the limit."""
     w, h, fmt = image_size(data, what)
     if w * h > max_pixels:
         raise ApiError(
@@ -61,20 +73,6 @@ def decode_rgba(data: bytes, max_pixels: int, what: str = "image") -> np.ndarray
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0 or img.shape[0] * img.shape[1] > max_pixels:
         raise ApiError(400, "corrupt_image", f"{what}: the {fmt} data cannot be decoded")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
-    elif img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    elif img.ndim == 3:
-        img = img[..., 0]
-    if img.dtype != np.uint8:  # as read_image: colour scaled by its maximum
-        colour = img if img.ndim == 2 else img[..., :3]
-        scaled = (colour / max(1, colour.max()) * 255).astype(np.uint8)
-        if img.ndim == 3 and img.shape[2] == 4:
-            alpha = img[..., 3].astype(np.float64)
-            top = np.iinfo(img.dtype).max if img.dtype.kind in "ui" else max(1.0, alpha.max())
-            scaled = np.dstack([scaled, (alpha / top * 255).astype(np.uint8)])
-        img = scaled
     return img
 
 

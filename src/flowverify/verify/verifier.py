@@ -12,6 +12,7 @@ exception. The tests each matcher feeds, and their default thresholds, are decla
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -211,6 +212,21 @@ class Verifier:
         for cat in category_ids:
             if cat in self.objects:
                 self._templates(int(cat))
+
+    def subset(self, viewpoints: int | None) -> Verifier:
+        """This verifier on ``viewpoints`` equally spaced viewpoints of each object (as
+        ``load_objects(..., viewpoints)`` picks them), sharing its matcher (the weights are
+        loaded once) and the templates it has prepared."""
+        sub = copy.copy(self)
+        sub.objects, sub._cache = {}, {}
+        for cat, obj in self.objects.items():
+            idx = viewpoint_subset(len(obj.images), viewpoints)
+            sub.objects[cat] = EnrolledObject(
+                cat, obj.name, [obj.images[i] for i in idx], [obj.masks[i] for i in idx]
+            )
+            if cat in self._cache:
+                sub._cache[cat] = [self._cache[cat][i] for i in idx]
+        return sub
 
     def verify(self, image: np.ndarray, detections: Detections) -> list[Verdict]:
         """Verify the detections of one image (RGB ``uint8``); one verdict per detection."""

@@ -37,7 +37,8 @@ from flowverify.client import Client, ServiceError
 from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
-from flowverify.verify.verifier import Verifier, load_objects, read_image
+from flowverify.io import read_image
+from flowverify.verify.verifier import Verifier, load_objects
 
 
 def _free_port() -> int:
@@ -125,8 +126,8 @@ def main() -> None:
     subsets.prepare(objects)
 
     def api(rgb):
-        dets = detector.detect(rgb)[: args.top_k]
-        return subsets.verify(rgb, dets)
+        dets = detector.detect(rgb)
+        return subsets.verify(rgb, dets.select(np.arange(min(args.top_k, len(dets)))))
 
     api(images[0])  # warm-up
     proc, url = _serve(objects_file, args.matcher, args.threads, tmp / "serve.log")
@@ -142,10 +143,10 @@ def main() -> None:
                 api(images[k % len(images)])
                 api_lat.append(time.perf_counter() - t)
                 t = time.perf_counter()
-                dets = c.detect(images[k % len(images)], **ask)
+                timings = c.detect_result(images[k % len(images)], **ask).timings
                 served.append(time.perf_counter() - t)
                 t_api, t_served = t_api + api_lat[-1], t_served + served[-1]
-                compute = dets.timings["detect_ms"] + dets.timings["verify_ms"]
+                compute = timings["detect_ms"] + timings["verify_ms"]
                 overhead_ms.append(served[-1] * 1e3 - compute)
         rows.append(_row("Python API", 1, api_lat, t_api, 0))
         rows.append(_row("service", 1, served, t_served, 0))

@@ -3,6 +3,7 @@
 >>> from flowverify.client import Client
 >>> dets = Client("http://127.0.0.1:8000").detect(image_rgb)   # flowverify.formats.coco.Detections
 >>> dets.boxes_xywh, dets.scores, [r["passed"] for r in dets.records]
+>>> served = client.detect_result(image_rgb)   # ServiceResult: .detections, .timings (ms), .matcher
 
 Images are sent as PNG (lossless: the server sees the same pixels as ``image_rgb``), or as the
 bytes of a file when given a path or ``bytes``. A refused request raises :class:`ServiceError`
@@ -14,14 +15,26 @@ handles it here too); ``503`` raises :class:`ServiceUnavailable` with the server
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from flowverify.errors import InputError
-from flowverify.formats.coco import Detections, detections_from_records
+from flowverify.formats.coco import Detections
 
 ImageLike = np.ndarray | bytes | str | os.PathLike
+
+
+@dataclass
+class ServiceResult:
+    """A ``/v1/detect`` or ``/v1/verify`` answer: the detections (their records carry the
+    verdicts), the server's time per stage in ms (``decode_ms``, ``detect_ms``, ``verify_ms``,
+    ``queue_ms``, ``total_ms``) and the matcher that verified them."""
+
+    detections: Detections
+    timings: dict[str, float]
+    matcher: str
 
 
 class ServiceError(InputError):
@@ -92,13 +105,30 @@ class Client:
             raise ServiceUnavailable(503, code, message, retry)
         raise ServiceError(response.status_code, code, message)
 
-    def _detections(self, body: dict, image_id) -> Detections:
+    @staticmethod
+    def _result(body: dict, image_id) -> ServiceResult:
         records = [dict(r, image_id=image_id) for r in body["detections"]]
-        dets = detections_from_records(records, "<service>")
-        dets.timings = body["timings"]  # per stage, ms
-        return dets
+        dets = Detections.from_records(records, "<service>")
+        return ServiceResult(dets, body["timings"], body["matcher"])
 
-    def detect(
+    def detect(self, image: ImageLike, *args, **options) -> Detections:
+        """Detections of the enrolled objects, verified unless ``verify=False``, best first;
+        each record also carries ``passed``, ``detector_score``, ``best_viewpoint``, ``scores``
+        and ``failed_tests`` (see flowverify.serve.engine). The arguments (``object_ids``,
+        ``top_k``, ``verify``, ``viewpoints``, ``image_id``) are :meth:`detect_result`'s, which
+        also gives the server's timings."""
+        return self.detect_result(image, *args, **options).detections
+
+    def verify(
+        self, image: ImageLike, detections: list[dict] | Detections, *args, **options
+    ) -> Detections:
+        """Verdicts on your own boxes (``{bbox [x, y, w, h], category_id, score}`` records, or
+        Detections), in the order the service ranks them (passing first). The arguments
+        (``viewpoints``, ``image_id``) are :meth:`verify_result`'s, which also gives the
+        server's timings."""
+        return self.verify_result(image, detections, *args, **options).detections
+
+    def detect_result(
         self,
         image: ImageLike,
         object_ids: list[int] | None = None,
@@ -106,10 +136,10 @@ class Client:
         verify: bool = True,
         viewpoints: int | None = None,
         image_id: int | str = 0,
-    ) -> Detections:
-        """Detections of the enrolled objects, verified unless ``verify=False``, best first;
-        each record also carries ``passed``, ``detector_score``, ``best_viewpoint``, ``scores``
-        and ``failed_tests`` (see flowverify.serve.engine)."""
+    ) -> ServiceResult:
+        """``/v1/detect``: the detections of :meth:`detect` and the server's timings;
+        ``object_ids`` (default all enrolled), ``top_k`` (the server's default 10), ``verify``,
+        ``viewpoints`` (equally spaced, default all) and the ``image_id`` the records get."""
         params: dict = {"verify": str(bool(verify)).lower()}
         if object_ids is not None:
             params["object_ids"] = [int(i) for i in object_ids]
@@ -123,17 +153,17 @@ class Client:
                 "/v1/detect", params=params, content=data, headers={"Content-Type": ctype}
             )
         )
-        return self._detections(r.json(), image_id)
+        return self._result(r.json(), image_id)
 
-    def verify(
+    def verify_result(
         self,
         image: ImageLike,
         detections: list[dict] | Detections,
         viewpoints: int | None = None,
         image_id: int | str = 0,
-    ) -> Detections:
-        """Verdicts on your own boxes (``{bbox [x, y, w, h], category_id, score}`` records, or
-        Detections), in the order the service ranks them (passing first)."""
+    ) -> ServiceResult:
+        """``/v1/verify``: the detections of :meth:`verify` and the server's timings;
+        ``viewpoints`` (equally spaced, default all) and the ``image_id`` the records get."""
         import json
 
         if isinstance(detections, Detections):
@@ -157,7 +187,7 @@ class Client:
                 data={"detections": json.dumps(boxes)},
             )
         )
-        return self._detections(r.json(), image_id)
+        return self._result(r.json(), image_id)
 
     def enroll(
         self,

@@ -61,23 +61,25 @@ def test_health_readiness_docs_and_schema(sift_server):
 def test_detect_returns_what_the_python_api_returns(client, local, world):
     import torch
 
+    from flowverify.io import read_image
     from flowverify.verify.rerank import rerank_scores
-    from flowverify.verify.verifier import read_image
 
     detector, verifier = local
     image = read_image(world / "scene_0.png")
     threads = torch.get_num_threads()
     torch.set_num_threads(2)  # as the server's --threads 2: the same float sums, the same boxes
     try:
-        mine = detector.detect(image)[:5]
+        mine = detector.detect(image).select(np.arange(5))
     finally:
         torch.set_num_threads(threads)
     verdicts = verifier.verify(image, mine)
-    remote = client.detect(world / "scene_0.png", top_k=5)  # the file's bytes
+    served = client.detect_result(world / "scene_0.png", top_k=5)  # the file's bytes
+    remote = served.detections
     assert isinstance(remote, Detections) and len(remote) == len(mine) == 5
+    assert served.matcher == "sift" and served.timings["detect_ms"] > 0
     by_rank = {r["id"]: r for r in remote.records}
-    ranked = rerank_scores(np.array([d["score"] for d in mine]), [v.passed for v in verdicts])
-    for i, (d, v) in enumerate(zip(mine, verdicts, strict=True)):
+    ranked = rerank_scores(mine.scores, np.array([v.passed for v in verdicts]))
+    for i, (d, v) in enumerate(zip(mine.records, verdicts, strict=True)):
         r = by_rank[i]
         assert (r["bbox"], r["detector_score"], r["category_id"]) == (
             d["bbox"],
@@ -101,15 +103,15 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
     assert t["total_ms"] >= t["detect_ms"] + t["verify_ms"] and t["queue_ms"] >= 0
     # detector only
     plain = client.detect(image, top_k=5, verify=False)
-    assert [r["bbox"] for r in plain.records] == [d["bbox"] for d in mine]
+    assert [r["bbox"] for r in plain.records] == [d["bbox"] for d in mine.records]
     assert all(r["passed"] is None for r in plain.records)
 
 
 def test_verify_gives_the_python_apis_verdicts_on_callers_boxes(client, local, world):
-    from flowverify.verify.verifier import read_image
+    from flowverify.io import read_image
 
     image = read_image(world / "scene_0.png")
-    mine = local[1].verify(image, BOXES)
+    mine = local[1].verify(image, Detections.from_records([dict(b, image_id=0) for b in BOXES]))
     remote = sorted(client.verify(image, BOXES).records, key=lambda r: r["id"])
     assert [r["passed"] for r in remote] == [v.passed for v in mine] == [True, False, False]
     assert [r["scores"] for r in remote] == [v.scores for v in mine]

@@ -15,11 +15,11 @@ import pytest
 from serve_world import object_photo, png
 
 from flowverify.errors import InputError
+from flowverify.io import read_image
 from flowverify.serve import images
 from flowverify.serve.errors import ApiError
 from flowverify.serve.images import decode_image
 from flowverify.serve.store import ObjectStore
-from flowverify.verify.verifier import read_image
 
 
 def _photos(n: int = 2):

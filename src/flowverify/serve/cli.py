@@ -11,6 +11,8 @@ from flowverify.errors import InputError
 
 def add_parser(sub) -> None:
     """Register ``serve`` on the ``flowverify`` subcommands."""
+    from flowverify.verify.registry import MATCHERS
+
     p = sub.add_parser(
         "serve", help="the detector and verifier as an HTTP service (FastAPI + uvicorn)"
     )
@@ -19,8 +21,14 @@ def add_parser(sub) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--workers", type=int, default=1, help="processes, each with its own models")
-    p.add_argument("--matcher", choices=("flowmatchnet", "sift", "xfeat"), default="flowmatchnet")
-    p.add_argument("--config", help="JSON of verify settings over the library's defaults")
+    p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="verify settings as in 'verify --config': default (the shipped config), paper, "
+        "or a JSON file of settings over the shipped ones",
+    )
+    p.add_argument("--verify-weights", help="FlowMatchNet weights: a shipped name or a file")
     p.add_argument("--weights", default="detector-s1", help="detector weights name or file")
     p.add_argument(
         "--threads",
@@ -44,18 +52,23 @@ def add_parser(sub) -> None:
 
 def settings_from_args(args: argparse.Namespace):
     """The :class:`ServeSettings` of the parsed arguments; the objects list is checked now."""
-    from flowverify.formats.atomic import read_json
+    from dataclasses import asdict
+
     from flowverify.formats.templates import load_templates
     from flowverify.serve.settings import ServeSettings, api_keys_from_env
+    from flowverify.verify.verifier import VerifyConfig
 
     load_templates(args.objects)  # a bad list stops here, with exit status 2, not in a worker
     if args.workers < 1:
         raise InputError("--workers must be at least 1")
+    config = VerifyConfig.named(args.config)  # a bad file or key stops here too
+    if args.verify_weights:
+        config = VerifyConfig.from_dict({"weights": args.verify_weights}, config)
     return ServeSettings(
         objects=os.path.abspath(args.objects),
         store=os.path.abspath(args.store) if args.store else None,
         matcher=args.matcher,
-        verify_config=read_json(args.config) if args.config else {},
+        verify_config=asdict(config),
         weights=args.weights,
         threads=args.threads or max(1, (os.cpu_count() or 1) // args.workers),
         queue_size=args.queue_size,
@@ -69,14 +82,12 @@ def settings_from_args(args: argparse.Namespace):
 def cmd_serve(args) -> int:
     from flowverify.serve import INSTALL_HINT
     from flowverify.serve.settings import SETTINGS_ENV
-    from flowverify.verify.verifier import VerifyConfig
 
     try:
         import uvicorn
     except ImportError:
         raise InputError(INSTALL_HINT) from None
     settings = settings_from_args(args)
-    VerifyConfig.from_dict(settings.verify_config)  # unknown keys refused before starting
     os.environ[SETTINGS_ENV] = settings.to_json()
     if args.workers > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
         # one /metrics for all workers: each writes its values under this folder

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from flowverify.errors import InputError
-from flowverify.formats.coco import detections_from_records
+from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
 from flowverify.serve.errors import ApiError
 from flowverify.serve.images import decode_image, decode_rgba
@@ -41,7 +41,6 @@ from flowverify.verify.verifier import (
     EnrolledObject,
     Verdict,
     Verifier,
-    VerifyConfig,
     load_objects,
     viewpoint_subset,
 )
@@ -71,7 +70,7 @@ class Engine:
 
     def __init__(self, settings: ServeSettings):
         self.settings = settings
-        self.config = VerifyConfig.from_dict(settings.verify_config)
+        self.config = settings.verify()
         self.base: dict[int, EnrolledObject] = load_objects(
             load_templates(settings.objects), Path(settings.objects).parent
         )
@@ -95,7 +94,8 @@ class Engine:
         self.detector = Detector.from_pretrained(
             self.settings.weights, top_k=self.settings.max_top_k
         )
-        self.verifier = Verifier(self.objects, self.settings.matcher, self.config)
+        self.verifier = Verifier(self.objects, self.settings.matcher, self.config)  # its weights:
+        # config.weights, else the matcher's default
         if self.base:
             self.detector.enroll(self.base)
             self.verifier.prepare(list(self.base))
@@ -135,13 +135,14 @@ class Engine:
         self.sync()
         ids = self._check_ids(object_ids)
         t1 = time.perf_counter()
-        records = self.detector.detect(image, ids)[:top_k]
+        dets = self.detector.detect(image, ids)
+        dets = dets.select(np.arange(min(top_k, len(dets))))
         t2 = time.perf_counter()
-        verdicts = self._verifier(viewpoints).verify(image, records) if verify else None
+        verdicts = self._verifier(viewpoints).verify(image, dets) if verify else None
         t3 = time.perf_counter()
         ms = {"decode_ms": (t1 - t0) * 1e3, "detect_ms": (t2 - t1) * 1e3}
         ms["verify_ms"] = (t3 - t2) * 1e3
-        return self._results(records, verdicts, viewpoints), ms
+        return self._results(dets, verdicts, viewpoints), ms
 
     def verify(
         self, data: bytes, detections: list, viewpoints: int | None
@@ -150,12 +151,12 @@ class Engine:
         t0 = time.perf_counter()
         image = decode_image(data, self.settings.max_pixels)
         self.sync()
-        records = self._check_boxes(detections, image.shape[:2])
+        dets = self._check_boxes(detections, image.shape[:2])
         t1 = time.perf_counter()
-        verdicts = self._verifier(viewpoints).verify(image, records)
+        verdicts = self._verifier(viewpoints).verify(image, dets)
         t2 = time.perf_counter()
         ms = {"decode_ms": (t1 - t0) * 1e3, "verify_ms": (t2 - t1) * 1e3}
-        return self._results(records, verdicts, viewpoints), ms
+        return self._results(dets, verdicts, viewpoints), ms
 
     def enroll(
         self,
@@ -256,12 +257,9 @@ class Engine:
                 f"{what} is {img.shape[1]} x {img.shape[0]} px; "
                 f"at least {MIN_PHOTO_SIDE} px on each side needed",
             )
-        if img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGBA)
         given = None
         if mask_data is not None:
-            given = decode_rgba(mask_data, self.settings.max_pixels, f"mask {i}")
-            given = given if given.ndim == 2 else given[..., :3].max(axis=2)
+            given = decode_rgba(mask_data, self.settings.max_pixels, f"mask {i}")[..., :3].max(2)
             if given.shape != img.shape[:2]:
                 raise ApiError(
                     422, "mask_size", f"mask {i} is {given.shape[::-1]}, photo {img.shape[1::-1]}"
@@ -295,7 +293,7 @@ class Engine:
             raise ApiError(422, "no_objects", "object_ids is empty")
         return ids
 
-    def _check_boxes(self, detections: list, shape: tuple[int, int]) -> list[dict]:
+    def _check_boxes(self, detections: list, shape: tuple[int, int]) -> Detections:
         if not isinstance(detections, list):
             raise ApiError(422, "invalid_detections", "detections must be a JSON list")
         if len(detections) > self.settings.max_boxes:
@@ -306,15 +304,14 @@ class Engine:
             )
         records = [dict(d, image_id=0) if isinstance(d, dict) else d for d in detections]
         try:
-            dets = detections_from_records(records, "detections")
+            dets = Detections.from_records(records, "detections")
         except InputError as exc:
             raise ApiError(422, "invalid_detections", str(exc)) from None
         except OverflowError:  # an id beyond int64, which the records' arrays hold
             raise ApiError(422, "invalid_detections", "a category_id is out of range") from None
         h, w = shape
-        out = []
-        for i, (cat, (x, y, bw, bh), s) in enumerate(
-            zip(dets.category_ids, dets.boxes_xywh, dets.scores, strict=True)
+        for i, (cat, (x, y, bw, bh)) in enumerate(
+            zip(dets.category_ids, dets.boxes_xywh, strict=True)
         ):
             if int(cat) not in self.objects:
                 raise ApiError(
@@ -328,45 +325,36 @@ class Engine:
                 raise ApiError(
                     422, "box_too_large", f"detection {i}: box is over twice the image's size"
                 )
-            out.append({"bbox": [x, y, bw, bh], "category_id": int(cat), "score": float(s)})
-        return out
+        return dets
 
     def _verifier(self, viewpoints: int | None) -> Verifier:
         """The verifier over all viewpoints, or over ``viewpoints`` equally spaced ones (cached)."""
         if not viewpoints:
             return self.verifier
-        if viewpoints not in self._subsets:
-            subset = {}
-            for cid, obj in self.objects.items():
-                idx = viewpoint_subset(len(obj.images), viewpoints)
-                subset[cid] = EnrolledObject(
-                    cid, obj.name, [obj.images[i] for i in idx], [obj.masks[i] for i in idx]
-                )
-            net = self.verifier.net if self.settings.matcher == "flowmatchnet" else None
-            self._subsets[viewpoints] = Verifier(
-                subset, self.settings.matcher, self.config, net=net
-            )
+        if viewpoints not in self._subsets:  # the matcher and prepared templates are shared
+            self._subsets[viewpoints] = self.verifier.subset(viewpoints)
             while len(self._subsets) > SUBSET_VERIFIERS:
                 self._subsets.popitem(last=False)
         self._subsets.move_to_end(viewpoints)
         return self._subsets[viewpoints]
 
     def _results(
-        self, records: list[dict], verdicts: list[Verdict] | None, viewpoints: int | None
+        self, dets: Detections, verdicts: list[Verdict] | None, viewpoints: int | None
     ) -> list[dict]:
-        scores = np.array([r["score"] for r in records], dtype=np.float64)
+        scores = dets.scores
         if verdicts is not None:
             passed = np.array([v.passed for v in verdicts], dtype=bool)
             ranked = rerank_scores(scores, passed)
         out = []
-        for i, r in enumerate(records):
-            obj = self.objects[r["category_id"]]
+        for i in range(len(dets)):
+            cat = int(dets.category_ids[i])
+            obj = self.objects[cat]
             idx = viewpoint_subset(len(obj.images), viewpoints)
             rec = {
                 "id": i,
-                "category_id": r["category_id"],
+                "category_id": cat,
                 "category_name": obj.name,
-                "bbox": [float(v) for v in r["bbox"]],
+                "bbox": dets.boxes_xywh[i].tolist(),
                 "score": float(scores[i]),
                 "detector_score": float(scores[i]),
                 "passed": None,

@@ -9,8 +9,12 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import asdict, dataclass, field, fields
+from typing import TYPE_CHECKING
 
 from flowverify.errors import InputError
+
+if TYPE_CHECKING:
+    from flowverify.verify.verifier import VerifyConfig
 
 SETTINGS_ENV = "FLOWVERIFY_SERVE_SETTINGS"
 API_KEY_ENV = "FLOWVERIFY_API_KEY"  # one key, or several separated by commas
@@ -22,8 +26,9 @@ class ServeSettings:
 
     objects: str  # template list (OBJECTS.json) loaded at start, read-only through the API
     store: str | None = None  # directory of objects enrolled through the API; None: enrolment off
-    matcher: str = "flowmatchnet"  # flowmatchnet (FlowVerify), sift or xfeat
-    verify_config: dict = field(default_factory=dict)  # VerifyConfig overrides; {} = defaults
+    matcher: str = "flowmatchnet"  # a name of flowverify.verify.registry.MATCHERS
+    # every VerifyConfig field (asdict of VerifyConfig.named(--config)); {}: VerifyConfig.shipped()
+    verify_config: dict = field(default_factory=dict)
     weights: str = "detector-s1"  # detector weights (name or file)
     threads: int | None = None  # torch threads per worker; None: torch's default
     queue_size: int = 16  # requests admitted per worker (running + waiting); more get 503
@@ -42,10 +47,19 @@ class ServeSettings:
                 raise InputError(f"serve setting {name} must be a positive integer")
         if self.default_top_k > self.max_top_k:
             raise InputError("serve setting default_top_k exceeds max_top_k")
-        if self.matcher not in ("flowmatchnet", "sift", "xfeat"):
-            raise InputError(f"unknown matcher {self.matcher!r}: use flowmatchnet, sift or xfeat")
+        from flowverify.verify.registry import matcher_spec
+
+        matcher_spec(self.matcher)  # an unknown matcher raises InputError
         if any(not k for k in self.api_keys):
             raise InputError("an API key is empty")
+
+    def verify(self) -> VerifyConfig:
+        """The verifier's configuration: ``verify_config`` as given, or the shipped default."""
+        from flowverify.verify.verifier import VerifyConfig
+
+        if not self.verify_config:
+            return VerifyConfig.shipped()
+        return VerifyConfig.from_dict(self.verify_config)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))

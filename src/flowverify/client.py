@@ -1,7 +1,8 @@
 """A small client for ``flowverify serve``: a robot's code reads the same as local use.
 
 >>> from flowverify.client import Client
->>> dets = Client("http://127.0.0.1:8000").detect(image_rgb)   # flowverify.formats.coco.Detections
+>>> client = Client("http://127.0.0.1:8000")
+>>> dets = client.detect(image_rgb)   # flowverify.formats.coco.Detections
 >>> dets.boxes_xywh, dets.scores, [r["passed"] for r in dets.records]
 >>> served = client.detect_result(image_rgb)   # ServiceResult: .detections, .timings (ms), .matcher
 

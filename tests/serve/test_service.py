@@ -108,16 +108,27 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
 
 
 def test_verify_gives_the_python_apis_verdicts_on_callers_boxes(client, local, world):
+    from flowverify.formats import load_templates
     from flowverify.io import read_image
+    from flowverify.verify.verifier import Verifier, load_objects
 
     image = read_image(world / "scene_0.png")
-    mine = local[1].verify(image, Detections.from_records([dict(b, image_id=0) for b in BOXES]))
+    dets = Detections.from_records([dict(b, image_id=0) for b in BOXES])
+    mine = local[1].verify(image, dets)
     remote = sorted(client.verify(image, BOXES).records, key=lambda r: r["id"])
     assert [r["passed"] for r in remote] == [v.passed for v in mine] == [True, False, False]
     assert [r["scores"] for r in remote] == [v.scores for v in mine]
     assert remote[1]["failed_tests"]  # says which test failed
     one_view = client.verify(image, BOXES[:1], viewpoints=1).records[0]
     assert one_view["viewpoints"] == [0] and len(one_view["scores"]["SMatches"]) == 1
+    # the server's subset verifier, Verifier.subset, gives what one loaded on one view gives
+    one = Verifier(load_objects(load_templates(world / "objects.json"), world, 1), "sift")
+    expected = one.verify(image, dets.select([0]))[0].scores
+    assert (
+        one_view["scores"]
+        == expected
+        == local[1].subset(1).verify(image, dets.select([0]))[0].scores
+    )
 
 
 def test_enrol_list_template_detect_and_delete(client, world):

@@ -77,10 +77,10 @@ def test_head_fit_learns_a_separable_rule_with_multiple_instances():
         feats.append(f)
         labels.append(i % 2 == 0)
     labels = np.array(labels)
-    head = fit(feats, labels, seed=0, epochs=30)
+    head = fit(feats, labels, seed=0, epochs=30, points=16)
     s = best_viewpoint_scores(head, feats)
     assert s[labels].min() > s[~labels].max()
-    again = best_viewpoint_scores(fit(feats, labels, seed=0, epochs=30), feats)
+    again = best_viewpoint_scores(fit(feats, labels, seed=0, epochs=30, points=16), feats)
     assert np.array_equal(s, again)  # seeded
 
 

@@ -187,7 +187,7 @@ def register(sub) -> None:
     p.add_argument("--weights", default="flowmatchnet-s2c", help="FlowMatchNet weights")
     p.add_argument("--cache-dir", required=True, help="point features are cached here per split")
     p.add_argument("--images", type=int, default=None, help="only the first N scenes per split")
-    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--hidden", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)

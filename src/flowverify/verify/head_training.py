@@ -121,27 +121,41 @@ def fit(
     features: list[np.ndarray],
     labels: np.ndarray,
     seed: int = 0,
-    epochs: int = 40,
+    epochs: int = 12,
     hidden: int = 32,
     lr: float = 2e-3,
     batch: int = 64,
+    points: int = 64,
 ) -> VerificationHead:
-    """Fit the head: binary cross-entropy of the best viewpoint's score, classes balanced."""
+    """Fit the head: binary cross-entropy of the best viewpoint's score, classes balanced.
+    Batches hold probes with the same number of viewpoints (no padding) and a random
+    ``points`` of each viewpoint's stored points (an augmentation, and 2x cheaper)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     head = VerificationHead(features[0].shape[-1], hidden)
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-3)
-    x_all, valid_all = _padded(features)
-    y_all = torch.from_numpy(labels.astype(np.float32))
+    groups: dict[tuple, list[int]] = {}
+    for i, f in enumerate(features):
+        groups.setdefault(f.shape[:2], []).append(i)
+    stacked = {k: torch.from_numpy(np.stack([features[i] for i in idx])) for k, idx in groups.items()}
+    ys = {k: torch.from_numpy(labels[idx].astype(np.float32)) for k, idx in groups.items()}
     pos = max(float(labels.mean()), 1e-3)
     weight_pos, weight_neg = 0.5 / pos, 0.5 / max(1 - pos, 1e-3)
+    keys = sorted(groups)
     for _ in range(epochs):
-        order = rng.permutation(len(features))
-        for k in range(0, len(order), batch):
-            idx = torch.from_numpy(order[k : k + batch])
-            s = head(x_all[idx]).masked_fill(~valid_all[idx], 0.0).max(1).values
-            s = s.clamp(1e-5, 1 - 1e-5)
-            y = y_all[idx]
+        plan = [
+            (k, order[j : j + batch])
+            for k in keys
+            for order in [rng.permutation(len(groups[k]))]
+            for j in range(0, len(order), batch)
+        ]
+        for b in rng.permutation(len(plan)):
+            k, idx = plan[b]
+            n = stacked[k].shape[2]
+            pts = torch.from_numpy(np.sort(rng.choice(n, min(points, n), replace=False)))
+            x = stacked[k][torch.from_numpy(idx)][:, :, pts].float()
+            s = head(x).max(1).values.clamp(1e-5, 1 - 1e-5)
+            y = ys[k][torch.from_numpy(idx)]
             w = y * weight_pos + (1 - y) * weight_neg
             loss = -(w * (y * s.log() + (1 - y) * (1 - s).log())).mean()
             opt.zero_grad()
@@ -183,7 +197,7 @@ def train_head(
     out: str | Path,
     images: int | None = None,
     seed: int = 0,
-    epochs: int = 40,
+    epochs: int = 12,
     hidden: int = 32,
 ) -> dict:
     """Collect (cached per split in ``cache_dir``) and fit; save the head with its AUROC (true

@@ -20,6 +20,7 @@ FlowMatchNet weights they were trained with (stored with them and checked on loa
 
 from __future__ import annotations
 
+import json
 from importlib import resources
 from pathlib import Path
 
@@ -60,7 +61,7 @@ class VerificationHead(nn.Module):
                 "dim": self.dim,
                 "hidden": self.hidden,
                 "flow_weights": flow_weights,
-                "meta": meta,
+                "meta": json.loads(json.dumps(meta, default=float)),  # plain types only
             },
             path,
         )

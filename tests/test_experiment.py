@@ -74,7 +74,7 @@ def test_report_has_every_table_and_figure(run, capsys):
     }
     assert config.weights == "flowmatchnet-s2c"
     rows = summary["transfer"]["rows"]
-    assert {(r["tuned_on"], r["tested_on"]) for r in rows} == {("all", "eth80"), ("eth80", "eth80")}
+    assert {(r["tuned_on"], r["tested_on"]) for r in rows} == {("all", "eth80")}  # one family
     assert (out / fam["pr_figure"]).stat().st_size > 0
     for q in fam["qualitative"].values():
         assert q["figure"] is None or (out / q["figure"]).exists()

@@ -14,7 +14,7 @@ from flowverify.errors import InputError  # noqa: E402
 
 @pytest.fixture(scope="module")
 def net():
-    return FlowMatchNet.from_pretrained(threads=2)
+    return FlowMatchNet.from_pretrained("flowmatchnet-s1", threads=2)  # the tests were set on s1
 
 
 def _pair(angle=12.0, scale=0.85, seed=0):

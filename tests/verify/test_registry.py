@@ -32,6 +32,7 @@ def test_paper_defaults_and_overrides_by_test_name():
         ({"thresholds": {"FColour": 0.6}}, "unknown tests"),  # a misspelt test
         ({"color": 0.6}, "unknown verify settings"),  # not a setting
         ({"rigidity_method": "lmeds"}, "unknown rigidity_method"),
+        ({"rigidity_sample": "random"}, "unknown rigidity_sample"),
     ],
 )
 def test_bad_settings_are_refused(settings, message):
@@ -42,3 +43,28 @@ def test_bad_settings_are_refused(settings, message):
 def test_unknown_matcher_is_refused():
     with pytest.raises(InputError, match="unknown matcher 'orb'"):
         matcher_spec("orb")
+
+
+def test_frigid_uses_the_configured_ransac():
+    import numpy as np
+
+    from flowverify.match.matches import Matches
+    from flowverify.verify.flow_tests import frigid_batch
+
+    assert VerifyConfig().rigidity_sample == "paper"  # the paper's RANSAC unless asked
+    rng = np.random.default_rng(0)
+    a = rng.uniform(10, 240, (2000, 2)).astype(np.float32)
+    b = (a * 0.8 + 20).astype(np.float32)  # an affine motion: rigid
+    b[:600] = rng.uniform(0, 256, (600, 2))  # 30 % outliers, less confident
+    conf = np.r_[np.full(600, 0.2), np.full(1400, 0.9)].astype(np.float32)
+    crop = np.zeros((256, 256, 3), np.uint8)
+    m = Matches(a, b, conf)
+    out = {}
+    for sample in ("paper", "guided"):
+        config = VerifyConfig(rigidity_sample=sample)
+        score, _ = TESTS["FRigid"].score(None, crop, m, (0, 0, 256, 256), config)
+        assert abs(score - 0.7) < 0.05
+        out[sample] = score
+        # batched or alone: the same score
+        assert frigid_batch([None] * 2, crop, [m, m], (0, 0, 256, 256), config)[1][0] == score
+    assert out["paper"] != out["guided"]  # different subsets: the option is used

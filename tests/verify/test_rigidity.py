@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flowverify.verify.rigidity import METHODS, rigidity
+from flowverify.verify.rigidity import METHODS, guided_ransac_batch, rigidity, stratified_subset
 
 
 def _two_views(n=600, depth=(4, 6), seed=0):
@@ -75,3 +75,50 @@ def test_gric_keeps_f_when_the_scene_has_depth():
     a, b, rng = _two_views(depth=(2, 8))
     r = rigidity(a, b + rng.normal(0, 0.3, b.shape), "gric", threshold=1.0)
     assert r.model == "F" and r.score > 0.9
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.3, 0.7])
+def test_guided_ransac_finds_the_inlier_ratio(outliers):
+    # 32 draws from the confident half find the motion when most points are inliers; with 70 %
+    # outliers they may miss it, but never report more rigidity than there is
+    a, b, rng = _two_views(n=3000)
+    out = rng.random(len(a)) < outliers
+    b = b.copy()
+    b[out] = rng.uniform(0, 256, (out.sum(), 2))
+    conf = np.where(out, rng.uniform(0, 0.6, len(a)), rng.uniform(0.4, 1, len(a)))
+    r = rigidity(a, b, "plain", 1.0, 32, sample="guided", max_points=256, confidence=conf)
+    truth = 1 - out.mean()
+    assert r.ok and r.score < truth + 0.06 and (outliers > 0.5 or r.score > truth - 0.06)
+
+
+def test_guided_batch_scores_do_not_depend_on_the_batch():
+    a, b, rng = _two_views(n=256)
+    va = np.stack([a, a + 3, a * 0.9])
+    vb = np.stack([b, rng.uniform(0, 256, b.shape), b])
+    valid = np.ones((3, 256), bool)
+    valid[2, 200:] = False  # a viewpoint with fewer points (padded)
+    conf = rng.random((3, 256))
+    together = guided_ransac_batch(va, vb, valid, conf, 1.0, 32, 0)[0]
+    alone = [
+        guided_ransac_batch(
+            va[i : i + 1], vb[i : i + 1], valid[i : i + 1], conf[i : i + 1], 1.0, 32, 0
+        )[0][0]
+        for i in range(3)
+    ]
+    assert np.array_equal(together, alone)
+
+
+def test_guided_ransac_reports_degenerate_input():
+    line = np.c_[np.arange(50.0), np.arange(50.0)]
+    r = rigidity(line, line + 1, "plain", sample="guided")
+    assert not r.ok and r.score == 0.0
+
+
+def test_stratified_subset_spreads_over_the_template():
+    ys, xs = np.mgrid[0:100, 0:200]
+    xy = np.c_[xs.ravel() + 0.5, ys.ravel() + 0.5]
+    idx = stratified_subset(xy, 256)
+    assert 200 <= len(idx) <= 256 and len(set(idx)) == len(idx)
+    counts, _, _ = np.histogram2d(xy[idx, 0], xy[idx, 1], bins=(4, 2))
+    assert counts.min() > 0.6 * counts.mean()  # no region left out
+    assert np.array_equal(stratified_subset(xy[:100], 256), np.arange(100))

@@ -17,7 +17,16 @@ import cv2
 import numpy as np
 
 from flowverify.geometry import inside, iou_xywh
-from flowverify.verify.rigidity import rigidity
+from flowverify.verify.rigidity import (
+    GUIDED_ITERATIONS,
+    GUIDED_POINTS,
+    GUIDED_POOL,
+    MAX_POINTS,
+    PAPER_ITERATIONS,
+    guided_ransac_batch,
+    rigidity,
+    stratified_subset,
+)
 
 
 def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -74,11 +83,50 @@ def fcolor(template, crop, matches, box_in_crop, config) -> float:
 
 
 def frigid(template, crop, matches, box_in_crop, config) -> tuple[float, str]:
+    return frigid_batch([template], crop, [matches], box_in_crop, config)[0]
+
+
+def frigid_batch(templates, crop, matches, box_in_crop, config) -> list[tuple[float, str]]:
+    """FRigid of several viewpoints of one crop: ``config.rigidity_sample`` "paper" (the paper's
+    RANSAC, one viewpoint at a time) or "guided" (:func:`guided_ransac_batch` over all of them
+    with ``plain``). A viewpoint's score does not depend on the others in the call."""
     threshold = config.rigidity_threshold_px * crop.shape[0] / 256  # set at 256-px crops
-    rig = rigidity(
-        matches.template_xy, matches.crop_xy, config.rigidity_method, threshold, seed=config.seed
-    )
-    return rig.score, rig.reason
+    if config.rigidity_sample == "guided" and config.rigidity_method == "plain":
+        # every viewpoint padded to GUIDED_POINTS, so its arithmetic is the same whichever
+        # viewpoints share the pass (verdict and score mode agree exactly)
+        k, size = len(matches), GUIDED_POINTS
+        a, b = np.zeros((k, size, 2)), np.zeros((k, size, 2))
+        conf, valid = np.zeros((k, size)), np.zeros((k, size), bool)
+        for j, m in enumerate(matches):
+            sub = stratified_subset(m.template_xy, size)
+            a[j, : len(sub)], b[j, : len(sub)] = m.template_xy[sub], m.crop_xy[sub]
+            if m.confidence is not None:
+                conf[j, : len(sub)] = m.confidence[sub]
+            valid[j, : len(sub)] = True
+        pool = GUIDED_POOL if all(m.confidence is not None for m in matches) else 1.0
+        score, _, ok = guided_ransac_batch(
+            a, b, valid, conf, threshold, GUIDED_ITERATIONS, config.seed, pool
+        )
+        return [
+            (float(s), "" if o else "degenerate correspondences")
+            for s, o in zip(score, ok, strict=True)
+        ]
+    out = []
+    for m in matches:
+        guided = config.rigidity_sample == "guided"
+        rig = rigidity(
+            m.template_xy,
+            m.crop_xy,
+            config.rigidity_method,
+            threshold,
+            GUIDED_ITERATIONS if guided else PAPER_ITERATIONS,
+            config.seed,
+            GUIDED_POINTS if guided else MAX_POINTS,
+            config.rigidity_sample,
+            m.confidence,
+        )
+        out.append((rig.score, rig.reason))
+    return out
 
 
 def fprec(template, crop, matches, box_in_crop, config) -> float:

@@ -27,10 +27,20 @@ from flowverify.verify import appearance, flow_tests, sparse_tests
 @dataclass(frozen=True)
 class Test:
     """A verification test: its threshold in the paper's rule (None: not in the paper's rule,
-    scored but left out unless a configuration gives it a threshold) and its score function."""
+    scored but left out unless a configuration gives it a threshold), its score function, its
+    cost rank (verdict mode, :mod:`flowverify.verify.decide`, runs cheaper tests first) and
+    whether verdict mode scores it over every viewpoint still alive at once (``batch``; the
+    costly ones are scored a viewpoint at a time, stopping at the first that passes).
+
+    ``many`` (optional): the scores of several viewpoints of one crop in one call,
+    ``many(templates, crop, matches_list, box_in_crop, config) -> [result]``, each result what
+    ``score`` gives for that viewpoint alone (e.g. FRigid's batched guided RANSAC)."""
 
     threshold: float | None
     score: Callable | None  # None: SimObj, computed over the image's detections
+    cost: int = 0
+    batch: bool = True
+    many: Callable | None = None
 
 
 @dataclass(frozen=True)
@@ -71,16 +81,16 @@ def _xfeat(config, weights):
 
 
 TESTS: dict[str, Test] = {
-    "SimObj": Test(0.0, None),
-    "FColor": Test(0.5, flow_tests.fcolor),
-    "FRigid": Test(0.9, flow_tests.frigid),
-    "FPrec": Test(0.9, flow_tests.fprec),
-    "FRec": Test(0.3, flow_tests.frec),
-    "FFeat": Test(None, appearance.ffeat),  # beyond the paper
-    "FTex": Test(None, appearance.ftex),
-    "FSame": Test(None, appearance.fsame),  # only where the matcher has a verification head
-    "SMatches": Test(0.1, sparse_tests.smatches),
-    "SPrecision": Test(0.9, sparse_tests.sprecision),
+    "SimObj": Test(0.0, None, cost=0),
+    "FColor": Test(0.5, flow_tests.fcolor, cost=3),
+    "FRigid": Test(0.9, flow_tests.frigid, cost=10, batch=False, many=flow_tests.frigid_batch),
+    "FPrec": Test(0.9, flow_tests.fprec, cost=1),
+    "FRec": Test(0.3, flow_tests.frec, cost=2),
+    "FFeat": Test(None, appearance.ffeat, cost=4),  # beyond the paper
+    "FTex": Test(None, appearance.ftex, cost=8, batch=False),
+    "FSame": Test(None, appearance.fsame, cost=5),  # only where the matcher has a verification head
+    "SMatches": Test(0.1, sparse_tests.smatches, cost=1),
+    "SPrecision": Test(0.9, sparse_tests.sprecision, cost=2),
 }
 
 PAPER_FLOW = ("FColor", "FRigid", "FPrec", "FRec")

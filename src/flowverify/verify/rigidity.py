@@ -12,6 +12,18 @@ Each estimator takes matched points ``template_xy [N x 2]`` and ``crop_xy [N x 2
   homography and F, and score each with Torr's GRIC; when the homography wins, the score is the
   homography's inlier ratio (the stricter model), otherwise F's.
 
+Two ways to pick the correspondences RANSAC sees (``sample``):
+
+* ``paper`` (the paper's configuration, the default): a seeded random subset of ``max_points``
+  (600) of the dense flow, hypotheses drawn uniformly from it, 200 iterations.
+* ``guided`` (the fast one; batched for ``plain``, ``GUIDED_POINTS`` points and
+  ``GUIDED_ITERATIONS`` iterations in the verifier): a spatially stratified subset of the template
+  pixels (one per grid cell, :func:`stratified_subset`, fixed per template so it is computed at
+  enrolment), scored over all of it, with the 8-point hypotheses drawn from its most confident
+  half (the network's ``confidence``), so far fewer iterations find the rigid motion. Every
+  viewpoint of a crop is fitted in one vectorised pass (:func:`guided_ransac_batch`); a
+  viewpoint's score does not depend on which other viewpoints share the pass.
+
 All RANSAC loops are seeded.
 """
 
@@ -23,6 +35,11 @@ import cv2
 import numpy as np
 
 MAX_POINTS = 600  # correspondences used (a seeded random subset of the dense flow)
+PAPER_ITERATIONS = 200
+SAMPLES = ("paper", "guided")
+GUIDED_POINTS = 256  # the stratified subset the guided RANSAC scores
+GUIDED_ITERATIONS = 32
+GUIDED_POOL = 0.5  # share of the (most confident) points the guided hypotheses are drawn from
 
 
 @dataclass(frozen=True)
@@ -73,6 +90,21 @@ def eight_point_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return u @ (s[..., None] * vt)
 
 
+def eight_point_qr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """As :func:`eight_point_batch`, faster: the null vector of each 8 x 9 system is the last
+    column of a complete QR of its transpose (exact for 8 points), and rank 2 is enforced by
+    removing the smallest right singular direction, ``F (I - v3 v3^T)``, found by ``eigh``."""
+    x1, y1 = a[..., 0], a[..., 1]
+    x2, y2 = b[..., 0], b[..., 1]
+    ones = np.ones_like(x1)
+    m = np.stack([x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, ones], -2)  # [K x 9 x 8]
+    q, _ = np.linalg.qr(m, mode="complete")
+    f = q[..., -1].reshape(-1, 3, 3)
+    _, vec = np.linalg.eigh(f.transpose(0, 2, 1) @ f)
+    v3 = vec[..., 0]  # [K x 3], smallest eigenvalue first
+    return f - (f @ v3[..., None]) * v3[:, None, :]
+
+
 def sampson(f: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Sampson distances ``[K x N]`` (pixels) of homogeneous points ``a, b [N x 3]`` under ``f [K x 3 x 3]``."""
     fa = a @ f.transpose(0, 2, 1)  # [K x N x 3]: F a (matrix products, far faster than einsum)
@@ -111,14 +143,42 @@ def rigidity(
     crop_xy: np.ndarray,
     method: str = "plain",
     threshold: float = 2.0,
-    iterations: int = 200,
+    iterations: int = PAPER_ITERATIONS,
     seed: int = 0,
     max_points: int = MAX_POINTS,
+    sample: str = "paper",
+    confidence: np.ndarray | None = None,
+    subset: np.ndarray | None = None,
 ) -> RigidityResult:
-    """Rigidity score of the correspondences with the chosen estimator (see module docs)."""
+    """Rigidity score of the correspondences with the chosen estimator (see module docs).
+
+    ``sample="guided"``: ``subset`` (indices, default :func:`stratified_subset` of
+    ``max_points``) and ``confidence [N]`` (default: hypotheses from the whole subset)."""
+    if sample not in SAMPLES:
+        raise ValueError(f"unknown rigidity sample {sample!r}: use {' or '.join(SAMPLES)}")
     a = np.asarray(template_xy, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(crop_xy, dtype=np.float64).reshape(-1, 2)
-    if len(a) > max_points:
+    if sample == "guided":
+        keep = stratified_subset(a, max_points) if subset is None else np.asarray(subset)
+        a, b = a[keep], b[keep]
+        if method == "plain":
+            if len(a) < 8:
+                return _fail(len(a), f"fewer than 8 correspondences ({len(a)})")
+            conf = np.zeros(len(a)) if confidence is None else np.asarray(confidence)[keep]
+            score, inl, ok = guided_ransac_batch(
+                a[None],
+                b[None],
+                np.ones((1, len(a)), bool),
+                conf[None].astype(np.float64),
+                threshold,
+                iterations,
+                seed,
+                pool=GUIDED_POOL if confidence is not None else 1.0,
+            )
+            if not ok[0]:
+                return _fail(len(a), _check(a, b) or "degenerate correspondences")
+            return RigidityResult(float(score[0]), "F", inl[0], True)
+    elif len(a) > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(len(a), max_points, replace=False))
         a, b = a[keep], b[keep]
     reason = _check(a, b)
@@ -158,3 +218,113 @@ def rigidity(
 
 
 METHODS = ("plain", "magsac", "gric")
+
+
+def stratified_subset(template_xy: np.ndarray, count: int) -> np.ndarray:
+    """Sorted indices of at most ``count`` points spread evenly over ``template_xy [N x 2]``:
+    the point nearest each cell centre of a square grid sized so about ``count`` cells are
+    occupied (all points when there are no more than ``count``). Deterministic."""
+    xy = np.asarray(template_xy, dtype=np.float64).reshape(-1, 2)
+    n = len(xy)
+    if n <= count:
+        return np.arange(n)
+    lo = xy.min(0)
+    cell = np.sqrt(n / count)  # template pixels are one per pixel: n/cell^2 cells are occupied
+    for _ in range(20):  # boundary cells add to the count: grow the cell until it fits
+        key = np.floor((xy - lo) / cell).astype(np.int64)
+        centre = (key + 0.5) * cell + lo
+        dist = ((xy - centre) ** 2).sum(1)
+        cell_id = key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1]
+        order = np.lexsort((np.arange(n), dist, cell_id))
+        first = order[np.r_[True, cell_id[order][1:] != cell_id[order][:-1]]]
+        if len(first) <= count:
+            return np.sort(first)
+        cell *= 1.05
+    return np.sort(first[np.linspace(0, len(first), count, endpoint=False).astype(int)])
+
+
+def _degenerate(a: np.ndarray, valid: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``[V] bool``: fewer than 8 points, or points collinear / coincident (as :func:`_check`)."""
+    w = valid[..., None]
+    c = a - (a * w).sum(1, keepdims=True) / np.maximum(n, 1)[:, None, None]
+    cov = np.einsum("vni,vnj->vij", c * w, c)
+    ev = np.linalg.eigvalsh(cov)  # ascending; singular values squared
+    s0, s1 = np.sqrt(np.maximum(ev[:, 1], 0)), np.sqrt(np.maximum(ev[:, 0], 0))
+    return (n < 8) | (s0 < 1e-6) | (s1 < 1e-3 * s0)
+
+
+def _normalise_batch(p: np.ndarray, valid: np.ndarray, n: np.ndarray):
+    """Hartley normalisation per viewpoint: homogeneous points ``[V x M x 3]`` and ``T [V x 3 x 3]``."""
+    w = valid[..., None]
+    c = (p * w).sum(1) / n[:, None]
+    dist = (np.sqrt(((p - c[:, None]) ** 2).sum(-1)) * valid).sum(1) / n
+    s = np.sqrt(2) / np.maximum(dist, 1e-12)
+    t = np.zeros((len(p), 3, 3))
+    t[:, 0, 0] = t[:, 1, 1] = s
+    t[:, 0, 2], t[:, 1, 2], t[:, 2, 2] = -s * c[:, 0], -s * c[:, 1], 1.0
+    h = np.concatenate([p, np.ones((*p.shape[:2], 1))], -1)
+    return h @ t.transpose(0, 2, 1), t
+
+
+def guided_ransac_batch(
+    a: np.ndarray,
+    b: np.ndarray,
+    valid: np.ndarray,
+    confidence: np.ndarray,
+    threshold: float,
+    iterations: int,
+    seed: int,
+    pool: float = GUIDED_POOL,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Confidence-guided 8-point RANSAC for V viewpoints at once; ``(score [V], inliers [V x M],
+    ok [V])``.
+
+    ``a, b [V x M x 2]`` matched points (rows past a viewpoint's count padded, ``valid [V x M]``
+    False there), ``confidence [V x M]``. Hypotheses: 8 of the ``GUIDED_POOL`` most confident
+    valid points of each viewpoint (share ``pool``), the same seeded draw for every viewpoint; each scored by
+    Sampson distance below ``threshold`` px over all valid points; score = best inlier ratio.
+    Degenerate viewpoints get ``ok=False`` and score 0.
+    """
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    v, m = valid.shape
+    finite = np.isfinite(a).all(-1) & np.isfinite(b).all(-1)
+    n = valid.sum(1)
+    ok = (finite | ~valid).all(1)
+    a, b = np.where(valid[..., None], a, 0.0), np.where(valid[..., None], b, 0.0)
+    ok &= ~_degenerate(a, valid, n) & ~_degenerate(b, valid, n)
+    score = np.zeros(v)
+    inliers = np.zeros((v, m), bool)
+    if not ok.any() or iterations < 1:
+        return score, inliers, ok
+    sel = np.flatnonzero(ok)
+    a, b, valid, n = a[sel], b[sel], valid[sel], n[sel]
+    # viewpoint points ranked by confidence (stable: ties by index), invalid last
+    rank = np.argsort(np.where(valid, -confidence[sel], np.inf), axis=1, kind="stable")
+    pool = np.minimum(n, np.maximum(8, np.ceil(pool * n))).astype(int)
+    keys = np.random.default_rng(seed).random((iterations, m))
+    keys = np.where(np.arange(m) < pool[:, None, None], keys, np.inf)  # [V' x K x M]
+    pick = np.sort(np.argpartition(keys, 7, axis=-1)[..., :8], axis=-1)  # ranks, canonical order
+    idx = np.take_along_axis(rank[:, None, :], pick.reshape(len(sel), -1)[:, None, :], 2)
+    idx = idx.reshape(len(sel), iterations, 8)
+    na, ta = _normalise_batch(a, valid, n)
+    nb, tb = _normalise_batch(b, valid, n)
+    gather = np.arange(len(sel))[:, None, None]
+    fn = eight_point_qr(
+        na[gather, idx].reshape(-1, 8, 3), nb[gather, idx].reshape(-1, 8, 3)
+    ).reshape(len(sel), iterations, 3, 3)
+    f = tb.transpose(0, 2, 1)[:, None] @ fn @ ta[:, None]  # denormalise: Tb^T F Ta
+    k = iterations
+    ha = np.concatenate([a, np.ones((len(sel), m, 1))], -1).transpose(0, 2, 1)  # [V' x 3 x M]
+    hb = np.concatenate([b, np.ones((len(sel), m, 1))], -1).transpose(0, 2, 1)
+    # one matrix product per viewpoint for all K hypotheses: F a and F^T b, [V' x K x 3 x M]
+    fa = (f.reshape(len(sel), 3 * k, 3) @ ha).reshape(len(sel), k, 3, m)
+    ftb = (f.transpose(0, 1, 3, 2).reshape(len(sel), 3 * k, 3) @ hb).reshape(len(sel), k, 3, m)
+    num = (fa * hb[:, None]).sum(2) ** 2
+    den = fa[:, :, 0] ** 2 + fa[:, :, 1] ** 2 + ftb[:, :, 0] ** 2 + ftb[:, :, 1] ** 2
+    inl = (num < threshold**2 * np.maximum(den, 1e-12)) & valid[:, None]  # Sampson < threshold
+    counts = inl.sum(-1)
+    best = np.argmax(counts, axis=1)
+    score[sel] = counts[np.arange(len(sel)), best] / n
+    inliers[sel] = inl[np.arange(len(sel)), best]
+    return score, inliers, ok

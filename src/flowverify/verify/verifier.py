@@ -43,18 +43,23 @@ class VerifyConfig:
     simobj_iou: float = 0.5
     rigidity_method: str = "plain"
     rigidity_threshold_px: float = 2.0  # at 256-px crop resolution
+    # FRigid's RANSAC (rigidity.py): "paper" (600 random points, 200 uniform 8-point draws) or
+    # "guided" (256 stratified points, 32 confidence-guided draws, batched over viewpoints)
+    rigidity_sample: str = "paper"
     refine_top_k: int | None = None
     weights: str | None = None  # FlowMatchNet weights (name or file); None: the matcher's default
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from flowverify.verify.rigidity import METHODS
+        from flowverify.verify.rigidity import METHODS, SAMPLES
 
         unknown = sorted(set(self.thresholds) - set(TESTS))
         if unknown:
             raise InputError(f"unknown tests {unknown} in thresholds; known: {list(TESTS)}")
         if self.rigidity_method not in METHODS:
             raise InputError(f"unknown rigidity_method {self.rigidity_method!r}: use {METHODS}")
+        if self.rigidity_sample not in SAMPLES:
+            raise InputError(f"unknown rigidity_sample {self.rigidity_sample!r}: use {SAMPLES}")
 
     @classmethod
     def from_dict(cls, overrides: dict, base: VerifyConfig | None = None) -> VerifyConfig:

@@ -74,7 +74,7 @@ def collect(bench: Path, split: str, weights: str, images: int | None, refine_to
     probes = make_probes(gt, cats, seed=0)
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
     config = VerifyConfig(refine_top_k=refine_top_k)
-    verifier = Verifier(objects, "flowmatchnet", config, weights=weights)
+    verifier = Verifier(objects, "flowmatchnet", config, weights=weights, all_scores=True)
     files = {im["id"]: bench / im["file_name"] for im in gt["images"]}
     rows = []
     by_image: dict = {}

@@ -104,7 +104,7 @@ def test_sparse_matchers_find_more_matches_on_the_true_object(world, matcher):
     root, dets = world
     objects = load_objects(load_templates(root / "objects.json"), root)
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
-    true, wrong, background = Verifier(objects, matcher).verify(
+    true, wrong, background = Verifier(objects, matcher, all_scores=True).verify(
         scene, Detections.from_records(dets[:3])
     )
     assert max(true.scores["SMatches"]) > 3 * max(
@@ -117,9 +117,9 @@ def test_flow_verify_runs_and_explains(world):
     root, dets = world
     objects = load_objects(load_templates(root / "objects.json"), root)
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
-    v = Verifier(objects, "flowmatchnet", VerifyConfig(rigidity_method="gric")).verify(
-        scene, Detections.from_records(dets[:5])
-    )
+    v = Verifier(
+        objects, "flowmatchnet", VerifyConfig(rigidity_method="gric"), all_scores=True
+    ).verify(scene, Detections.from_records(dets[:5]))
     assert all(len(v[i].scores["FRigid"]) == 3 for i in range(3))
     assert not v[3].passed and not v[4].passed
     # the true detection's colours agree better with its template than the background's do
@@ -144,6 +144,7 @@ def test_verify_cli_writes_score_files_and_reports_skipped(world, tmp_path, caps
         "sift",
         "--jobs",
         "1",
+        "--all-scores",
     ]
     assert main(args) == 1  # one image could not be read
     assert "skipped image 'b'" in capsys.readouterr().err
@@ -169,6 +170,13 @@ def test_verify_cli_writes_score_files_and_reports_skipped(world, tmp_path, caps
         )
         == 0
     )
+    # verdict mode (the default): the same verdicts, no score files
+    out = tmp_path / "verdicts"
+    assert main([*args[:-1], "--out-dir", str(out)]) == 1
+    assert [r["passed"] for r in json.loads((out / "verified.json").read_text())] == [
+        r["passed"] for r in verified
+    ]
+    assert not (out / "SMatches.json").exists()
 
 
 def test_show_draws_a_panel_per_detection(world, tmp_path):
@@ -207,3 +215,55 @@ def test_verify_takes_the_detections_of_one_image(world):
         Verifier(objects, "sift").verify(scene, Detections.from_records(dets))  # images s and b
     with pytest.raises(InputError, match="takes no weights"):
         Verifier(objects, "sift", weights="flowmatchnet-s2")
+
+
+def _random_configs(tests, seed: int, n: int) -> list:
+    """Random rules over every FlowVerify test: each threshold near where it decides, or left
+    out, FRigid paper or guided (the shipped and the paper's rule first)."""
+    rng = np.random.default_rng(seed)
+    configs = [VerifyConfig.shipped(), VerifyConfig(), VerifyConfig(rigidity_sample="guided")]
+    for _ in range(n):
+        thresholds = {
+            t: None if rng.random() < 0.3 else float(np.round(rng.uniform(0.0, 0.8), 2))
+            for t in tests
+        }
+        sample = str(rng.choice(["paper", "guided"]))
+        configs.append(VerifyConfig(thresholds=thresholds, rigidity_sample=sample))
+    return configs
+
+
+def test_verdict_mode_agrees_with_score_mode(world):
+    """Verdict mode (early exit, only the rule's tests) decides as score mode does, on the
+    scene's detections under random rules; what it computed, score mode computed the same."""
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    boxes = Detections.from_records(dets[:5])
+    base = Verifier(objects, "flowmatchnet", VerifyConfig(), weights="flowmatchnet-s2c")
+    cache: dict = {}
+    match = base.backend.match
+
+    def memo(prepared, crop):  # one network pass per crop, shared by every rule
+        key = (id(prepared[0]), crop.tobytes())
+        if key not in cache:
+            cache[key] = match(prepared, crop)
+        return cache[key]
+
+    base.backend.match = memo
+    passed = []
+    for config in _random_configs(base.tests, 0, 8):
+        verdicts = {}
+        for all_scores in (True, False):
+            v = base.variant(config, all_scores)
+            verdicts[all_scores] = v.verify(scene, boxes)
+        full, fast = verdicts[True], verdicts[False]
+        assert [x.passed for x in fast] == [x.passed for x in full], config
+        for f, s in zip(fast, full, strict=True):
+            for test, vals in f.scores.items():
+                got = np.array(vals, dtype=float)
+                known = ~np.isnan(got)
+                assert np.array_equal(got[known], np.array(s.scores[test])[known]), test
+            if f.passed:  # the viewpoint verdict mode chose passes every rule test
+                assert all(s.scores[t][f.best_viewpoint] > x for t, x in v.thresholds.items())
+        passed.append([x.passed for x in full])
+    assert any(any(p) for p in passed) and not all(all(p) for p in passed)  # both verdicts seen

@@ -37,7 +37,7 @@ def cmd_rerank(args) -> int:
     return 0
 
 
-def _verify_inputs(args, keep_matches: bool = False):
+def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False):
     """The detections, image paths and verifier of ``verify`` and ``show``."""
     from flowverify.formats import load_detections, load_templates
     from flowverify.formats.atomic import read_json
@@ -50,21 +50,26 @@ def _verify_inputs(args, keep_matches: bool = False):
     dets = load_detections(args.dets)
     objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
     paths = image_paths_from_coco(read_json(args.coco), args.image_root)
-    return dets, paths, Verifier(objects, args.matcher, config, keep_matches=keep_matches)
+    verifier = Verifier(
+        objects, args.matcher, config, keep_matches=keep_matches, all_scores=all_scores
+    )
+    return dets, paths, verifier
 
 
 def cmd_verify(args) -> int:
     from flowverify.verify.batch import verify_detections, write_outputs
 
-    dets, paths, verifier = _verify_inputs(args)
+    dets, paths, verifier = _verify_inputs(args, all_scores=args.all_scores)
     verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
     settings = {
         "matcher": args.matcher,
         "viewpoints": args.viewpoints,
         **verifier.config.__dict__,
         "thresholds": verifier.thresholds,
+        "all_scores": args.all_scores,
     }
-    n_pass = write_outputs(args.out_dir, dets, verdicts, verifier.tests, settings)
+    tests = verifier.tests if args.all_scores else ()  # verdict mode leaves scores uncomputed
+    n_pass = write_outputs(args.out_dir, dets, verdicts, tests, settings)
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     for image_id, reason in skipped:
         print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
@@ -85,7 +90,7 @@ def cmd_enroll(args) -> int:
 def cmd_show(args) -> int:
     from flowverify.verify.show import write_sheet
 
-    dets, paths, verifier = _verify_inputs(args, keep_matches=True)
+    dets, paths, verifier = _verify_inputs(args, keep_matches=True, all_scores=True)
     print(f"wrote {write_sheet(verifier, dets, paths, args.ids, args.output)}")
     return 0
 
@@ -170,11 +175,17 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_rerank)
 
     p = sub.add_parser(
-        "verify", help="FlowVerify or SIFTVerify every detection; writes score files"
+        "verify", help="FlowVerify or SIFTVerify every detection; verdicts (and score files)"
     )
     _add_verify_inputs(p)
     p.add_argument(
-        "--out-dir", required=True, help="score files, verified.json and config.json go here"
+        "--out-dir", required=True, help="verified.json, config.json (and score files) go here"
+    )
+    p.add_argument(
+        "--all-scores",
+        action="store_true",
+        help="score mode: every test of every viewpoint, one score file per test (for rerank, "
+        "tune, ablate, calibrate); by default verdict mode stops once each verdict is decided",
     )
     add_jobs_option(p, 2)
     p.set_defaults(func=cmd_verify)

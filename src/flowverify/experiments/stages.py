@@ -150,6 +150,7 @@ def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, 
 
     vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)  # scores only
     weights = _weights(config, family, matcher)
+    kwargs.setdefault("all_scores", True)  # score mode: tuning needs every score
     return Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
 
 

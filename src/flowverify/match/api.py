@@ -214,19 +214,22 @@ class FlowMatchNet:
 
 @dataclass
 class FlowTemplate:
-    """What :class:`FlowMatcher` caches of a template viewpoint: the network's preparation and
-    the template's colours at the points that feed the verification head."""
+    """What :class:`FlowMatcher` caches of a template viewpoint: the network's preparation,
+    the template's colours at the points that feed the verification head, and the guided
+    FRigid's stratified points (:func:`flowverify.verify.rigidity.stratified_subset`)."""
 
     net: PreparedTemplate
     colours: np.ndarray  # [n x 3] (flowverify.match.head.template_colours)
+    rigid_subset: np.ndarray  # [N] bool over the template points
 
 
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
     :meth:`FlowMatchNet.match_prepared`). Every :class:`Matches` carries ``extras``
-    ``point_features``, ``sample``, ``head_inputs`` and, when the weights have a verification
-    head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on
-    the template's object."""
+    ``point_features``, ``sample``, ``head_inputs``, ``rigid_subset`` (the points the guided
+    FRigid uses, chosen at enrolment) and, when the weights have a verification head
+    (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on the
+    template's object."""
 
     def __init__(self, net: FlowMatchNet, refine_top_k: int | None = None):
         from flowverify.match.head import head_for
@@ -236,10 +239,13 @@ class FlowMatcher:
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
         from flowverify.match.head import template_colours
+        from flowverify.verify.rigidity import GUIDED_POINTS, stratified_subset
 
         p = self.net.prepare_template(template, mask)
         rgb, _ = as_rgb(template, "template")
-        return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample))
+        subset = np.zeros(len(p.template_xy), bool)
+        subset[stratified_subset(p.template_xy, GUIDED_POINTS)] = True
+        return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample), subset)
 
     def match(self, prepared: list[FlowTemplate], crop: np.ndarray) -> list[Matches]:
         from flowverify.match.head import head_inputs
@@ -251,6 +257,7 @@ class FlowMatcher:
         for p, m in zip(prepared, matches, strict=True):
             x = head_inputs(p.colours, rgb, m)
             m.extras["head_inputs"] = x
+            m.extras["rigid_subset"] = p.rigid_subset
             if self.head is not None:
                 m.extras["same"] = self.head.point_probabilities(x)
         return matches

@@ -98,7 +98,12 @@ def frigid_batch(templates, crop, matches, box_in_crop, config) -> list[tuple[fl
         a, b = np.zeros((k, size, 2)), np.zeros((k, size, 2))
         conf, valid = np.zeros((k, size)), np.zeros((k, size), bool)
         for j, m in enumerate(matches):
-            sub = stratified_subset(m.template_xy, size)
+            chosen = m.extras.get("rigid_subset")  # chosen at enrolment, where the matcher can
+            sub = (
+                np.flatnonzero(chosen)
+                if chosen is not None
+                else stratified_subset(m.template_xy, size)
+            )
             a[j, : len(sub)], b[j, : len(sub)] = m.template_xy[sub], m.crop_xy[sub]
             if m.confidence is not None:
                 conf[j, : len(sub)] = m.confidence[sub]

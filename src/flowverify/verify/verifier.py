@@ -12,6 +12,7 @@ exception. The tests each matcher feeds, and their default thresholds, are decla
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -24,6 +25,7 @@ from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import read_image, read_mask
 from flowverify.verify.crop import CropError, square_crop
+from flowverify.verify.decide import Check, StageTimes, decide
 from flowverify.verify.registry import TESTS, matcher_spec
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
@@ -178,15 +180,22 @@ class Verifier:
         config: VerifyConfig | None = None,
         weights: str | None = None,
         keep_matches: bool = False,
+        all_scores: bool = False,
     ):
         """``config`` None: :meth:`VerifyConfig.shipped`; ``weights`` None: ``config.weights``,
-        else the matcher's default."""
+        else the matcher's default.
+
+        ``all_scores``: score mode, every test of every viewpoint (what tune, ablate and the
+        experiment stages need); otherwise verdict mode, which stops once the pass rule is
+        decided and computes only the tests with a threshold (same verdicts, see
+        :mod:`flowverify.verify.decide`; scores not computed are NaN in ``Verdict.scores``)."""
         spec = matcher_spec(matcher)
         if weights is not None and spec.default_weights is None:
             raise InputError(f"the {matcher} matcher takes no weights, got {weights!r}")
         config = VerifyConfig.shipped() if config is None else config
         self.objects, self.matcher, self.config = objects, matcher, config
-        self.keep_matches = keep_matches
+        self.keep_matches, self.all_scores = keep_matches, all_scores
+        self.times = StageTimes()  # seconds and calls per stage, summed over verify calls
         if spec.default_weights is not None:
             weights = weights or config.weights or spec.default_weights
         self.backend = spec.make(config, weights)
@@ -202,6 +211,17 @@ class Verifier:
         # the pass rule: the tests with a threshold
         self.thresholds = {t: thr for t in self.tests if (thr := config.threshold(t)) is not None}
         self._cache: dict[int, list] = {}
+
+    def variant(self, config: VerifyConfig | None = None, all_scores: bool | None = None):
+        """A verifier sharing this one's matcher and prepared templates with another rule or
+        test setting (``config``; its matcher settings, weights and ``refine_top_k``, stay this
+        one's) or mode (``all_scores``); its own :attr:`times`."""
+        v = copy.copy(self)
+        v.config = self.config if config is None else config
+        v.all_scores = self.all_scores if all_scores is None else all_scores
+        v.thresholds = {t: x for t in self.tests if (x := v.config.threshold(t)) is not None}
+        v.times = StageTimes()
+        return v
 
     def _templates(self, cat: int) -> list:
         if cat not in self._cache:
@@ -239,50 +259,85 @@ class Verifier:
         if cat not in self.objects:
             return Verdict(empty, -1, False, [f"unknown object id {cat}"])
         try:
-            crop, frame = square_crop(image, box_xywh)
+            with self.times("crop"):
+                crop, frame = square_crop(image, box_xywh)
         except CropError as exc:
             return Verdict(empty, -1, False, [str(exc)])
         templates = self._templates(cat)
-        obj = self.objects[cat]
-        v = len(templates)
-        scores = {t: [0.0] * v for t in self.tests}
-        scores["SimObj"] = [simobj] * v
+        images = self.objects[cat].images
+        v, box, done = len(templates), frame.box_in_crop, {}
         notes: list[str] = []
-        pairs: list = [None] * v
+
+        def matches() -> list:  # the network runs only once a viewpoint needs it
+            if "matches" not in done:
+                with self.times("network"):
+                    done["matches"] = self.backend.match(templates, crop)
+            return done["matches"]
+
+        def scorer(test: str):
+            spec = TESTS[test]
+
+            def score(idx: np.ndarray) -> np.ndarray:
+                if test == "SimObj":
+                    return np.full(len(idx), simobj)
+                m = matches()
+                with self.times(test):
+                    self.times.count(test, len(idx))
+                    try:
+                        if spec.many is not None and len(idx) > 1:
+                            results = spec.many(
+                                [images[i] for i in idx],
+                                crop,
+                                [m[i] for i in idx],
+                                box,
+                                self.config,
+                            )
+                        else:
+                            results = [
+                                spec.score(images[i], crop, m[i], box, self.config) for i in idx
+                            ]
+                    except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
+                        # never crash a batch: one viewpoint at a time, 0 where it fails
+                        if len(idx) > 1:
+                            return np.concatenate([score(np.array([i])) for i in idx])
+                        notes.append(f"viewpoint {idx[0]}: {test} failed ({type(exc).__name__})")
+                        return np.zeros(1)
+                out = np.zeros(len(idx))
+                for j, (i, result) in enumerate(zip(idx, results, strict=True)):
+                    value, reason = result if isinstance(result, tuple) else (result, "")
+                    out[j] = value
+                    if reason:
+                        notes.append(f"viewpoint {i}: {reason}")
+                return out
+
+            return score
+
+        def order() -> list[int]:  # verdict mode: the most confident viewpoints first
+            conf = [
+                float(x.confidence.mean()) if x.confidence is not None and len(x) else 0.0
+                for x in matches()
+            ]
+            return sorted(range(v), key=lambda i: -conf[i])
+
+        checks = [
+            Check(t, thr, TESTS[t].cost, scorer(t), TESTS[t].batch)
+            for t, thr in self.thresholds.items()
+        ]
         try:
-            matches = self.backend.match(templates, crop)
+            d = decide(checks, v, order, all_scores=self.all_scores)
+            if self.all_scores:  # the tests outside the rule, for tune / ablate
+                every = np.arange(v)
+                extra = {t: scorer(t)(every) for t in self.tests if t not in self.thresholds}
+            else:
+                extra = {t: np.full(v, np.nan) for t in self.tests if t not in self.thresholds}
         except InputError as exc:
             return Verdict(empty, -1, False, [str(exc)])
-        for i, m in enumerate(matches):
-            try:
-                results = [
-                    (t, TESTS[t].score(obj.images[i], crop, m, frame.box_in_crop, self.config))
-                    for t in self.fed
-                ]
-            except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:  # never crash a batch
-                notes.append(f"viewpoint {i}: scoring failed ({type(exc).__name__})")
-                continue
-            for t, result in results:
-                value, reason = result if isinstance(result, tuple) else (result, "")
-                scores[t][i] = value
-                if reason:
-                    notes.append(f"viewpoint {i}: {reason}")
-            pairs[i] = (m.template_xy, m.crop_xy)
-        rule = list(self.thresholds)
-        margins = np.array([[scores[t][i] - self.thresholds[t] for t in rule] for i in range(v)])
-        passing = (margins > 0).all(axis=1)
-        best = (
-            int(np.flatnonzero(passing)[0])
-            if passing.any()
-            else int(np.argmax(margins.min(axis=1)))
-        )
-        reasons = [
-            f"{t} {scores[t][best]:.3f} <= {self.thresholds[t]:g}"
-            for t in rule
-            if scores[t][best] <= self.thresholds[t]
-        ]
-        if not passing.any() and notes:
+        scores = {t: (d.scores[t] if t in d.scores else extra[t]).tolist() for t in self.tests}
+        reasons = [f"{t} {scores[t][d.best]:.3f} <= {self.thresholds[t]:g}" for t in d.failed]
+        if not d.passed and notes:
             reasons += notes[:3]
         if self.keep_matches:
-            return Verdict(scores, best, bool(passing.any()), reasons, crop, pairs[best])
-        return Verdict(scores, best, bool(passing.any()), reasons)
+            m = done.get("matches")
+            pair = (m[d.best].template_xy, m[d.best].crop_xy) if m else None
+            return Verdict(scores, d.best, d.passed, reasons, crop, pair)
+        return Verdict(scores, d.best, d.passed, reasons)

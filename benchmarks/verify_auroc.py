@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from flowverify.evaluate.auroc import auroc
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
+from flowverify.verify.flow_tests import frigid_batch
 from flowverify.verify.rigidity import METHODS
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
@@ -36,17 +38,35 @@ def run(
     probes: list,
     gt: dict,
     weights: str | None = None,
+    guided: bool = False,
 ) -> dict:
+    """Best-viewpoint scores by probe kind and test; ``guided``: FRigid also with the guided
+    RANSAC (``FRigid guided``), from the same network pass as the configured one."""
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
-    verifier = Verifier(objects, matcher, config, weights=weights)
+    verifier = Verifier(objects, matcher, config, weights=weights, all_scores=True)
+    calls: list = []
+    if guided:
+        match, other = verifier.backend.match, replace(config, rigidity_sample="guided")
+
+        def match_and_guided(prepared, crop):
+            ms = match(prepared, crop)
+            rig = frigid_batch([None] * len(ms), crop, ms, None, other)
+            calls.append([s for s, _ in rig])
+            return ms
+
+        verifier.backend.match = match_and_guided
     files = {im["id"]: bench / im["file_name"] for im in gt["images"]}
     scores: dict[str, dict[str, list]] = {k: {} for k in KINDS}
     by_image: dict = {}
     for p in probes:
         by_image.setdefault(p["image_id"], []).append(p)
     for img, ps in by_image.items():
+        calls.clear()
         verdicts = verifier.verify(read_image(files[img]), Detections.from_records(ps))
+        matched = iter(calls)  # one call per verdict that got scores
         for p, v in zip(ps, verdicts, strict=True):
+            if guided and v.scores["FRigid"]:
+                scores[p["probe"]].setdefault("FRigid guided", []).append(max(next(matched)))
             for test, vals in v.scores.items():
                 if test != "SimObj" and vals:
                     scores[p["probe"]].setdefault(test, []).append(max(vals))
@@ -73,6 +93,11 @@ def main() -> None:
         "--rigidity", nargs="*", default=list(METHODS), help="rigidity estimators to compare"
     )
     parser.add_argument("--no-sift", action="store_true")
+    parser.add_argument(
+        "--guided",
+        action="store_true",
+        help="plain FRigid: also the guided RANSAC (rigidity_sample=guided), same network pass",
+    )
     parser.add_argument(
         "--weights", default="flowmatchnet-s1", help="FlowMatchNet weights (name or file)"
     )
@@ -110,13 +135,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     for label, matcher, config, weights in setups:
         t0 = time.perf_counter()
-        s = run(args.bench, args.split, matcher, config, args.viewpoints, probes, gt, weights)
+        guided = args.guided and label.endswith("plain")
+        s = run(
+            args.bench, args.split, matcher, config, args.viewpoints, probes, gt, weights, guided
+        )
         tests = [
             t
             for t in s["true"]
             if not (
                 label.startswith("flowmatchnet, FRigid")
-                and t not in ("FRigid", "passed")
+                and t not in ("FRigid", "FRigid guided", "passed")
                 and not label.endswith("plain")
             )
         ]

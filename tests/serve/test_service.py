@@ -48,6 +48,11 @@ def local(world):
     return detector, Verifier(objects, "sift")
 
 
+def _wire(scores: dict) -> dict:
+    """A verdict's scores as the service sends them: a score verdict mode skipped (NaN) is null."""
+    return {t: [None if v != v else v for v in vals] for t, vals in scores.items()}
+
+
 def test_health_readiness_docs_and_schema(sift_server):
     url = sift_server.url
     assert httpx.get(f"{url}/healthz").json() == {"status": "ok"}
@@ -86,7 +91,11 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
             d["score"],
             d["category_id"],
         )
-        assert (r["passed"], r["scores"], r["failed_tests"]) == (v.passed, v.scores, v.reasons)
+        assert (r["passed"], r["scores"], r["failed_tests"]) == (
+            v.passed,
+            _wire(v.scores),
+            v.reasons,
+        )
         assert r["score"] == ranked[i]
     assert list(remote.scores) == sorted(remote.scores, reverse=True)  # best first
     # a numpy array (sent as PNG) and a multipart upload give the same records
@@ -117,7 +126,7 @@ def test_verify_gives_the_python_apis_verdicts_on_callers_boxes(client, local, w
     mine = local[1].verify(image, dets)
     remote = sorted(client.verify(image, BOXES).records, key=lambda r: r["id"])
     assert [r["passed"] for r in remote] == [v.passed for v in mine] == [True, False, False]
-    assert [r["scores"] for r in remote] == [v.scores for v in mine]
+    assert [r["scores"] for r in remote] == [_wire(v.scores) for v in mine]
     assert remote[1]["failed_tests"]  # says which test failed
     one_view = client.verify(image, BOXES[:1], viewpoints=1).records[0]
     assert one_view["viewpoints"] == [0] and len(one_view["scores"]["SMatches"]) == 1

@@ -86,11 +86,11 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
     ranked = rerank_scores(mine.scores, np.array([v.passed for v in verdicts]))
     for i, (d, v) in enumerate(zip(mine.records, verdicts, strict=True)):
         r = by_rank[i]
-        assert (r["bbox"], r["detector_score"], r["category_id"]) == (
-            d["bbox"],
-            d["score"],
-            d["category_id"],
-        )
+        # the detector's scores differ in the 4th decimal between processes with other thread
+        # counts (CPU kernels; noted in the detector's model card): compare to 1e-3
+        assert r["category_id"] == d["category_id"]
+        assert r["bbox"] == pytest.approx(d["bbox"], abs=1e-2)
+        assert r["detector_score"] == pytest.approx(d["score"], abs=1e-3)
         assert (r["passed"], r["scores"], r["failed_tests"]) == (
             v.passed,
             _wire(v.scores),

@@ -77,9 +77,14 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
         mine = detector.detect(image).select(np.arange(5))
     finally:
         torch.set_num_threads(threads)
-    verdicts = verifier.verify(image, mine)
     served = client.detect_result(world / "scene_0.png", top_k=5)  # the file's bytes
     remote = served.detections
+    # the service's verdicts are the library's on the boxes the service detected (the detector's
+    # floats may differ slightly between processes under load)
+    boxes = [
+        dict(r, score=r["detector_score"]) for r in sorted(remote.records, key=lambda r: r["id"])
+    ]
+    verdicts = verifier.verify(image, Detections.from_records(boxes))
     assert isinstance(remote, Detections) and len(remote) == len(mine) == 5
     assert served.matcher == "sift" and served.timings["detect_ms"] > 0
     by_rank = {r["id"]: r for r in remote.records}

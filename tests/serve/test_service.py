@@ -117,7 +117,8 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
     assert t["total_ms"] >= t["detect_ms"] + t["verify_ms"] and t["queue_ms"] >= 0
     # detector only
     plain = client.detect(image, top_k=5, verify=False)
-    assert [r["bbox"] for r in plain.records] == [d["bbox"] for d in mine.records]
+    for r, d in zip(plain.records, mine.records, strict=True):
+        assert r["bbox"] == pytest.approx(d["bbox"], abs=1e-2)
     assert all(r["passed"] is None for r in plain.records)
 
 

@@ -10,14 +10,15 @@ from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
-import httpx
 import numpy as np
 import pytest
-import serve_world
-from serve_world import API_KEY, object_photo, png
 
-from flowverify.client import Client, ServiceError
-from flowverify.formats.coco import Detections
+httpx = pytest.importorskip("httpx")  # the serve extra
+import serve_world  # noqa: E402
+from serve_world import API_KEY, object_photo, png  # noqa: E402
+
+from flowverify.client import Client, ServiceError  # noqa: E402
+from flowverify.formats.coco import Detections  # noqa: E402
 
 world, sift_server = serve_world.world, serve_world.sift_server  # fixtures, for pytest
 AUTH = {"Authorization": f"Bearer {API_KEY}"}

@@ -141,3 +141,18 @@ def test_shipped_default_and_paper_configs(tmp_path):
     v = Verifier({}, "flowmatchnet", VerifyConfig(), "flowmatchnet-s1")
     assert "FSame" not in v.tests and "FFeat" in v.tests
     assert set(v.thresholds) == {"SimObj", "FColor", "FRigid", "FPrec", "FRec"}
+
+
+def test_texture_score_does_not_depend_on_where_the_object_lies_in_the_template():
+    # FTex works on the points' bounding box (plus the blurs' reach): the same photo in the
+    # middle of a wide empty canvas gives the same score
+    img = _photo("astronaut")
+    rng = np.random.default_rng(0)
+    xy = _grid(40, 100)
+    for crop, to in ((img, xy + rng.normal(0, 1.5, xy.shape)), (img[::2, ::2], xy * 0.5)):
+        to = to.astype(np.float32)
+        base = texture_score(img, crop, xy, to)
+        canvas = np.zeros((400, 500, 3), np.uint8)
+        canvas[100:260, 150:310] = img
+        moved = texture_score(canvas, crop, xy + np.float32([150, 100]), to)
+        assert 0.5 < base < 1 and moved == pytest.approx(base, abs=1e-6)

@@ -44,3 +44,15 @@ def test_flow_color_with_more_points_than_opencv_maps_allow():
     ys, xs = np.mgrid[0:200, 0:200]
     xy = np.c_[xs.ravel() + 0.5, ys.ravel() + 0.5].astype(np.float32)
     assert flow_color(img, img, xy, xy) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_flow_color_from_enrolment_colours_equals_sampling():
+    # FlowMatcher reads the template's pixels at enrolment (pixel centres): the same FColor
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 255, (64, 80, 3)).astype(np.uint8)
+    crop = rng.integers(0, 255, (50, 50, 3)).astype(np.uint8)
+    ys, xs = np.nonzero(rng.random((64, 80)) < 0.4)
+    xy = np.c_[xs + 0.5, ys + 0.5].astype(np.float32)
+    to = (xy * 0.7 + rng.normal(0, 2, xy.shape)).astype(np.float32)  # some fall outside
+    got = flow_color(img, crop, xy, to, img[ys, xs])
+    assert got == flow_color(img, crop, xy, to) and 0 < got < 1

@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from flowverify.verify.rigidity import METHODS, guided_ransac_batch, rigidity, stratified_subset
+from flowverify.verify.rigidity import (
+    METHODS,
+    guided_ransac_batch,
+    paper_ransac_batch,
+    rigidity,
+    stratified_subset,
+)
 
 
 def _two_views(n=600, depth=(4, 6), seed=0):
@@ -122,3 +128,19 @@ def test_stratified_subset_spreads_over_the_template():
     counts, _, _ = np.histogram2d(xy[idx, 0], xy[idx, 1], bins=(4, 2))
     assert counts.min() > 0.6 * counts.mean()  # no region left out
     assert np.array_equal(stratified_subset(xy[:100], 256), np.arange(100))
+
+
+def test_paper_batch_is_the_single_viewpoint_test_and_independent_of_the_batch():
+    # the paper's RANSAC over several viewpoints in one call: each viewpoint's score is what
+    # rigidity() gives it alone, whatever shares the call (chunks, fewer points, a failure)
+    a, b, rng = _two_views(n=2000)
+    noisy = b.copy()
+    noisy[:800] = rng.uniform(0, 256, (800, 2))
+    pairs = [(a, b), (a, noisy), (a[:300], rng.uniform(0, 256, (300, 2))), (a[:5], b[:5])]
+    pairs += [(a * 0.8, b)] * 3  # more than one chunk of PAPER_CHUNK viewpoints
+    score, ok, _ = paper_ransac_batch(pairs, 1.0)
+    alone = [rigidity(x, y, "plain", threshold=1.0) for x, y in pairs]
+    assert ok.tolist() == [r.ok for r in alone] == [True, True, True, False, True, True, True]
+    assert np.array_equal(score, [r.score for r in alone])
+    assert score[0] > 0.95 and abs(score[1] - 0.6) < 0.05 and score[2] < 0.2
+    assert np.array_equal(paper_ransac_batch(pairs[::-1], 1.0)[0], score[::-1])

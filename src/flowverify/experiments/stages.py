@@ -102,7 +102,7 @@ def verify_split(
 ) -> Verified:
     """Verify every detection with one matcher (score files reused when fresh)."""
     from flowverify.match.head import head_for
-    from flowverify.verify.registry import verifier_tests
+    from flowverify.verify.registry import SCORE_REVISION, verifier_tests
 
     weights = _weights(config, family, matcher)
     has_head = weights is not None and head_for(weights) is not None
@@ -114,6 +114,7 @@ def verify_split(
         "refine_top_k": config.refine_top_k,
         "detections": len(dets),
         "top_k": config.top_k,
+        "revision": SCORE_REVISION,
     }
     stamp_path = out / "verify_timing.json"
     if not _fresh(stamp_path, stamp):

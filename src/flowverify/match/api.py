@@ -215,19 +215,22 @@ class FlowMatchNet:
 @dataclass
 class FlowTemplate:
     """What :class:`FlowMatcher` caches of a template viewpoint: the network's preparation,
-    the template's colours at the points that feed the verification head, and the guided
-    FRigid's stratified points (:func:`flowverify.verify.rigidity.stratified_subset`)."""
+    the template's colours at the points that feed the verification head, the template's RGB
+    at every template point (what FColor compares) and the guided FRigid's stratified points
+    (:func:`flowverify.verify.rigidity.stratified_subset`)."""
 
     net: PreparedTemplate
     colours: np.ndarray  # [n x 3] (flowverify.match.head.template_colours)
     rigid_subset: np.ndarray  # [N] bool over the template points
+    template_rgb: np.ndarray  # [N x 3] uint8: the template's pixels at template_xy
 
 
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
     :meth:`FlowMatchNet.match_prepared`). Every :class:`Matches` carries ``extras``
     ``point_features``, ``sample``, ``head_inputs``, ``rigid_subset`` (the points the guided
-    FRigid uses, chosen at enrolment) and, when the weights have a verification head
+    FRigid uses, chosen at enrolment), ``template_rgb`` (the template's pixels at
+    ``template_xy``, read at enrolment) and, when the weights have a verification head
     (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on the
     template's object."""
 
@@ -245,7 +248,10 @@ class FlowMatcher:
         rgb, _ = as_rgb(template, "template")
         subset = np.zeros(len(p.template_xy), bool)
         subset[stratified_subset(p.template_xy, GUIDED_POINTS)] = True
-        return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample), subset)
+        cols, rows = (p.template_xy - 0.5).astype(int).T  # pixel centres: exact pixels
+        return FlowTemplate(
+            p, template_colours(rgb, p.template_xy, p.sample), subset, rgb[rows, cols]
+        )
 
     def match(self, prepared: list[FlowTemplate], crop: np.ndarray) -> list[Matches]:
         from flowverify.match.head import head_inputs
@@ -258,6 +264,7 @@ class FlowMatcher:
             x = head_inputs(p.colours, rgb, m)
             m.extras["head_inputs"] = x
             m.extras["rigid_subset"] = p.rigid_subset
+            m.extras["template_rgb"] = p.template_rgb
             if self.head is not None:
                 m.extras["same"] = self.head.point_probabilities(x)
         return matches

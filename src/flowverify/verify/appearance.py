@@ -66,14 +66,30 @@ def texture_score(
     k = _scale(template_xy[ok], crop_xy[ok])
     cols = np.clip(template_xy[:, 0].astype(int), 0, w - 1)
     rows = np.clip(template_xy[:, 1].astype(int), 0, h - 1)
-    t = _gray(template)
-    if k < 1:  # the crop is coarser: bring the template to its resolution
-        t = cv2.GaussianBlur(t, (0, 0), 0.5 * np.sqrt(1 / k**2 - 1))
-    mask = np.zeros((h, w), np.float32)
-    warped = np.zeros((h, w), np.float32)
-    mask[rows[ok], cols[ok]] = 1.0
-    warped[rows[ok], cols[ok]] = _sample(_gray(crop)[..., None], crop_xy[ok])[:, 0]
+    sigma_pre = 0.5 * np.sqrt(1 / k**2 - 1) if k < 1 else 0.0  # the crop is coarser
     sigma = NCC_WINDOW * max(1.0, 1.0 / k)
+    # Only the points' bounding box and the blurs' reach around it matter (OpenCV's kernel
+    # radius is 4 sigma): the same values as on the whole template, on fewer pixels.
+    reach = int(np.ceil(4 * sigma)) + 2
+    pre = int(np.ceil(4 * sigma_pre)) + 2 if sigma_pre else 0
+    r, c = rows[ok], cols[ok]
+
+    def span(lo: int, hi: int, size: int, margin: int) -> tuple[int, int]:
+        return max(int(lo) - margin, 0), min(int(hi) + margin + 1, size)
+
+    (oy0, oy1), (ox0, ox1) = (
+        span(r.min(), r.max(), h, reach + pre),
+        span(c.min(), c.max(), w, reach + pre),
+    )
+    (y0, y1), (x0, x1) = span(r.min(), r.max(), h, reach), span(c.min(), c.max(), w, reach)
+    t = _gray(template[oy0:oy1, ox0:ox1])
+    if sigma_pre:  # bring the template to the crop's resolution
+        t = cv2.GaussianBlur(t, (0, 0), sigma_pre)
+    t = np.ascontiguousarray(t[y0 - oy0 : y1 - oy0, x0 - ox0 : x1 - ox0])
+    mask = np.zeros(t.shape, np.float32)
+    warped = np.zeros(t.shape, np.float32)
+    mask[r - y0, c - x0] = 1.0
+    warped[r - y0, c - x0] = _sample(_gray(crop)[..., None], crop_xy[ok])[:, 0]
 
     def blur(x):
         return cv2.GaussianBlur(x, (0, 0), sigma)

@@ -50,11 +50,12 @@ def verify_detections(
     try:
         if jobs > 1 and len(work) > 1:
             import torch
+            from threadpoolctl import threadpool_limits
 
             threads = torch.get_num_threads()
             torch.set_num_threads(1)
-            try:
-                with mp.get_context("fork").Pool(jobs) as pool:
+            try:  # one thread per process, torch's and NumPy's BLAS (the workers inherit it)
+                with threadpool_limits(1, "blas"), mp.get_context("fork").Pool(jobs) as pool:
                     results = pool.imap(_verify_image, work, chunksize=1)
                     outputs = _collect(results, len(work), progress, t0)
             finally:

@@ -24,6 +24,8 @@ from flowverify.verify.rigidity import (
     MAX_POINTS,
     PAPER_ITERATIONS,
     guided_ransac_batch,
+    paper_failure_reason,
+    paper_ransac_batch,
     rigidity,
     stratified_subset,
 )
@@ -46,13 +48,22 @@ def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def flow_color(
-    template: np.ndarray, crop: np.ndarray, template_xy: np.ndarray, crop_xy: np.ndarray
+    template: np.ndarray,
+    crop: np.ndarray,
+    template_xy: np.ndarray,
+    crop_xy: np.ndarray,
+    template_rgb: np.ndarray | None = None,
 ) -> float:
+    """FColor; ``template_rgb [N x C]`` (optional): the template's colours at ``template_xy``
+    when the matcher read them at enrolment (pixel centres: the same values sampling gives)."""
     side_h, side_w = crop.shape[:2]
     ok = inside(crop_xy, (0, 0, side_w, side_h))
     if ok.sum() < 8:
         return 0.0
-    a = _sample(template, template_xy[ok]).ravel()
+    if template_rgb is None:
+        a = _sample(template, template_xy[ok]).ravel()
+    else:
+        a = template_rgb[ok].astype(np.float64).ravel()
     b = _sample(crop, crop_xy[ok]).ravel()
     a, b = a - a.mean(), b - b.mean()
     den = np.linalg.norm(a) * np.linalg.norm(b)
@@ -79,7 +90,8 @@ def flow_recall(crop_xy: np.ndarray, crop_side: float, box_in_crop) -> float:
 
 
 def fcolor(template, crop, matches, box_in_crop, config) -> float:
-    return flow_color(template, crop, matches.template_xy, matches.crop_xy)
+    rgb = matches.extras.get("template_rgb")
+    return flow_color(template, crop, matches.template_xy, matches.crop_xy, rgb)
 
 
 def frigid(template, crop, matches, box_in_crop, config) -> tuple[float, str]:
@@ -115,6 +127,13 @@ def frigid_batch(templates, crop, matches, box_in_crop, config) -> list[tuple[fl
         return [
             (float(s), "" if o else "degenerate correspondences")
             for s, o in zip(score, ok, strict=True)
+        ]
+    if config.rigidity_method == "plain":  # the paper's sample: all viewpoints in one call
+        pairs = [(m.template_xy, m.crop_xy) for m in matches]
+        score, ok, _ = paper_ransac_batch(pairs, threshold, PAPER_ITERATIONS, config.seed)
+        return [
+            (float(s), "" if o else paper_failure_reason(a, b, config.seed, MAX_POINTS))
+            for s, o, (a, b) in zip(score, ok, pairs, strict=True)
         ]
     out = []
     for m in matches:

@@ -93,6 +93,10 @@ TESTS: dict[str, Test] = {
     "SPrecision": Test(0.9, sparse_tests.sprecision, cost=2),
 }
 
+# Bumped whenever a test's scores change (cached score files of an older revision are stale):
+# 2 = the paper's FRigid RANSAC vectorised over hypotheses and viewpoints (other draws).
+SCORE_REVISION = 2
+
 PAPER_FLOW = ("FColor", "FRigid", "FPrec", "FRec")
 BEYOND_PAPER = ("FFeat", "FTex", "FSame")
 FLOW = PAPER_FLOW + BEYOND_PAPER

@@ -15,7 +15,8 @@ Each estimator takes matched points ``template_xy [N x 2]`` and ``crop_xy [N x 2
 Two ways to pick the correspondences RANSAC sees (``sample``):
 
 * ``paper`` (the paper's configuration, the default): a seeded random subset of ``max_points``
-  (600) of the dense flow, hypotheses drawn uniformly from it, 200 iterations.
+  (600) of the dense flow, hypotheses drawn uniformly from it, 200 iterations; for ``plain``,
+  vectorised over hypotheses and viewpoints (:func:`paper_ransac_batch`).
 * ``guided`` (the fast one; batched for ``plain``, ``GUIDED_POINTS`` points and
   ``GUIDED_ITERATIONS`` iterations in the verifier): a spatially stratified subset of the template
   pixels (one per grid cell, :func:`stratified_subset`, fixed per template so it is computed at
@@ -178,16 +179,17 @@ def rigidity(
             if not ok[0]:
                 return _fail(len(a), _check(a, b) or "degenerate correspondences")
             return RigidityResult(float(score[0]), "F", inl[0], True)
+    elif method == "plain":
+        score, ok, inl = paper_ransac_batch([(a, b)], threshold, iterations, seed, max_points)
+        if not ok[0]:
+            return _fail(min(len(a), max_points), paper_failure_reason(a, b, seed, max_points))
+        return RigidityResult(float(score[0]), "F", inl[0], True)
     elif len(a) > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(len(a), max_points, replace=False))
-        a, b = a[keep], b[keep]
+        a, b = _paper_subset(a, b, seed, max_points)
     reason = _check(a, b)
     if reason:
         return _fail(len(a), reason)
     try:
-        if method == "plain":
-            f, inl = plain_ransac_f(a, b, threshold, iterations, seed)
-            return RigidityResult(float(inl.mean()), "F", inl, True)
         cv2.setRNGSeed(seed)
         if method == "magsac":
             f, mask = cv2.findFundamentalMat(
@@ -218,6 +220,60 @@ def rigidity(
 
 
 METHODS = ("plain", "magsac", "gric")
+PAPER_CHUNK = 4  # viewpoints per vectorised pass: 4 x 200 hypotheses x 600 points per array
+
+
+def _paper_subset(a: np.ndarray, b: np.ndarray, seed: int, max_points: int):
+    """The paper's seeded random subset of ``max_points`` correspondences (all when fewer)."""
+    if len(a) <= max_points:
+        return a, b
+    keep = np.sort(np.random.default_rng(seed).choice(len(a), max_points, replace=False))
+    return a[keep], b[keep]
+
+
+def paper_failure_reason(a: np.ndarray, b: np.ndarray, seed: int, max_points: int) -> str:
+    return _check(*_paper_subset(a, b, seed, max_points)) or "degenerate correspondences"
+
+
+def paper_ransac_batch(
+    pairs: list[tuple[np.ndarray, np.ndarray]],
+    threshold: float,
+    iterations: int = PAPER_ITERATIONS,
+    seed: int = 0,
+    max_points: int = MAX_POINTS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The paper's RANSAC (``plain``, ``sample="paper"``) for several viewpoints at once;
+    ``(score [V], ok [V], inliers [V x max_points])``.
+
+    Each viewpoint ``(template_xy, crop_xy)`` keeps its seeded random subset of ``max_points``
+    correspondences; ``iterations`` 8-point hypotheses are drawn uniformly from it and scored
+    by Sampson distance below ``threshold`` px over all of it; score = the best inlier ratio.
+    Vectorised (:func:`guided_ransac_batch` with uniform draws), ``PAPER_CHUNK`` viewpoints a
+    pass; every viewpoint is padded to ``max_points``, so its result does not depend on the
+    others in the call.
+    """
+    v = len(pairs)
+    a = np.zeros((v, max_points, 2))
+    b = np.zeros((v, max_points, 2))
+    valid = np.zeros((v, max_points), bool)
+    for j, (ta, cb) in enumerate(pairs):
+        ta, cb = _paper_subset(
+            np.asarray(ta, np.float64).reshape(-1, 2),
+            np.asarray(cb, np.float64).reshape(-1, 2),
+            seed,
+            max_points,
+        )
+        a[j, : len(ta)], b[j, : len(cb)], valid[j, : len(ta)] = ta, cb, True
+    score, ok = np.zeros(v), np.zeros(v, bool)
+    inliers = np.zeros((v, max_points), bool)
+    conf = np.zeros((min(v, PAPER_CHUNK), max_points))
+    for lo in range(0, v, PAPER_CHUNK):
+        part = slice(lo, lo + PAPER_CHUNK)
+        n = len(valid[part])
+        score[part], inliers[part], ok[part] = guided_ransac_batch(
+            a[part], b[part], valid[part], conf[:n], threshold, iterations, seed, pool=1.0
+        )
+    return score, ok, inliers
 
 
 def stratified_subset(template_xy: np.ndarray, count: int) -> np.ndarray:
@@ -302,9 +358,11 @@ def guided_ransac_batch(
     # viewpoint points ranked by confidence (stable: ties by index), invalid last
     rank = np.argsort(np.where(valid, -confidence[sel], np.inf), axis=1, kind="stable")
     pool = np.minimum(n, np.maximum(8, np.ceil(pool * n))).astype(int)
-    keys = np.random.default_rng(seed).random((iterations, m))
-    keys = np.where(np.arange(m) < pool[:, None, None], keys, np.inf)  # [V' x K x M]
-    pick = np.sort(np.argpartition(keys, 7, axis=-1)[..., :8], axis=-1)  # ranks, canonical order
+    draw = np.random.default_rng(seed).random((iterations, m))
+    pick = np.empty((len(sel), iterations, 8), np.int64)
+    for size in np.unique(pool):  # viewpoints with one pool size share their draws
+        keys = np.where(np.arange(m) < size, draw, np.inf)  # [K x M]
+        pick[pool == size] = np.sort(np.argpartition(keys, 7, axis=-1)[..., :8], axis=-1)
     idx = np.take_along_axis(rank[:, None, :], pick.reshape(len(sel), -1)[:, None, :], 2)
     idx = idx.reshape(len(sel), iterations, 8)
     na, ta = _normalise_batch(a, valid, n)

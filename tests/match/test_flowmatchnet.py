@@ -75,13 +75,18 @@ def test_every_shipped_weights_file_loads_and_matches(name):
 def test_batched_equals_single_and_non_square_crop(net):
     img, mask, crop, _ = _pair()
     img2, mask2, _, _ = _pair(angle=-20, seed=1)
+    mask2 = mask2.copy()
+    mask2[: mask2.shape[0] // 3] = 0  # a smaller mask: fewer points than the first template
     crop = cv2.resize(crop, (200, 150))
     single = [net.match(img, mask, crop), net.match(img2, mask2, crop)]
     batch = net.match_prepared(
         [net.prepare_template(img, mask), net.prepare_template(img2, mask2)], crop
     )
+    assert len(batch[0]) != len(batch[1])  # masks of other sizes: padded in the batched lookups
     for a, b in zip(single, batch, strict=True):
         assert np.allclose(a.crop_xy, b.crop_xy, atol=1e-3)
+        assert np.allclose(a.confidence, b.confidence, atol=1e-4)
+        assert np.allclose(a.extras["point_features"], b.extras["point_features"], atol=1e-4)
     assert (
         single[0].crop_xy[:, 0].max() < 260 and single[0].crop_xy[:, 1].max() < 200
     )  # crop pixels

@@ -48,6 +48,12 @@ class PreparedTemplate:
     template_xy: np.ndarray  # [N x 2] original pixel centres
     net_xy: torch.Tensor  # [N x 2] the same points in the 256-px network frame
     sample: np.ndarray  # [n] indices of the points that carry feature products (HEAD_POINTS)
+    sample_features: list[torch.Tensor]  # the template side of those products, per level
+
+    @property
+    def grid(self) -> torch.Tensor:
+        """The points in grid_sample's normalised frame, ``[1 x 1 x N x 2]``."""
+        return (self.net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
 
 
 def _square_transform(h: int, w: int) -> tuple[float, float, float]:
@@ -66,19 +72,45 @@ def _to_network(
     )
 
 
-def _point_features(ft: list, fc: list, grid: torch.Tensor, xy: torch.Tensor, sample) -> np.ndarray:
-    """``extras["point_features"]`` of one template (see :meth:`FlowMatchNet.match_prepared`):
-    ``grid`` the normalised template coordinates of all points, ``xy [N x 2]`` their predicted
-    network-frame crop positions, ``sample`` the points to keep."""
-    idx = torch.from_numpy(sample)
-    tg = grid[:, :, idx]
-    cg = (xy[idx] / SIZE * 2 - 1).view(1, 1, -1, 2)
+def _template_point_features(features: list, grid: torch.Tensor, sample) -> list:
+    """The template side of ``extras["point_features"]``: its encoder features at the sampled
+    points, unit length per level (``[C x n]`` each; computed once, at enrolment)."""
+    tg = grid[:, :, torch.from_numpy(sample)]
+    return [
+        F.normalize(
+            F.grid_sample(t, tg, align_corners=False, padding_mode="border")[0, :, 0], dim=0
+        )
+        for t in features
+    ]
+
+
+def _point_features(templates: list, fc: list, xy: list) -> list[np.ndarray]:
+    """``extras["point_features"]`` of V templates (see :meth:`FlowMatchNet.match_prepared`):
+    ``xy`` each template's predicted network-frame crop positions ``[N x 2]``; the crop's
+    features are sampled at every template's sampled points in one call per level."""
+    cg = torch.cat([x[torch.from_numpy(t.sample)] for t, x in zip(templates, xy, strict=True)])
+    cg = (cg / SIZE * 2 - 1).view(1, 1, -1, 2)
+    sizes = [len(t.sample) for t in templates]
     parts = []
-    for t, c in zip(ft, fc, strict=True):
-        a = F.grid_sample(t, tg, align_corners=False, padding_mode="border")[0, :, 0]
+    for level, c in enumerate(fc):
         b = F.grid_sample(c, cg, align_corners=False, padding_mode="zeros")[0, :, 0]
-        parts.append(F.normalize(a, dim=0) * F.normalize(b, dim=0))
-    return torch.cat(parts).t().numpy().astype(np.float32)
+        pieces = b.split(sizes, dim=1)
+        parts.append(
+            [
+                t.sample_features[level] * F.normalize(x, dim=0)
+                for t, x in zip(templates, pieces, strict=True)
+            ]
+        )
+    return [torch.cat(p).t().numpy().astype(np.float32) for p in zip(*parts, strict=True)]
+
+
+def _sample_maps(maps: torch.Tensor, grids: list[torch.Tensor]) -> list[torch.Tensor]:
+    """``maps [G x C x h x w]`` sampled at each one's points (``grids``, ``[1 x 1 x N_g x 2]``)
+    in one call (points padded to the longest); ``[N_g x C]`` each."""
+    longest = max(g.shape[2] for g in grids)
+    grid = torch.cat([F.pad(g, (0, 0, 0, longest - g.shape[2])) for g in grids])
+    out = F.grid_sample(maps, grid, align_corners=False, padding_mode="border")[:, :, 0]
+    return [o[:, : g.shape[2]].t() for o, g in zip(out, grids, strict=True)]
 
 
 class FlowMatchNet:
@@ -134,7 +166,9 @@ class FlowMatchNet:
             feats = self.module.encode(normalise(torch.from_numpy(t).permute(2, 0, 1)[None]))
         mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
         sample = np.unique(np.linspace(0, len(template_xy) - 1, HEAD_POINTS).round().astype(int))
-        return PreparedTemplate(feats, mask_t, template_xy, net_xy, sample)
+        grid = (net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
+        sample_features = _template_point_features(feats, grid, sample)
+        return PreparedTemplate(feats, mask_t, template_xy, net_xy, sample, sample_features)
 
     def match_prepared(
         self,
@@ -185,22 +219,22 @@ class FlowMatchNet:
                 _, xy4, conf4 = fine[-1]
                 for j, i in enumerate(chosen):
                     maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
+            xy, conf = [None] * v, [None] * v
+            for stride in {m[0] for m in maps.values()}:  # each level's maps in one call
+                group = [i for i in range(v) if maps[i][0] == stride]
+                both = torch.cat([torch.cat([maps[i][1], maps[i][2]], 1) for i in group])
+                for i, sampled in zip(
+                    group, _sample_maps(both, [templates[i].grid for i in group]), strict=True
+                ):
+                    xy[i], conf[i] = sampled[:, :2], sampled[:, 2]
+            products = _point_features(templates, fc, xy)
             result = []
             for i, t in enumerate(templates):
-                stride, xy_map, conf_map = maps[i]
-                grid = (t.net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
-                xy = F.grid_sample(xy_map, grid, align_corners=False, padding_mode="border")[
-                    0, :, 0
-                ].t()
-                conf = F.grid_sample(conf_map, grid, align_corners=False, padding_mode="border")[
-                    0, 0, 0
-                ]
-                crop_xy = (xy * scale).numpy().astype(np.float32)
-                prob = torch.sigmoid(conf).numpy().astype(np.float32)
-                products = _point_features([f[i : i + 1] for f in ft], fc, grid, xy, t.sample)
-                point_features = np.concatenate([products, prob[t.sample, None]], axis=1)
+                crop_xy = (xy[i] * scale).numpy().astype(np.float32)
+                prob = torch.sigmoid(conf[i]).numpy().astype(np.float32)
+                point_features = np.concatenate([products[i], prob[t.sample, None]], axis=1)
                 extras = {"point_features": point_features, "sample": t.sample}
-                result.append(Matches(t.template_xy, crop_xy, prob, stride, extras))
+                result.append(Matches(t.template_xy, crop_xy, prob, maps[i][0], extras))
         return result
 
     def match(

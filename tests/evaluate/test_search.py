@@ -5,7 +5,13 @@ import numpy as np
 import pytest
 
 from flowverify.evaluate import CocoEvaluator
-from flowverify.evaluate.search import Objective, ablation, evaluate_criteria, grid_search
+from flowverify.evaluate.search import (
+    Objective,
+    ablation,
+    accepted,
+    evaluate_criteria,
+    grid_search,
+)
 from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion
@@ -25,7 +31,7 @@ def world(tmp_path):
     return CocoEvaluator(gt, d), tables
 
 
-@pytest.mark.parametrize("objective", ["map", "max_precision", "precision@0.5"])
+@pytest.mark.parametrize("objective", ["map", "max_precision", "precision@0.5", "accepted@0.6"])
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_grid_search_finds_the_brute_force_best(world, objective, jobs):
     evaluator, tables = world
@@ -38,7 +44,8 @@ def test_grid_search_finds_the_brute_force_best(world, objective, jobs):
         r = evaluate_criteria(
             evaluator, [Criterion(tab, th) for tab, th in zip(tables, t, strict=True)]
         )
-        brute.append((obj.value(r), t))
+        criteria = [Criterion(tab, th) for tab, th in zip(tables, t, strict=True)]
+        brute.append((obj.value(r, evaluator, criteria), t))
     best_value = max(v for v, _ in brute)
     first_best = next(t for v, t in brute if v == best_value)
     assert result.best["objective"] == best_value
@@ -59,7 +66,26 @@ def test_ablation_rows(world):
     assert rows[2][1].map == only_b.map
 
 
-@pytest.mark.parametrize("text", ["precision@1.5", "recall", "precision@x"])
+def test_accepted_counts_what_passes_and_the_objective_prefers_reaching_the_precision(world):
+    evaluator, _ = world
+    flags = evaluator.match()
+    right = flags.tp & flags.evaluated
+    # a rule that passes exactly the right detections, and one that passes everything
+    oracle = ScoreTable("oracle", "oracle.json", right[:, None].astype(float))
+    perfect = accepted(evaluator, [Criterion(oracle, 0.5)])
+    assert (perfect.accepted, perfect.precision, perfect.recall) == (int(right.sum()), 1.0, 1.0)
+    every = accepted(evaluator, [])
+    assert every.accepted == len(right) and every.precision == pytest.approx(right.mean())
+    obj = Objective.parse("accepted@0.9")
+    assert obj.label == "accepted@0.9" and every.precision < 0.9
+    base = evaluate_criteria(evaluator, [])
+    assert obj.value(base, evaluator, []) == pytest.approx(every.precision - 1)  # below P
+    assert obj.value(base, evaluator, [Criterion(oracle, 0.5)]) == 1.0
+    with pytest.raises(ValueError, match="needs the evaluator"):
+        obj.value(base)
+
+
+@pytest.mark.parametrize("text", ["precision@1.5", "recall", "precision@x", "accepted@2"])
 def test_bad_objective(text):
     with pytest.raises(ValueError, match="unknown objective"):
         Objective.parse(text)

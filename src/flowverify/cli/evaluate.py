@@ -111,7 +111,10 @@ def register(sub) -> None:
         help="default thresholds per score (default 0,0.1,...,1)",
     )
     p.add_argument(
-        "--objective", default="map", help="map | max_precision | precision@R (default map)"
+        "--objective",
+        default="map",
+        help="map | max_precision | precision@R | accepted@P: the share of the right detections "
+        "that pass, with at least P of the passing ones right (default map)",
     )
     add_eval_options(p)
     p.add_argument("--csv", required=True, help="write the full grid here")

@@ -26,37 +26,84 @@ DEFAULT_GRID = tuple(round(0.1 * i, 1) for i in range(11))
 
 
 @dataclass(frozen=True)
+class Accepted:
+    """What a user sees of a pass rule before any re-ranking, among the verified detections
+    (the detector's top k): how many pass, the share of them that are right (matched to a
+    ground-truth box under the detector's ranking), and the share of the right ones that pass."""
+
+    accepted: int
+    precision: float | None
+    recall: float | None
+
+
+def accepted(evaluator: CocoEvaluator, criteria: list[Criterion]) -> Accepted:
+    """:class:`Accepted` of the pass rule ``criteria`` (none: every detection passes)."""
+    flags = evaluator.match()
+    right = flags.tp & flags.evaluated
+    ok = passes(criteria) if criteria else np.ones(len(right), bool)
+    n, hits, total = int(ok.sum()), int((ok & right).sum()), int(right.sum())
+    return Accepted(n, hits / n if n else None, hits / total if total else None)
+
+
+@dataclass(frozen=True)
 class Objective:
-    """What ``tune`` maximises: ``map``, ``max_precision`` or ``precision@R`` (precision at recall R)."""
+    """What ``tune`` maximises: ``map``, ``max_precision``, ``precision@R`` (precision at recall
+    R) or ``accepted@P``: the share of the right detections that pass the rule, subject to at
+    least P of the passing ones being right (what "verified means correct" asks of a default;
+    a rule below P scores its precision minus 1, so every rule that reaches P ranks above it)."""
 
     kind: str
     recall: float | None = None
+    precision: float | None = None
 
     @classmethod
     def parse(cls, text: str) -> Objective:
         if text in ("map", "max_precision"):
             return cls(text)
-        if text.startswith("precision@"):
-            try:
-                recall = float(text.split("@", 1)[1])
-            except ValueError:
-                recall = -1.0
-            if 0.0 <= recall <= 1.0:
-                return cls("precision_at_recall", recall)
+        for prefix, kind, key in (
+            ("precision@", "precision_at_recall", "recall"),
+            ("accepted@", "accepted", "precision"),
+        ):
+            if text.startswith(prefix):
+                try:
+                    value = float(text.split("@", 1)[1])
+                except ValueError:
+                    value = -1.0
+                if 0.0 <= value <= 1.0:
+                    return cls(kind, **{key: value})
         raise InputError(
-            f"unknown objective {text!r}: use map, max_precision or precision@R with R in [0, 1]"
+            f"unknown objective {text!r}: use map, max_precision, precision@R or accepted@P "
+            "with R, P in [0, 1]"
         )
 
     @property
     def label(self) -> str:
-        return f"precision@{self.recall:g}" if self.kind == "precision_at_recall" else self.kind
+        if self.kind == "precision_at_recall":
+            return f"precision@{self.recall:g}"
+        if self.kind == "accepted":
+            return f"accepted@{self.precision:g}"
+        return self.kind
 
-    def value(self, result: EvalResult) -> float:
+    def value(
+        self,
+        result: EvalResult,
+        evaluator: CocoEvaluator | None = None,
+        criteria: list[Criterion] | None = None,
+    ) -> float:
+        """The objective of one pass rule: ``result`` its re-ranked evaluation; ``accepted@P``
+        also needs the ``evaluator`` and the rule's ``criteria``."""
         if self.kind == "map":
             return result.map
         if self.kind == "max_precision":
             return result.max_precision
-        return result.precision_at_recall(self.recall)
+        if self.kind == "precision_at_recall":
+            return result.precision_at_recall(self.recall)
+        if evaluator is None or criteria is None:
+            raise ValueError("the accepted@P objective needs the evaluator and the criteria")
+        a = accepted(evaluator, criteria)
+        if a.precision is None or a.recall is None:
+            return -1.0
+        return a.recall if a.precision >= self.precision else a.precision - 1.0
 
 
 def evaluate_criteria(evaluator: CocoEvaluator, criteria: list[Criterion]) -> EvalResult:
@@ -70,13 +117,13 @@ def evaluate_criteria(evaluator: CocoEvaluator, criteria: list[Criterion]) -> Ev
 _STATE: dict = {}
 
 
-def _run_settings(chunk: list[tuple[float, ...]]) -> list[tuple[float, float]]:
-    evaluator, tables = _STATE["evaluator"], _STATE["tables"]
+def _run_settings(chunk: list[tuple[float, ...]]) -> list[tuple[float, float, float]]:
+    evaluator, tables, objective = _STATE["evaluator"], _STATE["tables"], _STATE["objective"]
     out = []
     for thresholds in chunk:
         criteria = [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)]
         r = evaluate_criteria(evaluator, criteria)
-        out.append((r.map, r.max_precision, r.precision_at_recall(_STATE["recall"])))
+        out.append((r.map, r.max_precision, objective.value(r, evaluator, criteria)))
     return out
 
 
@@ -163,16 +210,15 @@ def grid_search(
     if len(set(names)) != len(names):
         raise ValueError(f"score tables need distinct names, got {names}")
     settings = list(itertools.product(*[tuple(float(v) for v in g) for g in grids]))
-    _STATE.update(evaluator=evaluator, tables=tables, recall=objective.recall or 0.0)
+    _STATE.update(evaluator=evaluator, tables=tables, objective=objective)
     try:
         figures = _parallel(settings, jobs or default_jobs(), _run_settings)
     finally:
         _STATE.clear()
     rows = []
-    for thresholds, (m, mp_, p_at_r) in zip(settings, figures, strict=True):
+    for thresholds, (m, mp_, value) in zip(settings, figures, strict=True):
         row = dict(zip(names, thresholds, strict=True))
-        row.update(map=m, max_precision=mp_)
-        row["objective"] = {"map": m, "max_precision": mp_}.get(objective.kind, p_at_r)
+        row.update(map=m, max_precision=mp_, objective=value)
         rows.append(row)
     best_index = int(np.argmax([r["objective"] for r in rows]))
     grids = [tuple(g) for g in grids]
@@ -239,7 +285,8 @@ def coordinate_search(
                 criteria = [
                     Criterion(p.tables[n], float(v)) for n, v in setting.items() if v is not None
                 ]
-                values.append(objective.value(evaluate_criteria(p.evaluator, criteria)))
+                r = evaluate_criteria(p.evaluator, criteria)
+                values.append(objective.value(r, p.evaluator, criteria))
             cache[key] = (float(np.mean(values)), values)
         return cache[key]
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, is_dataclass
 
 from flowverify.evaluate.analysis import Claim, FalsePositives, PassRate
+from flowverify.evaluate.search import Accepted
 
 
 @dataclass(frozen=True)
@@ -60,16 +61,6 @@ class FamilyResult:
 
 
 @dataclass(frozen=True)
-class OutOfBox:
-    """Among the verified detections (the detector's top k): how many pass, the share of them
-    that are right, and the share of the right ones that pass."""
-
-    accepted: int
-    precision: float | None
-    recall: float | None
-
-
-@dataclass(frozen=True)
 class TransferRow:
     """FlowVerify+ thresholds tuned on one family's val split ("all": every family's together,
     the shipped default) and tested on one family's test split."""
@@ -80,7 +71,7 @@ class TransferRow:
     max_precision: float
     base_map: float
     base_max_precision: float
-    out_of_box: OutOfBox
+    out_of_box: Accepted  # the rule without re-ranking
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,11 @@ from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rat
 from flowverify.evaluate.fp_kinds import fp_kinds
 from flowverify.evaluate.pr_plot import plot_pr_curves
 from flowverify.evaluate.search import (
+    Accepted,
     Objective,
     Problem,
     ablation,
+    accepted,
     coordinate_search,
     evaluate_criteria,
     grid_search,
@@ -36,7 +38,6 @@ from flowverify.experiments.results import (
     ExperimentResult,
     FamilyResult,
     MethodRow,
-    OutOfBox,
     Panel,
     Transfer,
     TransferRow,
@@ -186,13 +187,8 @@ def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, f
     return out
 
 
-def _out_of_box(evaluator: CocoEvaluator, tables: dict, thresholds: dict) -> OutOfBox:
-    flags = evaluator.match()
-    ok = passes(_criteria(tables, thresholds))
-    tp = flags.tp & flags.evaluated
-    n = int(ok.sum())
-    right = int((ok & tp).sum())
-    return OutOfBox(n, right / n if n else None, right / int(tp.sum()) if tp.any() else None)
+def _out_of_box(evaluator: CocoEvaluator, tables: dict, thresholds: dict) -> Accepted:
+    return accepted(evaluator, _criteria(tables, thresholds))
 
 
 def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:

@@ -39,6 +39,35 @@ def test_evaluate_json_and_plot(files, capsys):
     assert (files / "pr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_evaluate_says_what_passing_means(tmp_path, capsys):
+    # verdicts in the detections (verify's "passed"): how many pass, the share of them that are
+    # right, the share of the right ones that pass
+    gt = {
+        "images": [{"id": i, "file_name": f"{i}.png", "width": 100, "height": 100} for i in (1, 2)],
+        "categories": [{"id": 7, "name": "mug"}],
+        "annotations": [
+            {"id": 1, "image_id": 1, "category_id": 7, "bbox": [10, 10, 20, 20], "area": 400},
+            {"id": 2, "image_id": 2, "category_id": 7, "bbox": [50, 50, 30, 30], "area": 900},
+        ],
+    }
+    boxes = [(1, [10, 10, 20, 20], True), (2, [50, 50, 30, 30], False), (1, [70, 0, 9, 9], True)]
+    dets = [
+        {"image_id": i, "category_id": 7, "bbox": b, "score": 0.9 - 0.1 * k, "passed": ok}
+        for k, (i, b, ok) in enumerate(boxes)
+    ]
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    (tmp_path / "verified.json").write_text(json.dumps(dets))
+    assert (
+        main(["evaluate", str(tmp_path / "gt.json"), str(tmp_path / "verified.json"), "--json"])
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert out["passed"] == {"accepted": 2, "precision": 0.5, "recall": 0.5}
+    assert main(["evaluate", str(tmp_path / "gt.json"), str(tmp_path / "verified.json")]) == 0
+    table = capsys.readouterr().out
+    assert "right among passed" in table and "| 2 | 0.500 | 0.500 |" in table
+
+
 def test_simobj_rerank_tune_ablate_pipeline(files, capsys):
     d = str(files / "dets.json")
     assert main(["simobj", d, "-o", str(files / "simobj.json"), "--viewpoints", "2"]) == 0

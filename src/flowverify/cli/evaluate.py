@@ -17,25 +17,44 @@ from flowverify.formats.tables import csv_text, markdown_table
 
 
 def cmd_evaluate(args) -> int:
+    import numpy as np
+
     from flowverify.evaluate import CocoEvaluator
+    from flowverify.evaluate.search import accepted
     from flowverify.formats import load_detections, load_ground_truth
 
     gt = load_ground_truth(args.gt)
     config = eval_config(args)
-    results = []
+    results, verdicts = [], []
     for path in args.dets:
         dets = load_detections(path, gt)
-        results.append((path, CocoEvaluator(gt, dets, config).evaluate(), len(dets)))
+        evaluator = CocoEvaluator(gt, dets, config)
+        results.append((path, evaluator.evaluate(), len(dets)))
+        # verdicts: verify's verified.json ("passed") or rerank's output ("verified")
+        passed = [r.get("passed", r.get("verified")) for r in dets.records]
+        if dets.records and all(isinstance(v, bool) for v in passed):
+            verdicts.append(accepted(evaluator, np.array(passed)))
+        else:
+            verdicts.append(None)
     if args.pr_plot:
         from flowverify.evaluate.pr_plot import plot_pr_curves
 
         plot_pr_curves([(Path(p).stem, r) for p, r, _ in results], args.pr_plot)
     if args.json:
-        objs = [dict(detections=p, **r.to_json(gt.category_names)) for p, r, _ in results]
+        objs = [
+            dict(detections=p, **r.to_json(gt.category_names))
+            | ({"passed": a.__dict__} if a else {})
+            for (p, r, _), a in zip(results, verdicts, strict=True)
+        ]
         print(json.dumps(objs[0] if len(objs) == 1 else objs, indent=2))
     else:
+        header = ["detections", "mAP", "max precision", "#detections"]
         rows = [[Path(p).name, r.map, r.max_precision, n] for p, r, n in results]
-        print(markdown_table(["detections", "mAP", "max precision", "#detections"], rows), end="")
+        if any(verdicts):  # verified detections: what passing means
+            header += ["passed", "right among passed", "right ones passed"]
+            for row, a in zip(rows, verdicts, strict=True):
+                row += [a.accepted, a.precision, a.recall] if a else ["-"] * 3
+        print(markdown_table(header, rows), end="")
         dropped = results[0][1].dropped
         if dropped:
             print(f"(dropped categories without ground truth: {dropped})")

@@ -36,11 +36,15 @@ class Accepted:
     recall: float | None
 
 
-def accepted(evaluator: CocoEvaluator, criteria: list[Criterion]) -> Accepted:
-    """:class:`Accepted` of the pass rule ``criteria`` (none: every detection passes)."""
+def accepted(evaluator: CocoEvaluator, criteria: list[Criterion] | np.ndarray) -> Accepted:
+    """:class:`Accepted` of the pass rule ``criteria`` (none: every detection passes), or of
+    the verdicts ``[N] bool`` themselves."""
     flags = evaluator.match()
     right = flags.tp & flags.evaluated
-    ok = passes(criteria) if criteria else np.ones(len(right), bool)
+    if isinstance(criteria, np.ndarray):
+        ok = criteria.astype(bool)
+    else:
+        ok = passes(criteria) if criteria else np.ones(len(right), bool)
     n, hits, total = int(ok.sum()), int((ok & right).sum()), int(right.sum())
     return Accepted(n, hits / n if n else None, hits / total if total else None)
 

@@ -1,7 +1,12 @@
 """FlowVerify+ thresholds tuned on each family's val split and on both together, each applied to
-every family's val split (the transfer table of the README; the demo's stages must exist).
+every family's val split, and with ``--test`` also to every family's test split (the transfer
+table of the README; the demo's stages must exist; ``--families`` for fewer).
 
-    python benchmarks/tune_transfer_val.py [--out demo] [--objective map|accepted@0.95|...]
+    python benchmarks/tune_transfer_val.py [--out demo] [--objective map|accepted@0.95|...] [--test]
+
+One JSON line per (tuned on, applied to): mAP and max precision of the re-ranked results, and
+what passing means without re-ranking (``out_of_box``: accepted, the share of them right, the
+share of the right ones accepted; :func:`flowverify.evaluate.search.accepted`).
 """
 
 from __future__ import annotations
@@ -17,35 +22,48 @@ from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.runner import _criteria, _out_of_box
 
 
+def _problem(config: ExperimentConfig, out: Path, family: str, split: str) -> Problem:
+    bench = out / "bench" / f"{family}-{config.preset}"
+    objects = stages.load_split_objects(bench, split)
+    folder = out / family / split
+    d = stages.detect_split(config, bench, split, folder, objects)
+    v = stages.verify_split(
+        config, family, split, "flowmatchnet", objects, d.dets, bench, folder / "flowmatchnet"
+    )
+    return Problem(CocoEvaluator(d.gt, d.dets), v.tables)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo"))
     parser.add_argument("--objective", default="map", help="what the search maximises")
+    parser.add_argument("--test", action="store_true", help="also apply them to the test splits")
+    parser.add_argument("--families", nargs="*", default=None)
     args = parser.parse_args()
     objective = Objective.parse(args.objective)
     config = ExperimentConfig.for_preset("small")
-    problems = {}
-    for family in config.families:
-        bench = args.out / "bench" / f"{family}-small"
-        objects = stages.load_split_objects(bench, "val")
-        folder = args.out / family / "val"
-        d = stages.detect_split(config, bench, "val", folder, objects)
-        v = stages.verify_split(
-            config, family, "val", "flowmatchnet", objects, d.dets, bench, folder / "flowmatchnet"
-        )
-        problems[family] = Problem(CocoEvaluator(d.gt, d.dets), v.tables)
+    families = args.families or list(config.families)
+    splits = ("val", "test") if args.test else ("val",)
+    problems = {(f, s): _problem(config, args.out, f, s) for f in families for s in splits}
+    val = {f: problems[f, "val"] for f in families}
     grids = config.plus_grids()
-    tuned = {"both": coordinate_search(list(problems.values()), grids, objective)}
-    for family, p in problems.items():
+    tuned = (
+        {"both": coordinate_search(list(val.values()), grids, objective)} if len(val) > 1 else {}
+    )
+    for family, p in val.items():
         tuned[family] = coordinate_search([p], grids, objective)
     for source, found in tuned.items():
         thr = {k: v for k, v in found["thresholds"].items() if v is not None}
-        for target, p in problems.items():
+        for (family, split), p in problems.items():
             r = evaluate_criteria(p.evaluator, _criteria(p.tables, thr))
             box = _out_of_box(p.evaluator, p.tables, thr)
-            row = {"objective": objective.label, "tuned_on": source, "val_of": target, "map": r.map}
-            row.update(max_precision=r.max_precision, thresholds=thr, out_of_box=box.__dict__)
-            print(json.dumps(row))
+            row = {
+                "objective": objective.label,
+                "tuned_on": source,
+                "applied_to": f"{family} {split}",
+            }
+            row.update(map=r.map, max_precision=r.max_precision, thresholds=thr)
+            print(json.dumps({**row, "out_of_box": box.__dict__}))
 
 
 if __name__ == "__main__":

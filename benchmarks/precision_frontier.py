@@ -1,0 +1,65 @@
+"""How much of the right detections any FlowVerify+ rule can accept at a given precision.
+
+    python benchmarks/precision_frontier.py [--out demo] [--split val] [--families eth80 synthetic]
+
+For every rule of a grid over SimObj, FColor, FSame, FRigid and FFeat (each out of the rule or
+at one of a few thresholds), on one split's detector output (the demo's stages must exist): the
+share of the passing detections that are right and the share of the right ones that pass
+(:func:`flowverify.evaluate.search.accepted`, no re-ranking). Prints, per required precision,
+the rule that accepts the most right detections: the ceiling of what the out-of-the-box target
+(>= 95 % right, >= 50 % of the right accepted) can reach with these tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+from pathlib import Path
+
+from flowverify.evaluate.search import accepted
+from flowverify.experiments.config import ExperimentConfig
+from flowverify.verify.rerank import Criterion
+from tune_transfer_val import _problem
+
+GRIDS = {
+    "SimObj": (None, 0.0, 0.25),
+    "FColor": (None, 0.6, 0.7, 0.8),
+    "FSame": (None, 0.5, 0.6, 0.7, 0.8, 0.9),
+    "FRigid": (None, 0.5, 0.6, 0.7),
+    "FFeat": (None, 0.7, 0.8),
+}
+PRECISIONS = (0.8, 0.85, 0.9, 0.95)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("demo"))
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--families", nargs="*", default=["eth80", "synthetic"])
+    args = parser.parse_args()
+    config = ExperimentConfig.for_preset("small")
+    print("| family | precision at least | right accepted | accepted | precision | rule |")
+    print("|---|---|---|---|---|---|")
+    for family in args.families:
+        p = _problem(config, args.out, family, args.split)
+        best: dict[float, tuple] = {}
+        for combo in itertools.product(*GRIDS.values()):
+            rule = {n: v for n, v in zip(GRIDS, combo, strict=True) if v is not None}
+            a = accepted(p.evaluator, [Criterion(p.tables[n], v) for n, v in rule.items()])
+            for need in PRECISIONS:
+                if a.precision is not None and a.precision >= need:
+                    if a.recall > best.get(need, (-1.0,))[0]:
+                        best[need] = (a.recall, a.accepted, a.precision, rule)
+        for need in PRECISIONS:
+            if need not in best:
+                print(f"| {family} {args.split} | {need:.2f} | none | - | - | - |")
+                continue
+            recall, n, prec, rule = best[need]
+            text = ", ".join(f"{k} > {v:g}" for k, v in rule.items()) or "every detection"
+            print(
+                f"| {family} {args.split} | {need:.2f} | {recall:.3f} | {n} | {prec:.3f} | {text} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -14,12 +14,53 @@ import numpy as np
 
 from flowverify.errors import InputError
 
+MAX_PIXELS = 100_000_000  # an image above 100 MP is refused before it is decoded
+MIN_SIDE = 16  # pixels: a smaller template or photo carries nothing to match
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """``(width, height)`` from the file's header without decoding it (Pillow reads only the
+    header); None when Pillow does not know the format (OpenCV may still read it). A missing
+    file raises InputError."""
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                return int(im.width), int(im.height)
+    except FileNotFoundError:
+        raise InputError("image not found", str(path)) from None
+    except IsADirectoryError:
+        raise InputError("is a folder, not an image", str(path)) from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        return None
+    except Image.DecompressionBombError:
+        raise InputError(f"image larger than {MAX_PIXELS // 10**6} MP", str(path)) from None
+
+
+def check_pixels(path: str | os.PathLike) -> tuple[int, int] | None:
+    """The header's ``(width, height)``; refuse more than MAX_PIXELS before any decoding."""
+    size = image_size(path)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise InputError(
+            f"image is {size[0]} x {size[1]} pixels, above the limit of {MAX_PIXELS // 10**6} MP",
+            str(path),
+        )
+    return size
+
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """RGB ``uint8`` image; grayscale is repeated to three channels; unreadable raises InputError."""
+    """RGB ``uint8`` image; grayscale is repeated to three channels; unreadable or above
+    MAX_PIXELS raises InputError (the size is read from the header before decoding)."""
+    check_pixels(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    if img is None or img.size == 0:
         raise InputError("cannot read image", str(path))
+    if img.shape[0] * img.shape[1] > MAX_PIXELS:  # a format Pillow does not know
+        raise InputError(f"image above the limit of {MAX_PIXELS // 10**6} MP", str(path))
     return rgb_from_decoded(img)
 
 
@@ -41,7 +82,9 @@ def rgb_from_decoded(img: np.ndarray) -> np.ndarray:
 
 
 def read_mask(path: str | os.PathLike) -> np.ndarray | None:
-    """A mask file as ``[H x W] uint8`` gray (None when unreadable; the caller names the object)."""
+    """A mask file as ``[H x W] uint8`` gray (None when unreadable; the caller names the object;
+    above MAX_PIXELS raises InputError)."""
+    check_pixels(path)
     return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
 
 

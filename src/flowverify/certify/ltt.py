@@ -115,9 +115,9 @@ def fixed_sequence(
     pvalue = PVALUES[bound]
     a = 1.0 - target
     k_total = counts.accepted.shape[1]
-    start_points = np.unique(
-        np.rint(np.linspace(0, k_total - 1, max(1, starts))).astype(int)
-    ).tolist()
+    if not 1 <= starts <= k_total:
+        raise InputError(f"starts must be in 1..{k_total} (the family's levels), got {starts}")
+    start_points = np.unique(np.rint(np.linspace(0, k_total - 1, starts)).astype(int)).tolist()
     level_delta = delta / len(start_points)
     pvalues: dict[int, float] = {}
     rejected: set[int] = set()

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import sys
 
-from flowverify.cli.options import add_data_option
+from flowverify.cli.options import add_data_option, int_range, positive_int
+from flowverify.formats.outputs import check_outputs
 
 
 def cmd_bench_generate(args) -> int:
@@ -19,6 +20,7 @@ def cmd_bench_generate(args) -> int:
             flush=True,
         )
 
+    check_outputs(inputs=[args.data], work_dirs=[args.out])
     summary = generate_family(
         args.family, args.data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
     )
@@ -42,7 +44,7 @@ def register(sub) -> None:
     p.add_argument("--family", choices=("eth80", "synthetic"), default="eth80")
     p.add_argument("--preset", choices=("tiny", "small", "full"), default="tiny")
     p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
     add_data_option(p)
     p.add_argument(
         "--splits",
@@ -50,7 +52,7 @@ def register(sub) -> None:
         choices=("train", "val", "test"),
         help="only these splits (scene k is the same as in a full run)",
     )
-    p.add_argument("--scenes", type=int, help="scenes per split (overrides the preset's)")
+    p.add_argument("--scenes", type=positive_int, help="scenes per split (overrides the preset's)")
     p.set_defaults(func=cmd_bench_generate)
     p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
     p.add_argument("dir")

@@ -10,9 +10,34 @@ from flowverify.cli.options import (
     add_score_option,
     eval_config,
     floats,
+    int_range,
     load_score_tables,
+    open_unit_interval,
+    positive_int,
+    score_specs,
 )
 from flowverify.errors import InputError
+from flowverify.formats.outputs import check_outputs
+
+
+def check_cuts(cuts: tuple[float, ...], scores) -> tuple[float, ...]:
+    """``--cuts``, descending, refused when two are equal or when one lies outside what the
+    detector scores can reach: [0, 1] for scores in [0, 1] (the usual case), else the scores'
+    own range (a cut above every score accepts nothing, one below every score everything:
+    both are a typo, not a rule)."""
+    import numpy as np
+
+    if len(set(cuts)) != len(cuts):
+        raise InputError(f"--cuts has repeated values: {list(cuts)}")
+    lo, hi = 0.0, 1.0
+    if len(scores) and (np.min(scores) < 0.0 or np.max(scores) > 1.0):
+        lo, hi = float(np.min(scores)), float(np.max(scores))
+    outside = [c for c in cuts if not lo <= c <= hi]
+    if outside:
+        raise InputError(
+            f"--cuts {outside[0]:g} lies outside the detector scores' range [{lo:g}, {hi:g}]"
+        )
+    return tuple(sorted(cuts, reverse=True))
 
 
 def cmd_calibrate(args) -> int:
@@ -22,13 +47,15 @@ def cmd_calibrate(args) -> int:
     from flowverify.formats import load_detections, load_ground_truth, write_json_atomic
     from flowverify.verify import Criterion
 
+    specs = score_specs(args.score, need_threshold=True)
+    inputs = [args.gt, args.dets, *(path for path, _ in specs)]
+    check_outputs(inputs=inputs, files=[args.output, args.reliability_plot])
     gt = load_ground_truth(args.gt)
     dets = load_detections(args.dets, gt)
     tables, thresholds = load_score_tables(dets, args.score or [], need_threshold=True)
     criteria = [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)]
-    family = AcceptanceFamily(
-        tuple(sorted(args.cuts, reverse=True)) if args.cuts else DEFAULT_CUTS, args.max_per_image
-    )
+    cuts = check_cuts(args.cuts, dets.scores) if args.cuts else DEFAULT_CUTS
+    family = AcceptanceFamily(cuts, args.max_per_image)
     data = prepare(gt, dets, criteria, eval_config(args))
     cert, out = calibrate_files(
         data, family, args.target_precision, args.delta, args.bound, args.starts, args.seed
@@ -51,13 +78,11 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_apply(args) -> int:
-    from flowverify.certify.workflow import apply_thresholds
+    from flowverify.certify.workflow import apply_thresholds, load_thresholds
     from flowverify.formats import load_detections, load_scores, write_json_atomic
-    from flowverify.formats.atomic import read_json
 
-    thresholds = read_json(args.thresholds)
-    if not isinstance(thresholds, dict) or "criteria" not in thresholds:
-        raise InputError("not a thresholds file written by 'flowverify calibrate'", args.thresholds)
+    check_outputs(inputs=[args.thresholds, args.dets, *(args.score or [])], files=[args.output])
+    thresholds = load_thresholds(args.thresholds)
     dets = load_detections(args.dets)
     tables = {}
     for path in args.score or []:
@@ -90,11 +115,14 @@ def register(sub) -> None:
         required=False,
     )
     p.add_argument(
-        "--target-precision", type=float, default=0.95, help="precision to certify (default 0.95)"
+        "--target-precision",
+        type=open_unit_interval,
+        default=0.95,
+        help="precision to certify (default 0.95)",
     )
     p.add_argument(
         "--delta",
-        type=float,
+        type=open_unit_interval,
         default=0.05,
         help="allowed probability that the certificate is wrong (default 0.05)",
     )
@@ -107,7 +135,7 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--max-per-image",
-        type=int,
+        type=positive_int,
         default=10,
         help="accept at most this many detections per image (default 10)",
     )
@@ -117,8 +145,18 @@ def register(sub) -> None:
         default=None,
         help="detector-score cuts (default: 101 logit-spaced in (0, 1))",
     )
-    p.add_argument("--starts", type=int, default=8, help="fixed-sequence start points (default 8)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the WSR image order (default 0)")
+    p.add_argument(
+        "--starts",
+        type=positive_int,
+        default=8,
+        help="fixed-sequence start points, 1 .. 2 x the cuts (default 8)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int_range(0, 2**32 - 1),
+        default=0,
+        help="seed of the WSR image order (default 0)",
+    )
     p.add_argument(
         "--reliability-plot", metavar="FILE", help="write p_correct's reliability diagram as a PNG"
     )

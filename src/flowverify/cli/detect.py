@@ -6,26 +6,35 @@ import json
 import sys
 from pathlib import Path
 
+from flowverify.cli.options import float_range, int_range, positive_int
 from flowverify.errors import InputError
+from flowverify.formats.outputs import check_outputs
 
 
 def cmd_detect(args) -> int:
+    from flowverify.formats import load_templates, write_json_atomic
+    from flowverify.formats.atomic import read_json
+    from flowverify.formats.coco import load_image_index
+    from flowverify.verify.verifier import check_viewpoints, load_objects
+
+    weights = args.weights if Path(args.weights).exists() else None
+    check_outputs(inputs=[args.objects, args.coco, args.image_root, weights], files=[args.output])
+    templates = load_templates(args.objects)
+    if not templates:
+        raise InputError("the object list is empty: enroll at least one object", args.objects)
+    check_viewpoints(templates, args.viewpoints, args.objects)
+    index = load_image_index(args.coco, args.image_root)  # every entry has an id and file_name
+    check_outputs(inputs=[e.path for e in index.values()], files=[args.output])
+    images = read_json(args.coco)["images"]
     import torch
 
     from flowverify.detect.api import Detector
     from flowverify.detect.batch import detect_images
-    from flowverify.formats import load_templates, write_json_atomic
-    from flowverify.formats.atomic import read_json
-    from flowverify.verify.verifier import load_objects
 
     torch.set_num_threads(args.threads)
-    templates = load_templates(args.objects)
-    if not templates:
-        raise InputError("the object list is empty: enroll at least one object", args.objects)
     objects = load_objects(templates, Path(args.objects).parent, args.viewpoints)
     detector = Detector.from_pretrained(args.weights, top_k=args.top_k)
     detector.enroll(objects)
-    images = read_json(args.coco).get("images", [])
     records, skipped, sec = detect_images(detector, images, args.image_root)
     write_json_atomic(args.output, records)
     print(
@@ -41,6 +50,7 @@ def cmd_train_detector(args) -> int:
     from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.loop import DetectTrainConfig, train
 
+    check_outputs(inputs=list(args.bench), work_dirs=[args.out])
     caches = run_caches(args.out, args.bench)
     config = DetectTrainConfig(
         steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads
@@ -54,6 +64,7 @@ def cmd_export_detector(args) -> int:
     from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.export import export_detector
 
+    check_outputs(inputs=[args.checkpoint], files=[args.output])
     caches = run_caches(Path(args.checkpoint).parent) if args.rescore else []
     if args.rescore and not caches:
         raise InputError("no feature caches beside the checkpoint", args.checkpoint)
@@ -69,10 +80,17 @@ def register(sub) -> None:
     p.add_argument("--coco", required=True, help="COCO JSON whose 'images' to detect in")
     p.add_argument("--image-root", required=True, help="folder the file names are relative to")
     p.add_argument("-o", "--output", required=True, help="COCO results JSON to write")
-    p.add_argument("--top-k", type=int, default=100, help="detections kept per image")
-    p.add_argument("--viewpoints", type=int, default=None, help="use this many viewpoints")
+    p.add_argument(
+        "--top-k", type=int_range(1, 10_000), default=100, help="detections kept per image"
+    )
+    p.add_argument(
+        "--viewpoints",
+        type=positive_int,
+        default=None,
+        help="use this many viewpoints (1 .. what every object has)",
+    )
     p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser(
@@ -85,11 +103,11 @@ def register(sub) -> None:
         help="benchmark folders (bench generate --splits train); their train split is used",
     )
     p.add_argument("--out", required=True, help="run folder (feature cache, checkpoints, log)")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--steps", type=positive_int, default=3000)
+    p.add_argument("--batch", type=int_range(1, 4096), default=8)
+    p.add_argument("--lr", type=float_range(0.0, 10.0, lo_open=True), default=1e-3)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
     p.set_defaults(func=cmd_train_detector)
 
     p = sub.add_parser("export-detector", help="write a training checkpoint as shipped weights")

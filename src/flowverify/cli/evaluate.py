@@ -12,7 +12,9 @@ from flowverify.cli.options import (
     eval_config,
     floats,
     load_score_tables,
+    score_specs,
 )
+from flowverify.formats.outputs import check_outputs, write_files
 from flowverify.formats.tables import csv_text, markdown_table
 
 
@@ -20,6 +22,7 @@ def cmd_evaluate(args) -> int:
     from flowverify.evaluate import CocoEvaluator
     from flowverify.formats import load_detections, load_ground_truth
 
+    check_outputs(inputs=[args.gt, *args.dets], files=[args.pr_plot])
     gt = load_ground_truth(args.gt)
     config = eval_config(args)
     results = []
@@ -45,14 +48,14 @@ def cmd_evaluate(args) -> int:
 def cmd_tune(args) -> int:
     from flowverify.evaluate import CocoEvaluator
     from flowverify.evaluate.search import Objective, grid_search
-    from flowverify.formats import (
-        load_detections,
-        load_ground_truth,
-        write_json_atomic,
-        write_text_atomic,
-    )
+    from flowverify.formats.atomic import json_bytes
 
     objective = Objective.parse(args.objective)
+    specs = score_specs(args.score, need_threshold=False, default_grid=args.grid)
+    inputs = [args.gt, args.dets, *(path for path, _ in specs)]
+    check_outputs(inputs=inputs, files=[args.csv, args.output])
+    from flowverify.formats import load_detections, load_ground_truth
+
     gt = load_ground_truth(args.gt)
     dets = load_detections(args.dets, gt)
     tables, grids = load_score_tables(
@@ -60,9 +63,9 @@ def cmd_tune(args) -> int:
     )
     evaluator = CocoEvaluator(gt, dets, eval_config(args))
     result = grid_search(evaluator, tables, grids, objective, jobs=args.jobs)
-    write_text_atomic(args.csv, result.csv())
-    inputs = {"gt": args.gt, "dets": args.dets}
-    write_json_atomic(args.output, result.summary(tables, evaluator, inputs), indent=2)
+    summary = result.summary(tables, evaluator, {"gt": args.gt, "dets": args.dets})
+    # both payloads are built before either file is written: a refusal writes neither
+    write_files({args.csv: result.csv(), args.output: json_bytes(summary, indent=2)})
     print(f"{result.line()} in {args.csv}")
     return 0
 
@@ -70,9 +73,12 @@ def cmd_tune(args) -> int:
 def cmd_ablate(args) -> int:
     from flowverify.evaluate import CocoEvaluator
     from flowverify.evaluate.search import ablation, ablation_table
-    from flowverify.formats import load_detections, load_ground_truth, write_text_atomic
+    from flowverify.formats import load_detections, load_ground_truth
     from flowverify.verify import Criterion
 
+    specs = score_specs(args.score, need_threshold=True)
+    inputs = [args.gt, args.dets, *(path for path, _ in specs)]
+    check_outputs(inputs=inputs, files=[args.md, args.csv])
     gt = load_ground_truth(args.gt)
     dets = load_detections(args.dets, gt)
     tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
@@ -82,10 +88,8 @@ def cmd_ablate(args) -> int:
     md = markdown_table(header, body)
     tests = ", ".join(f"{c.name} > {c.threshold:g}" for c in criteria)
     md = f"Ablation on {Path(args.dets).name}; all tests: {tests}\n\n{md}"
-    if args.md:
-        write_text_atomic(args.md, md)
-    if args.csv:
-        write_text_atomic(args.csv, csv_text(header, body))
+    files = {args.md: md, args.csv: csv_text(header, body)}
+    write_files({path: text for path, text in files.items() if path})
     print(md, end="")
     return 0
 

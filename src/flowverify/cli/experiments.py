@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from flowverify.cli.options import add_data_option
+from flowverify.cli.options import add_data_option, int_range
+from flowverify.formats.outputs import check_outputs
 
 
 def cmd_demo(args) -> int:
@@ -10,6 +11,7 @@ def cmd_demo(args) -> int:
     from flowverify.experiments.report import console_summary
     from flowverify.experiments.runner import run_experiment
 
+    check_outputs(work_dirs=[args.out])
     config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs)
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")
     return 0
@@ -20,6 +22,7 @@ def cmd_experiment(args) -> int:
     from flowverify.experiments.report import console_summary
     from flowverify.experiments.runner import run_experiment
 
+    check_outputs(inputs=[args.config], work_dirs=[args.out])
     config = ExperimentConfig.from_file(args.config)
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")
     return 0
@@ -33,7 +36,7 @@ def register(sub) -> None:
     )
     p.add_argument("--preset", choices=("tiny", "small"), default="small")
     p.add_argument("--out", default="demo", help="report folder (default: demo)")
-    p.add_argument("--jobs", type=int, default=2, help="processes for verification")
+    p.add_argument("--jobs", type=int_range(1, 256), default=2, help="processes for verification")
     add_data_option(p)
     p.set_defaults(func=cmd_demo)
 

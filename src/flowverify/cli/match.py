@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import json
 
-from flowverify.cli.options import add_data_option
+from flowverify.cli.options import (
+    add_data_option,
+    float_range,
+    int_range,
+    positive_int,
+    unit_interval,
+)
+from flowverify.formats.outputs import check_outputs
 
 
 def cmd_train_flow(args) -> int:
@@ -24,6 +31,7 @@ def cmd_train_flow(args) -> int:
         mix_stage1=args.mix_stage1,
         max_azimuth=args.max_azimuth,
     )
+    check_outputs(inputs=[args.init], work_dirs=[args.out])
     train_pairs, val_pairs = training_pairs(
         args.stage, args.data, args.seed, args.max_azimuth, args.mix_stage1
     )
@@ -35,6 +43,7 @@ def cmd_train_flow(args) -> int:
 def cmd_export_flow(args) -> int:
     from flowverify.match.training.export import export_weights
 
+    check_outputs(inputs=[args.checkpoint], files=[args.output])
     print(f"wrote {export_weights(args.checkpoint, args.output)}")
     return 0
 
@@ -45,6 +54,7 @@ def cmd_flow_eval(args) -> int:
     from flowverify.match.flow_eval import evaluate_flow, flow_eval_report
     from flowverify.match.training.pairs import eval_pairs
 
+    check_outputs(files=[args.json])
     source = eval_pairs(args.source, args.split, args.data, args.seed)
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
     table = evaluate_flow(net, source.pairs, args.pairs, source.key, source.bins, source.extra)
@@ -66,30 +76,30 @@ def _add_train_flow(sub) -> None:
     )
     p.add_argument("--out", required=True, help="run folder (checkpoints, log.jsonl)")
     add_data_option(p, "coco128/ and bsds500/")
-    p.add_argument("--steps", type=int, default=4000)
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--steps", type=positive_int, default=4000)
+    p.add_argument("--batch", type=int_range(1, 4096), default=8)
+    p.add_argument("--lr", type=float_range(0.0, 10.0, lo_open=True), default=3e-4)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
     p.add_argument(
         "--encoder", choices=("efficientnet_lite0", "conv3"), default="efficientnet_lite0"
     )
     p.add_argument("--init", default=None, help="checkpoint to start from")
     p.add_argument(
         "--mix-stage1",
-        type=float,
+        type=unit_interval,
         default=0.0,
         help="stage 2: share of pairs from stage 1 (real photos), against forgetting",
     )
     p.add_argument(
         "--stop-after",
-        type=int,
+        type=positive_int,
         default=None,
         help="pause after this step (checkpoint written; the schedule still ends at --steps)",
     )
     p.add_argument(
         "--max-azimuth",
-        type=float,
+        type=float_range(0.0, 180.0, lo_open=True),
         default=60.0,
         help="stage 2: largest azimuth change between template and crop in training pairs "
         "(validation pairs keep 60)",
@@ -127,15 +137,15 @@ def register(sub) -> None:
         default="synthetic",
         help="pairs with exact flow (default: synthetic test objects)",
     )
-    p.add_argument("--pairs", type=int, default=200)
+    p.add_argument("--pairs", type=positive_int, default=200)
     p.add_argument(
         "--split",
         choices=("test", "val"),
         default="test",
         help="synthetic source: test objects (report) or val objects (choose weights on these)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
     add_data_option(p, "coco128/ and bsds500/")
     p.add_argument("--json", help="also write the full table here")
     p.set_defaults(func=cmd_flow_eval)

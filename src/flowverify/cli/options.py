@@ -3,8 +3,50 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from flowverify.errors import InputError
+
+
+def int_range(lo: int, hi: int | None = None):
+    """An argparse type: an integer in ``[lo, hi]`` (``hi`` None: no upper bound)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            bound = f">= {lo}" if hi is None else f"in {lo}..{hi}"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def float_range(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
+    """An argparse type: a finite number in the interval ``lo .. hi`` (ends open or closed)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        below = value <= lo if lo_open else value < lo
+        above = value >= hi if hi_open else value > hi
+        if not math.isfinite(value) or below or above:
+            interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+            raise argparse.ArgumentTypeError(f"must be a number in {interval}, got {text!r}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+positive_int = int_range(1)
+unit_interval = float_range(0.0, 1.0)
+open_unit_interval = float_range(0.0, 1.0, lo_open=True, hi_open=True)
 
 
 def cat_ids(text: str) -> tuple[int, ...]:
@@ -20,12 +62,20 @@ def cat_ids(text: str) -> tuple[int, ...]:
 
 
 def floats(text: str) -> tuple[float, ...]:
+    """Comma-separated finite numbers (``nan`` and ``inf`` are refused: a threshold of NaN makes
+    every comparison false, silently)."""
     try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
+        values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated numbers, got {text!r}"
         ) from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+    bad = [v for v in values if not math.isfinite(v)]
+    if bad:
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {bad[0]} in {text!r}")
+    return values
 
 
 def split_spec(spec: str) -> tuple[str, str | None]:
@@ -44,11 +94,14 @@ def add_eval_options(p: argparse.ArgumentParser) -> None:
         help="categories to evaluate, e.g. 1004,1005 (default: all with ground truth)",
     )
     p.add_argument(
-        "--iou", type=float, default=0.5, help="IoU threshold for a true positive (default 0.5)"
+        "--iou",
+        type=float_range(0.0, 1.0, lo_open=True),
+        default=0.5,
+        help="IoU threshold for a true positive (default 0.5)",
     )
     p.add_argument(
         "--max-dets",
-        type=int,
+        type=positive_int,
         default=100,
         help="detections kept per image and category (default 100)",
     )
@@ -60,12 +113,14 @@ def eval_config(args):
     return EvalConfig(iou=args.iou, max_dets=args.max_dets, cat_ids=args.cat_ids)
 
 
-def load_score_tables(dets, specs: list[str], need_threshold: bool, default_grid=None):
-    """Score files with their threshold (rerank, ablate) or threshold grid (tune)."""
-    from flowverify.formats import load_scores
+def score_specs(specs: list[str] | None, need_threshold: bool, default_grid=None):
+    """``[(path, thresholds)]`` of the ``--score`` options, checked without reading any file
+    (so that a command can refuse them, and check its outputs, before its work): a threshold is
+    a finite number, file stems (which name the tests) are distinct."""
+    from pathlib import Path
 
-    tables, thresholds = [], []
-    for spec in specs:
+    out = []
+    for spec in specs or []:
         path, rest = split_spec(spec)
         if rest is None and need_threshold:
             raise InputError(f"--score needs FILE:THRESHOLD, got {spec!r}")
@@ -75,13 +130,23 @@ def load_score_tables(dets, specs: list[str], need_threshold: bool, default_grid
             raise InputError(f"--score {spec!r}: {exc}") from None
         if need_threshold and len(values) != 1:
             raise InputError(f"--score {spec!r}: give exactly one threshold")
-        tables.append(load_scores(path, dets))
-        thresholds.append(values[0] if need_threshold else values)
-    names = [t.name for t in tables]
+        out.append((path, values))
+    names = [Path(p).stem for p, _ in out]
     if len(set(names)) != len(names):
         raise InputError(
             f"score files need distinct file names (their stem names the test), got {names}"
         )
+    return out
+
+
+def load_score_tables(dets, specs: list[str], need_threshold: bool, default_grid=None):
+    """Score files with their threshold (rerank, ablate) or threshold grid (tune)."""
+    from flowverify.formats import load_scores
+
+    tables, thresholds = [], []
+    for path, values in score_specs(specs, need_threshold, default_grid):
+        tables.append(load_scores(path, dets))
+        thresholds.append(values[0] if need_threshold else values)
     return tables, thresholds
 
 
@@ -100,7 +165,9 @@ def add_score_option(p, metavar: str, help: str, required: bool = True) -> None:
 
 def add_jobs_option(p, default: int | None = None) -> None:
     what = "all cores" if default is None else str(default)
-    p.add_argument("--jobs", type=int, default=default, help=f"processes (default: {what})")
+    p.add_argument(
+        "--jobs", type=int_range(1, 256), default=default, help=f"processes (default: {what})"
+    )
 
 
 def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:

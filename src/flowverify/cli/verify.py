@@ -5,8 +5,19 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from flowverify.cli.options import add_jobs_option, add_score_option, load_score_tables
+from flowverify.cli.options import (
+    add_jobs_option,
+    add_score_option,
+    int_range,
+    load_score_tables,
+    positive_int,
+    score_specs,
+    unit_interval,
+)
 from flowverify.errors import InputError
+from flowverify.formats.outputs import check_outputs
+
+MAX_SCORE_VALUES = 50_000_000  # N x V values a score file may hold (400 MB as float64)
 
 
 def cmd_simobj(args) -> int:
@@ -15,9 +26,13 @@ def cmd_simobj(args) -> int:
     from flowverify.formats import load_detections, write_scores
     from flowverify.verify import SimObjConfig, simobj_scores
 
-    if args.viewpoints < 1:
-        raise InputError(f"--viewpoints must be >= 1, got {args.viewpoints}")
+    check_outputs(inputs=[args.dets], files=[args.output])
     dets = load_detections(args.dets)
+    if len(dets) * args.viewpoints > MAX_SCORE_VALUES:
+        raise InputError(
+            f"--viewpoints {args.viewpoints} x {len(dets)} detections is more than "
+            f"{MAX_SCORE_VALUES} values: repeat fewer (V = 1 broadcasts against any V)"
+        )
     values = simobj_scores(dets, SimObjConfig(iou=args.iou, isolated=args.isolated))
     write_scores(args.output, dets, np.repeat(values[:, None], args.viewpoints, axis=1))
     print(f"wrote SimObj for {len(dets)} detections to {args.output}")
@@ -28,6 +43,8 @@ def cmd_rerank(args) -> int:
     from flowverify.formats import load_detections, write_json_atomic
     from flowverify.verify import Criterion, rerank
 
+    specs = score_specs(args.score, need_threshold=True)
+    check_outputs(inputs=[args.dets, *(path for path, _ in specs)], files=[args.output])
     dets = load_detections(args.dets)
     tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
     records = rerank(dets, [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)])
@@ -37,19 +54,45 @@ def cmd_rerank(args) -> int:
     return 0
 
 
-def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False):
-    """The detections, image paths and verifier of ``verify`` and ``show``."""
+def _result_names() -> set[str]:
+    """What ``verify --out-dir`` writes (and so may replace): verdicts, config, score files."""
+    from flowverify.verify.registry import TESTS
+
+    return {"verified.json", "config.json", *(f"{t}.json" for t in TESTS)}
+
+
+def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, outputs=None):
+    """The detections, image paths and verifier of ``verify`` and ``show``: every input and
+    output is checked (``outputs``: the keywords of :func:`check_outputs`) before the template
+    images are read and the matcher is loaded."""
     from flowverify.formats import load_detections, load_templates
-    from flowverify.formats.atomic import read_json
-    from flowverify.verify.batch import image_paths_from_coco
-    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+    from flowverify.formats.coco import load_image_index
+    from flowverify.verify.inputs import covered_objects, scene_images
+    from flowverify.verify.verifier import Verifier, VerifyConfig, check_viewpoints, load_objects
 
     config = VerifyConfig.named(args.config)
     if args.weights:
         config = VerifyConfig.from_dict({"weights": args.weights}, config)
+    named = [args.config if args.config not in (None, "default", "paper") else None]
+    named.append(args.weights if args.weights and Path(args.weights).exists() else None)
+    check_outputs(
+        inputs=[args.coco, args.dets, args.objects, args.image_root, *named], **(outputs or {})
+    )
     dets = load_detections(args.dets)
-    objects = load_objects(load_templates(args.objects), Path(args.objects).parent, args.viewpoints)
-    paths = image_paths_from_coco(read_json(args.coco), args.image_root)
+    templates = load_templates(args.objects)
+    check_viewpoints(templates, args.viewpoints, args.objects)
+    unknown = covered_objects(dets, templates, args.objects)
+    paths = scene_images(dets, load_image_index(args.coco, args.image_root), args.coco)
+    root = Path(args.objects).parent
+    template_files = [root / f for o in templates for f in (*o.image_files, *o.mask_files)]
+    check_outputs(inputs=[*paths.values(), *template_files], **(outputs or {}))
+    if unknown:
+        print(
+            f"warning: {unknown} of {len(dets)} detections are of objects not in {args.objects}; "
+            "they fail verification (unknown object)",
+            file=sys.stderr,
+        )
+    objects = load_objects(templates, root, args.viewpoints)
     verifier = Verifier(
         objects, args.matcher, config, keep_matches=keep_matches, all_scores=all_scores
     )
@@ -59,7 +102,11 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False):
 def cmd_verify(args) -> int:
     from flowverify.verify.batch import verify_detections, write_outputs
 
-    dets, paths, verifier = _verify_inputs(args, all_scores=args.all_scores)
+    dets, paths, verifier = _verify_inputs(
+        args,
+        all_scores=args.all_scores,
+        outputs={"dirs": [args.out_dir], "dir_contents": _result_names()},
+    )
     verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
     settings = {
         "matcher": args.matcher,
@@ -79,7 +126,7 @@ def cmd_verify(args) -> int:
 def cmd_enroll(args) -> int:
     from flowverify.verify.enroll import enroll
 
-    entry = enroll(args.out, args.name, args.images, args.category_id)
+    entry = enroll(args.out, args.name, args.images, args.category_id, replace=args.replace)
     print(
         f"enrolled {entry['category_name']} (category {entry['category_id']}, {len(entry['image_files'])} views; "
         f"masks: {', '.join(entry['mask_sources'])}) in {args.out}; inspect the masks in {Path(args.out).parent / 'masks'}"
@@ -90,7 +137,10 @@ def cmd_enroll(args) -> int:
 def cmd_show(args) -> int:
     from flowverify.verify.show import write_sheet
 
-    dets, paths, verifier = _verify_inputs(args, keep_matches=True, all_scores=True)
+    outputs = {"files": [args.output]}
+    dets, paths, verifier = _verify_inputs(
+        args, keep_matches=True, all_scores=True, outputs=outputs
+    )
     print(f"wrote {write_sheet(verifier, dets, paths, args.ids, args.output)}")
     return 0
 
@@ -101,6 +151,9 @@ def cmd_train_head(args) -> int:
     from flowverify.formats.atomic import write_json_atomic
     from flowverify.verify.head_training import train_head
 
+    check_outputs(
+        inputs=[*args.bench, *(args.val_bench or [])], files=[args.out, args.json], dirs=[]
+    )
     torch.set_num_threads(args.threads)
     report = train_head(
         args.bench,
@@ -136,7 +189,10 @@ def _add_verify_inputs(p) -> None:
     )
     p.add_argument("--matcher", choices=tuple(MATCHERS), default="flowmatchnet")
     p.add_argument(
-        "--viewpoints", type=int, default=None, help="use this many equally spaced viewpoints"
+        "--viewpoints",
+        type=positive_int,
+        default=None,
+        help="use this many equally spaced viewpoints (1 .. what every object has)",
     )
     p.add_argument(
         "--config",
@@ -153,12 +209,15 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="score file to write")
     p.add_argument(
         "--iou",
-        type=float,
+        type=unit_interval,
         default=0.5,
         help="eta_iou: overlap above which another object competes",
     )
     p.add_argument(
-        "--viewpoints", type=int, default=1, help="repeat the value V times (default 1; broadcasts)"
+        "--viewpoints",
+        type=int_range(1, 1024),
+        default=1,
+        help="repeat the value V times, 1..1024 (default 1; broadcasts)",
     )
     p.add_argument(
         "--isolated",
@@ -197,18 +256,30 @@ def register(sub) -> None:
     p.add_argument("--val-bench", nargs="*", help="benchmark folders whose val split is reported")
     p.add_argument("--weights", default="flowmatchnet-s2c", help="FlowMatchNet weights")
     p.add_argument("--cache-dir", required=True, help="point features are cached here per split")
-    p.add_argument("--images", type=int, default=None, help="only the first N scenes per split")
-    p.add_argument("--epochs", type=int, default=12)
-    p.add_argument("--hidden", type=int, default=32)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--images", type=positive_int, default=None, help="only the first N scenes per split"
+    )
+    p.add_argument("--epochs", type=int_range(1, 10_000), default=12)
+    p.add_argument("--hidden", type=int_range(1, 4096), default=32)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
     p.add_argument("--json", help="write the AUROC report here")
     p.add_argument("-o", "--out", required=True, help="head weights file to write")
     p.set_defaults(func=cmd_train_head)
 
     p = sub.add_parser("enroll", help="add an object to a template list from a few photos")
     p.add_argument("--out", required=True, help="template list to create or update (OBJECTS.json)")
-    p.add_argument("--category-id", type=int, default=None, help="default: the next free id")
+    p.add_argument(
+        "--category-id",
+        type=int_range(0, 2**63 - 1),
+        default=None,
+        help="default: the next free id",
+    )
+    p.add_argument(
+        "--replace",
+        action="store_true",
+        help="replace an object of this name (otherwise enrolling an existing name is refused)",
+    )
     p.add_argument("name", help="object name")
     p.add_argument(
         "images",

@@ -20,28 +20,26 @@ from __future__ import annotations
 
 import copy
 import math
-import numbers
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from flowverify.errors import InputError, entry_label
 from flowverify.formats.atomic import read_json
+from flowverify.formats.schema import (
+    IdKind,
+    int_value,
+    is_int,
+    is_real,
+    real_value,
+    str_value,
+)
 from flowverify.geometry import xywh_to_xyxy
 
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def _hashable_id(value: Any) -> bool:
-    return _is_int(value) or isinstance(value, str)
+_is_int, _is_real = is_int, is_real  # the names the other readers import
 
 
 def check_box_xywh(bbox: Any, path: str, entry: str) -> list[float]:
@@ -64,6 +62,28 @@ def _require(record: Any, keys: tuple[str, ...], path: str, entry: str) -> None:
     missing = [k for k in keys if k not in record]
     if missing:
         raise InputError(f"missing field(s) {', '.join(repr(k) for k in missing)}", path, entry)
+
+
+def _iscrowd(value: Any, path: str, entry: str) -> bool:
+    """COCO's ``iscrowd``: 0 or 1 (or a JSON boolean); ``"yes"`` is refused, not read as true."""
+    if isinstance(value, bool) or (is_int(value) and value in (0, 1)):
+        return bool(value)
+    raise InputError(f"'iscrowd' must be 0 or 1, got {value!r:.60}", path, entry)
+
+
+def _check_image_fields(img: dict, path: str, entry: str) -> None:
+    """The optional fields of an images entry that commands use: ``file_name`` (a non-empty
+    relative path) and ``width`` / ``height`` (pixels, 1 .. MAX_SIDE)."""
+    if "file_name" in img:
+        name = str_value(img["file_name"], "'file_name'", path, entry)
+        if "\x00" in name:
+            raise InputError("'file_name' contains a NUL character", path, entry)
+    for key in ("width", "height"):
+        if key in img:
+            int_value(img[key], f"'{key}'", path, entry, lo=1, hi=MAX_SIDE)
+
+
+MAX_SIDE = 65535  # pixels; what PNG and JPEG decoders here accept per side
 
 
 @dataclass
@@ -98,24 +118,27 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
             raise InputError(f"missing list '{key}'", path)
     image_ids: list = []
     seen: set = set()
+    image_kind = IdKind("image 'id'", path)
     for i, img in enumerate(data["images"]):
         entry = f"images {entry_label(i, img)}"
         _require(img, ("id",), path, entry)
-        if not _hashable_id(img["id"]):
-            raise InputError(
-                f"image 'id' must be an int or a string, got {img['id']!r}", path, entry
-            )
+        image_kind.check(img["id"], entry)
         if img["id"] in seen:
             raise InputError(f"duplicate image id {img['id']!r}", path, entry)
+        _check_image_fields(img, path, entry)
         seen.add(img["id"])
         image_ids.append(img["id"])
     names: dict[int, str] = {}
-    for i, cat in enumerate(data.get("categories", []) or []):
+    categories = data.get("categories", []) or []
+    if not isinstance(categories, list):
+        raise InputError("'categories' must be a list", path)
+    for i, cat in enumerate(categories):
         entry = f"categories {entry_label(i, cat)}"
         _require(cat, ("id",), path, entry)
-        if not _is_int(cat["id"]):
-            raise InputError(f"category 'id' must be an int, got {cat['id']!r}", path, entry)
-        names[int(cat["id"])] = str(cat.get("name", cat["id"]))
+        cid = int_value(cat["id"], "category 'id'", path, entry)
+        if cid in names:
+            raise InputError(f"duplicate category id {cid}", path, entry)
+        names[cid] = str(cat.get("name", cid))
     anns = data["annotations"]
     m = len(anns)
     ann_ids = np.zeros(m, dtype=np.int64)
@@ -130,21 +153,23 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
         _require(ann, ("id", "image_id", "category_id", "bbox"), path, entry)
         if not _is_int(ann["id"]) or ann["id"] in seen_ann:
             raise InputError(
-                f"annotation 'id' must be a unique int, got {ann['id']!r}", path, entry
+                f"annotation 'id' must be a unique int, got {ann['id']!r:.60}", path, entry
             )
+        int_value(ann["id"], "annotation 'id'", path, entry)
         seen_ann.add(ann["id"])
-        if ann["image_id"] not in seen:
-            raise InputError(f"unknown image_id {ann['image_id']!r}", path, entry)
-        if not _is_int(ann["category_id"]):
-            raise InputError(
-                f"'category_id' must be an int, got {ann['category_id']!r}", path, entry
-            )
+        if (
+            not isinstance(ann["image_id"], int | str)
+            or isinstance(ann["image_id"], bool)
+            or ann["image_id"] not in seen
+        ):
+            raise InputError(f"unknown image_id {ann['image_id']!r:.60}", path, entry)
+        int_value(ann["category_id"], "'category_id'", path, entry)
         boxes[i] = check_box_xywh(ann["bbox"], path, entry)
         area = ann.get("area", boxes[i, 2] * boxes[i, 3])
         if not _is_real(area) or not math.isfinite(area) or area < 0:
-            raise InputError(f"'area' must be a finite number >= 0, got {area!r}", path, entry)
+            raise InputError(f"'area' must be a finite number >= 0, got {area!r:.60}", path, entry)
         areas[i] = area
-        crowd[i] = bool(ann.get("iscrowd", 0))
+        crowd[i] = _iscrowd(ann.get("iscrowd", 0), path, entry)
         ann_ids[i] = ann["id"]
         ann_cats[i] = ann["category_id"]
         ann_images.append(ann["image_id"])
@@ -236,26 +261,17 @@ class Detections:
         boxes = np.zeros((n, 4), dtype=np.float64)
         scores = np.zeros(n, dtype=np.float64)
         seen: set = set()
+        id_kind, image_kind = IdKind("'id'", path), IdKind("'image_id'", path)
         for i, rec in enumerate(records):
             entry = entry_label(i, rec)
             _require(rec, ("image_id", "category_id", "bbox", "score"), path, entry)
-            det_id = i if ids_assigned else rec["id"]
-            if not _hashable_id(det_id):
-                raise InputError(f"'id' must be an int or a string, got {det_id!r}", path, entry)
+            det_id = i if ids_assigned else id_kind.check(rec["id"], entry)
             if det_id in seen:
                 raise InputError(f"duplicate detection id {det_id!r}", path, entry)
             seen.add(det_id)
-            if not _hashable_id(rec["image_id"]):
-                raise InputError(
-                    f"'image_id' must be an int or a string, got {rec['image_id']!r}", path, entry
-                )
-            if not _is_int(rec["category_id"]):
-                raise InputError(
-                    f"'category_id' must be an int, got {rec['category_id']!r}", path, entry
-                )
-            score = rec["score"]
-            if not _is_real(score) or not math.isfinite(score):
-                raise InputError(f"'score' must be a finite number, got {score!r}", path, entry)
+            image_kind.check(rec["image_id"], entry)
+            int_value(rec["category_id"], "'category_id'", path, entry)
+            score = real_value(rec["score"], "'score'", path, entry)
             boxes[i] = check_box_xywh(rec["bbox"], path, entry)
             if gt is not None:
                 if rec["image_id"] not in gt.image_index:
@@ -297,3 +313,38 @@ def load_detections(path: str | os.PathLike, gt: GroundTruth | None = None) -> D
     """Read and validate a COCO results file (``[{id, image_id, category_id, bbox, score}, ...]``)."""
     path = str(path)
     return Detections.from_records(read_json(path), path, gt)
+
+
+@dataclass(frozen=True)
+class ImageEntry:
+    """One entry of a COCO file's ``images``: the file (``root / file_name``) and, when the file
+    gives them, its ``width`` and ``height`` in pixels (None otherwise)."""
+
+    path: str
+    width: int | None = None
+    height: int | None = None
+
+
+def load_image_index(path: str | os.PathLike, root: str | os.PathLike) -> dict:
+    """``{image_id: ImageEntry}`` from a COCO file's ``images`` (``id``, ``file_name``, optional
+    ``width`` / ``height``), validated: every entry has an id (one type per file, no duplicates)
+    and a non-empty ``file_name``."""
+    path = str(path)
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise InputError("a COCO file must be a JSON object with a list 'images'", path)
+    if not isinstance(data.get("images"), list):
+        raise InputError("missing list 'images'", path)
+    out: dict = {}
+    kind = IdKind("image 'id'", path)
+    for i, img in enumerate(data["images"]):
+        entry = f"images {entry_label(i, img)}"
+        _require(img, ("id", "file_name"), path, entry)
+        image_id = kind.check(img["id"], entry)
+        if image_id in out:
+            raise InputError(f"duplicate image id {image_id!r}", path, entry)
+        _check_image_fields(img, path, entry)
+        out[image_id] = ImageEntry(
+            str(Path(root) / img["file_name"]), img.get("width"), img.get("height")
+        )
+    return out

@@ -17,6 +17,8 @@ import numpy as np
 from flowverify.errors import InputError, entry_label
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.coco import Detections, _is_real
+from flowverify.formats.schema import id_value
+from flowverify.formats.templates import MAX_VIEWPOINTS
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,7 @@ def load_scores(path: str | os.PathLike, dets: Detections, name: str | None = No
         entry = entry_label(i, rec)
         if not isinstance(rec, dict) or "id" not in rec or "scores" not in rec:
             raise InputError("each entry needs 'id' and 'scores'", path, entry)
+        id_value(rec["id"], "'id'", path, entry)
         index = dets.index.get(rec["id"])
         if index is None:
             raise InputError(
@@ -54,6 +57,12 @@ def load_scores(path: str | os.PathLike, dets: Detections, name: str | None = No
         scores = rec["scores"]
         if not isinstance(scores, list) or not scores or not all(_is_real(v) for v in scores):
             raise InputError("'scores' must be a non-empty list of numbers", path, entry)
+        if len(scores) > MAX_VIEWPOINTS:
+            raise InputError(
+                f"{len(scores)} scores: more viewpoints than the limit of {MAX_VIEWPOINTS}",
+                path,
+                entry,
+            )
         if width is None:
             width = len(scores)
         elif len(scores) != width:

@@ -12,6 +12,9 @@ from dataclasses import dataclass
 from flowverify.errors import InputError, entry_label
 from flowverify.formats.atomic import read_json
 from flowverify.formats.coco import _is_int
+from flowverify.formats.schema import int_value, str_value
+
+MAX_VIEWPOINTS = 1024  # per object (a score file holds as many values per detection)
 
 
 @dataclass(frozen=True)
@@ -48,14 +51,26 @@ def load_templates(path: str | os.PathLike) -> list[TemplateObject]:
             raise InputError(f"missing field(s) {', '.join(repr(k) for k in missing)}", path, entry)
         if not _is_int(rec["category_id"]) or rec["category_id"] in seen:
             raise InputError(
-                f"'category_id' must be a unique int, got {rec['category_id']!r}", path, entry
+                f"'category_id' must be a unique int, got {rec['category_id']!r:.60}", path, entry
             )
+        int_value(rec["category_id"], "'category_id'", path, entry)
         seen.add(rec["category_id"])
+        str_value(rec["category_name"], "'category_name'", path, entry)
+        if rec.get("split") is not None:
+            str_value(rec["split"], "'split'", path, entry)
         lists = {k: rec[k] for k in ("image_files", "mask_files", "vp_names")}
         for key, value in lists.items():
             if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
                 raise InputError(f"'{key}' must be a list of strings", path, entry)
+            if key != "vp_names" and not all(v.strip() and "\x00" not in v for v in value):
+                raise InputError(f"'{key}' has an empty or invalid file name", path, entry)
         sizes = {k: len(v) for k, v in lists.items()}
+        if sizes["image_files"] > MAX_VIEWPOINTS:
+            raise InputError(
+                f"{sizes['image_files']} viewpoints, above the limit of {MAX_VIEWPOINTS}",
+                path,
+                entry,
+            )
         if len(set(sizes.values())) != 1 or sizes["image_files"] == 0:
             raise InputError(
                 f"image_files, mask_files and vp_names must have the same length >= 1, got {sizes}",

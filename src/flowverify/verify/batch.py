@@ -108,13 +108,15 @@ def write_outputs(
     out_dir: str | Path, dets: Detections, verdicts: list[Verdict], tests, settings: dict
 ) -> int:
     """Write one score file per test, ``verified.json`` (re-ranked results with ``passed``,
-    ``best_viewpoint``, ``failed_tests``) and ``config.json``; return how many passed."""
+    ``best_viewpoint``, ``failed_tests``) and ``config.json``; return how many passed.
+
+    The folder is written as a whole (:func:`flowverify.formats.outputs.staged_dir`): after a
+    re-run it holds this run's files only (no score file of an earlier run's matcher), and an
+    interrupted write leaves the previous folder as it was."""
     from flowverify.formats import write_json_atomic, write_scores
+    from flowverify.formats.outputs import staged_dir
     from flowverify.verify.rerank import rerank_scores
 
-    out = Path(out_dir)
-    for test in tests:
-        write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
     passed = np.array([v.passed for v in verdicts], dtype=bool)
     records = dets.to_records(
         score=rerank_scores(dets.scores, passed),
@@ -123,6 +125,9 @@ def write_outputs(
         best_viewpoint=[v.best_viewpoint for v in verdicts],
         failed_tests=[v.reasons for v in verdicts],
     )
-    write_json_atomic(out / "verified.json", records)
-    write_json_atomic(out / "config.json", settings, indent=2)
+    with staged_dir(out_dir) as out:
+        for test in tests:
+            write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
+        write_json_atomic(out / "verified.json", records)
+        write_json_atomic(out / "config.json", settings, indent=2)
     return int(passed.sum())

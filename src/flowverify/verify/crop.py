@@ -21,6 +21,9 @@ class CropFrame:
     box_in_crop: tuple[float, float, float, float]
 
 
+MAX_BOX_FACTOR = 4.0  # a box side above this many image sides is not cropped (see verify.inputs)
+
+
 class CropError(ValueError):
     """A detection that cannot be cropped (the reason is the message)."""
 
@@ -33,6 +36,10 @@ def square_crop(image: np.ndarray, box_xywh) -> tuple[np.ndarray, CropFrame]:
     ih, iw = image.shape[:2]
     if x >= iw or y >= ih or x + w <= 0 or y + h <= 0:
         raise CropError(f"box {list(box_xywh)} lies outside the {iw} x {ih} image")
+    if max(w, h) > MAX_BOX_FACTOR * max(iw, ih):  # the crop would be mostly padding, and huge
+        raise CropError(
+            f"box {list(box_xywh)} is more than {MAX_BOX_FACTOR:g} times the {iw} x {ih} image"
+        )
     side = max(w, h)
     x0, y0 = x + w / 2 - side / 2, y + h / 2 - side / 2
     xi0, yi0 = int(np.floor(x0)), int(np.floor(y0))

@@ -9,13 +9,17 @@ file for the user to inspect (``masks/<name>_<i>.png``), and the entry records h
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from flowverify.errors import InputError
-from flowverify.formats.atomic import read_json, write_json_atomic
+from flowverify.formats.atomic import read_json, write_bytes_atomic, write_json_atomic
+from flowverify.formats.outputs import check_outputs
+from flowverify.formats.templates import load_templates
+from flowverify.io import MIN_SIDE, check_pixels, read_mask
 
 
 def _largest_component(mask: np.ndarray) -> np.ndarray:
@@ -69,45 +73,78 @@ def extract_mask(rgb: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
     return mask, "grabcut"
 
 
+NAME = re.compile(r"^\w[\w .+-]{0,99}$")  # a file-name-safe object name (masks/<name>_<i>.png)
+
+
+def _photo(path: str) -> tuple[np.ndarray, np.ndarray, str]:
+    """``(BGR image, mask, how)`` of one photo, refused when unreadable, huge, tiny or empty."""
+    check_pixels(path)
+    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.size == 0:
+        raise InputError("cannot read image", path)
+    if min(raw.shape[:2]) < MIN_SIDE:
+        raise InputError(
+            f"photo is {raw.shape[1]} x {raw.shape[0]} pixels: enrol photos of at least "
+            f"{MIN_SIDE} x {MIN_SIDE}",
+            path,
+        )
+    if raw.dtype == np.uint16:
+        raw = (raw >> 8).astype(np.uint8)
+    elif raw.dtype != np.uint8:
+        raw = (np.clip(np.nan_to_num(raw / max(1e-9, float(raw.max()))), 0, 1) * 255).astype(
+            np.uint8
+        )
+    if raw.ndim == 3 and raw.shape[2] == 2:  # gray with alpha
+        raw = np.dstack([raw[..., 0]] * 3 + [raw[..., 1]])
+    if raw.ndim == 2:
+        raw = cv2.cvtColor(raw, cv2.COLOR_GRAY2BGR)
+    side_mask = Path(path).with_name(Path(path).stem + "_mask.png")
+    if raw.shape[2] == 4 and raw[..., 3].min() < 255:
+        mask, method = raw[..., 3] > 127, "alpha"
+    elif side_mask.exists():
+        m = read_mask(side_mask)
+        if m is None or m.shape != raw.shape[:2]:
+            raise InputError("mask file is unreadable or not the size of its image", str(side_mask))
+        mask, method = m > 127, "mask file"
+    else:
+        mask, method = extract_mask(cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2RGB))
+    if not mask.any():
+        raise InputError(f"no object found ({method})", path)
+    return raw, mask, method
+
+
 def enroll(
-    out: str | os.PathLike, name: str, images: list[str], category_id: int | None = None
+    out: str | os.PathLike,
+    name: str,
+    images: list[str],
+    category_id: int | None = None,
+    replace: bool = False,
 ) -> dict:
-    """Add (or replace) object ``name`` in the template list ``out``; return its entry."""
+    """Add object ``name`` to the template list ``out`` (with ``replace``, replace an object of
+    that name; otherwise an existing name is refused); return its entry.
+
+    Every photo is read and its mask made before anything is written; then the masks and the
+    list are written atomically, and a failure while writing removes the masks it created, so
+    a refused enrolment leaves the folder as it was."""
     out = Path(out)
-    entries = read_json(out) if out.exists() else []
-    if not isinstance(entries, list):
-        raise InputError("not a template list", str(out))
+    if not isinstance(name, str) or not NAME.match(name) or name.strip() != name:
+        raise InputError(
+            f"object name {name!r:.40} must be 1-100 letters, digits, spaces or _ . + - "
+            "(starting with a letter or digit)"
+        )
     if not images:
         raise InputError("enroll needs at least one image")
+    entries = []
+    if out.exists():
+        load_templates(out)  # the list must be a valid template list to be extended
+        entries = read_json(out)
     root = out.parent
-    (root / "masks").mkdir(parents=True, exist_ok=True)
-    files, masks, how = [], [], []
-    for i, path in enumerate(images):
-        raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise InputError("cannot read image", path)
-        if raw.ndim == 2:
-            raw = cv2.cvtColor(raw, cv2.COLOR_GRAY2BGR)
-        side_mask = Path(path).with_name(Path(path).stem + "_mask.png")
-        if raw.shape[2] == 4 and raw[..., 3].min() < 255:
-            mask, method = raw[..., 3] > 127, "alpha"
-        elif side_mask.exists():
-            m = cv2.imread(str(side_mask), cv2.IMREAD_GRAYSCALE)
-            if m is None or m.shape != raw.shape[:2]:
-                raise InputError(
-                    "mask file is unreadable or not the size of its image", str(side_mask)
-                )
-            mask, method = m > 127, "mask file"
-        else:
-            mask, method = extract_mask(cv2.cvtColor(raw[..., :3], cv2.COLOR_BGR2RGB))
-        if not mask.any():
-            raise InputError(f"no object found ({method})", path)
-        mask_path = root / "masks" / f"{name}_{i}.png"
-        cv2.imwrite(str(mask_path), mask.astype(np.uint8) * 255)
-        files.append(os.path.relpath(Path(path).resolve(), root.resolve()))
-        masks.append(os.path.relpath(mask_path, root))
-        how.append(method)
     others = [e for e in entries if e.get("category_name") != name]
+    if len(others) < len(entries) and not replace:
+        raise InputError(
+            f"an object named {name!r} is already enrolled: choose another name, or --replace",
+            str(out),
+        )
     cid = (
         category_id
         if category_id is not None
@@ -115,15 +152,28 @@ def enroll(
     )
     if any(e["category_id"] == cid for e in others):
         raise InputError(f"category id {cid} is taken by another object", str(out))
+    mask_paths = [root / "masks" / f"{name}_{i}.png" for i in range(len(images))]
+    check_outputs(inputs=images, files=[out, *mask_paths])
+    photos = [_photo(path) for path in images]  # every photo checked before any write
+    files = [os.path.relpath(Path(p).resolve(), root.resolve()) for p in images]
     entry = {
         "category_id": cid,
         "category_name": name,
         "image_files": files,
-        "mask_files": masks,
+        "mask_files": [os.path.relpath(m, root) for m in mask_paths],
         "vp_names": [str(i) for i in range(len(files))],
-        "mask_sources": how,
+        "mask_sources": [how for _, _, how in photos],
     }
-    write_json_atomic(out, [*others, entry], indent=2)
+    created = [m for m in mask_paths if not m.exists()]
+    try:
+        for (_, mask, _), mask_path in zip(photos, mask_paths, strict=True):
+            _, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+            write_bytes_atomic(mask_path, buf.tobytes())
+        write_json_atomic(out, [*others, entry], indent=2)
+    except BaseException:
+        for m in created:
+            m.unlink(missing_ok=True)
+        raise
     return entry
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
-from flowverify.io import read_image, read_mask
+from flowverify.io import MIN_SIDE, read_image, read_mask
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.decide import Check, StageTimes, decide
 from flowverify.verify.registry import TESTS, matcher_spec
@@ -53,29 +53,62 @@ class VerifyConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self, path: str | None = None) -> None:
+        """Refuse settings of the wrong type or out of range (one line naming ``path``, the
+        settings file, when given): thresholds are null or numbers in [0, 1] (every score is),
+        ``simobj_iou`` in (0, 1], ``rigidity_threshold_px`` in (0, 256] (crop pixels),
+        ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1."""
+        from flowverify.formats.schema import int_value, real_value, str_value
         from flowverify.verify.rigidity import METHODS, SAMPLES
 
+        if not isinstance(self.thresholds, dict):
+            raise InputError("verify setting 'thresholds' must be an object {test: value}", path)
         unknown = sorted(set(self.thresholds) - set(TESTS))
         if unknown:
-            raise InputError(f"unknown tests {unknown} in thresholds; known: {list(TESTS)}")
-        if self.rigidity_method not in METHODS:
-            raise InputError(f"unknown rigidity_method {self.rigidity_method!r}: use {METHODS}")
-        if self.rigidity_sample not in SAMPLES:
-            raise InputError(f"unknown rigidity_sample {self.rigidity_sample!r}: use {SAMPLES}")
+            raise InputError(f"unknown tests {unknown} in thresholds; known: {list(TESTS)}", path)
+        for test, value in self.thresholds.items():
+            if value is not None:
+                real_value(value, f"threshold of {test}", path, lo=0.0, hi=1.0)
+        real_value(self.simobj_iou, "'simobj_iou'", path, lo=1e-9, hi=1.0)
+        if not isinstance(self.rigidity_method, str) or self.rigidity_method not in METHODS:
+            raise InputError(
+                f"unknown rigidity_method {self.rigidity_method!r:.40}: use {METHODS}", path
+            )
+        if not isinstance(self.rigidity_sample, str) or self.rigidity_sample not in SAMPLES:
+            raise InputError(
+                f"unknown rigidity_sample {self.rigidity_sample!r:.40}: use {SAMPLES}", path
+            )
+        real_value(self.rigidity_threshold_px, "'rigidity_threshold_px'", path, lo=1e-6, hi=256)
+        if self.refine_top_k is not None:
+            int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
+        if self.weights is not None:
+            str_value(self.weights, "'weights'", path)
+        int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
 
     @classmethod
-    def from_dict(cls, overrides: dict, base: VerifyConfig | None = None) -> VerifyConfig:
-        """Settings over ``base`` (default: the paper's); thresholds are merged by test."""
+    def from_dict(
+        cls, overrides: dict, base: VerifyConfig | None = None, path: str | None = None
+    ) -> VerifyConfig:
+        """Settings over ``base`` (default: the paper's); thresholds are merged by test.
+        ``path``: the settings file, named in errors."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise InputError(f"unknown verify settings {unknown}; known: {sorted(known)}")
+            raise InputError(f"unknown verify settings {unknown}; known: {sorted(known)}", path)
         base = base or cls()
         overrides = dict(overrides)
         if "thresholds" in overrides:
             if not isinstance(overrides["thresholds"], dict):
-                raise InputError("verify setting 'thresholds' must be an object {test: value}")
+                raise InputError(
+                    "verify setting 'thresholds' must be an object {test: value}", path
+                )
             overrides["thresholds"] = {**base.thresholds, **overrides["thresholds"]}
+        config = object.__new__(cls)  # checked with the file's name before it is built
+        for f in fields(cls):
+            object.__setattr__(config, f.name, overrides.get(f.name, getattr(base, f.name)))
+        config.validate(path)
         return replace(base, **overrides)
 
     @classmethod
@@ -102,7 +135,7 @@ class VerifyConfig:
         data = read_json(name)
         if not isinstance(data, dict):
             raise InputError("a verify config must be a JSON object of settings", name)
-        return cls.from_dict(data, cls.shipped())
+        return cls.from_dict(data, cls.shipped(), path=name)
 
     def threshold(self, test: str) -> float | None:
         value = self.thresholds.get(test, TESTS[test].threshold)
@@ -142,6 +175,20 @@ def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
     ).tolist()
 
 
+def check_viewpoints(objects: list[TemplateObject], wanted: int | None, path: str) -> None:
+    """Refuse ``--viewpoints`` outside 1 .. the fewest viewpoints an object of ``path`` has (the
+    subset would silently be all of them, while the run records the number asked for)."""
+    if wanted is None or not objects:
+        return
+    fewest = min(objects, key=lambda o: o.num_viewpoints)
+    if not 1 <= wanted <= fewest.num_viewpoints:
+        raise InputError(
+            f"--viewpoints must be in 1..{fewest.num_viewpoints} (object {fewest.category_id} "
+            f"has {fewest.num_viewpoints}), got {wanted}",
+            path,
+        )
+
+
 def load_objects(
     objects: list[TemplateObject], root: str | os.PathLike, viewpoints: int | None = None
 ) -> dict[int, EnrolledObject]:
@@ -163,6 +210,11 @@ def load_objects(
                 raise InputError(
                     f"object {obj.category_id}: mask is empty or not the size of its image",
                     obj.mask_files[i],
+                )
+            if min(m.shape[:2]) < MIN_SIDE:
+                raise InputError(
+                    f"object {obj.category_id}: template smaller than {MIN_SIDE} x {MIN_SIDE} pixels",
+                    obj.image_files[i],
                 )
             masks.append(m > 0)
         out[obj.category_id] = EnrolledObject(obj.category_id, obj.category_name, images, masks)

@@ -32,9 +32,9 @@ def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
             with Image.open(path) as im:
                 return int(im.width), int(im.height)
     except FileNotFoundError:
-        raise InputError("image not found", str(path)) from None
+        raise InputError("cannot read image: file not found", str(path)) from None
     except IsADirectoryError:
-        raise InputError("is a folder, not an image", str(path)) from None
+        raise InputError("cannot read image: it is a folder", str(path)) from None
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
         return None
     except Image.DecompressionBombError:

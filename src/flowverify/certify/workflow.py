@@ -190,7 +190,11 @@ def load_thresholds(path: str) -> dict:
         raise InputError("'family.cuts' must be strictly decreasing", path)
     int_value(family["max_per_image"], "'family.max_per_image'", path, lo=1, hi=10**9)
     rule = known_keys(
-        data["rule"], "'rule'", path, ("level",), ("verified_only", "min_detector_score")
+        data["rule"],
+        "'rule'",
+        path,
+        ("level",),
+        ("verified_only", "min_detector_score", "max_per_image"),
     )
     lo = 0 if data["certified"] else -1
     int_value(rule["level"], "'rule.level'", path, lo=lo, hi=2 * len(cuts) - 1)

@@ -1,0 +1,466 @@
+"""Every example of the hostile-input report, as a regression test: refused with one line (exit 2,
+inputs unchanged, nothing written), or working where it is legitimate."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from flowverify.cli import main
+
+from hostile import assert_refused, eval_world, image_world, snapshot, verify_args
+
+
+@pytest.fixture
+def ev(tmp_path):
+    return eval_world(tmp_path)
+
+
+@pytest.fixture
+def world(tmp_path):
+    return image_world(tmp_path)
+
+
+def _thresholds(ev) -> Path:
+    """A thresholds file from calibrate on the eval world."""
+    args = ["calibrate", "--gt", ev / "gt.json", "--dets", ev / "dets.json"]
+    args += ["--score", f"{ev}/FPrec.json:0.5", "--target-precision", "0.3", "-o", ev / "T.json"]
+    assert main([str(a) for a in args]) == 0
+    return ev / "T.json"
+
+
+# --- outputs that would overwrite inputs, or each other -----------------------------------------
+
+OVERWRITES = [
+    # simobj's score file onto its detections
+    ["simobj", "{d}/dets.json", "-o", "{d}/dets.json"],
+    # rerank onto one of its score files
+    ["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:0.9", "-o", "{d}/FPrec.json"],
+    # the PR plot onto the ground truth
+    ["evaluate", "{d}/gt.json", "{d}/dets.json", "--pr-plot", "{d}/gt.json"],
+    # tune's best setting onto the ground truth
+    ["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--csv", "{d}/g.csv",
+     "-o", "{d}/gt.json"],
+    # calibrate onto the detections
+    ["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "-o", "{d}/dets.json"],
+    # a link to an input is the input
+    ["simobj", "{d}/link.json", "-o", "{d}/dets.json"],
+    # two outputs of one command on one path
+    ["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--csv", "{d}/x",
+     "-o", "{d}/x"],
+    ["ablate", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json:0.5", "--md", "{d}/x",
+     "--csv", "{d}/./x"],
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("argv", OVERWRITES)
+def test_an_output_never_overwrites_an_input_or_another_output(ev, capsys, argv):
+    (ev / "link.json").symlink_to(ev / "dets.json")
+    assert_refused(main, [a.format(d=ev) for a in argv], capsys, ev)
+
+
+def test_apply_onto_its_thresholds_file(ev, capsys):
+    t = _thresholds(ev)
+    capsys.readouterr()
+    argv = ["apply", t, "--dets", ev / "dets.json", "--score", ev / "FPrec.json", "-o", t]
+    assert_refused(main, argv, capsys, ev, "would overwrite the input")
+
+
+def test_show_onto_its_detections(world, capsys):
+    argv = verify_args(world)[:-4]  # without --jobs and --out-dir
+    argv[0] = "show"
+    argv += ["--ids", "0", "-o", str(world / "dets.json")]
+    assert_refused(main, argv, capsys, world, "would overwrite the input")
+
+
+def test_verify_out_dir_holding_an_input(world, capsys):
+    assert_refused(main, verify_args(world, out_dir=world), capsys, world, "lies in this output")
+
+
+# --- write failures are found before the work ---------------------------------------------------
+
+WRITE_FAILURES = [
+    # -o names a folder
+    (["simobj", "{d}/dets.json", "-o", "{d}"], "is a folder"),
+    # a file where a folder should be
+    (["simobj", "{d}/dets.json", "-o", "{d}/gt.json/s.json"], "is a file, not a folder"),
+    # a place nobody can write
+    (["simobj", "{d}/dets.json", "-o", "/proc/flowverify/s.json"], "cannot write"),
+    # tune finds out before its grid search and before its CSV
+    (["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--csv", "{d}/g.csv",
+      "-o", "{d}"], "is a folder"),
+    (["evaluate", "{d}/gt.json", "{d}/dets.json", "--pr-plot", "{d}/FPrec.json/pr.png"],
+     "is a file"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("argv", "message"), WRITE_FAILURES)
+def test_unwritable_outputs_are_refused_before_the_work(ev, capsys, argv, message):
+    assert_refused(main, [a.format(d=ev) for a in argv], capsys, ev, message)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
+def test_a_read_only_folder_is_refused(ev, capsys):
+    ro = ev / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        argv = ["simobj", ev / "dets.json", "-o", ro / "s.json"]
+        assert_refused(main, argv, capsys, ev, "cannot write")
+    finally:
+        ro.chmod(0o700)
+
+
+def test_verify_out_dir_that_is_a_file_or_holds_other_files(world, capsys):
+    (world / "notes.txt").write_text("mine")
+    assert_refused(main, verify_args(world, out_dir=world / "notes.txt"), capsys, world, "is a file")
+    other = world / "mine"
+    other.mkdir()
+    (other / "thesis.tex").write_text("do not delete")
+    assert_refused(main, verify_args(world, out_dir=other), capsys, world, "does not write")
+
+
+# --- malformed input is refused in one line -----------------------------------------------------
+
+
+def _edit_json(path: Path, edit) -> None:
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+COCO_EDITS = {
+    # an images entry without file_name
+    "no file_name": (lambda c: c["images"][0].pop("file_name"), "'file_name'"),
+    # file_name null
+    "null file_name": (lambda c: c["images"][0].update(file_name=None), "'file_name'"),
+    # the same image twice
+    "duplicate image": (lambda c: c["images"].append(dict(c["images"][0])), "duplicate image"),
+    # ids 1 and "1"
+    "mixed id types": (
+        lambda c: c["images"].append({"id": "2", "file_name": "scene.png"}),
+        "one id type",
+    ),
+    # the file says 200 x 100, the image is 96 x 64: boxes would be in the wrong frame
+    "wrong size": (lambda c: c["images"][0].update(width=200, height=100), "wrong frame"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(COCO_EDITS))
+def test_verify_refuses_a_bad_coco_images_file(world, capsys, case):
+    edit, message = COCO_EDITS[case]
+    _edit_json(world / "images.json", edit)
+    assert_refused(main, verify_args(world), capsys, world, message)
+
+
+def test_coco_holding_a_list(world, capsys):
+    (world / "list.json").write_text("[1, 2]")
+    assert_refused(main, verify_args(world, coco="list.json"), capsys, world, "JSON object")
+    argv = ["detect", "--objects", world / "objects.json", "--coco", world / "list.json"]
+    argv += ["--image-root", world, "-o", world / "d.json"]
+    assert_refused(main, argv, capsys, world, "JSON object")
+
+
+def test_deeply_nested_json(ev, capsys):
+    (ev / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
+    assert_refused(main, ["simobj", ev / "deep.json", "-o", ev / "s.json"], capsys, ev, "nested")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("category_id", 10**30, "'category_id' must be in"),  # would overflow int64
+        ("category_id", True, "must be an integer"),  # a boolean is not an id
+        ("score", "RAW 1e400", "finite"),  # JSON's 1e400 parses as inf
+        ("id", "0", "one id type"),  # 2823 and "2823" in one file
+        ("image_id", [1], "int or a string"),
+    ],
+)
+def test_detections_ids_and_numbers(ev, capsys, field, value, message):
+    dets = json.loads((ev / "dets.json").read_text())
+    dets[1][field] = value
+    (ev / "bad.json").write_text(json.dumps(dets).replace('"RAW 1e400"', "1e400"))
+    argv = ["rerank", ev / "bad.json", "--score", f"{ev}/FPrec.json:0.5", "-o", ev / "r.json"]
+    assert_refused(main, argv, capsys, ev, message)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda g: g["annotations"][0].update(iscrowd="yes"), "'iscrowd' must be 0 or 1"),
+        (lambda g: g["annotations"][0].update(category_id=10**30), "'category_id' must be in"),
+        (lambda g: g["categories"].append(dict(g["categories"][0])), "duplicate category"),
+        (lambda g: g["images"].append(dict(g["images"][0], id=5)), "one id type"),
+    ],
+)
+def test_ground_truth_fields(ev, capsys, edit, message):
+    _edit_json(ev / "gt.json", edit)
+    assert_refused(main, ["evaluate", ev / "gt.json", ev / "dets.json"], capsys, ev, message)
+
+
+def test_verify_config_with_a_bad_value_is_refused_before_any_work(world, capsys, monkeypatch):
+    from flowverify.verify import verifier
+
+    def no_models(*a, **k):  # the refusal must come before templates or models are loaded
+        raise AssertionError("loaded objects before refusing the config")
+
+    monkeypatch.setattr(verifier, "load_objects", no_models)
+    for config, message in [
+        ({"thresholds": {"FColor": "high"}}, "threshold of FColor"),
+        ({"color": "high"}, "unknown verify settings"),
+        ({"rigidity_method": "ransac9"}, "unknown rigidity_method"),
+        ({"thresholds": {"FColor": 2}}, "threshold of FColor"),
+        ({"refine_top_k": 0}, "'refine_top_k'"),
+    ]:
+        (world / "c.json").write_text(json.dumps(config))
+        argv = [*verify_args(world), "--config", str(world / "c.json")]
+        assert "c.json" in assert_refused(main, argv, capsys, world, message)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["detect", "--threads", "0"], "--threads"),
+        (["detect", "--top-k", "-1"], "--top-k"),
+        (["detect", "--viewpoints", "0"], "--viewpoints"),
+        (["detect", "--viewpoints", "3"], "--viewpoints must be in 1..2"),
+    ],
+)
+def test_detect_options(world, capsys, argv, message):
+    base = ["--objects", world / "objects.json", "--coco", world / "images.json"]
+    base += ["--image-root", world, "-o", world / "d.json"]
+    assert_refused(main, [*argv, *base], capsys, world, message)
+
+
+@pytest.mark.parametrize(("viewpoints", "message"), [("0", ">= 1"), ("20", "in 1..2")])
+def test_verify_viewpoints_out_of_range(world, capsys, viewpoints, message):
+    argv = [*verify_args(world), "--viewpoints", viewpoints]
+    assert_refused(main, argv, capsys, world, message)
+
+
+def test_simobj_viewpoints_bounded(ev, capsys):
+    argv = ["simobj", ev / "dets.json", "--viewpoints", "100000000", "-o", ev / "s.json"]
+    assert_refused(main, argv, capsys, ev, "--viewpoints")
+
+
+def test_a_huge_box_is_refused_before_any_crop(world, capsys):
+    _edit_json(world / "dets.json", lambda d: d[0].update(bbox=[0, 0, 20000, 20000]))
+    assert_refused(main, verify_args(world), capsys, world, "times the 96 x 64 image")
+
+
+def test_a_huge_box_is_not_cropped_by_the_library():
+    from flowverify.verify.crop import CropError, square_crop
+
+    with pytest.raises(CropError, match="times the"):
+        square_crop(np.zeros((64, 96, 3), np.uint8), [0, 0, 20000, 20000])
+
+
+def test_an_image_above_the_pixel_limit_is_refused_from_its_header(tmp_path, monkeypatch):
+    from flowverify import io
+    from flowverify.errors import InputError
+
+    cv2.imwrite(str(tmp_path / "big.png"), np.zeros((200, 300, 3), np.uint8))
+    monkeypatch.setattr(io, "MAX_PIXELS", 200 * 300 - 1)
+    monkeypatch.setattr(io.cv2, "imread", lambda *a: pytest.fail("decoded before refusing"))
+    with pytest.raises(InputError, match="above the limit"):
+        io.read_image(tmp_path / "big.png")
+
+
+def test_templates_none_of_the_detections_objects(world, capsys):
+    _edit_json(world / "dets.json", lambda d: [r.update(category_id=9) for r in d])
+    assert_refused(main, verify_args(world), capsys, world, "none of the 3 detections")
+
+
+# --- thresholds files -------------------------------------------------------------------------
+
+TAMPERED = {
+    "certified as a string": (lambda t: t.update(certified="false"), "'certified'"),
+    "level out of range": (lambda t: t["rule"].update(level=10**6), "'rule.level'"),
+    "cuts not decreasing": (lambda t: t["family"].update(cuts=[0.1, 0.5]), "strictly decreasing"),
+    "max per image 0": (lambda t: t["family"].update(max_per_image=0), "max_per_image"),
+    "threshold a string": (lambda t: t["criteria"][0].update(threshold="0.5"), "'threshold'"),
+    "unknown key": (lambda t: t.update(accept_all=True), "unknown keys"),
+    "weights missing": (lambda t: t["p_correct"].pop("weights"), "'p_correct'"),
+    "std zero": (lambda t: t["p_correct"].update(std=[0.0] * 3), "'p_correct.std"),
+    "cat id huge": (lambda t: t.update(cat_ids=[10**30]), "'cat_ids[0]'"),
+    "criteria not a list": (lambda t: t.update(criteria={"FPrec": 0.5}), "'criteria'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TAMPERED))
+def test_apply_refuses_a_tampered_thresholds_file(ev, capsys, case):
+    t = _thresholds(ev)
+    capsys.readouterr()
+    edit, message = TAMPERED[case]
+    _edit_json(t, edit)
+    argv = ["apply", t, "--dets", ev / "dets.json", "--score", ev / "FPrec.json", "-o", ev / "a.json"]
+    assert_refused(main, argv, capsys, ev, message)
+
+
+def test_apply_of_an_untampered_file_works(ev, capsys):
+    t = _thresholds(ev)
+    argv = ["apply", t, "--dets", ev / "dets.json", "--score", ev / "FPrec.json", "-o", ev / "a.json"]
+    assert main([str(a) for a in argv]) == 0
+    assert len(json.loads((ev / "a.json").read_text())) == len(
+        json.loads((ev / "dets.json").read_text())
+    )
+
+
+# --- options that were silently wrong -----------------------------------------------------------
+
+OPTIONS = [
+    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:nan", "-o", "{d}/r.json"], "finite"),
+    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:inf", "-o", "{d}/r.json"], "finite"),
+    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--starts", "0",
+      "-o", "{d}/t.json"], "--starts"),
+    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--starts", "-1",
+      "-o", "{d}/t.json"], "--starts"),
+    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--starts", "1000",
+      "-o", "{d}/t.json"], "starts must be in 1..202"),
+    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--cuts", "1.5,-1",
+      "-o", "{d}/t.json"], "outside the detector scores"),
+    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--cuts", "0.5,0.5",
+      "-o", "{d}/t.json"], "repeated"),
+    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--delta", "0",
+      "-o", "{d}/t.json"], "--delta"),
+    (["evaluate", "{d}/gt.json", "{d}/dets.json", "--iou", "nan"], "--iou"),
+    (["evaluate", "{d}/gt.json", "{d}/dets.json", "--max-dets", "0"], "--max-dets"),
+    (["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--grid", "0,nan",
+      "--csv", "{d}/g.csv", "-o", "{d}/b.json"], "finite"),
+    (["ablate", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json:0.5", "--jobs", "0"],
+     "--jobs"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("argv", "message"), OPTIONS)
+def test_options_out_of_range_are_refused(ev, capsys, argv, message):
+    assert_refused(main, [a.format(d=ev) for a in argv], capsys, ev, message)
+
+
+# --- enrolment ----------------------------------------------------------------------------------
+
+
+def _photo(path: Path, size=(80, 100)) -> Path:
+    img = np.full((*size, 3), 235, np.uint8)
+    img[20:60, 25:75] = (40, 90, 160)
+    cv2.imwrite(str(path), img)
+    return path
+
+
+def test_enroll_refusals(tmp_path, capsys):
+    out = tmp_path / "objects.json"
+    good = _photo(tmp_path / "good.png")
+    assert main(["enroll", "--out", str(out), "mug", str(good)]) == 0
+    capsys.readouterr()
+    cv2.imwrite(str(tmp_path / "dot.png"), np.zeros((1, 1, 3), np.uint8))
+    cases = [
+        (["mug", good], "already enrolled"),  # an existing name is not replaced silently
+        (["", good], "object name"),  # an empty name
+        (["../escape", good], "object name"),  # a name that is a path
+        (["dot", tmp_path / "dot.png"], "at least 16 x 16"),  # a 1 x 1 photo (cv2 assertion)
+        (["two", good, tmp_path / "missing.png"], "cannot read image"),  # no mask left behind
+    ]
+    for args, message in cases:
+        assert_refused(main, ["enroll", "--out", out, *args], capsys, tmp_path, message)
+    assert main(["enroll", "--out", str(out), "--replace", "mug", str(good)]) == 0
+
+
+# --- partial outputs ----------------------------------------------------------------------------
+
+
+def test_tune_writes_neither_file_when_one_cannot_be_written(ev, capsys):
+    (ev / "dir").mkdir()
+    argv = ["tune", ev / "gt.json", ev / "dets.json", "--score", ev / "FPrec.json"]
+    assert_refused(main, [*argv, "--csv", ev / "g.csv", "-o", ev / "dir"], capsys, ev)
+
+
+def test_a_verify_rerun_replaces_the_folder_as_a_whole(world, capsys):
+    out = world / "out"
+    assert main([*verify_args(world), "--all-scores"]) == 0
+    assert (out / "SMatches.json").exists()
+    assert main(verify_args(world)) == 0  # verdict mode writes no score files
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "verified.json"]
+    assert not [p for p in world.iterdir() if p.name.startswith(".out.")]  # no stage left
+
+
+def test_an_interrupted_write_leaves_the_old_folder(world, capsys, monkeypatch):
+    from flowverify.formats import scores
+
+    out = world / "out"
+    assert main([*verify_args(world), "--all-scores"]) == 0
+    before = snapshot(out)
+    calls = []
+
+    def interrupted(path, dets, values):
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(path, dets, values)
+
+    real = scores.write_scores
+    monkeypatch.setattr(scores, "write_scores", interrupted)
+    monkeypatch.setattr("flowverify.formats.write_scores", interrupted)
+    capsys.readouterr()
+    assert main([*verify_args(world), "--all-scores"]) == 130
+    err = capsys.readouterr().err  # the progress line, then one line for the interrupt
+    assert err.endswith("\nflowverify: interrupted\n") and "Traceback" not in err
+    assert snapshot(out) == before  # the old results, whole
+    assert not [p for p in world.iterdir() if p.name.startswith(".out.")]
+
+
+def test_ctrl_c_is_one_line_and_exit_130(ev, capsys, monkeypatch):
+    from flowverify.evaluate import CocoEvaluator
+
+    def interrupted(self, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(CocoEvaluator, "evaluate", interrupted)
+    assert main(["evaluate", str(ev / "gt.json"), str(ev / "dets.json")]) == 130
+    assert capsys.readouterr().err == "flowverify: interrupted\n"
+
+
+def test_forked_workers_ignore_ctrl_c(capsys):
+    assert main(["simobj", "--iou", "2", "x", "-o", "y"]) == 2  # main installs the fork hook
+    pid = os.fork()
+    if pid == 0:  # the child: SIGINT must be ignored
+        os._exit(0 if signal.getsignal(signal.SIGINT) == signal.SIG_IGN else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_outputs_honour_the_umask(ev, mask):
+    old = os.umask(mask)
+    try:
+        assert main(["simobj", str(ev / "dets.json"), "-o", str(ev / "s.json")]) == 0
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((ev / "s.json").stat().st_mode) == 0o666 & ~mask
+
+
+def test_a_staged_folder_honours_the_umask(tmp_path):
+    from flowverify.formats.outputs import staged_dir
+
+    old = os.umask(0o027)
+    try:
+        with staged_dir(tmp_path / "r") as stage:
+            (stage / "a").write_text("x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "r").stat().st_mode) == 0o750
+
+
+def test_a_library_error_still_shows_its_traceback(ev, monkeypatch):
+    from flowverify.verify import simobj
+
+    monkeypatch.setattr(simobj, "simobj_scores", lambda *a, **k: 1 / 0)
+    monkeypatch.setattr("flowverify.verify.simobj_scores", lambda *a, **k: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        main(["simobj", str(ev / "dets.json"), "-o", str(ev / "s.json")])

@@ -44,13 +44,14 @@ def assert_refused(main, argv: list[str], capsys, folder: Path, message: str | N
     return err
 
 
-def eval_world(folder: Path) -> Path:
-    """GT, detections (string image ids, int detection ids) and a score file in ``folder``."""
+def eval_world(folder: Path, score_file: str = "FPrec.json") -> Path:
+    """GT, detections (string image ids, int detection ids) and a score file in ``folder``
+    (the world of tests/test_cli.py)."""
     gt, dets = random_world(8, n_images=12, string_ids=True)
     (folder / "gt.json").write_text(json.dumps(gt))
     (folder / "dets.json").write_text(json.dumps(dets))
     scores = [{"id": d["id"], "scores": [((d["id"] * 37) % 100) / 100, 0.5]} for d in dets]
-    (folder / "FPrec.json").write_text(json.dumps(scores))
+    (folder / score_file).write_text(json.dumps(scores))
     return folder
 
 

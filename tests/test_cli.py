@@ -6,18 +6,13 @@ import pytest
 
 from flowverify.cli import main
 
-from cocogen import random_world
 from conftest import WRGBD_CATS
+from hostile import eval_world
 
 
 @pytest.fixture
 def files(tmp_path):
-    gt, dets = random_world(8, n_images=12, string_ids=True)
-    (tmp_path / "gt.json").write_text(json.dumps(gt))
-    (tmp_path / "dets.json").write_text(json.dumps(dets))
-    scores = [{"id": d["id"], "scores": [((d["id"] * 37) % 100) / 100, 0.5]} for d in dets]
-    (tmp_path / "fprec.json").write_text(json.dumps(scores))
-    return tmp_path
+    return eval_world(tmp_path, "fprec.json")
 
 
 def test_evaluate_json_and_plot(files, capsys):

@@ -300,14 +300,16 @@ def test_apply_refuses_a_tampered_thresholds_file(ev, capsys, case):
     capsys.readouterr()
     edit, message = TAMPERED[case]
     _edit_json(t, edit)
-    argv = ["apply", t, "--dets", ev / "dets.json", "--score", ev / "FPrec.json", "-o", ev / "a.json"]
-    assert_refused(main, argv, capsys, ev, message)
+    assert_refused(main, _apply(ev, t), capsys, ev, message)
+
+
+def _apply(ev, t) -> list[str]:
+    return [str(a) for a in ("apply", t, "--dets", ev / "dets.json", "--score",
+                             ev / "FPrec.json", "-o", ev / "a.json")]  # fmt: skip
 
 
 def test_apply_of_an_untampered_file_works(ev, capsys):
-    t = _thresholds(ev)
-    argv = ["apply", t, "--dets", ev / "dets.json", "--score", ev / "FPrec.json", "-o", ev / "a.json"]
-    assert main([str(a) for a in argv]) == 0
+    assert main(_apply(ev, _thresholds(ev))) == 0
     assert len(json.loads((ev / "a.json").read_text())) == len(
         json.loads((ev / "dets.json").read_text())
     )
@@ -315,21 +317,16 @@ def test_apply_of_an_untampered_file_works(ev, capsys):
 
 # --- options that were silently wrong -----------------------------------------------------------
 
+CAL = ["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "-o", "{d}/t.json"]
 OPTIONS = [
     (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:nan", "-o", "{d}/r.json"], "finite"),
     (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:inf", "-o", "{d}/r.json"], "finite"),
-    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--starts", "0",
-      "-o", "{d}/t.json"], "--starts"),
-    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--starts", "-1",
-      "-o", "{d}/t.json"], "--starts"),
-    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--starts", "1000",
-      "-o", "{d}/t.json"], "starts must be in 1..202"),
-    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--cuts", "1.5,-1",
-      "-o", "{d}/t.json"], "outside the detector scores"),
-    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--cuts", "0.5,0.5",
-      "-o", "{d}/t.json"], "repeated"),
-    (["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "--delta", "0",
-      "-o", "{d}/t.json"], "--delta"),
+    ([*CAL, "--starts", "0"], "--starts"),
+    ([*CAL, "--starts", "-1"], "--starts"),
+    ([*CAL, "--starts", "1000"], "starts must be in 1..202"),
+    ([*CAL, "--cuts", "1.5,-1"], "outside the detector scores"),
+    ([*CAL, "--cuts", "0.5,0.5"], "repeated"),
+    ([*CAL, "--delta", "0"], "--delta"),
     (["evaluate", "{d}/gt.json", "{d}/dets.json", "--iou", "nan"], "--iou"),
     (["evaluate", "{d}/gt.json", "{d}/dets.json", "--max-dets", "0"], "--max-dets"),
     (["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--grid", "0,nan",

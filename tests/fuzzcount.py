@@ -17,9 +17,9 @@ from pathlib import Path
 COUNTS: Counter = Counter()
 
 
-def record(target: str, outcome: str) -> None:
-    """Count one generated case of ``target`` with its ``outcome`` (refused / accepted / ...)."""
-    COUNTS[f"{target}\t{outcome}"] += 1
+def record(target: str, outcome: str, n: int = 1) -> None:
+    """Count ``n`` generated cases of ``target`` with their ``outcome`` (refused, accepted...)."""
+    COUNTS[f"{target}\t{outcome}"] += n
 
 
 def _folder(config) -> Path:

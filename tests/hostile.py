@@ -63,8 +63,9 @@ def _texture(shape, seed):
 
 def image_world(folder: Path) -> Path:
     """Two objects of 2 viewpoints (48 x 48 templates with masks), one 96 x 64 scene, its COCO
-    images file (with width and height) and three detections: what verify, show, detect and
-    enroll read, small enough that SIFT verifies it in well under a second."""
+    images file (with width and height), three detections and two photos to enrol (plain
+    background, alpha): what verify, show, detect and enroll read, small enough that SIFT
+    verifies it in well under a second."""
     objects = []
     for cat, seed in ((1, 1), (2, 2)):
         files, masks = [], []
@@ -95,6 +96,12 @@ def image_world(folder: Path) -> Path:
         {"id": 2, "image_id": 1, "category_id": 1, "bbox": [40.0, 20.0, 30.0, 40.0], "score": 0.4},
     ]
     (folder / "dets.json").write_text(json.dumps(dets))
+    photo = np.full((80, 100, 3), 235, np.uint8)  # a photo to enrol: an object on plain white
+    photo[20:60, 25:75] = _texture((40, 50), 3)
+    cv2.imwrite(str(folder / "photo.png"), photo)
+    alpha = np.zeros((80, 100), np.uint8)
+    alpha[20:60, 25:75] = 255
+    cv2.imwrite(str(folder / "photo_rgba.png"), np.dstack([photo, alpha]))
     return folder
 
 

@@ -95,7 +95,8 @@ def _mutate_once(data, doc, raw: list):
     if op == "delete":
         del parent[key]
     elif op == "hostile":
-        parent[key] = data.draw(HOSTILE, label="hostile value")
+        # a copy: the strategy's lists and dicts are shared between cases
+        parent[key] = copy.deepcopy(data.draw(HOSTILE, label="hostile value"))
     elif op == "json":
         parent[key] = data.draw(JSON, label="json value")
     elif op == "raw":

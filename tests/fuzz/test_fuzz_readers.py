@@ -6,6 +6,7 @@ from __future__ import annotations
 import atexit
 import json
 import math
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,8 +23,9 @@ from fuzz_strategies import malformed_image, malformed_json
 from fuzzcount import record
 from hostile import eval_world, image_world
 
+# bounded for CI (the suite's time); FLOWVERIFY_FUZZ_EXAMPLES=2000 for a longer hunt
 FUZZ = settings(
-    max_examples=150,
+    max_examples=int(os.environ.get("FLOWVERIFY_FUZZ_EXAMPLES", 150)),
     deadline=None,
     derandomize=True,
     database=None,

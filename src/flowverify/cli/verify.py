@@ -152,7 +152,9 @@ def cmd_train_head(args) -> int:
     from flowverify.verify.head_training import train_head
 
     check_outputs(
-        inputs=[*args.bench, *(args.val_bench or [])], files=[args.out, args.json], dirs=[]
+        inputs=[*args.bench, *(args.val_bench or [])],
+        files=[args.out, args.json],
+        work_dirs=[args.cache_dir],
     )
     torch.set_num_threads(args.threads)
     report = train_head(

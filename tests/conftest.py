@@ -6,7 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from fuzzcount import pytest_sessionfinish, pytest_terminal_summary  # noqa: F401 (hooks)
+from fuzzcount import (  # noqa: F401 (the fuzz suite's hooks)
+    pytest_runtest_logreport,
+    pytest_sessionfinish,
+    pytest_terminal_summary,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 WRGBD_CATS = (1004, 1005, 1007, 1053, 1055, 1050, 1052, 1054, 1252)

@@ -15,6 +15,7 @@ from collections import Counter
 from pathlib import Path
 
 COUNTS: Counter = Counter()
+FAILED: list[str] = []  # fuzz tests that failed (seen by the controller under pytest -n)
 
 
 def record(target: str, outcome: str, n: int = 1) -> None:
@@ -35,7 +36,14 @@ def pytest_sessionfinish(session, exitstatus):
         (folder / f"{worker}.json").write_text(json.dumps(dict(COUNTS)))
 
 
+def pytest_runtest_logreport(report):
+    if "fuzz/" in report.nodeid and report.failed:
+        FAILED.append(report.nodeid)
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if hasattr(config, "workerinput"):  # a worker's summary goes nowhere; the controller sums
+        return
     total = Counter(COUNTS)
     folder = _folder(config)
     if folder.is_dir():

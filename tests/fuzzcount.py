@@ -64,12 +64,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     for target in sorted(by_target):
         parts = ", ".join(f"{k} {v}" for k, v in sorted(by_target[target].items()))
         write(f"  {target}: {parts}")
-    failed = exitstatus != 0
-    write(
-        "fuzz: found "
-        + (
-            "contract violations: see the failures above"
-            if failed
-            else "no crash, no traceback, no changed input, no partial output"
-        )
-    )
+    if FAILED:
+        write(f"fuzz: found contract violations in {len(FAILED)} tests: {', '.join(FAILED)}")
+    else:
+        write("fuzz: found no crash, no traceback, no changed input, no partial output")

@@ -37,7 +37,7 @@ def pytest_sessionfinish(session, exitstatus):
 
 
 def pytest_runtest_logreport(report):
-    if "fuzz/" in report.nodeid and report.failed:
+    if "fuzz/" in report.nodeid and report.failed and report.nodeid not in FAILED:
         FAILED.append(report.nodeid)
 
 

@@ -333,6 +333,10 @@ OPTIONS = [
       "--csv", "{d}/g.csv", "-o", "{d}/b.json"], "finite"),
     (["ablate", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json:0.5", "--jobs", "0"],
      "--jobs"),
+    # a grid of 1001 x 1001 settings would be listed whole before the search
+    (["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--score",
+      "{d}/b/FPrec2.json", "--grid", ",".join(map(str, range(1001))), "--csv",
+      "{d}/g.csv", "-o", "{d}/b.json"], "1002001 settings"),
 ]  # fmt: skip
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from flowverify.cli.options import (
@@ -14,8 +15,11 @@ from flowverify.cli.options import (
     load_score_tables,
     score_specs,
 )
+from flowverify.errors import InputError
 from flowverify.formats.outputs import check_outputs, write_files
 from flowverify.formats.tables import csv_text, markdown_table
+
+MAX_SETTINGS = 1_000_000  # tune's grid (the product of the thresholds per score) is listed whole
 
 
 def cmd_evaluate(args) -> int:
@@ -52,6 +56,11 @@ def cmd_tune(args) -> int:
 
     objective = Objective.parse(args.objective)
     specs = score_specs(args.score, need_threshold=False, default_grid=args.grid)
+    settings = math.prod(len(set(grid)) for _, grid in specs)
+    if settings > MAX_SETTINGS:
+        raise InputError(
+            f"the grid has {settings} settings, more than {MAX_SETTINGS}: give fewer thresholds"
+        )
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]
     check_outputs(inputs=inputs, files=[args.csv, args.output])
     from flowverify.formats import load_detections, load_ground_truth

@@ -80,6 +80,16 @@ def test_show_onto_its_detections(world, capsys):
     assert_refused(main, argv, capsys, world, "would overwrite the input")
 
 
+def test_show_of_an_unknown_detection_before_the_model(world, capsys, monkeypatch):
+    from flowverify.verify import verifier
+
+    monkeypatch.setattr(verifier, "Verifier", lambda *a, **k: pytest.fail("loaded the matcher"))
+    argv = verify_args(world)[:-4]
+    argv[0] = "show"
+    argv += ["--ids", "0,99", "-o", str(world / "show.png")]
+    assert_refused(main, argv, capsys, world, "no detection with id '99'")
+
+
 def test_verify_out_dir_holding_an_input(world, capsys):
     assert_refused(main, verify_args(world, out_dir=world), capsys, world, "lies in this output")
 
@@ -120,7 +130,9 @@ def test_a_read_only_folder_is_refused(ev, capsys):
 
 def test_verify_out_dir_that_is_a_file_or_holds_other_files(world, capsys):
     (world / "notes.txt").write_text("mine")
-    assert_refused(main, verify_args(world, out_dir=world / "notes.txt"), capsys, world, "is a file")
+    assert_refused(
+        main, verify_args(world, out_dir=world / "notes.txt"), capsys, world, "is a file"
+    )
     other = world / "mine"
     other.mkdir()
     (other / "thesis.tex").write_text("do not delete")

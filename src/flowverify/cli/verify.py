@@ -81,6 +81,10 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     dets = load_detections(args.dets)
     templates = load_templates(args.objects)
     check_viewpoints(templates, args.viewpoints, args.objects)
+    if getattr(args, "ids", None) is not None:  # show: the chosen detections exist
+        from flowverify.verify.show import detection_rows
+
+        detection_rows(dets, args.ids)
     unknown = covered_objects(dets, templates, args.objects)
     paths = scene_images(dets, load_image_index(args.coco, args.image_root), args.coco)
     root = Path(args.objects).parent

@@ -82,17 +82,27 @@ def draw_verdict(
     return canvas
 
 
+def detection_rows(dets: Detections, ids: list[str]) -> list[int]:
+    """The rows of the detections named on the command line (``"17"`` is id 17, or the string
+    id "17" when no int id 17 exists); an unknown id raises InputError."""
+    rows = []
+    for det_id in ids:
+        key = det_id
+        if det_id.lstrip("-").isdigit() and len(det_id) < 20 and int(det_id) in dets.index:
+            key = int(det_id)
+        if key not in dets.index:
+            raise InputError(f"no detection with id {det_id!r}", dets.path)
+        rows.append(dets.index[key])
+    return rows
+
+
 def write_sheet(
     verifier: Verifier, dets: Detections, image_paths: dict, ids: list[str], out
 ) -> Path:
     """Verify the detections ``ids`` (with their images' other detections, for SimObj) and
     write one panel per detection, stacked, as a PNG."""
     panels = []
-    for det_id in ids:
-        key = int(det_id) if det_id.lstrip("-").isdigit() and int(det_id) in dets.index else det_id
-        if key not in dets.index:
-            raise InputError(f"no detection with id {det_id!r}", dets.path)
-        i = dets.index[key]
+    for det_id, i in zip(ids, detection_rows(dets, ids), strict=True):
         obj = verifier.objects.get(int(dets.category_ids[i]))
         if obj is None:
             raise InputError(

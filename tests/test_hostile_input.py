@@ -477,3 +477,20 @@ def test_a_library_error_still_shows_its_traceback(ev, monkeypatch):
     monkeypatch.setattr("flowverify.verify.simobj_scores", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         main(["simobj", str(ev / "dets.json"), "-o", str(ev / "s.json")])
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"top_k": "10"}, "'top_k' must be an integer"),
+        ({"viewpoints": 5}, "'viewpoints' must be a list"),  # was a TypeError in tuple()
+        ({"viewpoints": [0, 3]}, "'viewpoints' must be in"),
+        ({"grids": {"FColor": [0.5, float("nan")]}}, "NaN"),  # written as NaN: not JSON
+        ({"grids": {"Colour": [0.5]}}, "unknown test"),
+        ({"jobs": 0}, "'jobs'"),
+    ],
+)
+def test_experiment_settings_are_checked_before_any_stage(tmp_path, capsys, settings, message):
+    (tmp_path / "cfg.json").write_text(json.dumps(settings))
+    argv = ["experiment", "--config", tmp_path / "cfg.json", "--out", tmp_path / "run"]
+    assert_refused(main, argv, capsys, tmp_path, message)

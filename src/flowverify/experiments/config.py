@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 
 from flowverify.bench.family import FAMILIES
 from flowverify.errors import InputError
@@ -52,13 +52,50 @@ class ExperimentConfig:
     xfeat: bool = True  # add XFeatVerify when the optional extra is installed
 
     def __post_init__(self):
-        if self.preset not in PRESETS:
-            raise InputError(f"unknown preset {self.preset!r}: {PRESETS}")
-        bad = [f for f in self.families if f not in FAMILIES]
-        if bad or not self.families:
-            raise InputError(f"families must be among {FAMILIES}, got {list(self.families)}")
-        if self.top_k < 1:
-            raise InputError("top_k must be at least 1")
+        self.validate()
+
+    def validate(self, path: str | None = None) -> None:
+        """Refuse settings of the wrong type or out of range, naming ``path`` (the settings
+        file) when given."""
+        from flowverify.formats.schema import bool_value, int_value, real_value, str_value
+        from flowverify.verify.registry import TESTS
+
+        if not isinstance(self.preset, str) or self.preset not in PRESETS:
+            raise InputError(f"unknown preset {self.preset!r:.40}: {PRESETS}", path)
+        families = self.families if isinstance(self.families, tuple) else ()
+        bad = [f for f in families if not isinstance(f, str) or f not in FAMILIES]
+        if bad or not families or len(set(families)) != len(families):
+            raise InputError(
+                f"families must be distinct, among {FAMILIES}, got {self.families!r:.60}", path
+            )
+        int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
+        int_value(self.top_k, "'top_k'", path, lo=1, hi=10_000)
+        str_value(self.detector_weights, "'detector_weights'", path)
+        if not isinstance(self.flow_weights, dict):
+            raise InputError("'flow_weights' must be an object {family: weights}", path)
+        for family, weights in self.flow_weights.items():
+            str_value(weights, f"'flow_weights.{family}'", path)
+        if self.refine_top_k is not None:
+            int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
+        if not isinstance(self.viewpoints, tuple) or not self.viewpoints:
+            raise InputError("'viewpoints' must be a non-empty list of counts", path)
+        for v in self.viewpoints:
+            int_value(v, "each of 'viewpoints'", path, lo=1, hi=1024)
+        int_value(self.timing_detections, "'timing_detections'", path, lo=1, hi=10**6)
+        int_value(self.jobs, "'jobs'", path, lo=1, hi=256)
+        int_value(self.panels, "'panels'", path, lo=0, hi=1000)
+        bool_value(self.xfeat, "'xfeat'", path)
+        if not isinstance(self.grids, dict):
+            raise InputError("'grids' must be an object {test: [thresholds]}", path)
+        for test, grid in self.grids.items():
+            if test not in TESTS:
+                raise InputError(
+                    f"unknown test {test!r:.40} in 'grids'; known: {list(TESTS)}", path
+                )
+            if not isinstance(grid, list | tuple) or not grid:
+                raise InputError(f"'grids.{test}' must be a non-empty list of thresholds", path)
+            for value in grid:
+                real_value(value, f"a threshold in 'grids.{test}'", path, lo=0.0, hi=1.0)
 
     def plus_grids(self) -> dict:
         """FlowVerify+'s grids: every FlowVerify test, the paper's and those beyond it."""
@@ -87,7 +124,14 @@ class ExperimentConfig:
             raise InputError(f"unknown settings {unknown}; known: {sorted(known)}", path)
         for key in ("families", "viewpoints"):
             if key in data:
+                if not isinstance(data[key], list):
+                    raise InputError(f"'{key}' must be a list, got {data[key]!r:.40}", path)
                 data[key] = tuple(data[key])
+        config = object.__new__(cls)  # checked with the file's name before it is built
+        for f in fields(cls):
+            default = f.default_factory() if f.default_factory is not MISSING else f.default
+            object.__setattr__(config, f.name, data.get(f.name, default))
+        config.validate(path)
         return cls(**data)
 
     def to_json(self) -> dict:

@@ -14,77 +14,12 @@ from flowverify.formats import Detections, load_detections, load_scores  # noqa:
 from flowverify.formats.templates import load_templates  # noqa: E402
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects  # noqa: E402
 
-
-def _object(photo, angle):
-    img = cv2.resize(getattr(skimage_data, photo)(), (200, 200), interpolation=cv2.INTER_AREA)
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, 2)
-    mask = np.zeros((200, 200), np.uint8)
-    cv2.ellipse(mask, (100, 100), (80, 92), 0, 0, 360, 255, -1)
-    rot = cv2.getRotationMatrix2D((100, 100), angle, 1.0)
-    img = cv2.warpAffine(img, rot, (200, 200), borderValue=(255, 255, 255))
-    mask = cv2.warpAffine(mask, rot, (200, 200))
-    img[mask == 0] = 255
-    return img, mask
+from worlds import verify_world  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("world")
-    objects = []
-    for cat, photo in ((1, "astronaut"), (2, "coffee")):
-        files, masks = [], []
-        for v, angle in enumerate((-15, 0, 15)):
-            img, mask = _object(photo, angle)
-            cv2.imwrite(str(root / f"{photo}_{v}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(root / f"{photo}_{v}_mask.png"), mask)
-            files.append(f"{photo}_{v}.png")
-            masks.append(f"{photo}_{v}_mask.png")
-        objects.append(
-            {
-                "category_id": cat,
-                "category_name": photo,
-                "image_files": files,
-                "mask_files": masks,
-                "vp_names": ["a", "b", "c"],
-            }
-        )
-    (root / "objects.json").write_text(json.dumps(objects))
-    scene = cv2.resize(np.repeat(skimage_data.gravel()[..., None], 3, 2), (480, 360))
-    obj, mask = _object("astronaut", 5)
-    obj = cv2.resize(obj, (150, 150))
-    mask = cv2.resize(mask, (150, 150)) > 127
-    region = scene[100:250, 200:350]
-    region[mask] = obj[mask]
-    cv2.imwrite(str(root / "scene.png"), cv2.cvtColor(scene, cv2.COLOR_RGB2BGR))
-    (root / "broken.png").write_bytes(b"not an image")
-    images = {
-        "images": [{"id": "s", "file_name": "scene.png"}, {"id": "b", "file_name": "broken.png"}]
-    }
-    (root / "images.json").write_text(json.dumps(images))
-    box = [207.0, 104.0, 136.0, 143.0]  # the pasted object's visible extent
-    dets = [
-        {"id": 0, "image_id": "s", "category_id": 1, "bbox": box, "score": 0.6},  # true
-        {"id": 1, "image_id": "s", "category_id": 2, "bbox": box, "score": 0.4},  # wrong object
-        {
-            "id": 2,
-            "image_id": "s",
-            "category_id": 1,
-            "bbox": [10, 200, 120, 120],
-            "score": 0.8,
-        },  # background
-        {
-            "id": 3,
-            "image_id": "s",
-            "category_id": 1,
-            "bbox": [900, 900, 50, 50],
-            "score": 0.5,
-        },  # outside
-        {"id": 4, "image_id": "s", "category_id": 7, "bbox": box, "score": 0.5},  # unknown object
-        {"id": 5, "image_id": "b", "category_id": 1, "bbox": box, "score": 0.5},  # unreadable image
-    ]
-    (root / "dets.json").write_text(json.dumps(dets))
-    return root, dets
+    return verify_world(tmp_path_factory.mktemp("world"))
 
 
 def test_sift_verify_accepts_the_true_detection_only(world):

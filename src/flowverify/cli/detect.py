@@ -6,30 +6,28 @@ import json
 import sys
 from pathlib import Path
 
+from flowverify.cli.options import add_engine_options, engine_from_args
 from flowverify.errors import InputError
 
 
 def cmd_detect(args) -> int:
-    import torch
-
-    from flowverify.detect.api import Detector
-    from flowverify.detect.batch import detect_images
+    from flowverify.engine.jobs import DetectSpec
     from flowverify.formats import load_templates, write_json_atomic
     from flowverify.formats.atomic import read_json
-    from flowverify.verify.verifier import load_objects
 
-    torch.set_num_threads(args.threads)
+    engine = engine_from_args(args)
     templates = load_templates(args.objects)
     if not templates:
         raise InputError("the object list is empty: enroll at least one object", args.objects)
-    objects = load_objects(templates, Path(args.objects).parent, args.viewpoints)
-    detector = Detector.from_pretrained(args.weights, top_k=args.top_k)
-    detector.enroll(objects)
+    spec = DetectSpec(
+        args.objects, args.weights, args.top_k, args.viewpoints, args.threads, args.image_root
+    )
     images = read_json(args.coco).get("images", [])
-    records, skipped, sec = detect_images(detector, images, args.image_root)
+    records, skipped, sec = engine.detect(spec, images, args.image_root, output=args.output)
     write_json_atomic(args.output, records)
+    engine.finish()
     print(
-        f"{len(records)} detections of {len(objects)} objects in {len(images) - len(skipped)} "
+        f"{len(records)} detections of {len(templates)} objects in {len(images) - len(skipped)} "
         f"images ({sec * 1000:.0f} ms per image); wrote {args.output}"
     )
     for image_id, reason in skipped:
@@ -72,7 +70,8 @@ def register(sub) -> None:
     p.add_argument("--top-k", type=int, default=100, help="detections kept per image")
     p.add_argument("--viewpoints", type=int, default=None, help="use this many viewpoints")
     p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (per actor with Ray)")
+    add_engine_options(p)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser(

@@ -109,3 +109,51 @@ def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:
         default=default_data(),
         help=f"folder with {holds} (default: $FLOWVERIFY_SHARED_DATA or ../shared/data)",
     )
+
+
+def add_engine_options(p, jobs_note: str = "") -> None:
+    """``--engine local|ray`` and the Ray engine's options (:mod:`flowverify.engine`)."""
+    p.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default="local",
+        help="where the work runs: 'local' (this machine; the default) or 'ray' (Ray actors on "
+        f"this machine or a cluster; needs the ray extra){jobs_note}",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="with --engine ray: 'auto' or HOST:PORT of a running cluster (`ray start --head`); "
+        "default: start a private Ray on this machine",
+    )
+    p.add_argument(
+        "--actors",
+        type=int,
+        default=None,
+        help="with --engine ray: worker actors, one CPU each (default: the cluster's CPUs)",
+    )
+    p.add_argument(
+        "--shard-images",
+        type=int,
+        default=None,
+        help="with --engine ray: images per shard, the unit of work, retry and resume (default 4)",
+    )
+    p.add_argument(
+        "--work-dir",
+        default=None,
+        help="with --engine ray: folder of the per-shard results a rerun resumes from "
+        "(default: <output>.shards beside the output; removed once the output is written)",
+    )
+
+
+def engine_from_args(args, jobs: int | None = 1):
+    from flowverify.engine import make_engine
+
+    return make_engine(
+        args.engine,
+        jobs=jobs,
+        address=args.ray_address,
+        actors=args.actors,
+        work_dir=args.work_dir,
+        shard_images=args.shard_images,
+    )

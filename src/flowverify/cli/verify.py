@@ -5,7 +5,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from flowverify.cli.options import add_jobs_option, add_score_option, load_score_tables
+from flowverify.cli.options import (
+    add_engine_options,
+    add_jobs_option,
+    add_score_option,
+    engine_from_args,
+    load_score_tables,
+)
 from flowverify.errors import InputError
 
 
@@ -57,10 +63,15 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False):
 
 
 def cmd_verify(args) -> int:
-    from flowverify.verify.batch import verify_detections, write_outputs
+    from flowverify.engine.jobs import VerifySpec
+    from flowverify.verify.batch import write_outputs
 
+    engine = engine_from_args(args, jobs=args.jobs)
     dets, paths, verifier = _verify_inputs(args, all_scores=args.all_scores)
-    verdicts, skipped = verify_detections(verifier, dets, paths, jobs=args.jobs)
+    spec = VerifySpec(
+        args.objects, args.matcher, args.viewpoints, args.config, args.weights, args.all_scores
+    )
+    verdicts, skipped = engine.verify(spec, dets, paths, verifier, output=args.out_dir)
     settings = {
         "matcher": args.matcher,
         "viewpoints": args.viewpoints,
@@ -70,6 +81,7 @@ def cmd_verify(args) -> int:
     }
     tests = verifier.tests if args.all_scores else ()  # verdict mode leaves scores uncomputed
     n_pass = write_outputs(args.out_dir, dets, verdicts, tests, settings)
+    engine.finish()
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     for image_id, reason in skipped:
         print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
@@ -188,6 +200,7 @@ def register(sub) -> None:
         "tune, ablate, calibrate); by default verdict mode stops once each verdict is decided",
     )
     add_jobs_option(p, 2)
+    add_engine_options(p, "; --jobs is the local engine's")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser(

@@ -100,3 +100,23 @@ def test_work_folder_resumes_its_own_run_and_refuses_another(tmp_path):
         ShardStore(work, "verify", other, 3)
     store.remove()
     assert not work.exists()
+
+
+def test_a_ray_address_that_does_not_answer_is_bad_input(tmp_path, capsys):
+    pytest.importorskip("ray")
+    import socket
+
+    from flowverify.engine.jobs import VerifySpec
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    gt, records = random_world(5, n_images=2)
+    engine = make_engine("ray", address=f"127.0.0.1:{port}", work_dir=tmp_path / "w")
+    paths = {img["id"]: img["file_name"] for img in gt["images"]}
+    with pytest.raises(InputError, match=r"no Ray cluster answers at 127\.0\.0\.1"):
+        engine.verify(VerifySpec("objects.json"), Detections.from_records(records), paths)
+    with pytest.raises(InputError, match="HOST:PORT"):
+        make_engine("ray", address="nowhere", work_dir=tmp_path / "v").verify(
+            VerifySpec("objects.json"), Detections.from_records(records), paths
+        )

@@ -52,8 +52,9 @@ class Worker:
         enter(cwd)
         self.runner = spec.build_runner()
 
-    def pid(self) -> int:
-        return os.getpid()
+    def where(self) -> tuple[int, str]:
+        """This actor's process id and Ray node id."""
+        return os.getpid(), ray.get_runtime_context().get_node_id()
 
     def run(self, shard: dict) -> dict:
         return self.runner.run(shard)
@@ -168,17 +169,20 @@ class RayEngine:
         if not todo:
             self._say(f"ray: all {len(shards)} shards already in {work}; merging")
             return
-        owns = self._connect(len(todo))
+        owns = self._connect()
         try:
             self._compute(kind, spec, shards, todo, work)
         finally:
             if owns:
                 ray.shutdown()
 
-    def _connect(self, n_todo: int) -> bool:
-        """Initialise Ray unless the caller did; True when this engine started it."""
+    def _connect(self) -> bool:
+        """Initialise Ray unless the caller did; True when this engine started it. A HOST:PORT
+        that does not answer is bad input (``ray.init`` would retry it for minutes)."""
         if ray.is_initialized():
             return False
+        if self.address not in (None, "auto"):
+            _check_reachable(self.address)
         kwargs = {"include_dashboard": False, "logging_level": "WARNING"}
         if self.address is None:
             cpus = self.n_actors or os.cpu_count() or 1
@@ -202,8 +206,17 @@ class RayEngine:
         )(Worker)
         cwd = os.getcwd()
         actors = [remote.remote(spec, cwd) for _ in range(n)]
-        self.actor_pids = ray.get([a.pid.remote() for a in actors])  # models loaded
-        nodes = len({n["NodeID"] for n in ray.nodes() if n["Alive"]})
+        try:
+            self._drive(kind, spec, shards, todo, work, remote, actors, t0)
+        finally:
+            for actor in actors:
+                ray.kill(actor, no_restart=True)
+
+    def _drive(self, kind, spec, shards, todo, work, remote, actors, t0) -> None:
+        n, cwd = len(actors), os.getcwd()
+        where = ray.get([a.where.remote() for a in actors])  # the models are loaded
+        self.actor_pids = [pid for pid, _ in where]
+        nodes = len({node for _, node in where})
         self.stats.update(actors=n, nodes=nodes, startup_s=time.perf_counter() - t0)
         self._say(
             f"ray: {len(todo)} of {len(shards)} shards to compute ({len(shards) - len(todo)} "
@@ -266,12 +279,27 @@ class RayEngine:
             f"ray: computed {self.stats['computed']} shards, resumed {self.stats['resumed']}, "
             f"resubmitted {self.stats['resubmitted']}"
         )
-        for actor in actors:
-            ray.kill(actor, no_restart=True)
 
     def _say(self, line: str) -> None:
         if self.progress:
             print(line, file=sys.stderr, flush=True)
+
+
+def _check_reachable(address: str, timeout: float = 10.0) -> None:
+    import socket
+
+    from flowverify.errors import InputError
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        raise InputError(f"--ray-address must be 'auto' or HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout).close()
+    except OSError as exc:
+        raise InputError(
+            f"no Ray cluster answers at {address} ({exc}): start one with `ray start --head` "
+            "or check the address"
+        ) from None
 
 
 def spec_files(spec) -> list[str]:

@@ -36,7 +36,9 @@ def default_work_dir(output: str | Path) -> Path:
 def fingerprint(kind: str, recipe: dict, inputs: list, plan: list) -> str:
     """sha256 of the recipe, the input files' bytes and the shard plan."""
     h = hashlib.sha256()
-    h.update(json.dumps([kind, recipe, plan], sort_keys=True, default=str).encode())
+    h.update(json.dumps([kind, recipe], sort_keys=True, default=str).encode())
+    for shard in plan:  # one at a time: a million detections make no one huge string
+        h.update(json.dumps(shard, sort_keys=True, default=str).encode())
     for path in inputs:
         if path is None:
             continue

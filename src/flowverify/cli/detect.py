@@ -6,19 +6,27 @@ import json
 import sys
 from pathlib import Path
 
-from flowverify.cli.options import float_range, int_range, positive_int
+from flowverify.cli.options import (
+    add_engine_options,
+    engine_from_args,
+    float_range,
+    int_range,
+    positive_int,
+)
 from flowverify.errors import InputError
 from flowverify.formats.outputs import check_outputs
 
 
 def cmd_detect(args) -> int:
+    from flowverify.engine.jobs import DetectSpec
     from flowverify.formats import load_templates, write_json_atomic
     from flowverify.formats.atomic import read_json
     from flowverify.formats.coco import load_image_index
-    from flowverify.verify.verifier import check_viewpoints, load_objects
+    from flowverify.verify.verifier import check_viewpoints
 
     weights = args.weights if Path(args.weights).exists() else None
     check_outputs(inputs=[args.objects, args.coco, args.image_root, weights], files=[args.output])
+    engine = engine_from_args(args)
     templates = load_templates(args.objects)
     if not templates:
         raise InputError("the object list is empty: enroll at least one object", args.objects)
@@ -26,19 +34,14 @@ def cmd_detect(args) -> int:
     index = load_image_index(args.coco, args.image_root)  # every entry has an id and file_name
     check_outputs(inputs=[e.path for e in index.values()], files=[args.output])
     images = read_json(args.coco)["images"]
-    import torch
-
-    from flowverify.detect.api import Detector
-    from flowverify.detect.batch import detect_images
-
-    torch.set_num_threads(args.threads)
-    objects = load_objects(templates, Path(args.objects).parent, args.viewpoints)
-    detector = Detector.from_pretrained(args.weights, top_k=args.top_k)
-    detector.enroll(objects)
-    records, skipped, sec = detect_images(detector, images, args.image_root)
+    spec = DetectSpec(
+        args.objects, args.weights, args.top_k, args.viewpoints, args.threads, args.image_root
+    )
+    records, skipped, sec = engine.detect(spec, images, args.image_root, output=args.output)
     write_json_atomic(args.output, records)
+    engine.finish()
     print(
-        f"{len(records)} detections of {len(objects)} objects in {len(images) - len(skipped)} "
+        f"{len(records)} detections of {len(templates)} objects in {len(images) - len(skipped)} "
         f"images ({sec * 1000:.0f} ms per image); wrote {args.output}"
     )
     for image_id, reason in skipped:
@@ -90,7 +93,10 @@ def register(sub) -> None:
         help="use this many viewpoints (1 .. what every object has)",
     )
     p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
-    p.add_argument("--threads", type=int_range(1, 256), default=2)
+    p.add_argument(
+        "--threads", type=int_range(1, 256), default=2, help="torch threads (per actor with Ray)"
+    )
+    add_engine_options(p)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser(

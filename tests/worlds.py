@@ -89,19 +89,19 @@ def verify_world(root: Path):
 
 def verify_scenes(root: Path, dets: list, n: int, seed: int = 0) -> tuple[Path, Path]:
     """``n`` images of :func:`verify_world`'s scene (ids 100, 101, ...) and its unreadable image
-    between them, with the scene's five detections on each (boxes shifted by the image's index,
+    (id 99) between them, with the scene's five detections on each (boxes shifted by the image's index,
     so that the images' verdicts differ) in a shuffled order: the input order is not the image
     order, which a sharded engine must restore. Gives the images and detections files."""
     rng = np.random.default_rng(seed)
     images = [{"id": 100 + k, "file_name": "scene.png"} for k in range(n)]
-    images.insert(n // 2, {"id": "b", "file_name": "broken.png"})
+    images.insert(n // 2, {"id": 99, "file_name": "broken.png"})  # ids of one type per file
     records = []
     for k in range(n):
         for d in dets[:5]:
             x, y, w, h = d["bbox"]
             box = [x + 2 * k, y - k, w, h] if x < 500 else [x, y, w, h]
             records.append(dict(d, image_id=100 + k, bbox=box))
-    records.append(dict(dets[5], image_id="b"))
+    records.append(dict(dets[5], image_id=99))
     records = [records[i] for i in rng.permutation(len(records))]
     for i, r in enumerate(records):
         r["id"] = 1000 + i

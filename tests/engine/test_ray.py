@@ -86,7 +86,7 @@ def test_ray_outputs_are_byte_identical_to_the_local_pool(
         assert {"FColor.json", "FRigid.json", "SimObj.json"} <= names
     # the unreadable image is reported (and its detection failed) as by the local engine
     skipped = [line for line in local_err.splitlines() if line.startswith("skipped image")]
-    assert skipped == ["skipped image 'b': " + skipped[0].split(": ", 1)[1]]
+    assert skipped == ["skipped image 99: " + skipped[0].split(": ", 1)[1]]
     assert [line for line in ray_err.splitlines() if line.startswith("skipped image")] == skipped
     assert "computed 3 shards, resumed 0" in ray_err  # 6 images, 2 per shard
     assert not (tmp_path / "ray.shards").exists()  # the work folder goes once merged
@@ -117,7 +117,7 @@ def test_a_killed_actor_is_restarted_and_the_output_is_complete(scenes, local_ra
     assert engine.stats["computed"] == engine.stats["shards"] == 6
     want, want_skipped = verify_detections(spec.build(), dets, paths, jobs=2, progress=False)
     assert [encode_verdict(v) for v in verdicts] == [encode_verdict(v) for v in want]
-    assert skipped == want_skipped and [img for img, _ in skipped] == ["b"]
+    assert skipped == want_skipped and [img for img, _ in skipped] == [99]
     engine.finish()
     assert not (tmp_path / "work").exists()
 

@@ -170,7 +170,7 @@ def test_verify_on_a_two_node_cluster_is_byte_identical(cluster, inputs, tmp_pat
     run = _flowverify([*args, "--out-dir", str(out), *ray_args])
     assert run.returncode == 1, run.stderr[-3000:]  # the broken image
     err = run.stderr
-    assert "skipped image 'b'" in err
+    assert "skipped image 99" in err
     assert "on 2 actors, 2 nodes" in err  # an actor on each raylet
     assert "computed 6 shards, resumed 0" in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == local
@@ -206,7 +206,7 @@ def test_a_killed_driver_resumes_from_the_shards_it_wrote(cluster, inputs, tmp_p
     rerun = _flowverify(cmd)
     assert rerun.returncode == 1, rerun.stderr[-3000:]  # the broken image, reported again
     assert f"computed {6 - len(written)} shards, resumed {len(written)}" in rerun.stderr
-    assert "skipped image 'b'" in rerun.stderr
+    assert "skipped image 99" in rerun.stderr
     print(next(line for line in rerun.stderr.splitlines() if "computed" in line))
     assert {p.name: p.read_bytes() for p in out.iterdir()} == local
     assert not work.exists()  # merged: the work folder is gone

@@ -125,23 +125,28 @@ def test_a_killed_actor_is_restarted_and_the_output_is_complete(scenes, local_ra
 def test_ray_detect_is_byte_identical_to_local(tiny_eth80, local_ray, tmp_path, capsys):
     """``detect``: the same results file (ids 1..N in image order) from both engines, with a
     corrupt image reported and skipped by both; the same torch threads (``--threads 1``)."""
+    import json
     import shutil
 
     root = tmp_path / "bench"
     shutil.copytree(tiny_eth80, root, ignore=shutil.ignore_patterns("val"))
-    (root / "test" / "images" / "test_00003.jpg").write_bytes(b"broken")
+    gt = read_json(root / "test" / "gt.json")
+    gt["images"] = gt["images"][:4]  # 4 images keep the test short; the 4th is made corrupt
+    (root / "test" / "gt4.json").write_text(json.dumps(gt))
+    (root / gt["images"][3]["file_name"]).write_bytes(b"broken")
     args = ["detect", "--objects", str(root / "objects_test.json"), "--top-k", "5"]
-    args += ["--coco", str(root / "test" / "gt.json"), "--image-root", str(root), "--threads", "1"]
+    args += ["--coco", str(root / "test" / "gt4.json"), "--image-root", str(root)]
+    args += ["--threads", "1"]
     assert main([*args, "-o", str(tmp_path / "local.json")]) == 1
     local_err = capsys.readouterr().err
-    ray_args = ["--engine", "ray", "--actors", "2", "--shard-images", "3"]
+    ray_args = ["--engine", "ray", "--actors", "2", "--shard-images", "2"]
     assert main([*args, "-o", str(tmp_path / "ray.json"), *ray_args]) == 1
     ray_err = capsys.readouterr().err
     local = (tmp_path / "local.json").read_bytes()
     assert (tmp_path / "ray.json").read_bytes() == local
     records = read_json(tmp_path / "local.json")
-    assert [r["id"] for r in records] == list(range(1, 7 * 5 + 1))  # 7 readable images
+    assert [r["id"] for r in records] == list(range(1, 3 * 5 + 1))  # 3 readable images
     skipped = [line for line in local_err.splitlines() if line.startswith("skipped image")]
-    assert len(skipped) == 1 and "test_00003.jpg" in skipped[0]
+    assert len(skipped) == 1 and gt["images"][3]["file_name"].split("/")[-1] in skipped[0]
     assert [line for line in ray_err.splitlines() if line.startswith("skipped image")] == skipped
-    assert "computed 3 shards" in ray_err and not (tmp_path / "ray.json.shards").exists()
+    assert "computed 2 shards" in ray_err and not (tmp_path / "ray.json.shards").exists()

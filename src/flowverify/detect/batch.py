@@ -31,8 +31,10 @@ def detect_images(
             rate = k / max(time.perf_counter() - t0, 1e-9)
             print(
                 f"\rdetect: {k}/{len(images)} images ({rate:.2f} images/s)",
-                end="" if k < len(images) else "\n",
+                end="",
                 file=sys.stderr,
                 flush=True,
             )
+    if progress and images:  # also when the last image was skipped
+        print(file=sys.stderr)
     return records, skipped, (time.perf_counter() - t0) / max(done, 1)

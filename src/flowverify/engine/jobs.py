@@ -127,9 +127,12 @@ class VerifyRunner:
 
     def __init__(self, verifier):
         import torch
+        from threadpoolctl import threadpool_limits
 
-        # the local pool's workers run one torch thread each: the same floats here
+        # the local pool's workers run one torch thread and one BLAS thread each: the same
+        # floats here (numpy's matrix products differ in the last bits between 1 and 2 threads)
         torch.set_num_threads(1)
+        threadpool_limits(1, "blas")
         self.verifier = verifier
 
     def run(self, shard: dict) -> dict:

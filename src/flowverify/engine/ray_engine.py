@@ -64,8 +64,10 @@ def blas_threads() -> int:
     """How many threads numpy's OpenBLAS uses in this process (Linux: asked of the loaded
     library; elsewhere its environment variables, else the CPU count, OpenBLAS's default).
 
-    An actor gets the same: Ray sets ``OMP_NUM_THREADS=1`` in its workers, and numpy's matrix
-    products (FColor's, among others) differ in the last bits between 1 and 2 BLAS threads."""
+    An actor starts with the same (Ray would set ``OMP_NUM_THREADS=1`` in its workers): a detect
+    actor keeps it, as the local ``detect`` runs with the driver's BLAS, and a verify actor limits
+    itself to one thread, as the local pool's workers do; numpy's matrix products (FColor's,
+    among others) differ in the last bits between 1 and 2 BLAS threads."""
     import ctypes
 
     try:

@@ -199,10 +199,7 @@ class RayEngine:
         t0 = time.perf_counter()
         cpus = int(ray.cluster_resources().get("CPU", 1))
         n = max(1, min(self.n_actors or cpus, len(todo)))
-        # numpy's BLAS threads as the local engine has them (see blas_threads): one in the
-        # verify pool's workers (flowverify.verify.batch), the driver's own for detect
-        blas = 1 if kind == "verify" else blas_threads()
-        env = {"OPENBLAS_NUM_THREADS": str(blas)}
+        env = {"OPENBLAS_NUM_THREADS": str(blas_threads())}  # the driver's (see blas_threads)
         remote = ray.remote(
             num_cpus=1,
             max_restarts=MAX_RESTARTS,

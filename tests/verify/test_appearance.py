@@ -156,3 +156,26 @@ def test_texture_score_does_not_depend_on_where_the_object_lies_in_the_template(
         canvas[100:260, 150:310] = img
         moved = texture_score(canvas, crop, xy + np.float32([150, 100]), to)
         assert 0.5 < base < 1 and moved == pytest.approx(base, abs=1e-6)
+
+
+def test_texture_batch_and_spread_equal_the_plain_computation():
+    from flowverify.verify.appearance import _spread, ftex_batch
+    from flowverify.verify.verifier import VerifyConfig
+
+    rng = np.random.default_rng(4)
+    xy = rng.normal(50, [20, 7], (3000, 2))
+    cov = np.cov(xy.T)
+    assert _spread(xy) == pytest.approx(np.linalg.det(cov), rel=1e-12)
+    # FTex of several viewpoints in one call (the crop's gray levels shared): each viewpoint's
+    # own score, whether or not some points fall outside the crop
+    img, crop = _photo("astronaut"), _photo("coffee", 120)
+    grid = _grid(20, 140)
+
+    class M:  # the two attributes FTex reads of a Matches
+        def __init__(self, t, c):
+            self.template_xy, self.crop_xy = t, c
+
+    flows = [grid * 0.7, grid * 0.9 - 5, (grid + rng.normal(0, 3, grid.shape)).astype(np.float32)]
+    got = ftex_batch([img] * 3, crop, [M(grid, f) for f in flows], None, VerifyConfig())
+    assert got == [texture_score(img, crop, grid, f) for f in flows]
+    assert len(set(got)) == 3

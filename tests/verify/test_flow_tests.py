@@ -56,3 +56,13 @@ def test_flow_color_from_enrolment_colours_equals_sampling():
     to = (xy * 0.7 + rng.normal(0, 2, xy.shape)).astype(np.float32)  # some fall outside
     got = flow_color(img, crop, xy, to, img[ys, xs])
     assert got == flow_color(img, crop, xy, to) and 0 < got < 1
+
+
+def test_recall_is_the_iou_of_the_mapped_points_box_with_points_outside():
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-20, 120, (5000, 2)).astype(np.float32)  # some outside the 100-px crop
+    ok = (xy >= 0).all(1) & (xy <= 100).all(1)
+    lo, hi = xy[ok].min(0), xy[ok].max(0)
+    box = (10.0, 15.0, 60.0, 50.0)
+    want = iou_xywh((lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]), box)
+    assert flow_recall(xy, 100, box) == want and 0 < want < 1

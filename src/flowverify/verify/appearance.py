@@ -49,30 +49,48 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def _spread(xy: np.ndarray) -> float:
+    """Determinant of the 2 x 2 covariance of the points ``xy [N x 2]`` (N >= 2), from the
+    coordinate columns (``np.cov`` on the transposed array costs 10x more at 40,000 points)."""
+    x, y = xy[:, 0].astype(np.float64), xy[:, 1].astype(np.float64)
+    x -= x.mean()
+    y -= y.mean()
+    n = len(x) - 1
+    sxx, syy, sxy = x @ x / n, y @ y / n, x @ y / n
+    return float(sxx * syy - sxy * sxy)
+
+
 def _scale(template_xy: np.ndarray, crop_xy: np.ndarray) -> float:
     """Crop pixels per template pixel along the flow (square root of the ratio of spreads)."""
-    st = np.sqrt(max(np.linalg.det(np.cov(template_xy.T)), 1e-9))
-    sc = np.sqrt(max(np.linalg.det(np.cov(crop_xy.T)), 1e-9))
+    st = np.sqrt(max(_spread(template_xy), 1e-9))
+    sc = np.sqrt(max(_spread(crop_xy), 1e-9))
     return float(np.sqrt(sc / st))
 
 
 def texture_score(
-    template: np.ndarray, crop: np.ndarray, template_xy: np.ndarray, crop_xy: np.ndarray
+    template: np.ndarray,
+    crop: np.ndarray,
+    template_xy: np.ndarray,
+    crop_xy: np.ndarray,
+    crop_gray: np.ndarray | None = None,
 ) -> float:
+    """FTex of one viewpoint; ``crop_gray``: the crop's gray levels (``_gray(crop)``), when the
+    caller shares them between viewpoints."""
     h, w = template.shape[:2]
     ok = inside(crop_xy, (0, 0, crop.shape[1], crop.shape[0]))
     if ok.sum() < 16:
         return 0.0
-    k = _scale(template_xy[ok], crop_xy[ok])
-    cols = np.clip(template_xy[:, 0].astype(int), 0, w - 1)
-    rows = np.clip(template_xy[:, 1].astype(int), 0, h - 1)
+    if not ok.all():
+        template_xy, crop_xy = template_xy[ok], crop_xy[ok]
+    k = _scale(template_xy, crop_xy)
+    c = np.clip(template_xy[:, 0].astype(int), 0, w - 1)
+    r = np.clip(template_xy[:, 1].astype(int), 0, h - 1)
     sigma_pre = 0.5 * np.sqrt(1 / k**2 - 1) if k < 1 else 0.0  # the crop is coarser
     sigma = NCC_WINDOW * max(1.0, 1.0 / k)
     # Only the points' bounding box and the blurs' reach around it matter (OpenCV's kernel
     # radius is 4 sigma): the same values as on the whole template, on fewer pixels.
     reach = int(np.ceil(4 * sigma)) + 2
     pre = int(np.ceil(4 * sigma_pre)) + 2 if sigma_pre else 0
-    r, c = rows[ok], cols[ok]
 
     def span(lo: int, hi: int, size: int, margin: int) -> tuple[int, int]:
         return max(int(lo) - margin, 0), min(int(hi) + margin + 1, size)
@@ -89,7 +107,8 @@ def texture_score(
     mask = np.zeros(t.shape, np.float32)
     warped = np.zeros(t.shape, np.float32)
     mask[r - y0, c - x0] = 1.0
-    warped[r - y0, c - x0] = _sample(_gray(crop)[..., None], crop_xy[ok])[:, 0]
+    gray = _gray(crop) if crop_gray is None else crop_gray
+    warped[r - y0, c - x0] = _sample(gray[..., None], crop_xy)[:, 0]
 
     def blur(x):
         return cv2.GaussianBlur(x, (0, 0), sigma)
@@ -109,6 +128,15 @@ def texture_score(
     if weight.sum() < 1e-6:
         return 0.5
     return float(np.clip((np.dot(ncc[valid], weight) / weight.sum() + 1) / 2, 0.0, 1.0))
+
+
+def ftex_batch(templates, crop, matches, box_in_crop, config) -> list[float]:
+    """FTex of several viewpoints of one crop (the crop's gray levels computed once)."""
+    gray = _gray(crop)
+    return [
+        texture_score(t, crop, m.template_xy, m.crop_xy, gray)
+        for t, m in zip(templates, matches, strict=True)
+    ]
 
 
 def ffeat(template, crop, matches, box_in_crop, config) -> float:

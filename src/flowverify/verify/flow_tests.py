@@ -60,11 +60,14 @@ def flow_color(
     ok = inside(crop_xy, (0, 0, side_w, side_h))
     if ok.sum() < 8:
         return 0.0
+    if not ok.all():  # (no copies when every point landed in the crop)
+        template_xy, crop_xy = template_xy[ok], crop_xy[ok]
+        template_rgb = None if template_rgb is None else template_rgb[ok]
     if template_rgb is None:
-        a = _sample(template, template_xy[ok]).ravel()
+        a = _sample(template, template_xy).ravel()
     else:
-        a = template_rgb[ok].astype(np.float64).ravel()
-    b = _sample(crop, crop_xy[ok]).ravel()
+        a = template_rgb.astype(np.float64).ravel()
+    b = _sample(crop, crop_xy).ravel()
     a, b = a - a.mean(), b - b.mean()
     den = np.linalg.norm(a) * np.linalg.norm(b)
     if den < 1e-6 * max(len(a), 1):
@@ -80,9 +83,9 @@ def flow_recall(crop_xy: np.ndarray, crop_side: float, box_in_crop) -> float:
     ok = inside(crop_xy, (0, 0, crop_side, crop_side))
     if ok.sum() < 2:
         return 0.0
-    p = crop_xy[ok]
-    lo, hi = p.min(0), p.max(0)
-    return iou_xywh((lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]), box_in_crop)
+    xs, ys = crop_xy[ok, 0], crop_xy[ok, 1]  # 1-D copies: a reduction over rows of 2 is slow
+    x0, y0 = xs.min(), ys.min()
+    return iou_xywh((x0, y0, xs.max() - x0, ys.max() - y0), box_in_crop)
 
 
 # The tests as the verifier calls them (see flowverify.verify.registry): (template, crop, matches,

@@ -137,7 +137,9 @@ def fit(
     groups: dict[tuple, list[int]] = {}
     for i, f in enumerate(features):
         groups.setdefault(f.shape[:2], []).append(i)
-    stacked = {k: torch.from_numpy(np.stack([features[i] for i in idx])) for k, idx in groups.items()}
+    stacked = {
+        k: torch.from_numpy(np.stack([features[i] for i in idx])) for k, idx in groups.items()
+    }
     ys = {k: torch.from_numpy(labels[idx].astype(np.float32)) for k, idx in groups.items()}
     pos = max(float(labels.mean()), 1e-3)
     weight_pos, weight_neg = 0.5 / pos, 0.5 / max(1 - pos, 1e-3)

@@ -87,7 +87,7 @@ TESTS: dict[str, Test] = {
     "FPrec": Test(0.9, flow_tests.fprec, cost=1),
     "FRec": Test(0.3, flow_tests.frec, cost=2),
     "FFeat": Test(None, appearance.ffeat, cost=4),  # beyond the paper
-    "FTex": Test(None, appearance.ftex, cost=8, batch=False),
+    "FTex": Test(None, appearance.ftex, cost=8, batch=False, many=appearance.ftex_batch),
     "FSame": Test(None, appearance.fsame, cost=5),  # only where the matcher has a verification head
     "SMatches": Test(0.1, sparse_tests.smatches, cost=1),
     "SPrecision": Test(0.9, sparse_tests.sprecision, cost=2),

@@ -1,9 +1,17 @@
 """Latency of matching one crop against 15 cached template viewpoints, next to SIFT, same run.
 
     python benchmarks/bench_flowmatch.py [--weights flowmatchnet-s1] [--runs 30] [--threads 2]
+        [--crops 10]
 
 Pairs are stage-1 validation pairs (real photos). Reports the median over ``--runs`` after three
 warm-up runs, and the process's peak resident memory.
+
+Also: is one batched pass over the ``--crops`` detections of an image faster than a pass per
+detection? The network's stages (crop encoder, coarse level over 15 viewpoints, refinement of
+each crop's top 3) run once per crop, and once for all crops together (the crops as one batch,
+their 15 viewpoints each as one coarse batch, every crop's top 3 as one refinement batch), the
+same arithmetic; printed: ms per crop of each stage both ways, and the largest difference of
+the refined flow between them.
 """
 
 from __future__ import annotations
@@ -13,10 +21,12 @@ import resource
 import statistics
 import time
 
+import cv2
 import torch
 
 from flowverify.io import shared_data_dir
-from flowverify.match.api import FlowMatchNet
+from flowverify.match.api import SIZE, FlowMatchNet
+from flowverify.match.backbone import normalise
 from flowverify.match.baselines import SiftMatcher
 from flowverify.match.training.pairs import stage1_pairs
 
@@ -32,11 +42,73 @@ def _median_ms(func, runs: int) -> float:
     return 1000 * statistics.median(times)
 
 
+def _stages(net, templates, crops: list, k: int = 3) -> tuple[list[float], torch.Tensor]:
+    """The network's stages on ``crops`` in one batch: (seconds of encoder, coarse, refine), and
+    the refined stride-4 flows of each crop's top ``k`` viewpoints (by coarse confidence)."""
+    m, v, d = net.module, len(templates), len(crops)
+    with torch.inference_mode():
+        x = torch.cat(
+            [
+                normalise(torch.from_numpy(cv2.resize(c, (SIZE, SIZE))).permute(2, 0, 1)[None])
+                for c in crops
+            ]
+        )
+        t0 = time.perf_counter()
+        fc = m.encode(x)
+        t1 = time.perf_counter()
+        ft = [torch.cat([t.features[i] for t in templates] * d) for i in range(3)]
+        mask = torch.cat([t.mask for t in templates] * d)
+        xy16, conf16, z = m.coarse(ft[2], fc[2].repeat_interleave(v, 0), mask)
+        m16 = torch.nn.functional.adaptive_avg_pool2d(mask, xy16.shape[-2:])
+        score = (torch.sigmoid(conf16) * m16).sum((1, 2, 3)) / m16.sum((1, 2, 3))
+        top = torch.topk(score.view(d, v), k, dim=1).indices.sort(dim=1).values
+        idx = (top + torch.arange(d)[:, None] * v).flatten()
+        t2 = time.perf_counter()
+        fine = m.refine(
+            [f[idx] for f in ft],
+            [f.repeat_interleave(k, 0) for f in fc],
+            mask[idx],
+            xy16[idx],
+            z[idx],
+        )
+        t3 = time.perf_counter()
+    return [t1 - t0, t2 - t1, t3 - t2], fine[-1][1]
+
+
+def _batching(net, templates, crops: list, runs: int) -> None:
+    """Per-crop passes against one batched pass (see the module docstring)."""
+    import numpy as np
+
+    per, batched = [], []
+    for r in range(runs + 1):
+        one = [_stages(net, templates, [c]) for c in crops]
+        together = _stages(net, templates, crops)
+        if r:  # the first is a warm-up
+            per.append(np.sum([t for t, _ in one], axis=0))
+            batched.append(together[0])
+    flows = torch.cat([f for _, f in one])
+    diff = float((flows - together[1]).abs().max())
+    per, batched = np.median(per, axis=0), np.median(batched, axis=0)
+    print(f"\n{len(crops)} crops of one image, 15 viewpoints each, top 3 refined; ms per crop")
+    print("| stage | a pass per crop | one batched pass | batched / per crop |")
+    print("|---|---|---|---|")
+    for name, a, b in zip(("encoder", "coarse", "refine"), per, batched, strict=True):
+        print(
+            f"| {name} | {1000 * a / len(crops):.1f} | {1000 * b / len(crops):.1f} | {b / a:.2f} |"
+        )
+    a, b = per.sum(), batched.sum()
+    print(
+        f"| **total** | {1000 * a / len(crops):.1f} | {1000 * b / len(crops):.1f} | {b / a:.2f} |"
+    )
+    print(f"largest difference of the refined flows: {diff:.2g} px (network frame)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default="flowmatchnet-s1")
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--crops", type=int, default=10, help="detections batched per image")
     parser.add_argument(
         "--data",
         default=shared_data_dir(),
@@ -44,7 +116,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     pairs = stage1_pairs(args.data, "val", seed=0)
-    samples = [pairs.sample(i) for i in range(16)]
+    samples = [pairs.sample(i) for i in range(15 + args.crops)]
     net = FlowMatchNet.from_pretrained(args.weights, threads=args.threads)
     templates = [net.prepare_template(s["template"], s["mask"]) for s in samples[:15]]
     crop = samples[15]["crop"]
@@ -79,6 +151,7 @@ def main() -> None:
     for name, ms in rows:
         print(f"| {name} | {ms:.1f} | {ms / rows[-1][1]:.2f} |")
     print(f"peak resident memory of this process: {peak_mb:.0f} MB")
+    _batching(net, templates, [s["crop"] for s in samples[15:]], max(3, args.runs // 5))
 
 
 if __name__ == "__main__":

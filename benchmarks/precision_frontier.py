@@ -1,13 +1,18 @@
 """How much of the right detections any FlowVerify+ rule can accept at a given precision.
 
     python benchmarks/precision_frontier.py [--out demo] [--split val] [--families eth80 synthetic]
+        [--detector-score]
 
-For every rule of a grid over SimObj, FColor, FSame, FRigid and FFeat (each out of the rule or
+For every rule of a grid over SimObj, FColor, FSame, FRigid, FFeat and FRival (each out of the rule or
 at one of a few thresholds), on one split's detector output (the demo's stages must exist): the
 share of the passing detections that are right and the share of the right ones that pass
 (:func:`flowverify.evaluate.search.accepted`, no re-ranking). Prints, per required precision,
 the rule that accepts the most right detections: the ceiling of what the out-of-the-box target
 (>= 95 % right, >= 50 % of the right accepted) can reach with these tests.
+
+``--detector-score`` adds the detector's own score to the grid (out of the rule, or above its
+50th, 70th, 85th or 95th percentile on the split): whether the detector's confidence and the
+tests together reach a precision that the tests alone do not.
 """
 
 from __future__ import annotations
@@ -16,8 +21,11 @@ import argparse
 import itertools
 from pathlib import Path
 
+import numpy as np
+
 from flowverify.evaluate.search import accepted
 from flowverify.experiments.config import ExperimentConfig
+from flowverify.formats.scores import ScoreTable
 from flowverify.verify.rerank import Criterion
 from tune_transfer_val import _problem
 
@@ -27,6 +35,7 @@ GRIDS = {
     "FSame": (None, 0.5, 0.6, 0.7, 0.8, 0.9),
     "FRigid": (None, 0.5, 0.6, 0.7),
     "FFeat": (None, 0.7, 0.8),
+    "FRival": (None, 0.5, 0.55, 0.6),
 }
 PRECISIONS = (0.8, 0.85, 0.9, 0.95)
 
@@ -36,16 +45,22 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("demo"))
     parser.add_argument("--split", default="val")
     parser.add_argument("--families", nargs="*", default=["eth80", "synthetic"])
+    parser.add_argument("--detector-score", action="store_true", help="the detector's score too")
     args = parser.parse_args()
     config = ExperimentConfig.for_preset("small")
     print("| family | precision at least | right accepted | accepted | precision | rule |")
     print("|---|---|---|---|---|---|")
     for family in args.families:
         p = _problem(config, args.out, family, args.split)
+        grids, tables = dict(GRIDS), dict(p.tables)
+        if args.detector_score:
+            score = np.asarray(p.evaluator.dets.scores, float)
+            tables["Detector"] = ScoreTable("Detector", "", score[:, None])
+            grids["Detector"] = (None, *np.quantile(score, (0.5, 0.7, 0.85, 0.95)).round(4))
         best: dict[float, tuple] = {}
-        for combo in itertools.product(*GRIDS.values()):
-            rule = {n: v for n, v in zip(GRIDS, combo, strict=True) if v is not None}
-            a = accepted(p.evaluator, [Criterion(p.tables[n], v) for n, v in rule.items()])
+        for combo in itertools.product(*grids.values()):
+            rule = {n: v for n, v in zip(grids, combo, strict=True) if v is not None}
+            a = accepted(p.evaluator, [Criterion(tables[n], v) for n, v in rule.items()])
             for need in PRECISIONS:
                 if a.precision is not None and a.precision >= need:
                     if a.recall > best.get(need, (-1.0,))[0]:

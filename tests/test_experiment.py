@@ -71,6 +71,7 @@ def test_report_has_every_table_and_figure(run, capsys):
         "FFeat",
         "FTex",
         "FSame",
+        "FRival",
     }
     assert config.weights == "flowmatchnet-s2c"
     rows = summary["transfer"]["rows"]

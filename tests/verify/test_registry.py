@@ -11,7 +11,7 @@ def test_every_matcher_feeds_registered_tests_with_a_score_function():
     for spec in MATCHERS.values():
         assert spec.tests and all(TESTS[t].score is not None for t in spec.tests)
     paper = ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
-    assert verifier_tests("flowmatchnet") == (*paper, "FFeat", "FTex", "FSame")
+    assert verifier_tests("flowmatchnet") == (*paper, "FFeat", "FTex", "FSame", "FRival")
     assert verifier_tests("sift") == ("SimObj", "SMatches", "SPrecision")
 
 
@@ -21,6 +21,7 @@ def test_paper_defaults_and_overrides_by_test_name():
         "FFeat": None,  # beyond the paper: out of its rule
         "FTex": None,
         "FSame": None,
+        "FRival": None,
     }
     config = VerifyConfig.from_dict({"thresholds": {"FColor": 0.6}})
     assert config.threshold("FColor") == 0.6 and config.threshold("FRec") == 0.3

@@ -44,6 +44,7 @@ class ExperimentConfig:
             "FFeat": (0.6, 0.65, 0.7, 0.75, 0.8, 0.85),
             "FTex": (0.55, 0.6, 0.65, 0.7, 0.75, 0.8),
             "FSame": (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
+            "FRival": (0.45, 0.5, 0.55, 0.6),
             "SMatches": tuple(round(0.05 * i, 2) for i in range(11)),
             "SPrecision": tuple(round(0.1 * i, 1) for i in range(11)),
         }

@@ -6,7 +6,9 @@ the crop (RGB ``uint8``), the viewpoint's :class:`flowverify.match.matches.Match
 detector's box in crop pixels ``[x, y, w, h]`` and the :class:`VerifyConfig`, and returns a
 score in [0, 1] (higher passes: score strictly above the threshold), or ``(score, reason)``
 when it can say why it failed. SimObj is the exception: it compares a detection with the other
-detections of its image (:mod:`flowverify.verify.simobj`), so it has no score function.
+detections of its image (:mod:`flowverify.verify.simobj`), so it has no score function. FRival
+reads, besides the viewpoint's matches, what the verifier found matching the enrolled objects
+most like the detection's (:mod:`flowverify.verify.rivals`).
 
 A **matcher** declares the tests it feeds, in report order, after SimObj.
 
@@ -21,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from flowverify.errors import InputError
-from flowverify.verify import appearance, flow_tests, sparse_tests
+from flowverify.verify import appearance, flow_tests, rivals, sparse_tests
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,9 @@ TESTS: dict[str, Test] = {
     "FFeat": Test(None, appearance.ffeat, cost=4),  # beyond the paper
     "FTex": Test(None, appearance.ftex, cost=8, batch=False, many=appearance.ftex_batch),
     "FSame": Test(None, appearance.fsame, cost=5),  # only where the matcher has a verification head
+    # FSame against the look-alikes among the enrolled objects: the verifier matches the rivals'
+    # templates too and hands their best FSame to the score function (verify/rivals.py)
+    "FRival": Test(None, rivals.frival, cost=9),
     "SMatches": Test(0.1, sparse_tests.smatches, cost=1),
     "SPrecision": Test(0.9, sparse_tests.sprecision, cost=2),
 }
@@ -98,7 +103,8 @@ TESTS: dict[str, Test] = {
 SCORE_REVISION = 2
 
 PAPER_FLOW = ("FColor", "FRigid", "FPrec", "FRec")
-BEYOND_PAPER = ("FFeat", "FTex", "FSame")
+BEYOND_PAPER = ("FFeat", "FTex", "FSame", "FRival")
+HEAD_TESTS = ("FSame", "FRival")  # scored only where the weights have a verification head
 FLOW = PAPER_FLOW + BEYOND_PAPER
 SPARSE = ("SMatches", "SPrecision")
 MATCHERS: dict[str, MatcherSpec] = {

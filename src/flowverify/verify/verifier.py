@@ -26,7 +26,7 @@ from flowverify.formats.templates import TemplateObject
 from flowverify.io import MIN_SIDE, read_image, read_mask
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.decide import Check, StageTimes, decide
-from flowverify.verify.registry import TESTS, matcher_spec
+from flowverify.verify.registry import HEAD_TESTS, TESTS, matcher_spec
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
 SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
@@ -251,18 +251,21 @@ class Verifier:
         if spec.default_weights is not None:
             weights = weights or config.weights or spec.default_weights
         self.backend = spec.make(config, weights)
-        # FSame needs a verification head, which only some weights have
+        # FSame and FRival need a verification head, which only some weights have
         has_head = getattr(self.backend, "head", None) is not None
-        self.fed = tuple(t for t in spec.tests if t != "FSame" or has_head)
+        self.fed = tuple(t for t in spec.tests if t not in HEAD_TESTS or has_head)
         self.tests = ("SimObj", *self.fed)
-        if not has_head and "FSame" in spec.tests and config.threshold("FSame") is not None:
-            raise InputError(
-                f"FSame has a threshold but the weights {weights!r} have no verification head: "
-                "use weights with one (flowmatchnet-s2c) or leave FSame out (null)"
-            )
+        for test in HEAD_TESTS:
+            if not has_head and test in spec.tests and config.threshold(test) is not None:
+                raise InputError(
+                    f"{test} has a threshold but the weights {weights!r} have no verification "
+                    f"head: use weights with one (flowmatchnet-s2c) or leave {test} out (null)"
+                )
         # the pass rule: the tests with a threshold
         self.thresholds = {t: thr for t in self.tests if (thr := config.threshold(t)) is not None}
         self._cache: dict[int, list] = {}
+        # FRival's rivals: (the objects they were chosen among, {object: rivals})
+        self._rivals: tuple[frozenset, dict] = (frozenset(), {})
 
     def variant(self, config: VerifyConfig | None = None, all_scores: bool | None = None):
         """A verifier sharing this one's matcher and prepared templates with another rule or
@@ -284,17 +287,30 @@ class Verifier:
         return self._cache[cat]
 
     def prepare(self, category_ids) -> None:
-        """Compute and cache the templates of these objects now (otherwise on first use)."""
+        """Compute and cache the templates of these objects now (otherwise on first use), and
+        FRival's rivals when it is scored (from every enrolled object's templates)."""
         for cat in category_ids:
             if cat in self.objects:
                 self._templates(int(cat))
+        if "FRival" in self.tests and (self.all_scores or "FRival" in self.thresholds):
+            self.rivals()
+
+    def rivals(self) -> dict[int, tuple[int, ...]]:
+        """``{object: its rivals}``, the enrolled objects most like it (:mod:`rivals`)."""
+        from flowverify.verify.rivals import choose_rivals, descriptors
+
+        ids = frozenset(self.objects)  # chosen again when the enrolled objects change (serve)
+        if self._rivals[0] != ids:
+            desc = {c: descriptors(self._templates(c)) for c in sorted(ids)}
+            self._rivals = (ids, choose_rivals(desc))
+        return self._rivals[1]
 
     def subset(self, viewpoints: int | None) -> Verifier:
         """This verifier on ``viewpoints`` equally spaced viewpoints of each object (as
         ``load_objects(..., viewpoints)`` picks them), sharing its matcher (the weights are
         loaded once) and the templates it has prepared."""
         sub = copy.copy(self)
-        sub.objects, sub._cache = {}, {}
+        sub.objects, sub._cache = {}, {}  # (rivals, once chosen, are shared)
         for cat, obj in self.objects.items():
             idx = viewpoint_subset(len(obj.images), viewpoints)
             sub.objects[cat] = EnrolledObject(
@@ -341,6 +357,18 @@ class Verifier:
                     done["matches"] = self.backend.match(templates, crop)
             return done["matches"]
 
+        def rival_same() -> float:  # FRival's R: the best FSame of the rivals on this crop
+            if "rival" not in done:
+                from flowverify.verify.appearance import fsame
+
+                best = 0.0
+                for r in self.rivals().get(cat, ()):
+                    with self.times("network"):
+                        found = self.backend.match(self._templates(r), crop)
+                    best = max([best, *(fsame(None, crop, x, box, self.config) for x in found)])
+                done["rival"] = best
+            return done["rival"]
+
         def scorer(test: str):
             spec = TESTS[test]
 
@@ -348,6 +376,10 @@ class Verifier:
                 if test == "SimObj":
                     return np.full(len(idx), simobj)
                 m = matches()
+                if test == "FRival":  # its score reads R from the matches (rivals.frival)
+                    r = rival_same()
+                    for i in idx:
+                        m[i].extras["rival_same"] = r
                 with self.times(test):
                     self.times.count(test, len(idx))
                     try:

@@ -1,0 +1,53 @@
+"""What a pass rule gives on the demo's detections: mAP, max precision, and what it accepts.
+
+    python benchmarks/rule_report.py [--out demo] [--rule default] [--rule paper] [--rule FILE]
+        [--families eth80 synthetic] [--splits val test]
+
+For each rule (``default``: the shipped thresholds; ``paper``: the paper's; a file: a verify
+config over the shipped one, as ``flowverify verify --config FILE`` reads it) and each family
+and split whose stages exist under ``--out`` (the demo's or ``flowverify experiment``'s), from
+FlowVerify's score files: mAP and max precision after re-ranking, the detections that pass, the
+share of them that are right and the share of the right ones that pass
+(:func:`flowverify.evaluate.search.accepted`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from flowverify.evaluate.search import accepted, evaluate_criteria
+from flowverify.experiments.config import ExperimentConfig
+from flowverify.verify.rerank import Criterion
+from flowverify.verify.verifier import VerifyConfig
+from tune_transfer_val import _problem
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("demo"))
+    parser.add_argument("--rule", action="append", help="default, paper or a verify config file")
+    parser.add_argument("--families", nargs="*", default=["eth80", "synthetic"])
+    parser.add_argument("--splits", nargs="*", default=["val", "test"])
+    args = parser.parse_args()
+    config = ExperimentConfig.for_preset("small")
+    problems = {
+        (f, s): _problem(config, args.out, f, s) for f in args.families for s in args.splits
+    }
+    print("| rule | split | mAP | max precision | accepted | right | right accepted |")
+    print("|---|---|---|---|---|---|---|")
+    for name in args.rule or ["default"]:
+        rule = VerifyConfig.named(name)
+        for (family, split), p in problems.items():
+            thr = {t: v for t in p.tables if (v := rule.threshold(t)) is not None}
+            criteria = [Criterion(p.tables[t], v) for t, v in thr.items()]
+            r, a = evaluate_criteria(p.evaluator, criteria), accepted(p.evaluator, criteria)
+            right = "-" if a.precision is None else f"{a.precision:.3f}"
+            print(
+                f"| {name} | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "
+                f"{a.accepted} | {right} | {a.recall:.3f} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

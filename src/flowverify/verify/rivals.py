@@ -1,0 +1,70 @@
+"""FRival: is the detection more its own object than the enrolled object most like it?
+
+Every other test asks whether the crop looks like the detection's object. A look-alike (a second
+apple, the same cup in another colour, the next flavour of a product line) looks like it too,
+and on ETH-80 no absolute score separates them well (FSame's AUROC 0.75). FRival asks the
+relative question, the one a person asks: do the object's own templates explain the crop better
+than those of its **rivals**, the enrolled objects that look most like it?
+
+* Rivals are chosen at enrolment, from the templates alone (no labels, no detector): each
+  viewpoint's descriptor is its stride-16 encoder features averaged over its mask, unit length;
+  two objects' similarity is the largest cosine over pairs of their viewpoints; an object's
+  rivals are the ``RIVALS`` others most similar to it (:func:`choose_rivals`).
+* On a crop, the rivals' templates are matched too (one more network pass per rival, only
+  when FRival is scored), and ``R`` is the largest FSame over the rivals' viewpoints.
+* FRival of a viewpoint = clip(0.5 + (FSame of the viewpoint - R) / 2, 0, 1): above 0.5 when
+  the viewpoint explains the crop better than every rival viewpoint does. An object without a
+  rival scores its FSame against R = 0.
+
+It needs the verification head (FSame); with a single enrolled object it has no rival. The
+verifier computes R (:meth:`flowverify.verify.verifier.Verifier.rivals`, ``rival_same`` in its
+``_verify_one``) and hands it to :func:`frival` in ``Matches.extras["rival_same"]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+RIVALS = 2  # rivals per object (the synthetic families have 3 members, ETH-80's categories 2)
+
+
+def descriptors(templates: list) -> np.ndarray:
+    """``[V x C]`` unit descriptors of an object's prepared viewpoints (:class:`FlowTemplate`)."""
+    import torch
+    from torch.nn import functional as F
+
+    out = []
+    for t in templates:
+        f = t.net.features[2][0]  # [C x h x w]
+        m = F.adaptive_avg_pool2d(t.net.mask, f.shape[-2:])[0, 0]
+        v = (f * m).sum((1, 2)) / m.sum().clamp_min(1e-6)
+        out.append(F.normalize(v, dim=0))
+    return torch.stack(out).numpy().astype(np.float64)
+
+
+def choose_rivals(desc: dict[int, np.ndarray], k: int = RIVALS) -> dict[int, tuple[int, ...]]:
+    """``{object: its k most similar other objects}`` (most similar first; ties by id) from
+    :func:`descriptors` of every enrolled object."""
+    ids = sorted(desc)
+    out = {}
+    for a in ids:
+        sims = [(-float((desc[a] @ desc[b].T).max()), b) for b in ids if b != a]
+        out[a] = tuple(b for _, b in sorted(sims)[:k])
+    return out
+
+
+def rival_score(own_same: float, rival_same: float) -> float:
+    """FRival of a viewpoint whose FSame is ``own_same`` against the best rival's FSame."""
+    return float(np.clip(0.5 + (own_same - rival_same) / 2, 0.0, 1.0))
+
+
+def frival(template, crop, matches, box_in_crop, config) -> float:
+    """The registry's score function: ``matches.extras["rival_same"]`` is R, set by the
+    verifier (:class:`flowverify.verify.verifier.Verifier`) once it has matched the rivals."""
+    from flowverify.verify.appearance import fsame
+
+    if "rival_same" not in matches.extras:
+        raise ValueError("FRival needs the rivals' FSame (the verifier computes it)")
+    return rival_score(
+        fsame(template, crop, matches, box_in_crop, config), matches.extras["rival_same"]
+    )

@@ -1,0 +1,80 @@
+"""FRival: rivals chosen from the templates, the score against the best rival, the verifier's use."""
+
+import cv2
+import numpy as np
+import pytest
+
+from flowverify.match.matches import Matches
+from flowverify.verify.rivals import choose_rivals, frival, rival_score
+
+
+def test_rivals_are_the_most_similar_other_objects():
+    e = np.eye(4)
+    desc = {
+        1: e[[0]],
+        2: np.array([[0.9, 0.1, 0, 0], [0, 0, 1, 0]]),  # one viewpoint close to object 1
+        3: e[[2]],
+        4: e[[3]],
+    }
+    desc = {k: v / np.linalg.norm(v, axis=1, keepdims=True) for k, v in desc.items()}
+    got = choose_rivals(desc, k=1)
+    assert got == {1: (2,), 2: (3,), 3: (2,), 4: (1,)}  # 4 is like none: ties go to the lowest id
+    assert choose_rivals(desc, k=2)[1] == (2, 3)
+    assert choose_rivals({7: e[[0]]}) == {7: ()}  # a single object has no rival
+
+
+def test_rival_score_is_the_margin_over_the_best_rival():
+    assert rival_score(0.8, 0.8) == 0.5
+    assert rival_score(0.9, 0.3) == pytest.approx(0.8)
+    assert rival_score(0.2, 0.9) == pytest.approx(0.15)
+    m = Matches(np.zeros((3, 2)), np.zeros((3, 2)), None, 4, {"same": np.array([0.6, 0.8, 1.0])})
+    with pytest.raises(ValueError, match="rivals"):
+        frival(None, None, m, None, None)
+    m.extras["rival_same"] = 0.4
+    assert frival(None, None, m, None, None) == pytest.approx(0.7)
+
+
+def _photo(name, size=160):
+    skimage_data = pytest.importorskip("skimage.data")
+    img = getattr(skimage_data, name)()
+    img = img if img.ndim == 3 else np.repeat(img[..., None], 3, 2)
+    return cv2.resize(img[..., :3], (size, size), interpolation=cv2.INTER_AREA)
+
+
+def test_the_verifier_scores_frival_against_the_enrolled_look_alike():
+    pytest.importorskip("torch")
+    from flowverify.formats.coco import Detections
+    from flowverify.verify.verifier import EnrolledObject, Verifier, VerifyConfig
+
+    mask = np.zeros((160, 160), bool)
+    mask[16:144, 16:144] = True
+    astronaut, coffee, chelsea = _photo("astronaut"), _photo("coffee"), _photo("chelsea")
+    tinted = np.clip(astronaut.astype(int) * [1.0, 0.8, 0.6], 0, 255).astype(np.uint8)
+    photos = {1: astronaut, 2: tinted, 3: coffee, 4: chelsea}
+    objects = {c: EnrolledObject(c, f"o{c}", [p], [mask]) for c, p in photos.items()}
+    rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped())
+    scores = Verifier(objects, "flowmatchnet", rule, all_scores=True)
+    verdicts = Verifier(objects, "flowmatchnet", rule)
+    rivals = scores.rivals()
+    assert rivals[1][0] == 2 and rivals[2][0] == 1  # the tinted copy is the nearest object
+    assert len(rivals[3]) == 2 and 3 not in rivals[3]
+    scene = np.full((400, 600, 3), 90, np.uint8)
+    scene[40:200, 40:200] = astronaut
+    scene[40:200, 300:460] = tinted
+    box_a, box_t = [40, 40, 160, 160], [300, 40, 160, 160]
+    records = [
+        {"image_id": 1, "bbox": box_a, "category_id": 1, "score": 0.9},  # right
+        {"image_id": 1, "bbox": box_t, "category_id": 1, "score": 0.8},  # the look-alike
+    ]
+    dets = Detections.from_records(records)
+    full = scores.verify(scene, dets)
+    right, wrong = (max(v.scores["FRival"]) for v in full)
+    assert right > 0.5 > wrong
+    assert all(0 <= x <= 1 for v in full for x in v.scores["FRival"])
+    # FRival is FSame against the rival's best FSame: the same R for every viewpoint
+    same = np.array(full[0].scores["FSame"])
+    r = same - 2 * (np.array(full[0].scores["FRival"]) - 0.5)
+    assert np.allclose(r, r[0])
+    # verdict mode: the same verdicts, and the rivals are only matched when FRival is reached
+    assert [v.passed for v in verdicts.verify(scene, dets)] == [v.passed for v in full]
+    assert verdicts.times["#FRival"] <= scores.times["#FRival"]

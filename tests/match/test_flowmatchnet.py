@@ -163,3 +163,25 @@ def test_lookup_correlation_equals_sampling(net):
             fm.LOOKUP_MAX_CELLS = old
     for (_, a, _), (_, b, _) in zip(fast, slow, strict=True):
         assert torch.allclose(a, b, atol=1e-3)
+
+
+def test_a_crop_matched_again_reuses_its_encoding_and_gives_the_same_matches():
+    # FRival matches the rivals' templates on the crop just matched: its encoder features are
+    # reused, and the matches are those a fresh network gives; other pixels are encoded anew
+    img, mask, crop, _ = _pair()
+    img2, mask2, crop2, _ = _pair(angle=-20, seed=1)
+    cached = FlowMatchNet.from_pretrained("flowmatchnet-s1", threads=2)
+    t1, t2 = cached.prepare_template(img, mask), cached.prepare_template(img2, mask2)
+    cached.match_prepared([t1], crop, refine_top_k=1)
+    again = cached.match_prepared([t2, t1], crop.copy(), refine_top_k=1)  # equal pixels
+    fresh = FlowMatchNet.from_pretrained("flowmatchnet-s1", threads=2)
+    want = fresh.match_prepared([t2, t1], crop, refine_top_k=1)
+    for a, b in zip(again, want, strict=True):
+        assert np.array_equal(a.crop_xy, b.crop_xy) and np.array_equal(a.confidence, b.confidence)
+    first = cached._last_crop[1]
+    changed = crop.copy()
+    changed[100:120, 100:120] = 0  # the same array object reused with other pixels
+    cached.match_prepared([t1], changed)
+    assert cached._last_crop[1] is not first
+    other = cached.match_prepared([t1], crop2)
+    assert np.array_equal(other[0].crop_xy, fresh.match_prepared([t1], crop2)[0].crop_xy)

@@ -121,6 +121,9 @@ class FlowMatchNet:
     ):
         self.module = module.eval()
         self.weights = weights  # the shipped name or the file the weights came from
+        # the last crop's network input and its encoder features: a crop matched again (FRival
+        # matches the rivals' templates on the crop just matched) is not encoded again
+        self._last_crop: tuple[np.ndarray, list] | None = None
         if threads:
             torch.set_num_threads(threads)
 
@@ -199,7 +202,7 @@ class FlowMatchNet:
         v = len(templates)
         scale = torch.tensor([w / SIZE, h / SIZE])
         with torch.inference_mode():
-            fc = self.module.encode(normalise(torch.from_numpy(crop).permute(2, 0, 1)[None]))
+            fc = self._crop_features(crop)
             ft = [torch.cat([t.features[i] for t in templates]) for i in range(3)]
             mask = torch.cat([t.mask for t in templates])
             xy16, conf16, z = self.module.coarse(ft[2], fc[2].expand(v, -1, -1, -1), mask)
@@ -236,6 +239,16 @@ class FlowMatchNet:
                 extras = {"point_features": point_features, "sample": t.sample}
                 result.append(Matches(t.template_xy, crop_xy, prob, maps[i][0], extras))
         return result
+
+    def _crop_features(self, crop: np.ndarray) -> list[torch.Tensor]:
+        """Encoder features of a network-frame crop; the last one's are reused when the same
+        pixels come again (compared, not assumed: the same features as encoding them anew)."""
+        last = self._last_crop
+        if last is not None and np.array_equal(last[0], crop):
+            return last[1]
+        fc = self.module.encode(normalise(torch.from_numpy(crop).permute(2, 0, 1)[None]))
+        self._last_crop = (crop.copy(), fc)
+        return fc
 
     def match(
         self, template_rgb: np.ndarray, template_mask: np.ndarray | None, crop_rgb: np.ndarray

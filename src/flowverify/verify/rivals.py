@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from flowverify.verify.appearance import fsame
+
 RIVALS = 2  # rivals per object (the synthetic families have 3 members, ETH-80's categories 2)
 
 
@@ -61,8 +63,6 @@ def rival_score(own_same: float, rival_same: float) -> float:
 def frival(template, crop, matches, box_in_crop, config) -> float:
     """The registry's score function: ``matches.extras["rival_same"]`` is R, set by the
     verifier (:class:`flowverify.verify.verifier.Verifier`) once it has matched the rivals."""
-    from flowverify.verify.appearance import fsame
-
     if "rival_same" not in matches.extras:
         raise ValueError("FRival needs the rivals' FSame (the verifier computes it)")
     return rival_score(

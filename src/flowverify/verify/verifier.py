@@ -24,6 +24,7 @@ from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import MIN_SIDE, read_image, read_mask
+from flowverify.verify.appearance import fsame
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.decide import Check, StageTimes, decide
 from flowverify.verify.registry import HEAD_TESTS, TESTS, matcher_spec
@@ -359,8 +360,6 @@ class Verifier:
 
         def rival_same() -> float:  # FRival's R: the best FSame of the rivals on this crop
             if "rival" not in done:
-                from flowverify.verify.appearance import fsame
-
                 best = 0.0
                 for r in self.rivals().get(cat, ()):
                     with self.times("network"):

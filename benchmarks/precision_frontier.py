@@ -1,7 +1,7 @@
 """How much of the right detections any FlowVerify+ rule can accept at a given precision.
 
     python benchmarks/precision_frontier.py [--out demo] [--split val] [--families eth80 synthetic]
-        [--detector-score]
+        [--detector-score] [--every-instance]
 
 For every rule of a grid over SimObj, FColor, FSame, FRigid, FFeat and FRival (each out of the rule or
 at one of a few thresholds), on one split's detector output (the demo's stages must exist): the
@@ -12,7 +12,9 @@ the rule that accepts the most right detections: the ceiling of what the out-of-
 
 ``--detector-score`` adds the detector's own score to the grid (out of the rule, or above its
 50th, 70th, 85th or 95th percentile on the split): whether the detector's confidence and the
-tests together reach a precision that the tests alone do not.
+tests together reach a precision that the tests alone do not. Every rule keeps one instance per
+image (:func:`flowverify.verify.rerank.one_per_image`, as the shipped default), unless
+``--every-instance``.
 """
 
 from __future__ import annotations
@@ -46,6 +48,9 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--families", nargs="*", default=["eth80", "synthetic"])
     parser.add_argument("--detector-score", action="store_true", help="the detector's score too")
+    parser.add_argument(
+        "--every-instance", action="store_true", help="rules without one instance per image"
+    )
     args = parser.parse_args()
     config = ExperimentConfig.for_preset("small")
     print("| family | precision at least | right accepted | accepted | precision | rule |")
@@ -60,7 +65,8 @@ def main() -> None:
         best: dict[float, tuple] = {}
         for combo in itertools.product(*grids.values()):
             rule = {n: v for n, v in zip(grids, combo, strict=True) if v is not None}
-            a = accepted(p.evaluator, [Criterion(tables[n], v) for n, v in rule.items()])
+            crit = [Criterion(tables[n], v) for n, v in rule.items()]
+            a = accepted(p.evaluator, crit, not args.every_instance)
             for need in PRECISIONS:
                 if a.precision is not None and a.precision >= need:
                     if a.recall > best.get(need, (-1.0,))[0]:

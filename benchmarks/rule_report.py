@@ -8,7 +8,8 @@ config over the shipped one, as ``flowverify verify --config FILE`` reads it) an
 and split whose stages exist under ``--out`` (the demo's or ``flowverify experiment``'s), from
 FlowVerify's score files: mAP and max precision after re-ranking, the detections that pass, the
 share of them that are right and the share of the right ones that pass
-(:func:`flowverify.evaluate.search.accepted`).
+(:func:`flowverify.evaluate.search.accepted`); a rule with ``one_per_image`` (the shipped one)
+keeps one instance per image, as ``flowverify verify`` does.
 """
 
 from __future__ import annotations
@@ -41,7 +42,9 @@ def main() -> None:
         for (family, split), p in problems.items():
             thr = {t: v for t in p.tables if (v := rule.threshold(t)) is not None}
             criteria = [Criterion(p.tables[t], v) for t, v in thr.items()]
-            r, a = evaluate_criteria(p.evaluator, criteria), accepted(p.evaluator, criteria)
+            one = rule.one_per_image  # the rule's one instance per image, as verify applies it
+            r = evaluate_criteria(p.evaluator, criteria, one)
+            a = accepted(p.evaluator, criteria, one)
             right = "-" if a.precision is None else f"{a.precision:.3f}"
             print(
                 f"| {name} | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "

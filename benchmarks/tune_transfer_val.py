@@ -6,7 +6,8 @@ table of the README; the demo's stages must exist; ``--families`` for fewer).
 
 One JSON line per (tuned on, applied to): mAP and max precision of the re-ranked results, and
 what passing means without re-ranking (``out_of_box``: accepted, the share of them right, the
-share of the right ones accepted; :func:`flowverify.evaluate.search.accepted`).
+share of the right ones accepted; :func:`flowverify.evaluate.search.accepted`). Every rule
+keeps one instance per image, as FlowVerify+ and the shipped default do.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def _problem(config: ExperimentConfig, out: Path, family: str, split: str) -> Pr
     v = stages.verify_split(
         config, family, split, "flowmatchnet", objects, d.dets, bench, folder / "flowmatchnet"
     )
-    return Problem(CocoEvaluator(d.gt, d.dets), v.tables)
+    return Problem(CocoEvaluator(d.gt, d.dets), v.tables, unique=True)  # as FlowVerify+
 
 
 def main() -> None:
@@ -55,7 +56,7 @@ def main() -> None:
     for source, found in tuned.items():
         thr = {k: v for k, v in found["thresholds"].items() if v is not None}
         for (family, split), p in problems.items():
-            r = evaluate_criteria(p.evaluator, _criteria(p.tables, thr))
+            r = evaluate_criteria(p.evaluator, _criteria(p.tables, thr), p.unique)
             box = _out_of_box(p.evaluator, p.tables, thr)
             row = {
                 "objective": objective.label,

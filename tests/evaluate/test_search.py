@@ -15,6 +15,7 @@ from flowverify.evaluate.search import (
 from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion
+from flowverify.verify.rerank import rerank_scores
 
 from cocogen import random_world
 
@@ -89,3 +90,19 @@ def test_accepted_counts_what_passes_and_the_objective_prefers_reaching_the_prec
 def test_bad_objective(text):
     with pytest.raises(ValueError, match="unknown objective"):
         Objective.parse(text)
+
+
+def test_one_instance_per_image_in_accepted_and_evaluation(world):
+    from flowverify.verify.rerank import one_per_image
+
+    evaluator, tables = world
+    d = evaluator.dets
+    crit = [Criterion(tables[0], 0.3)]
+    plain, one = accepted(evaluator, crit), accepted(evaluator, crit, unique=True)
+    ok = (tables[0].values > 0.3).any(axis=1)
+    kept = one_per_image(ok, d.image_ids, d.category_ids, d.scores)
+    assert one.accepted == int(kept.sum()) < plain.accepted == int(ok.sum())
+    want = evaluator.evaluate(rerank_scores(d.scores, kept))
+    assert evaluate_criteria(evaluator, crit, unique=True).map == want.map
+    rows = ablation(evaluator, crit, jobs=1, unique=True)
+    assert rows[1][1].map == want.map

@@ -57,3 +57,17 @@ def test_rerank_records_keep_everything():
         0.5,
         0.7,
     ]  # the original survives a second pass
+
+
+def test_one_per_image_keeps_each_objects_best_passing_detection():
+    from flowverify.verify.rerank import one_per_image
+
+    images = ["a", "a", "a", "a", "b", "a"]
+    cats = np.array([1, 1, 2, 1, 1, 1])
+    scores = np.array([0.5, 0.9, 0.4, 0.95, 0.3, 0.9])
+    passed = np.array([True, True, True, False, True, True])
+    kept = one_per_image(passed, images, cats, scores)
+    # object 1 in image a: the 0.95 box fails, so the first 0.9 one (a tie, input order) stays
+    assert kept.tolist() == [False, True, True, False, True, False]
+    assert not one_per_image(np.zeros(6, bool), images, cats, scores).any()
+    assert one_per_image(np.zeros(0, bool), [], np.zeros(0), np.zeros(0)).tolist() == []

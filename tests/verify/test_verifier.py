@@ -202,3 +202,22 @@ def test_verdict_mode_agrees_with_score_mode(world):
                 assert all(s.scores[t][f.best_viewpoint] > x for t, x in v.thresholds.items())
         passed.append([x.passed for x in full])
     assert any(any(p) for p in passed) and not all(all(p) for p in passed)  # both verdicts seen
+
+
+def test_one_instance_per_image_keeps_the_best_scored_passing_box(world):
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    low = {**dets[0], "score": 0.3, "id": 99}
+    twice = Detections.from_records([low, dets[0]])  # the same object twice
+    assert VerifyConfig.shipped().one_per_image and not VerifyConfig().one_per_image
+    # (SimObj would fail the lower box already: it overlaps a higher-scored one)
+    rule = VerifyConfig.from_dict({"thresholds": {"SimObj": None}})
+    both = Verifier(objects, "sift", rule).verify(scene, twice)
+    assert [v.passed for v in both] == [True, True]
+    unique = VerifyConfig.from_dict({"one_per_image": True}, rule)
+    one = Verifier(objects, "sift", unique).verify(scene, twice)
+    assert [v.passed for v in one] == [False, True]
+    assert "one instance per image" in one[0].reasons[-1] and not one[1].reasons
+    with pytest.raises(Exception, match="one_per_image"):
+        VerifyConfig.from_dict({"one_per_image": "yes"})

@@ -20,7 +20,13 @@ from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalResult
 from flowverify.formats.scores import ScoreTable
 from flowverify.formats.tables import csv_text
-from flowverify.verify.rerank import Criterion, common_viewpoints, passes, rerank_scores
+from flowverify.verify.rerank import (
+    Criterion,
+    common_viewpoints,
+    one_per_image,
+    passes,
+    rerank_scores,
+)
 
 DEFAULT_GRID = tuple(round(0.1 * i, 1) for i in range(11))
 
@@ -36,15 +42,27 @@ class Accepted:
     recall: float | None
 
 
-def accepted(evaluator: CocoEvaluator, criteria: list[Criterion] | np.ndarray) -> Accepted:
-    """:class:`Accepted` of the pass rule ``criteria`` (none: every detection passes), or of
-    the verdicts ``[N] bool`` themselves."""
+def rule_passes(
+    evaluator: CocoEvaluator, criteria: list[Criterion], unique: bool = False
+) -> np.ndarray:
+    """``[N] bool`` of the pass rule ``criteria`` (none: every detection passes) on the
+    evaluator's detections; ``unique``: one instance per image (:func:`one_per_image`)."""
+    dets = evaluator.dets
+    ok = passes(criteria, len(dets))
+    return one_per_image(ok, dets.image_ids, dets.category_ids, dets.scores) if unique else ok
+
+
+def accepted(
+    evaluator: CocoEvaluator, criteria: list[Criterion] | np.ndarray, unique: bool = False
+) -> Accepted:
+    """:class:`Accepted` of the pass rule ``criteria`` (``unique``: see :func:`rule_passes`),
+    or of the verdicts ``[N] bool`` themselves."""
     flags = evaluator.match()
     right = flags.tp & flags.evaluated
     if isinstance(criteria, np.ndarray):
         ok = criteria.astype(bool)
     else:
-        ok = passes(criteria) if criteria else np.ones(len(right), bool)
+        ok = rule_passes(evaluator, criteria, unique)
     n, hits, total = int(ok.sum()), int((ok & right).sum()), int(right.sum())
     return Accepted(n, hits / n if n else None, hits / total if total else None)
 
@@ -93,9 +111,10 @@ class Objective:
         result: EvalResult,
         evaluator: CocoEvaluator | None = None,
         criteria: list[Criterion] | None = None,
+        unique: bool = False,
     ) -> float:
         """The objective of one pass rule: ``result`` its re-ranked evaluation; ``accepted@P``
-        also needs the ``evaluator`` and the rule's ``criteria``."""
+        also needs the ``evaluator`` and the rule's ``criteria`` (and ``unique``, as the rule)."""
         if self.kind == "map":
             return result.map
         if self.kind == "max_precision":
@@ -104,18 +123,21 @@ class Objective:
             return result.precision_at_recall(self.recall)
         if evaluator is None or criteria is None:
             raise ValueError("the accepted@P objective needs the evaluator and the criteria")
-        a = accepted(evaluator, criteria)
+        a = accepted(evaluator, criteria, unique)
         if a.precision is None or a.recall is None:
             return -1.0
         return a.recall if a.precision >= self.precision else a.precision - 1.0
 
 
-def evaluate_criteria(evaluator: CocoEvaluator, criteria: list[Criterion]) -> EvalResult:
-    """Re-rank by the pass rule of ``criteria`` and evaluate (no criteria: the base detector)."""
+def evaluate_criteria(
+    evaluator: CocoEvaluator, criteria: list[Criterion], unique: bool = False
+) -> EvalResult:
+    """Re-rank by the pass rule of ``criteria`` and evaluate (no criteria: the base detector;
+    ``unique``: one instance per image, see :func:`rule_passes`)."""
     scores = evaluator.dets.scores
     if not criteria:
         return evaluator.evaluate(scores)
-    return evaluator.evaluate(rerank_scores(scores, passes(criteria)))
+    return evaluator.evaluate(rerank_scores(scores, rule_passes(evaluator, criteria, unique)))
 
 
 _STATE: dict = {}
@@ -230,18 +252,22 @@ def grid_search(
 
 
 def _run_ablation(chunk: list[list[int]]) -> list[EvalResult]:
-    evaluator, criteria = _STATE["evaluator"], _STATE["criteria"]
-    return [evaluate_criteria(evaluator, [criteria[i] for i in keep]) for keep in chunk]
+    evaluator, criteria, unique = _STATE["evaluator"], _STATE["criteria"], _STATE["unique"]
+    return [evaluate_criteria(evaluator, [criteria[i] for i in keep], unique) for keep in chunk]
 
 
 def ablation(
-    evaluator: CocoEvaluator, criteria: list[Criterion], jobs: int | None = None
+    evaluator: CocoEvaluator,
+    criteria: list[Criterion],
+    jobs: int | None = None,
+    unique: bool = False,
 ) -> list[tuple[str, EvalResult]]:
-    """Rows of the paper's ablation table: base detector, all tests, and all tests minus each one."""
+    """Rows of the paper's ablation table: base detector, all tests, and all tests minus each one
+    (``unique``: every rule keeps one instance per image, see :func:`rule_passes`)."""
     n = len(criteria)
     settings = [[], list(range(n))] + [[j for j in range(n) if j != i] for i in range(n)]
     labels = ["Base detector", "All tests"] + [f"All tests - {c.name}" for c in criteria]
-    _STATE.update(evaluator=evaluator, criteria=criteria)
+    _STATE.update(evaluator=evaluator, criteria=criteria, unique=unique)
     try:
         results = _parallel(settings, jobs or default_jobs(), _run_ablation)
     finally:
@@ -256,10 +282,12 @@ def ablation_table(rows: list[tuple[str, EvalResult]]) -> tuple[list[str], list[
 
 @dataclass(frozen=True)
 class Problem:
-    """One data set to tune on: its prepared evaluator and score tables by test name."""
+    """One data set to tune on: its prepared evaluator and score tables by test name;
+    ``unique``: the rules tuned keep one instance per image (:func:`rule_passes`)."""
 
     evaluator: CocoEvaluator
     tables: dict[str, ScoreTable]
+    unique: bool = False
 
 
 def coordinate_search(
@@ -289,8 +317,8 @@ def coordinate_search(
                 criteria = [
                     Criterion(p.tables[n], float(v)) for n, v in setting.items() if v is not None
                 ]
-                r = evaluate_criteria(p.evaluator, criteria)
-                values.append(objective.value(r, p.evaluator, criteria))
+                r = evaluate_criteria(p.evaluator, criteria, p.unique)
+                values.append(objective.value(r, p.evaluator, criteria, p.unique))
             cache[key] = (float(np.mean(values)), values)
         return cache[key]
 

@@ -29,6 +29,7 @@ from flowverify.evaluate.search import (
     coordinate_search,
     evaluate_criteria,
     grid_search,
+    rule_passes,
 )
 from flowverify.experiments import stages
 from flowverify.experiments.config import ExperimentConfig
@@ -45,7 +46,7 @@ from flowverify.experiments.results import (
 )
 from flowverify.formats.atomic import write_json_atomic
 from flowverify.verify.registry import MATCHERS, PAPER_FLOW
-from flowverify.verify.rerank import Criterion, passes
+from flowverify.verify.rerank import Criterion
 from flowverify.verify.verifier import viewpoint_subset
 
 VERIFIERS = ("sift", "xfeat", "flowmatchnet")  # the report's order
@@ -67,6 +68,7 @@ def _criteria(tables: dict, thresholds: dict) -> list[Criterion]:
 
 
 PLUS = "FlowVerify+"  # FlowVerify with the tests beyond the paper, on FlowVerify's scores
+# FlowVerify+ keeps one instance per image (rerank.one_per_image), as the shipped default does
 
 
 def _tables(split: stages.Split, label: str) -> dict:
@@ -120,10 +122,12 @@ def run_family(
         rows[label] = MethodRow(result.map, result.max_precision, best["map"], seconds)
     # FlowVerify+: every test, the paper's and those beyond it, tuned on val
     plus = coordinate_search(
-        [Problem(ev_val, _tables(val, PLUS))], config.plus_grids(), Objective("map")
+        [Problem(ev_val, _tables(val, PLUS), unique=True)], config.plus_grids(), Objective("map")
     )
     thresholds[PLUS] = {k: v for k, v in plus["thresholds"].items() if v is not None}
-    result = evaluate_criteria(ev_test, _criteria(_tables(test, PLUS), thresholds[PLUS]))
+    result = evaluate_criteria(
+        ev_test, _criteria(_tables(test, PLUS), thresholds[PLUS]), unique=True
+    )
     curves.append((PLUS, result))
     seconds = rows["FlowVerify"].seconds_per_image
     rows[PLUS] = MethodRow(result.map, result.max_precision, plus["objective"], seconds)
@@ -132,7 +136,8 @@ def run_family(
 
     flags = ev_test.match()
     passed = {
-        label: passes(_criteria(_tables(test, label), thr)) for label, thr in thresholds.items()
+        label: rule_passes(ev_test, _criteria(_tables(test, label), thr), label == PLUS)
+        for label, thr in thresholds.items()
     }
     rates = {
         label: pass_rates(_tables(test, label), thr, flags) for label, thr in thresholds.items()
@@ -142,7 +147,10 @@ def run_family(
         label: [
             AblationRow(name, r.map, r.max_precision)
             for name, r in ablation(
-                ev_test, _criteria(_tables(test, label), thresholds[label]), jobs=config.jobs
+                ev_test,
+                _criteria(_tables(test, label), thresholds[label]),
+                jobs=config.jobs,
+                unique=label == PLUS,
             )
         ]
         for label in ("FlowVerify", PLUS)
@@ -188,14 +196,14 @@ def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, f
 
 
 def _out_of_box(evaluator: CocoEvaluator, tables: dict, thresholds: dict) -> Accepted:
-    return accepted(evaluator, _criteria(tables, thresholds))
+    return accepted(evaluator, _criteria(tables, thresholds), unique=True)
 
 
 def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
     """FlowVerify+ thresholds tuned on the val splits of every family together (the shipped
     default, written to ``OUT/default_config.json``) and on each family's alone, each tested on
     every family's test split."""
-    problems = {f: Problem(t["val"], t["val_tables"]) for f, t in tuning.items()}
+    problems = {f: Problem(t["val"], t["val_tables"], unique=True) for f, t in tuning.items()}
     grids = config.plus_grids()
     tuned = {"all": coordinate_search(list(problems.values()), grids, Objective("map"))}
     if len(problems) > 1:
@@ -205,7 +213,7 @@ def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
     for source, found in tuned.items():
         thr = {k: v for k, v in found["thresholds"].items() if v is not None}
         for target, t in tuning.items():
-            r = evaluate_criteria(t["test"], _criteria(t["test_tables"], thr))
+            r = evaluate_criteria(t["test"], _criteria(t["test_tables"], thr), unique=True)
             base = t["test"].evaluate()
             box = _out_of_box(t["test"], t["test_tables"], thr)
             rows.append(
@@ -227,6 +235,7 @@ def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
             "thresholds": thresholds,
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
+            "one_per_image": True,
         },
         "made_by": (
             f"flowverify demo --preset {config.preset}: FlowVerify+ thresholds tuned on the val "

@@ -4,6 +4,11 @@ A detection *passes* when at least one template viewpoint has every listed score
 its threshold. All passing detections rank above all failing ones, detector-score order within
 each group; nothing is removed.
 
+*One instance per image* (beyond the paper; :func:`one_per_image`, ``one_per_image`` in the
+verify settings, on in the shipped default): the objects are instances, "my mug", and one
+physical object is in one place, so of one object's passing detections in one image only the
+detector's highest-scored stays passing; the others rank with the failing ones.
+
 The re-ranked ``score`` written out is the dense rank of (passed, detector score) divided by
 the number of distinct ranks, in (0, 1]: it orders detections exactly as the rule says, keeps
 ties tied (so COCO evaluation breaks them as it would have), and cannot lose precision the way
@@ -53,6 +58,21 @@ def passes(criteria: list[Criterion], num_detections: int | None = None) -> np.n
     for c in criteria:
         ok &= c.table.values > c.threshold
     return ok.any(axis=1)
+
+
+def one_per_image(passed: np.ndarray, image_ids, category_ids, scores: np.ndarray) -> np.ndarray:
+    """``passed`` with, of each (image, object)'s passing detections, only the one of the highest
+    ``scores`` kept (ties: the first in input order); ``[N] bool``."""
+    passed = np.asarray(passed, dtype=bool)
+    keep = np.zeros(len(passed), dtype=bool)
+    seen: set = set()
+    idx = np.nonzero(passed)[0]
+    for i in idx[np.argsort(-np.asarray(scores, dtype=np.float64)[idx], kind="stable")]:
+        key = (image_ids[i], int(category_ids[i]))
+        if key not in seen:
+            seen.add(key)
+            keep[i] = True
+    return keep
 
 
 def rerank_scores(scores: np.ndarray, passed: np.ndarray) -> np.ndarray:

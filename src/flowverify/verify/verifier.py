@@ -28,6 +28,7 @@ from flowverify.verify.appearance import fsame
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.decide import Check, StageTimes, decide
 from flowverify.verify.registry import HEAD_TESTS, TESTS, matcher_spec
+from flowverify.verify.rerank import one_per_image
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
 SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
@@ -52,6 +53,9 @@ class VerifyConfig:
     refine_top_k: int | None = None
     weights: str | None = None  # FlowMatchNet weights (name or file); None: the matcher's default
     seed: int = 0
+    # of one object's passing detections in one image, only the detector's best stays passing
+    # (rerank.one_per_image; beyond the paper, on in the shipped default)
+    one_per_image: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -60,7 +64,8 @@ class VerifyConfig:
         """Refuse settings of the wrong type or out of range (one line naming ``path``, the
         settings file, when given): thresholds are null or numbers in [0, 1] (every score is),
         ``simobj_iou`` in (0, 1], ``rigidity_threshold_px`` in (0, 256] (crop pixels),
-        ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1."""
+        ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1,
+        ``one_per_image`` a boolean."""
         from flowverify.formats.schema import int_value, real_value, str_value
         from flowverify.verify.rigidity import METHODS, SAMPLES
 
@@ -87,6 +92,8 @@ class VerifyConfig:
         if self.weights is not None:
             str_value(self.weights, "'weights'", path)
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
+        if not isinstance(self.one_per_image, bool):
+            raise InputError("verify setting 'one_per_image' must be true or false", path)
 
     @classmethod
     def from_dict(
@@ -164,6 +171,10 @@ class EnrolledObject:
     name: str
     images: list[np.ndarray]
     masks: list[np.ndarray]
+
+
+def _box_text(box) -> str:
+    return "x {:.0f}, y {:.0f}, w {:.0f}, h {:.0f}".format(*box)
 
 
 def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
@@ -328,7 +339,7 @@ class Verifier:
         if len(set(detections.image_ids)) > 1:
             raise InputError("verify takes the detections of one image; use Detections.for_image")
         simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
-        return [
+        verdicts = [
             self._verify_one(
                 image,
                 detections.boxes_xywh[i].tolist(),
@@ -337,6 +348,19 @@ class Verifier:
             )
             for i in range(len(detections))
         ]
+        if self.config.one_per_image:
+            passed = [v.passed for v in verdicts]
+            cats = detections.category_ids
+            kept = one_per_image(passed, detections.image_ids, cats, detections.scores)
+            best = {int(cats[i]): i for i in np.nonzero(kept)[0]}
+            for i in np.nonzero(np.asarray(passed) & ~kept)[0]:
+                v = verdicts[i]
+                v.passed = False
+                v.reasons.append(
+                    f"one instance per image: object {int(cats[i])} is accepted at a "
+                    f"higher-scored box ({_box_text(detections.boxes_xywh[best[int(cats[i])]])})"
+                )
+        return verdicts
 
     def _verify_one(self, image: np.ndarray, box_xywh: list, cat: int, simobj: float) -> Verdict:
         empty = {t: [] for t in self.tests}

@@ -219,5 +219,18 @@ def test_one_instance_per_image_keeps_the_best_scored_passing_box(world):
     one = Verifier(objects, "sift", unique).verify(scene, twice)
     assert [v.passed for v in one] == [False, True]
     assert "one instance per image" in one[0].reasons[-1] and not one[1].reasons
+    # verdict mode does not verify the second box at all; score mode does, and demotes it
+    assert all(np.isnan(x) for x in one[0].scores["SMatches"])
+    scored = Verifier(objects, "sift", unique, all_scores=True).verify(scene, twice)
+    assert [v.passed for v in scored] == [False, True]
+    assert not np.isnan(scored[0].scores["SMatches"]).any()
+    assert "one instance per image" in scored[0].reasons[-1]
+    # only passing boxes count: a higher-scored box that fails leaves the next one accepted
+    off = {**dets[0], "id": 98, "score": 0.99, "bbox": [5000, 5000, 40, 40]}
+    first_fails = Detections.from_records([off, low])
+    assert [v.passed for v in Verifier(objects, "sift", unique).verify(scene, first_fails)] == [
+        False,
+        True,
+    ]
     with pytest.raises(Exception, match="one_per_image"):
         VerifyConfig.from_dict({"one_per_image": "yes"})

@@ -28,7 +28,6 @@ from flowverify.verify.appearance import fsame
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.decide import Check, StageTimes, decide
 from flowverify.verify.registry import HEAD_TESTS, TESTS, matcher_spec
-from flowverify.verify.rerank import one_per_image
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
 SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
@@ -173,8 +172,10 @@ class EnrolledObject:
     masks: list[np.ndarray]
 
 
-def _box_text(box) -> str:
-    return "x {:.0f}, y {:.0f}, w {:.0f}, h {:.0f}".format(*box)
+def _one_instance(cat: int, box) -> str:
+    """Why a detection is not accepted though another box of its object is (one per image)."""
+    where = "x {:.0f}, y {:.0f}, w {:.0f}, h {:.0f}".format(*box)
+    return f"one instance per image: object {cat} is accepted at a higher-scored box ({where})"
 
 
 def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
@@ -339,28 +340,40 @@ class Verifier:
         if len(set(detections.image_ids)) > 1:
             raise InputError("verify takes the detections of one image; use Detections.for_image")
         simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
-        verdicts = [
-            self._verify_one(
-                image,
-                detections.boxes_xywh[i].tolist(),
-                int(detections.category_ids[i]),
-                float(simobj[i]),
-            )
-            for i in range(len(detections))
-        ]
-        if self.config.one_per_image:
-            passed = [v.passed for v in verdicts]
-            cats = detections.category_ids
-            kept = one_per_image(passed, detections.image_ids, cats, detections.scores)
-            best = {int(cats[i]): i for i in np.nonzero(kept)[0]}
-            for i in np.nonzero(np.asarray(passed) & ~kept)[0]:
-                v = verdicts[i]
-                v.passed = False
-                v.reasons.append(
-                    f"one instance per image: object {int(cats[i])} is accepted at a "
-                    f"higher-scored box ({_box_text(detections.boxes_xywh[best[int(cats[i])]])})"
-                )
+        cats, boxes = detections.category_ids, detections.boxes_xywh
+        unique = self.config.one_per_image
+        # one instance per image (rerank.one_per_image): best-scored first; once an object is
+        # accepted in this image its other detections are not (score mode verifies them and
+        # demotes them; verdict mode does not verify them at all: their scores stay NaN, as every
+        # score verdict mode skips; the same verdicts)
+        order = np.argsort(-detections.scores, kind="stable") if unique else range(len(cats))
+        verdicts: list = [None] * len(cats)
+        accepted: dict[int, int] = {}
+        for i in order:
+            cat = int(cats[i])
+            taken = unique and cat in accepted
+            if taken and not self.all_scores:
+                verdicts[i] = self._unverified(image, boxes[i].tolist(), cat)
+                if verdicts[i].reasons:  # a bad box says so, as score mode's verdict does
+                    continue
+            else:
+                verdicts[i] = self._verify_one(image, boxes[i].tolist(), cat, float(simobj[i]))
+            if taken and (verdicts[i].passed or not self.all_scores):
+                verdicts[i].passed = False
+                verdicts[i].reasons.append(_one_instance(cat, boxes[accepted[cat]]))
+            elif verdicts[i].passed:
+                accepted[cat] = i
         return verdicts
+
+    def _unverified(self, image: np.ndarray, box_xywh: list, cat: int) -> Verdict:
+        """A verdict mode's failing verdict without scores (NaN) for a detection it need not
+        verify; a box that cannot be cropped gets :meth:`_verify_one`'s verdict."""
+        try:
+            square_crop(image, box_xywh)
+        except CropError as exc:
+            return Verdict({t: [] for t in self.tests}, -1, False, [str(exc)])
+        unscored = {t: [float("nan")] * len(self.objects[cat].images) for t in self.tests}
+        return Verdict(unscored, -1, False, [])
 
     def _verify_one(self, image: np.ndarray, box_xywh: list, cat: int, simobj: float) -> Verdict:
         empty = {t: [] for t in self.tests}

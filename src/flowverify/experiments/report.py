@@ -21,7 +21,7 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
     out = [f"## {name}\n", f"Benchmark `{fam.bench}`, test split; thresholds tuned on val.\n"]
     out.append(
         "### Table 1: base detector, SIFTVerify, XFeatVerify, FlowVerify (the paper's five "
-        "tests), FlowVerify+ (with FFeat, FTex, FSame, FRival)\n"
+        "tests), FlowVerify+ (with FFeat, FTex, FSame, FRival; one instance per image)\n"
     )
     out.append(table1(fam))
     thr = "; ".join(

@@ -234,3 +234,23 @@ def test_one_instance_per_image_keeps_the_best_scored_passing_box(world):
     ]
     with pytest.raises(Exception, match="one_per_image"):
         VerifyConfig.from_dict({"one_per_image": "yes"})
+
+
+@pytest.mark.parametrize("all_scores", [False, True])
+def test_the_verdict_of_one_detection_is_its_verdict_among_all(world, all_scores):
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    rule = VerifyConfig.from_dict({"thresholds": {"SimObj": None}})
+    records = [{**dets[0], "score": 0.3, "id": 99}, *dets[:5]]  # object 1 twice, a bad box, ...
+    boxes = Detections.from_records(records)
+    for one in (False, True):
+        v = Verifier(objects, "sift", VerifyConfig.from_dict({"one_per_image": one}, rule))
+        v = v.variant(all_scores=all_scores)
+        every = v.verify(scene, boxes)
+        for i, want in enumerate(every):
+            got = v.verdict(scene, boxes, i)
+            assert (got.passed, got.reasons) == (want.passed, want.reasons), (one, i)
+            assert json.dumps(got.scores) == json.dumps(want.scores)
+    with pytest.raises(Exception, match="no detection 6"):
+        v.verdict(scene, boxes, 6)

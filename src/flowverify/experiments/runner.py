@@ -155,7 +155,10 @@ def run_family(
         ]
         for label in ("FlowVerify", PLUS)
     }
-    viewpoints = _viewpoint_tradeoff(config, family, bench, test, ev_test, thresholds)
+    # one score-mode verifier of the test objects (weights, templates and rivals prepared once)
+    # for the viewpoint trade-off's timing and the qualitative panels
+    verifier = stages.make_verifier(config, family, "flowmatchnet", test.objects)
+    viewpoints = _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds)
     return FamilyResult(
         bench=str(bench),
         table1=rows,
@@ -166,7 +169,7 @@ def run_family(
         ablation=ablated,
         auroc=_test_auroc(test, flags, kinds),
         viewpoints=viewpoints,
-        qualitative=_qualitative(config, family, bench, test, flags, passed, figures),
+        qualitative=_qualitative(config, verifier, family, bench, test, flags, passed, figures),
         claims=paper_claims(rows, viewpoints),
     ), {
         "val": ev_val,
@@ -245,7 +248,7 @@ def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
     }
 
 
-def _viewpoint_tradeoff(config, family, bench, test, ev_test, thresholds) -> list[ViewpointRow]:
+def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> list[ViewpointRow]:
     """FlowVerify with fewer template viewpoints (paper Table 2): accuracy from the score
     columns of those viewpoints, time measured by re-verifying a sample of detections."""
     tables = test.verified["FlowVerify"].tables
@@ -260,31 +263,36 @@ def _viewpoint_tradeoff(config, family, bench, test, ev_test, thresholds) -> lis
         idx = viewpoint_subset(available, v)
         sub = {k: stages.subset_table(t, idx) for k, t in tables.items()}
         result = evaluate_criteria(ev_test, _criteria(sub, thresholds["FlowVerify"]))
-        per_det = _time_verify(config, family, bench, test, v, sample)
+        per_det = _time_verify(config, verifier, bench, test, v, sample)
         seconds = test.seconds + per_det * dets_per_image
         rows.append(ViewpointRow(v, result.map, result.max_precision, per_det, seconds))
     return rows
 
 
-def _time_verify(config, family, bench, test, v, sample) -> float:
+def _time_verify(config, verifier, bench, test, v, sample) -> float:
+    """Seconds per detection of ``verifier`` on ``v`` of its objects' viewpoints (a
+    :meth:`Verifier.subset`: the templates are prepared once, outside the timing)."""
     import torch
 
     from flowverify.io import read_image
 
     torch.set_num_threads(config.jobs)
-    objects = stages.load_split_objects(bench, "test", v)
-    verifier = stages.make_verifier(config, family, "flowmatchnet", objects)
     dets = test.dets
     paths = {img["id"]: bench / img["file_name"] for img in test.gt.dataset["images"]}
     jobs = [(read_image(paths[dets.image_ids[i]]), dets.select([i])) for i in sample]
-    verifier.prepare({int(one.category_ids[0]) for _, one in jobs})  # cached per object
+    cats = {int(one.category_ids[0]) for _, one in jobs}
+    verifier.prepare(cats)  # every viewpoint's templates (and FRival's rivals), once
+    sub = verifier.subset(v)
+    sub.prepare(cats)
     t0 = time.perf_counter()
     for image, one in jobs:
-        verifier.verify(image, one)
+        sub.verify(image, one)
     return (time.perf_counter() - t0) / max(len(jobs), 1)
 
 
-def _qualitative(config, family, bench, test, flags, passed, figures: Path) -> dict[str, Panel]:
+def _qualitative(
+    config, verifier, family, bench, test, flags, passed, figures: Path
+) -> dict[str, Panel]:
     """Panels of the paper's Figures 4-8 (FlowVerify's view of each detection)."""
     from flowverify.verify.batch import image_paths_from_coco
     from flowverify.verify.show import write_sheet
@@ -300,7 +308,8 @@ def _qualitative(config, family, bench, test, flags, passed, figures: Path) -> d
         "sift_failures_flowverify_handles": (tp & flow & ~sift) | (fp & ~flow & sift),
         "flowverify_failures": (fp & flow) | (tp & ~flow),
     }
-    verifier = stages.make_verifier(config, family, "flowmatchnet", test.objects, keep_matches=True)
+    verifier = verifier.variant()
+    verifier.keep_matches = True
     paths = image_paths_from_coco({"images": test.gt.dataset["images"]}, bench)
     out = {}
     for name, mask in picks.items():

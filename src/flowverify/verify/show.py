@@ -99,8 +99,9 @@ def detection_rows(dets: Detections, ids: list[str]) -> list[int]:
 def write_sheet(
     verifier: Verifier, dets: Detections, image_paths: dict, ids: list[str], out
 ) -> Path:
-    """Verify the detections ``ids`` (with their images' other detections, for SimObj) and
-    write one panel per detection, stacked, as a PNG."""
+    """Verify the detections ``ids`` (their images' other detections as far as their verdicts
+    depend on them: SimObj, one instance per image) and write one panel per detection, stacked,
+    as a PNG."""
     panels = []
     for det_id, i in zip(ids, detection_rows(dets, ids), strict=True):
         obj = verifier.objects.get(int(dets.category_ids[i]))
@@ -110,7 +111,7 @@ def write_sheet(
             )
         same = [j for j, img in enumerate(dets.image_ids) if img == dets.image_ids[i]]
         image = read_image(image_paths[dets.image_ids[i]])
-        verdict = verifier.verify(image, dets.select(same))[same.index(i)]
+        verdict = verifier.verdict(image, dets.select(same), same.index(i))
         panels.append(draw_verdict(obj, verdict, verifier.thresholds, f"det {det_id}: {obj.name}"))
     width = max(p.shape[1] for p in panels)
     sheet = np.concatenate(

@@ -337,6 +337,18 @@ class Verifier:
         """Verify the detections of one image (RGB ``uint8``); one verdict per detection."""
         if not len(detections):
             return []
+        found = self._verdicts(image, detections, None)
+        return [found[i] for i in range(len(detections))]
+
+    def verdict(self, image: np.ndarray, detections: Detections, i: int) -> Verdict:
+        """``verify(image, detections)[i]``, computing only what it needs: SimObj from every
+        detection, detection ``i`` itself, and under one instance per image its object's
+        higher-scored detections, best first, until one passes (what ``show`` draws)."""
+        if not 0 <= i < len(detections):
+            raise InputError(f"no detection {i} among {len(detections)}")
+        return self._verdicts(image, detections, i)[i]
+
+    def _verdicts(self, image: np.ndarray, detections: Detections, wanted: int | None) -> dict:
         if len(set(detections.image_ids)) > 1:
             raise InputError("verify takes the detections of one image; use Detections.for_image")
         simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
@@ -347,11 +359,16 @@ class Verifier:
         # demotes them; verdict mode does not verify them at all: their scores stay NaN, as every
         # score verdict mode skips; the same verdicts)
         order = np.argsort(-detections.scores, kind="stable") if unique else range(len(cats))
-        verdicts: list = [None] * len(cats)
+        if wanted is not None:  # only the detections its verdict depends on
+            same = [j for j in order if not unique or cats[j] == cats[wanted]]
+            order = same[: same.index(wanted) + 1] if unique else [wanted]
+        verdicts: dict[int, Verdict] = {}
         accepted: dict[int, int] = {}
         for i in order:
             cat = int(cats[i])
             taken = unique and cat in accepted
+            if taken and wanted is not None and i != wanted:
+                continue  # (its object is accepted already: only the wanted verdict matters)
             if taken and not self.all_scores:
                 verdicts[i] = self._unverified(image, boxes[i].tolist(), cat)
                 if verdicts[i].reasons:  # a bad box says so, as score mode's verdict does

@@ -68,7 +68,12 @@ def _criteria(tables: dict, thresholds: dict) -> list[Criterion]:
 
 
 PLUS = "FlowVerify+"  # FlowVerify with the tests beyond the paper, on FlowVerify's scores
-# FlowVerify+ keeps one instance per image (rerank.one_per_image), as the shipped default does
+PLUS_UNIQUE = True  # FlowVerify+ keeps one instance per image (rerank.one_per_image), as shipped
+
+
+def _unique(label: str) -> bool:
+    """Whether a Table 1 row's rule keeps one instance per image (FlowVerify+ only)."""
+    return PLUS_UNIQUE and label == PLUS
 
 
 def _tables(split: stages.Split, label: str) -> dict:
@@ -122,11 +127,13 @@ def run_family(
         rows[label] = MethodRow(result.map, result.max_precision, best["map"], seconds)
     # FlowVerify+: every test, the paper's and those beyond it, tuned on val
     plus = coordinate_search(
-        [Problem(ev_val, _tables(val, PLUS), unique=True)], config.plus_grids(), Objective("map")
+        [Problem(ev_val, _tables(val, PLUS), unique=PLUS_UNIQUE)],
+        config.plus_grids(),
+        Objective("map"),
     )
     thresholds[PLUS] = {k: v for k, v in plus["thresholds"].items() if v is not None}
     result = evaluate_criteria(
-        ev_test, _criteria(_tables(test, PLUS), thresholds[PLUS]), unique=True
+        ev_test, _criteria(_tables(test, PLUS), thresholds[PLUS]), unique=PLUS_UNIQUE
     )
     curves.append((PLUS, result))
     seconds = rows["FlowVerify"].seconds_per_image
@@ -136,7 +143,7 @@ def run_family(
 
     flags = ev_test.match()
     passed = {
-        label: rule_passes(ev_test, _criteria(_tables(test, label), thr), label == PLUS)
+        label: rule_passes(ev_test, _criteria(_tables(test, label), thr), _unique(label))
         for label, thr in thresholds.items()
     }
     rates = {
@@ -150,7 +157,7 @@ def run_family(
                 ev_test,
                 _criteria(_tables(test, label), thresholds[label]),
                 jobs=config.jobs,
-                unique=label == PLUS,
+                unique=_unique(label),
             )
         ]
         for label in ("FlowVerify", PLUS)
@@ -199,14 +206,16 @@ def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, f
 
 
 def _out_of_box(evaluator: CocoEvaluator, tables: dict, thresholds: dict) -> Accepted:
-    return accepted(evaluator, _criteria(tables, thresholds), unique=True)
+    return accepted(evaluator, _criteria(tables, thresholds), unique=PLUS_UNIQUE)
 
 
 def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
     """FlowVerify+ thresholds tuned on the val splits of every family together (the shipped
     default, written to ``OUT/default_config.json``) and on each family's alone, each tested on
     every family's test split."""
-    problems = {f: Problem(t["val"], t["val_tables"], unique=True) for f, t in tuning.items()}
+    problems = {
+        f: Problem(t["val"], t["val_tables"], unique=PLUS_UNIQUE) for f, t in tuning.items()
+    }
     grids = config.plus_grids()
     tuned = {"all": coordinate_search(list(problems.values()), grids, Objective("map"))}
     if len(problems) > 1:
@@ -216,7 +225,7 @@ def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
     for source, found in tuned.items():
         thr = {k: v for k, v in found["thresholds"].items() if v is not None}
         for target, t in tuning.items():
-            r = evaluate_criteria(t["test"], _criteria(t["test_tables"], thr), unique=True)
+            r = evaluate_criteria(t["test"], _criteria(t["test_tables"], thr), unique=PLUS_UNIQUE)
             base = t["test"].evaluate()
             box = _out_of_box(t["test"], t["test_tables"], thr)
             rows.append(
@@ -238,7 +247,7 @@ def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
             "thresholds": thresholds,
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
-            "one_per_image": True,
+            "one_per_image": PLUS_UNIQUE,
         },
         "made_by": (
             f"flowverify demo --preset {config.preset}: FlowVerify+ thresholds tuned on the val "
@@ -258,32 +267,36 @@ def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> l
     n = len(test.dets)
     sample = rng.choice(n, min(config.timing_detections, n), replace=False) if n else []
     dets_per_image = n / max(len(set(test.dets.image_ids)), 1)
+    jobs = _timing_jobs(verifier, bench, test, sample)
     rows = []
     for v in counts:
         idx = viewpoint_subset(available, v)
         sub = {k: stages.subset_table(t, idx) for k, t in tables.items()}
         result = evaluate_criteria(ev_test, _criteria(sub, thresholds["FlowVerify"]))
-        per_det = _time_verify(config, verifier, bench, test, v, sample)
+        per_det = _time_verify(config, verifier.subset(v), jobs)
         seconds = test.seconds + per_det * dets_per_image
         rows.append(ViewpointRow(v, result.map, result.max_precision, per_det, seconds))
     return rows
 
 
-def _time_verify(config, verifier, bench, test, v, sample) -> float:
-    """Seconds per detection of ``verifier`` on ``v`` of its objects' viewpoints (a
-    :meth:`Verifier.subset`: the templates are prepared once, outside the timing)."""
-    import torch
-
+def _timing_jobs(verifier, bench, test, sample) -> list:
+    """The timing sample's ``(image, one detection)`` pairs, read once, with every viewpoint's
+    templates of their objects (and FRival's rivals) prepared, outside the timing."""
     from flowverify.io import read_image
 
-    torch.set_num_threads(config.jobs)
     dets = test.dets
     paths = {img["id"]: bench / img["file_name"] for img in test.gt.dataset["images"]}
     jobs = [(read_image(paths[dets.image_ids[i]]), dets.select([i])) for i in sample]
-    cats = {int(one.category_ids[0]) for _, one in jobs}
-    verifier.prepare(cats)  # every viewpoint's templates (and FRival's rivals), once
-    sub = verifier.subset(v)
-    sub.prepare(cats)
+    verifier.prepare({int(one.category_ids[0]) for _, one in jobs})
+    return jobs
+
+
+def _time_verify(config, sub, jobs) -> float:
+    """Seconds per detection of ``sub`` (a :meth:`Verifier.subset` of the prepared verifier:
+    its templates are shared, not prepared again) on the timing jobs."""
+    import torch
+
+    torch.set_num_threads(config.jobs)
     t0 = time.perf_counter()
     for image, one in jobs:
         sub.verify(image, one)

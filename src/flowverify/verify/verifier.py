@@ -359,9 +359,11 @@ class Verifier:
         # demotes them; verdict mode does not verify them at all: their scores stay NaN, as every
         # score verdict mode skips; the same verdicts)
         order = np.argsort(-detections.scores, kind="stable") if unique else range(len(cats))
-        if wanted is not None:  # only the detections its verdict depends on
-            same = [j for j in order if not unique or cats[j] == cats[wanted]]
-            order = same[: same.index(wanted) + 1] if unique else [wanted]
+        if wanted is not None and unique:  # what its verdict depends on: its object's best boxes
+            same = [j for j in order if cats[j] == cats[wanted]]
+            order = same[: same.index(wanted) + 1]
+        elif wanted is not None:
+            order = [wanted]
         verdicts: dict[int, Verdict] = {}
         accepted: dict[int, int] = {}
         for i in order:

@@ -1,5 +1,7 @@
 """Detector latency per 960 x 540 image with N enrolled objects, next to the verifiers' time for
-the same image's detections, measured in the same run; and peak resident memory.
+the same image's detections, measured in the same run; and peak resident memory. FlowVerify
+runs the shipped rule in verdict mode (what ``flowverify verify`` does with no flags), its
+paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
         [--images 10] [--top-k 10] [--threads 2]
@@ -48,7 +50,9 @@ def main() -> None:
     detector.enroll(objects)
     enroll_s = time.perf_counter() - t0
     verifiers = {
-        "FlowVerify": Verifier(objects, "flowmatchnet", VerifyConfig(refine_top_k=3)),
+        # what a user gets: the shipped rule in verdict mode; the paper's rule beside it
+        "FlowVerify": Verifier(objects, "flowmatchnet"),
+        "FlowVerify, paper rule": Verifier(objects, "flowmatchnet", VerifyConfig(refine_top_k=3)),
         "SIFTVerify": Verifier(objects, "sift"),
     }
     for v in verifiers.values():

@@ -10,6 +10,11 @@ FlowVerify's score files: mAP and max precision after re-ranking, the detections
 share of them that are right and the share of the right ones that pass
 (:func:`flowverify.evaluate.search.accepted`); a rule with ``one_per_image`` (the shipped one)
 keeps one instance per image, as ``flowverify verify`` does.
+
+The last rows, ``ceiling``, are what a perfect verifier would give on the same detections:
+every right one (a true positive of the evaluator's matching under the detector's ranking)
+passes, every other fails. No rule can exceed its mAP; below 1 it is the detector's recall
+within its top k that limits.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from pathlib import Path
 
 from flowverify.evaluate.search import accepted, evaluate_criteria
 from flowverify.experiments.config import ExperimentConfig
-from flowverify.verify.rerank import Criterion
+from flowverify.verify.rerank import Criterion, rerank_scores
 from flowverify.verify.verifier import VerifyConfig
 from tune_transfer_val import _problem
 
@@ -50,6 +55,13 @@ def main() -> None:
                 f"| {name} | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "
                 f"{a.accepted} | {right} | {a.recall:.3f} |"
             )
+    for (family, split), p in problems.items():
+        right = p.evaluator.match().tp
+        r = p.evaluator.evaluate(rerank_scores(p.evaluator.dets.scores, right))
+        print(
+            f"| ceiling | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "
+            f"{int(right.sum())} | 1.000 | 1.000 |"
+        )
 
 
 if __name__ == "__main__":

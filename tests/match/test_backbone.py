@@ -34,3 +34,19 @@ def test_truncated_encoder_strides():
     with torch.inference_mode():
         f4, f8, f16 = net.features(torch.zeros(1, 3, 256, 256), taps=(2, 4))
     assert f4.shape[-1] == 64 and f8.shape[-1] == 32 and f16.shape[-1] == 16
+
+
+def test_folded_batchnorm_gives_the_same_features_and_classes():
+    net = EfficientNetLite0.pretrained().eval()
+    folded = EfficientNetLite0.pretrained().fold_batchnorm()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    img = _centre_crop(skimage_data.chelsea())
+    x = normalise(torch.from_numpy(img).permute(2, 0, 1)[None])
+    with torch.inference_mode():
+        for a, b in zip(net.features(x, taps=(2, 4)), folded.features(x, taps=(2, 4)), strict=True):
+            assert (a - b).abs().max() <= 1e-4 * a.abs().max()
+        assert int(folded(x).argmax()) == 285
+        once = folded.features(x)[-1]
+    folded.fold_batchnorm()  # folding twice changes nothing
+    with torch.inference_mode():
+        assert torch.equal(folded.features(x)[-1], once)

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from flowverify.match.api import WEIGHTS, FlowMatchNet  # noqa: E402
+from flowverify.match.api import WEIGHTS  # noqa: E402
 from flowverify.match.training.loop import TrainConfig, build_model, train  # noqa: E402
 
 SHIPPED = str(resources.files("flowverify.match") / "weights" / WEIGHTS["flowmatchnet-s1"])
@@ -66,7 +66,7 @@ def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
 
 
 def test_context_blocks_start_as_identity():
-    shipped = FlowMatchNet.from_pretrained("flowmatchnet-s1").module
+    shipped = build_model(TrainConfig(init=SHIPPED)).eval()  # (from_pretrained folds batch norms)
     grown = build_model(TrainConfig(context=True, init=SHIPPED)).eval()
     assert sum(p.numel() for p in grown.parameters()) > sum(p.numel() for p in shipped.parameters())
     x = torch.from_numpy(np.random.default_rng(0).normal(size=(1, 3, 256, 256)).astype(np.float32))

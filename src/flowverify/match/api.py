@@ -25,6 +25,7 @@ from flowverify.io import as_rgb, load_checkpoint, resolve_weights
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.matches import Matches
+from flowverify.memory import tune_allocator
 
 # The weights this package ships, by name (files beside this module, in weights/).
 WEIGHTS = {
@@ -119,6 +120,7 @@ class FlowMatchNet:
     def __init__(
         self, module: FlowMatchNetModule, threads: int | None = None, weights: str = "custom"
     ):
+        tune_allocator()  # (flowverify.memory: a sixth of a match went to page faults)
         self.module = module.eval()
         self.weights = weights  # the shipped name or the file the weights came from
         # the last crop's network input and its encoder features: a crop matched again (FRival
@@ -137,7 +139,7 @@ class FlowMatchNet:
         )
         module = FlowMatchNetModule(FlowMatchConfig(**state["config"]))
         module.load_state_dict(state["model"])
-        return cls(module, threads, str(weights))
+        return cls(module.for_inference(), threads, str(weights))
 
     def prepare_template(
         self, template_rgb: np.ndarray, template_mask: np.ndarray | None = None

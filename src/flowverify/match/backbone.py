@@ -13,6 +13,7 @@ import re
 
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from flowverify.io import load_checkpoint
 
@@ -51,6 +52,14 @@ class MBConv(nn.Module):
         self._project_conv = nn.Conv2d(c_mid, c_out, 1, bias=False)
         self._bn2 = nn.BatchNorm2d(c_out, eps=BN_EPS)
         self.residual = stride == 1 and c_in == c_out
+
+    def fold_batchnorm(self) -> None:
+        """Fold each (eval-mode) batch norm into the convolution before it (see
+        :meth:`EfficientNetLite0.fold_batchnorm`)."""
+        if self.expand:
+            self._expand_conv, self._bn0 = _folded(self._expand_conv, self._bn0)
+        self._depthwise_conv, self._bn1 = _folded(self._depthwise_conv, self._bn1)
+        self._project_conv, self._bn2 = _folded(self._project_conv, self._bn2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = x
@@ -103,6 +112,19 @@ class EfficientNetLite0(nn.Module):
     def pretrained(cls, num_blocks: int | None = None, head: bool = True) -> EfficientNetLite0:
         return cls(load_checkpoint(pretrained_path()), num_blocks, head)
 
+    def fold_batchnorm(self) -> EfficientNetLite0:
+        """For inference only: fold every batch norm (its running statistics, as in eval mode)
+        into the convolution before it, in place. The features are the same up to float rounding
+        (relative ~1e-6) at a quarter less time on a CPU; the module can no longer be trained,
+        nor saved in the checkpoint's layout. Returns ``self``, in eval mode."""
+        self.eval()
+        self._conv_stem, self._bn0 = _folded(self._conv_stem, self._bn0)
+        for block in self._blocks:
+            block.fold_batchnorm()
+        if self.head:
+            self._conv_head, self._bn1 = _folded(self._conv_head, self._bn1)
+        return self
+
     def features(self, x: torch.Tensor, taps: tuple[int, ...] = ()) -> list[torch.Tensor]:
         """Run the stem and all blocks; return the outputs after the block indices in ``taps``
         (and the last block's output last)."""
@@ -122,6 +144,14 @@ class EfficientNetLite0(nn.Module):
         x = self.features(x)[-1]
         x = nn.functional.relu6(self._bn1(self._conv_head(x)))
         return self._fc(x.mean(dim=(2, 3)))
+
+
+def _folded(conv: nn.Conv2d, bn: nn.Module) -> tuple[nn.Conv2d, nn.Module]:
+    """``conv`` with ``bn`` (eval mode) folded into it, and what replaces ``bn``; an already
+    folded pair (``bn`` an identity) is returned as it is."""
+    if not isinstance(bn, nn.BatchNorm2d):
+        return conv, bn
+    return fuse_conv_bn_eval(conv.eval(), bn.eval()), nn.Identity()
 
 
 def normalise(rgb_uint8: torch.Tensor) -> torch.Tensor:

@@ -240,6 +240,14 @@ class FlowMatchNetModule(nn.Module):
         self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=(64, 32), ctx=ctx8)
         self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=32, widths=(24,), ctx=ctx4)
 
+    def for_inference(self) -> FlowMatchNetModule:
+        """In eval mode with the encoder's batch norms folded into its convolutions (the same
+        flow up to float rounding, the encoder a quarter faster on a CPU); no longer trainable.
+        Returns ``self``."""
+        if isinstance(self.encoder, LiteEncoder):
+            self.encoder.net.fold_batchnorm()
+        return self.eval()
+
     def encode(self, rgb: torch.Tensor) -> list[torch.Tensor]:
         """Encoder features ``[s4, s8, s16]`` of normalised images (cache these for templates)."""
         return self.encoder(rgb)

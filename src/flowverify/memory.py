@@ -3,11 +3,11 @@
 The networks allocate and free tensors of a few MiB to tens of MiB at every layer. glibc serves
 allocations above a dynamic threshold (128 KiB at start) with fresh ``mmap`` pages and gives freed
 memory back to the system early, so every forward pass faults its activations in anew: on this
-project's 2-core machine a third of the detector's time per image and a sixth of a match went to
-page faults (``benchmarks/bench_detect.py``, ``FLOWVERIFY_MALLOC=0`` against the default, in one
-run). :func:`tune_allocator` keeps allocations up to 32 MiB (glibc's largest threshold) on the
-heap and keeps up to 1 GiB of freed heap for reuse. The cost is memory kept, not used: the
-process's resident size stays near its peak.
+project's 2-core machine that cost a quarter of the detector's time per image and 8 % of
+FlowVerify's (``benchmarks/bench_allocator.py``: ``FLOWVERIFY_MALLOC=0`` against the default,
+alternating in one run). :func:`tune_allocator` keeps allocations up to 32 MiB (glibc's
+largest threshold) on the heap and up to 1 GiB of freed heap for reuse. The cost is memory kept,
+not used: the process's resident size stays near its peak (3 % more in that run).
 
 ``FLOWVERIFY_MALLOC=0`` in the environment leaves the allocator as it is. Elsewhere than glibc
 (macOS, musl) nothing is changed.

@@ -19,7 +19,7 @@ class Encoder:
     """EfficientNet-Lite0 (ImageNet weights, frozen) to stride 16."""
 
     def __init__(self):
-        tune_allocator()  # (flowverify.memory: a third of a scene's time went to page faults)
+        tune_allocator()  # (flowverify.memory: page faults cost a quarter of a scene's time)
         # frozen: batch norms folded into the convolutions (the same features, a quarter faster)
         self.net = EfficientNetLite0.pretrained(num_blocks=LAST_S16 + 1, head=False)
         self.net.fold_batchnorm()

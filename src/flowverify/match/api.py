@@ -120,7 +120,7 @@ class FlowMatchNet:
     def __init__(
         self, module: FlowMatchNetModule, threads: int | None = None, weights: str = "custom"
     ):
-        tune_allocator()  # (flowverify.memory: a sixth of a match went to page faults)
+        tune_allocator()  # (flowverify.memory: fewer page faults per match)
         self.module = module.eval()
         self.weights = weights  # the shipped name or the file the weights came from
         # the last crop's network input and its encoder features: a crop matched again (FRival

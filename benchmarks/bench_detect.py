@@ -85,7 +85,7 @@ def main() -> None:
     for name in verifiers:
         ms = _median_ms(times[name])
         print(f"| {name} ({args.top_k} detections) | {ms:.0f} ms | {ms / detect_ms:.2f} |")
-    print(f"peak resident memory: {peak:.0f} MB (detector and both verifiers loaded)")
+    print(f"peak resident memory: {peak:.0f} MB (the detector and every verifier above loaded)")
 
 
 if __name__ == "__main__":

@@ -76,3 +76,22 @@ def test_ground_truth_loads_with_unique_ids(bench):
     for split in ("train", "val", "test"):
         gt = load_ground_truth(bench[0] / split / "gt.json")  # refuses duplicate annotation ids
         assert len(set(gt.ann_ids.tolist())) == len(gt.ann_ids) > 0
+
+
+def test_one_split_writes_its_own_files_only_and_the_same_bytes(bench, tmp_path):
+    from flowverify.cli import main
+
+    a, _ = bench
+    out = tmp_path / "val-only"
+    args = ["bench", "generate", "--family", "synthetic", "--preset", "tiny", "--out", str(out)]
+    assert main([*args, "--data", str(shared_data_dir()), "--splits", "val", "--scenes", "1"]) == 0
+    assert not (out / "objects_train.json").exists() and not (out / "objects_test.json").exists()
+    assert (out / "objects_val.json").read_bytes() == (a / "objects_val.json").read_bytes()
+    files = [
+        f for o in json.loads((out / "objects_val.json").read_text()) for f in o["image_files"]
+    ]
+    assert sorted(p.name for p in (out / "templates").glob("*-???.png")) == sorted(
+        f.split("/")[-1] for f in files
+    )
+    for f in files[:3] + files[-3:]:
+        assert (out / f).read_bytes() == (a / f).read_bytes()

@@ -120,11 +120,17 @@ def render_object(
     return rgb, owner >= 0
 
 
-def write_templates(out: Path, objs: list[dict]) -> None:
+def write_templates(
+    out: Path, objs: list[dict], textures: dict, splits: tuple[str, ...] | None = None
+) -> None:
+    """Every object's template views and ``objects_{split}.json``, for the ``splits`` asked for
+    (all when None): a split's files are the same whichever others are written."""
     (out / "templates").mkdir(parents=True, exist_ok=True)
-    lists: dict[str, list] = {s: [] for s in SPLIT_FAMILIES}
+    lists: dict[str, list] = {s: [] for s in SPLIT_FAMILIES if splits is None or s in splits}
     for o in objs:
-        tex = _texture(o)
+        if o["split"] not in lists:
+            continue
+        tex = textures[o["id"]]
         files, masks = [], []
         for az in TEMPLATE_AZIMUTHS:
             rgb, mask = render_object(o, tex, az, TEMPLATE_ELEVATION, 0.0, 256)
@@ -212,8 +218,8 @@ def generate(
     if out.exists():
         shutil.rmtree(out)
     objs = catalogue(seed, photos)
-    write_templates(out, objs)
     textures = {o["id"]: _texture(o) for o in objs}
+    write_templates(out, objs, textures, splits)
     summary = {"family": "synthetic", "preset": preset, "seed": seed, "splits": {}}
 
     def make(si, split, catalogue_objs, distractors, k):

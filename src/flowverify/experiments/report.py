@@ -48,7 +48,8 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
     )
     out.append(
         f"\nTime per detection measured by re-verifying {config['timing_detections']} test "
-        "detections in one process; time per image = detector + that x detections per image.\n"
+        "detections in one process with FlowVerify's rule above in verdict mode (the default of "
+        "`verify`); time per image = detector + that x detections per image.\n"
     )
     out.append("\n### Table 3: ablation (FlowVerify and FlowVerify+ minus each test)\n")
     out.append(

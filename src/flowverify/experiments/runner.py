@@ -162,8 +162,8 @@ def run_family(
         ]
         for label in ("FlowVerify", PLUS)
     }
-    # one score-mode verifier of the test objects (weights, templates and rivals prepared once)
-    # for the viewpoint trade-off's timing and the qualitative panels
+    # one verifier of the test objects (weights, templates and rivals prepared once) for the
+    # viewpoint trade-off's timing (a verdict-mode variant) and the qualitative panels
     verifier = stages.make_verifier(config, family, "flowmatchnet", test.objects)
     viewpoints = _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds)
     return FamilyResult(
@@ -259,7 +259,17 @@ def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
 
 def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> list[ViewpointRow]:
     """FlowVerify with fewer template viewpoints (paper Table 2): accuracy from the score
-    columns of those viewpoints, time measured by re-verifying a sample of detections."""
+    columns of those viewpoints, time measured by re-verifying a sample of detections with
+    FlowVerify's own rule (the paper's tests, thresholds tuned on val) in verdict mode, what
+    ``verify --config`` with that rule costs; score mode would also time FlowVerify+'s tests
+    and FRival's rival passes."""
+    from flowverify.verify.registry import PAPER_FLOW
+    from flowverify.verify.verifier import VerifyConfig
+
+    rule = thresholds["FlowVerify"]
+    paper = {t: rule.get(t) for t in ("SimObj", *PAPER_FLOW)}  # a test outside the rule: None
+    timed = VerifyConfig.from_dict({"thresholds": paper}, verifier.config)
+    verifier = verifier.variant(timed, all_scores=False)
     tables = test.verified["FlowVerify"].tables
     available = max(t.num_viewpoints for t in tables.values())
     counts = sorted({min(v, available) for v in config.viewpoints})

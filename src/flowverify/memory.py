@@ -16,24 +16,19 @@ not used: the process's resident size stays near its peak (3 % more in that run)
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 
 MMAP_THRESHOLD = 32 << 20  # glibc's maximum (DEFAULT_MMAP_THRESHOLD_MAX on 64-bit)
 TRIM_THRESHOLD = 1 << 30
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # malloc.h
-_state: dict[str, bool] = {}
 
 
+@functools.cache
 def tune_allocator() -> bool:
     """Apply the settings above once per process (the models call it when built); returns
     whether they are in effect."""
-    if "applied" not in _state:
-        _state["applied"] = _apply()
-    return _state["applied"]
-
-
-def _apply() -> bool:
     if os.environ.get("FLOWVERIFY_MALLOC", "1") == "0" or platform.libc_ver()[0] != "glibc":
         return False
     try:

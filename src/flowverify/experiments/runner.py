@@ -291,7 +291,8 @@ def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> l
 
 def _timing_jobs(verifier, bench, test, sample) -> list:
     """The timing sample's ``(image, one detection)`` pairs, read once, with every viewpoint's
-    templates of their objects (and FRival's rivals) prepared, outside the timing."""
+    templates of their objects (and FRival's rivals, when ``verifier``'s rule has FRival)
+    prepared, outside the timing."""
     from flowverify.io import read_image
 
     dets = test.dets

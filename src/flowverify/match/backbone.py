@@ -147,11 +147,11 @@ class EfficientNetLite0(nn.Module):
 
 
 def _folded(conv: nn.Conv2d, bn: nn.Module) -> tuple[nn.Conv2d, nn.Module]:
-    """``conv`` with ``bn`` (eval mode) folded into it, and what replaces ``bn``; an already
-    folded pair (``bn`` an identity) is returned as it is."""
+    """``conv`` with ``bn`` (both in eval mode) folded into it, and what replaces ``bn``; an
+    already folded pair (``bn`` an identity) is returned as it is."""
     if not isinstance(bn, nn.BatchNorm2d):
         return conv, bn
-    return fuse_conv_bn_eval(conv.eval(), bn.eval()), nn.Identity()
+    return fuse_conv_bn_eval(conv, bn), nn.Identity()
 
 
 def normalise(rgb_uint8: torch.Tensor) -> torch.Tensor:

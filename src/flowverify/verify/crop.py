@@ -28,18 +28,26 @@ class CropError(ValueError):
     """A detection that cannot be cropped (the reason is the message)."""
 
 
-def square_crop(image: np.ndarray, box_xywh) -> tuple[np.ndarray, CropFrame]:
-    """Crop ``image`` around ``box_xywh`` padded to a square (side = max(w, h))."""
+def check_box(image_shape: tuple, box_xywh) -> None:
+    """Raise :class:`CropError` when ``box_xywh`` cannot be cropped from an image of
+    ``image_shape`` (what :func:`square_crop` refuses, without copying any pixels)."""
     x, y, w, h = (float(v) for v in box_xywh)
     if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
         raise CropError(f"box {list(box_xywh)} has zero area or non-finite values")
-    ih, iw = image.shape[:2]
+    ih, iw = image_shape[:2]
     if x >= iw or y >= ih or x + w <= 0 or y + h <= 0:
         raise CropError(f"box {list(box_xywh)} lies outside the {iw} x {ih} image")
     if max(w, h) > MAX_BOX_FACTOR * max(iw, ih):  # the crop would be mostly padding, and huge
         raise CropError(
             f"box {list(box_xywh)} is more than {MAX_BOX_FACTOR:g} times the {iw} x {ih} image"
         )
+
+
+def square_crop(image: np.ndarray, box_xywh) -> tuple[np.ndarray, CropFrame]:
+    """Crop ``image`` around ``box_xywh`` padded to a square (side = max(w, h))."""
+    check_box(image.shape, box_xywh)
+    x, y, w, h = (float(v) for v in box_xywh)
+    ih, iw = image.shape[:2]
     side = max(w, h)
     x0, y0 = x + w / 2 - side / 2, y + h / 2 - side / 2
     xi0, yi0 = int(np.floor(x0)), int(np.floor(y0))

@@ -25,7 +25,7 @@ from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import MIN_SIDE, read_image, read_mask
 from flowverify.verify.appearance import fsame
-from flowverify.verify.crop import CropError, square_crop
+from flowverify.verify.crop import CropError, check_box, square_crop
 from flowverify.verify.decide import Check, StageTimes, decide
 from flowverify.verify.registry import HEAD_TESTS, TESTS, matcher_spec
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
@@ -388,7 +388,7 @@ class Verifier:
         """A verdict mode's failing verdict without scores (NaN) for a detection it need not
         verify; a box that cannot be cropped gets :meth:`_verify_one`'s verdict."""
         try:
-            square_crop(image, box_xywh)
+            check_box(image.shape, box_xywh)
         except CropError as exc:
             return Verdict({t: [] for t in self.tests}, -1, False, [str(exc)])
         unscored = {t: [float("nan")] * len(self.objects[cat].images) for t in self.tests}

@@ -28,6 +28,7 @@ from flowverify.io import shared_data_dir
 from flowverify.match.api import SIZE, FlowMatchNet
 from flowverify.match.backbone import normalise
 from flowverify.match.baselines import SiftMatcher
+from flowverify.match.flowmatchnet import CropSide, TemplateSide
 from flowverify.match.training.pairs import stage1_pairs
 
 
@@ -40,6 +41,16 @@ def _median_ms(func, runs: int) -> float:
         func()
         times.append(time.perf_counter() - t0)
     return 1000 * statistics.median(times)
+
+
+def _each(cs: CropSide, n: int) -> CropSide:
+    """Every crop's side repeated ``n`` times (one per template it meets)."""
+    return CropSide(
+        cs.c16.repeat_interleave(n, 0),
+        cs.cp16.repeat_interleave(n, 0),
+        cs.c8.repeat_interleave(n, 0),
+        cs.c4.repeat_interleave(n, 0),
+    )
 
 
 def _stages(net, templates, crops: list, k: int = 3) -> tuple[list[float], torch.Tensor]:
@@ -56,21 +67,16 @@ def _stages(net, templates, crops: list, k: int = 3) -> tuple[list[float], torch
         t0 = time.perf_counter()
         fc = m.encode(x)
         t1 = time.perf_counter()
-        ft = [torch.cat([t.features[i] for t in templates] * d) for i in range(3)]
-        mask = torch.cat([t.mask for t in templates] * d)
-        xy16, conf16, z = m.coarse(ft[2], fc[2].repeat_interleave(v, 0), mask)
-        m16 = torch.nn.functional.adaptive_avg_pool2d(mask, xy16.shape[-2:])
+        cs = m.crop_side(fc)
+        ts = TemplateSide.cat([t.side for t in templates] * d)
+        xy16, conf16, z = m.coarse(ts, _each(cs, v))
+        m16 = ts.m16
         score = (torch.sigmoid(conf16) * m16).sum((1, 2, 3)) / m16.sum((1, 2, 3))
         top = torch.topk(score.view(d, v), k, dim=1).indices.sort(dim=1).values
         idx = (top + torch.arange(d)[:, None] * v).flatten()
         t2 = time.perf_counter()
-        fine = m.refine(
-            [f[idx] for f in ft],
-            [f.repeat_interleave(k, 0) for f in fc],
-            mask[idx],
-            xy16[idx],
-            z[idx],
-        )
+        crops_k = _each(cs, k)
+        fine = m.refine(ts[idx], crops_k, xy16[idx], z[idx])
         t3 = time.perf_counter()
     return [t1 - t0, t2 - t1, t3 - t2], fine[-1][1]
 

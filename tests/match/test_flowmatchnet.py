@@ -185,3 +185,83 @@ def test_a_crop_matched_again_reuses_its_encoding_and_gives_the_same_matches():
     assert cached._last_crop[1] is not first
     other = cached.match_prepared([t1], crop2)
     assert np.array_equal(other[0].crop_xy, fresh.match_prepared([t1], crop2)[0].crop_xy)
+
+
+def _whole_coarse(module, t16, c16, mask):
+    """The coarse level as the architecture defines it (one decoder over the concatenated
+    input, the correlation projected as an image, the temperature after the product)."""
+    from torch.nn import functional as F
+
+    b, _, h, w = t16.shape
+    t = F.normalize(module.proj16(fm.coord_channels(t16)), dim=1).flatten(2)
+    c = F.normalize(module.proj16(fm.coord_channels(c16)), dim=1).flatten(2)
+    corr = torch.bmm(t.transpose(1, 2), c) * module.temperature
+    centres = fm.coord_grid(1, h, w, fm.SIZE / h).flatten(2)[0].t()
+    soft = (corr.softmax(-1) @ centres).transpose(1, 2).reshape(b, 2, h, w)
+    m16 = F.adaptive_avg_pool2d(mask, (h, w))
+    x = [
+        module.corr_proj(corr.transpose(1, 2).reshape(b, h * w, h, w)),
+        t.view(b, -1, h, w),
+        soft / fm.SIZE * 2 - 1,
+        fm.coord_channels(m16)[:, 1:],
+        m16,
+    ]
+    out = module.dec16(torch.cat(x, 1))
+    return soft + module.head16(out)[:, :2] * 16, module.head16(out)[:, 2:3], out
+
+
+def test_template_and_crop_sides_give_the_whole_network(net):
+    # what is computed once per template (TemplateSide) and once per crop (CropSide) gives what
+    # the decoders compute on the concatenated input of each pair, up to float rounding
+    from torch.nn import functional as F
+
+    module = net.module
+    x = torch.from_numpy(np.random.default_rng(1).normal(size=(3, 3, 256, 256)).astype(np.float32))
+    mask = (torch.rand(3, 1, 256, 256, generator=torch.Generator().manual_seed(0)) > 0.4).float()
+    with torch.inference_mode():
+        ft, fc = module.encode(x), module.encode(x[:1].flip(3))
+        ts, cs = module.template_side(ft, mask), module.crop_side(fc)  # one crop, 3 templates
+        xy, conf, z = module.coarse(ts, cs)
+        want = _whole_coarse(module, ft[2], fc[2].expand(3, -1, -1, -1), mask)
+        for got, ref in zip((xy, conf, z), want, strict=True):
+            assert torch.allclose(got, ref, atol=1e-3, rtol=1e-4)
+        # the stride-8 level: its decoder over [window correlation, t, xy, mask, hidden]
+        ref8 = module.ref8
+        xy8 = F.interpolate(xy, scale_factor=2, mode="bilinear", align_corners=False)
+        got = ref8(ts.t8, ts.pre8, cs.c8, xy8, z, 8)
+        t8 = F.normalize(ref8.proj(fm.coord_channels(ft[1])), dim=1)
+        c8 = F.normalize(ref8.proj(fm.coord_channels(fc[1])), dim=1)
+        k = (2 * ref8.radius + 1) ** 2
+        d = torch.arange(-ref8.radius, ref8.radius + 1, dtype=torch.float32) * 8
+        dy, dx = torch.meshgrid(d, d, indexing="ij")
+        off = torch.stack([dx.reshape(-1), dy.reshape(-1)], -1)
+        grid = (xy8.permute(0, 2, 3, 1).unsqueeze(1) + off.view(1, -1, 1, 1, 2)) / fm.SIZE * 2 - 1
+        sampled = F.grid_sample(
+            c8.expand(3, -1, -1, -1), grid.reshape(3, k * 32, 32, 2), align_corners=False
+        )
+        corr = (sampled.view(3, -1, k, 32, 32) * t8.unsqueeze(2)).sum(1)
+        hidden = ref8.squeeze(F.interpolate(z, size=(32, 32), mode="bilinear", align_corners=False))
+        m8 = F.adaptive_avg_pool2d(mask, (32, 32))
+        zz = ref8.decoder(torch.cat([corr, t8, xy8 / fm.SIZE * 2 - 1, m8, hidden], 1))
+        out = ref8.head(ref8.context(zz))
+        assert torch.allclose(got[0], xy8 + out[:, :2] * 8, atol=1e-2, rtol=1e-4)
+        assert torch.allclose(got[1], out[:, 2:3], atol=1e-3)
+
+
+def test_head_only_matches_are_the_full_matches_at_the_head_points():
+    from flowverify.match.api import FlowMatcher
+
+    img, mask, crop, _ = _pair()
+    img2, mask2, _, _ = _pair(angle=-20, seed=1)
+    matcher = FlowMatcher(FlowMatchNet.from_pretrained("flowmatchnet-s2c", threads=2), 1)
+    prepared = [matcher.prepare(img, mask > 0), matcher.prepare(img2, mask2 > 0)]
+    full, head = matcher.match(prepared, crop), matcher.match(prepared, crop, head_only=True)
+    for a, b, p in zip(full, head, prepared, strict=True):
+        s = p.net.sample
+        assert len(b) == len(s) < len(a) and a.stride == b.stride
+        assert np.array_equal(a.template_xy[s], b.template_xy)
+        assert np.array_equal(a.crop_xy[s], b.crop_xy)
+        assert np.array_equal(a.confidence[s], b.confidence)
+        for key in ("point_features", "head_inputs", "same"):
+            assert np.array_equal(a.extras[key], b.extras[key])
+        assert "rigid_subset" not in b.extras

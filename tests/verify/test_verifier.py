@@ -178,10 +178,10 @@ def test_verdict_mode_agrees_with_score_mode(world):
     cache: dict = {}
     match = base.backend.match
 
-    def memo(prepared, crop):  # one network pass per crop, shared by every rule
-        key = (id(prepared[0]), crop.tobytes())
+    def memo(prepared, crop, **kwargs):  # one network pass per crop, shared by every rule
+        key = (id(prepared[0]), crop.tobytes(), tuple(kwargs.items()))
         if key not in cache:
-            cache[key] = match(prepared, crop)
+            cache[key] = match(prepared, crop, **kwargs)
         return cache[key]
 
     base.backend.match = memo

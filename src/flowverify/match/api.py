@@ -23,7 +23,13 @@ from torch.nn import functional as F
 from flowverify.errors import InputError
 from flowverify.io import as_rgb, load_checkpoint, resolve_weights
 from flowverify.match.backbone import normalise
-from flowverify.match.flowmatchnet import SIZE, FlowMatchConfig, FlowMatchNetModule
+from flowverify.match.flowmatchnet import (
+    SIZE,
+    CropSide,
+    FlowMatchConfig,
+    FlowMatchNetModule,
+    TemplateSide,
+)
 from flowverify.match.matches import Matches
 from flowverify.memory import tune_allocator
 
@@ -42,10 +48,11 @@ FEATURE_DIM = 177  # the feature products and the point's confidence
 
 @dataclass
 class PreparedTemplate:
-    """A template's cached encoder features and its masked pixels in network coordinates."""
+    """What a template's matches need of it, computed once: the decoders' template side, its
+    stride-16 encoder features, its masked pixels in network coordinates."""
 
-    features: list[torch.Tensor]
-    mask: torch.Tensor  # [1 x 1 x 256 x 256]
+    side: TemplateSide  # batch 1 (FlowMatchNetModule.template_side)
+    features16: torch.Tensor  # [1 x C x 16 x 16] (FRival's rival choice reads them)
     template_xy: np.ndarray  # [N x 2] original pixel centres
     net_xy: torch.Tensor  # [N x 2] the same points in the 256-px network frame
     sample: np.ndarray  # [n] indices of the points that carry feature products (HEAD_POINTS)
@@ -85,11 +92,12 @@ def _template_point_features(features: list, grid: torch.Tensor, sample) -> list
     ]
 
 
-def _point_features(templates: list, fc: list, xy: list) -> list[np.ndarray]:
+def _point_features(templates: list, fc: list, xy: list, heads: list) -> list[np.ndarray]:
     """``extras["point_features"]`` of V templates (see :meth:`FlowMatchNet.match_prepared`):
-    ``xy`` each template's predicted network-frame crop positions ``[N x 2]``; the crop's
-    features are sampled at every template's sampled points in one call per level."""
-    cg = torch.cat([x[torch.from_numpy(t.sample)] for t, x in zip(templates, xy, strict=True)])
+    ``xy`` each template's predicted network-frame crop positions ``[N x 2]``, ``heads`` the
+    rows of those that are the template's sampled points; the crop's features are sampled at
+    every template's sampled points in one call per level."""
+    cg = torch.cat([x[torch.from_numpy(i)] for i, x in zip(heads, xy, strict=True)])
     cg = (cg / SIZE * 2 - 1).view(1, 1, -1, 2)
     sizes = [len(t.sample) for t in templates]
     parts = []
@@ -123,9 +131,9 @@ class FlowMatchNet:
         tune_allocator()  # (flowverify.memory: fewer page faults per match)
         self.module = module.eval()
         self.weights = weights  # the shipped name or the file the weights came from
-        # the last crop's network input and its encoder features: a crop matched again (FRival
-        # matches the rivals' templates on the crop just matched) is not encoded again
-        self._last_crop: tuple[np.ndarray, list] | None = None
+        # the last crop's network input, its encoder features and crop side: a crop matched again
+        # (FRival matches the rivals' templates on the crop just matched) is not encoded again
+        self._last_crop: tuple[np.ndarray, tuple] | None = None
         if threads:
             torch.set_num_threads(threads)
 
@@ -169,17 +177,19 @@ class FlowMatchNet:
         net_xy = torch.from_numpy(template_xy * s + np.array([ox, oy], dtype=np.float32))
         with torch.inference_mode():
             feats = self.module.encode(normalise(torch.from_numpy(t).permute(2, 0, 1)[None]))
-        mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
+            mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
+            side = self.module.template_side(feats, mask_t)
         sample = np.unique(np.linspace(0, len(template_xy) - 1, HEAD_POINTS).round().astype(int))
         grid = (net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
         sample_features = _template_point_features(feats, grid, sample)
-        return PreparedTemplate(feats, mask_t, template_xy, net_xy, sample, sample_features)
+        return PreparedTemplate(side, feats[2], template_xy, net_xy, sample, sample_features)
 
     def match_prepared(
         self,
         templates: list[PreparedTemplate],
         crop_rgb: np.ndarray,
         refine_top_k: int | None = None,
+        head_only: bool = False,
     ) -> list[Matches]:
         """Match one crop against V prepared templates in one batched pass.
 
@@ -187,6 +197,11 @@ class FlowMatchNet:
         whose coarse confidence over the mask is highest are refined to stride 4; the others keep
         the coarse flow (``Matches.stride == 16``). A viewpoint far from the object's pose rarely
         passes verification, so this trades little accuracy for most of the time.
+
+        ``head_only``: the matches of the template points that carry feature products only
+        (``PreparedTemplate.sample``, what the verification head reads; ``extras["sample"]``
+        then indexes all of them): the same numbers at those points, without reading the maps
+        at every other point.
         """
         rgb, _ = as_rgb(crop_rgb, "crop")
         h, w = rgb.shape[:2]
@@ -204,13 +219,12 @@ class FlowMatchNet:
         v = len(templates)
         scale = torch.tensor([w / SIZE, h / SIZE])
         with torch.inference_mode():
-            fc = self._crop_features(crop)
-            ft = [torch.cat([t.features[i] for t in templates]) for i in range(3)]
-            mask = torch.cat([t.mask for t in templates])
-            xy16, conf16, z = self.module.coarse(ft[2], fc[2].expand(v, -1, -1, -1), mask)
+            fc, cs = self._crop_features(crop)
+            ts = TemplateSide.cat([t.side for t in templates])
+            xy16, conf16, z = self.module.coarse(ts, cs)
             chosen = list(range(v))
             if refine_top_k is not None and refine_top_k < v:
-                m16 = F.adaptive_avg_pool2d(mask, xy16.shape[-2:])
+                m16 = ts.m16
                 score = (torch.sigmoid(conf16) * m16).sum((1, 2, 3)) / m16.sum((1, 2, 3)).clamp_min(
                     1e-6
                 )
@@ -218,39 +232,44 @@ class FlowMatchNet:
             maps = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
             if chosen:
                 idx = torch.tensor(chosen)
-                sub = [f[idx] for f in ft]
-                crop_feats = [f.expand(len(chosen), -1, -1, -1) for f in fc]
-                fine = self.module.refine(sub, crop_feats, mask[idx], xy16[idx], z[idx])
+                fine = self.module.refine(ts[idx], cs, xy16[idx], z[idx])
                 _, xy4, conf4 = fine[-1]
                 for j, i in enumerate(chosen):
                     maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
+            # the template points read: all, or those that carry feature products
+            grids = [
+                t.grid[:, :, torch.from_numpy(t.sample)] if head_only else t.grid for t in templates
+            ]
+            heads = [np.arange(len(t.sample)) if head_only else t.sample for t in templates]
             xy, conf = [None] * v, [None] * v
             for stride in {m[0] for m in maps.values()}:  # each level's maps in one call
                 group = [i for i in range(v) if maps[i][0] == stride]
                 both = torch.cat([torch.cat([maps[i][1], maps[i][2]], 1) for i in group])
                 for i, sampled in zip(
-                    group, _sample_maps(both, [templates[i].grid for i in group]), strict=True
+                    group, _sample_maps(both, [grids[i] for i in group]), strict=True
                 ):
                     xy[i], conf[i] = sampled[:, :2], sampled[:, 2]
-            products = _point_features(templates, fc, xy)
+            products = _point_features(templates, fc, xy, heads)
             result = []
             for i, t in enumerate(templates):
                 crop_xy = (xy[i] * scale).numpy().astype(np.float32)
                 prob = torch.sigmoid(conf[i]).numpy().astype(np.float32)
-                point_features = np.concatenate([products[i], prob[t.sample, None]], axis=1)
-                extras = {"point_features": point_features, "sample": t.sample}
-                result.append(Matches(t.template_xy, crop_xy, prob, maps[i][0], extras))
+                point_features = np.concatenate([products[i], prob[heads[i], None]], axis=1)
+                extras = {"point_features": point_features, "sample": heads[i]}
+                template_xy = t.template_xy[t.sample] if head_only else t.template_xy
+                result.append(Matches(template_xy, crop_xy, prob, maps[i][0], extras))
         return result
 
-    def _crop_features(self, crop: np.ndarray) -> list[torch.Tensor]:
-        """Encoder features of a network-frame crop; the last one's are reused when the same
-        pixels come again (compared, not assumed: the same features as encoding them anew)."""
+    def _crop_features(self, crop: np.ndarray) -> tuple[list[torch.Tensor], CropSide]:
+        """Encoder features of a network-frame crop and the decoders' crop side; the last
+        crop's are reused when the same pixels come again (compared, not assumed: the same
+        numbers as computing them anew)."""
         last = self._last_crop
         if last is not None and np.array_equal(last[0], crop):
             return last[1]
         fc = self.module.encode(normalise(torch.from_numpy(crop).permute(2, 0, 1)[None]))
-        self._last_crop = (crop.copy(), fc)
-        return fc
+        self._last_crop = (crop.copy(), (fc, self.module.crop_side(fc)))
+        return self._last_crop[1]
 
     def match(
         self, template_rgb: np.ndarray, template_mask: np.ndarray | None, crop_rgb: np.ndarray
@@ -302,18 +321,24 @@ class FlowMatcher:
             p, template_colours(rgb, p.template_xy, p.sample), subset, rgb[rows, cols]
         )
 
-    def match(self, prepared: list[FlowTemplate], crop: np.ndarray) -> list[Matches]:
+    def match(
+        self, prepared: list[FlowTemplate], crop: np.ndarray, head_only: bool = False
+    ) -> list[Matches]:
+        """``head_only``: only the points the verification head reads, with ``head_inputs``
+        and ``same`` (what FSame needs: FRival's rival passes), see
+        :meth:`FlowMatchNet.match_prepared`."""
         from flowverify.match.head import head_inputs
 
         matches = self.net.match_prepared(
-            [p.net for p in prepared], crop, refine_top_k=self.refine_top_k
+            [p.net for p in prepared], crop, refine_top_k=self.refine_top_k, head_only=head_only
         )
         rgb, _ = as_rgb(crop, "crop")
         for p, m in zip(prepared, matches, strict=True):
             x = head_inputs(p.colours, rgb, m)
             m.extras["head_inputs"] = x
-            m.extras["rigid_subset"] = p.rigid_subset
-            m.extras["template_rgb"] = p.template_rgb
+            if not head_only:
+                m.extras["rigid_subset"] = p.rigid_subset
+                m.extras["template_rgb"] = p.template_rgb
             if self.head is not None:
                 m.extras["same"] = self.head.point_probabilities(x)
         return matches

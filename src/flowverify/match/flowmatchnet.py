@@ -20,12 +20,19 @@ Architecture (coarse to fine, FlowNetC-style, every level with CoordConv channel
    object: most remaining errors lie inside textureless regions, where only far-away texture and
    the outline say where a pixel went.
 
+What the decoders take from the template alone (its projected features, its mask, and their
+share of each decoder's first convolution: a convolution is linear, so the convolution of the
+concatenated input is the sum of those of its parts) is :class:`TemplateSide`, computed once per
+template; what they take from the crop alone is :class:`CropSide`, computed once per crop. A
+prepared template reuses its side for every crop (the same numbers up to float rounding as
+computing everything per pair).
+
 The paper's encoder (three convolutions) is :class:`ConvEncoder`, for the comparison.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import nn
@@ -69,11 +76,59 @@ def coord_channels(x: torch.Tensor) -> torch.Tensor:
 
 
 def project(proj: nn.Module, f: torch.Tensor) -> torch.Tensor:
-    """L2-normalised projection of CoordConv features; a batch that repeats one crop's features
-    (an ``expand``, as when one crop meets V templates) is projected once."""
-    if f.shape[0] > 1 and f.stride(0) == 0:
-        return project(proj, f[:1]).expand(f.shape[0], -1, -1, -1)
+    """L2-normalised projection of CoordConv features."""
     return F.normalize(proj(coord_channels(f)), dim=1)
+
+
+def conv_part(conv: nn.Conv2d, x: torch.Tensor, channels: list[int], bias: bool) -> torch.Tensor:
+    """``conv`` applied to ``x``, which holds only the input channels ``channels`` of it (the
+    convolutions of the parts of a split input, one of them with the bias, sum to the whole)."""
+    weight = conv.weight[:, channels]
+    return F.conv2d(x, weight, conv.bias if bias else None, conv.stride, conv.padding)
+
+
+def _split(total: int, template: list[int]) -> tuple[list[int], list[int]]:
+    """A decoder input's channels: (the template's, the others) in input order."""
+    return template, [c for c in range(total) if c not in set(template)]
+
+
+@dataclass
+class TemplateSide:
+    """What the decoders take from ``B`` templates alone (:meth:`FlowMatchNetModule.template_side`).
+
+    ``t16 [B x HW x D]``: unit projected stride-16 features times the correlation temperature;
+    ``pre16 [B x 96 x h x w]``: the coarse decoder's first convolution over the template's
+    channels (its projection, the cell coordinates, the mask), bias included; ``m16 [B x 1 x h x
+    w]``: the mask's share of each stride-16 cell; ``t8, pre8, t4, pre4``: the same for the
+    refinement levels (:meth:`Refine.template_side`)."""
+
+    t16: torch.Tensor
+    pre16: torch.Tensor
+    m16: torch.Tensor
+    t8: torch.Tensor
+    pre8: torch.Tensor
+    t4: torch.Tensor
+    pre4: torch.Tensor
+
+    def __getitem__(self, idx) -> TemplateSide:
+        return TemplateSide(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+    @classmethod
+    def cat(cls, sides: list[TemplateSide]) -> TemplateSide:
+        return cls(*(torch.cat([getattr(s, f.name) for s in sides]) for f in fields(cls)))
+
+
+@dataclass
+class CropSide:
+    """What the decoders take from crops alone (:meth:`FlowMatchNetModule.crop_side`), batch 1
+    (one crop for every template) or B: ``c16 [B x D x HW]`` unit projected stride-16 features,
+    ``cp16 [B x D x 96]`` their product with the correlation projection's weights, ``c8``,
+    ``c4`` the refinement levels' unit projections."""
+
+    c16: torch.Tensor
+    cp16: torch.Tensor
+    c8: torch.Tensor
+    c4: torch.Tensor
 
 
 def conv_block(c_in: int, c_out: int) -> nn.Sequential:
@@ -175,6 +230,16 @@ class Refine(nn.Module):
         self.decoder = nn.Sequential(*layers)
         self.context = ctx
         self.head = nn.Conv2d(c, 3, 3, padding=1)
+        # the decoder's input: [window correlation, template features, xy, mask, hidden]
+        k = (2 * radius + 1) ** 2
+        self._channels = _split(k + dim + 3 + widths[-1], [*range(k, k + dim), k + dim + 2])
+
+    def template_side(self, ft: torch.Tensor, mask: torch.Tensor) -> tuple:
+        """(unit projected template features, the first decoder convolution over them and the
+        mask's share of each cell, bias included) for features ``ft`` and a full-size mask."""
+        t = project(self.proj, ft)
+        m = F.adaptive_avg_pool2d(mask, ft.shape[-2:])
+        return t, conv_part(self.decoder[0][0], torch.cat([t, m], 1), self._channels[0], True)
 
     @staticmethod
     def _lookup(t: torch.Tensor, c: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -182,17 +247,18 @@ class Refine(nn.Module):
         b, _, h, w = t.shape
         hc, wc = c.shape[-2:]
         k = grid.shape[1]
-        corr = torch.bmm(t.flatten(2).transpose(1, 2), c.flatten(2))  # [B x HW x HcWc]
+        corr = torch.matmul(t.flatten(2).transpose(1, 2), c.flatten(2))  # [B x HW x HcWc]
         pts = grid.permute(0, 2, 3, 1, 4).reshape(b * h * w, 1, k, 2)  # per template cell
         looked = F.grid_sample(
             corr.reshape(b * h * w, 1, hc, wc), pts, align_corners=False, padding_mode="zeros"
         )
         return looked.view(b, h, w, k).permute(0, 3, 1, 2)
 
-    def forward(self, ft, fc, xy, mask, hidden, stride):
-        b, _, h, w = ft.shape
-        t = F.normalize(self.proj(coord_channels(ft)), dim=1)
-        c = project(self.proj, fc)
+    def forward(self, t, pre, c, xy, hidden, stride):
+        """One level: template side ``t``, ``pre`` (:meth:`template_side`), the crop's unit
+        projected features ``c`` (batch 1 or B), the coordinates ``xy`` upsampled from the level
+        below and its decoder's ``hidden`` state -> (xy, confidence logit, hidden)."""
+        b, _, h, w = t.shape
         r = self.radius
         d = torch.arange(-r, r + 1, dtype=xy.dtype, device=xy.device) * stride
         dy, dx = torch.meshgrid(d, d, indexing="ij")
@@ -206,13 +272,23 @@ class Refine(nn.Module):
             corr = self._lookup(t, c, grid)
         else:
             sampled = F.grid_sample(
-                c, grid.reshape(b, k * h, w, 2), align_corners=False, padding_mode="zeros"
+                c.expand(b, -1, -1, -1),
+                grid.reshape(b, k * h, w, 2),
+                align_corners=False,
+                padding_mode="zeros",
+            ).view(b, -1, k, h, w)
+            # (in place where no gradient needs the samples)
+            prod = (
+                sampled * t.unsqueeze(2) if sampled.requires_grad else sampled.mul_(t.unsqueeze(2))
             )
-            corr = (sampled.view(b, -1, k, h, w) * t.unsqueeze(2)).sum(1)  # [B x K x H x W]
+            corr = prod.sum(1)  # [B x K x H x W]
         hidden = self.squeeze(
             F.interpolate(hidden, size=(h, w), mode="bilinear", align_corners=False)
         )
-        z = self.context(self.decoder(torch.cat([corr, t, xy / SIZE * 2 - 1, mask, hidden], 1)))
+        first, act = self.decoder[0]
+        x = torch.cat([corr, xy / SIZE * 2 - 1, hidden], 1)
+        x = self.decoder[1:](act(conv_part(first, x, self._channels[1], False) + pre))
+        z = self.context(x)
         out = self.head(z)
         return xy + out[:, :2] * stride, out[:, 2:3], z
 
@@ -236,6 +312,11 @@ class FlowMatchNetModule(nn.Module):
             context(config.context, 64, (2, 4, 8)),
         )
         self.head16 = nn.Conv2d(64, 3, 3, padding=1)
+        # the coarse decoder's input: [correlation (96), template features (d), soft-argmax (2),
+        # cell coordinates (2), mask (1)]
+        self._channels16 = _split(
+            96 + d + 5, [*range(96, 96 + d), 96 + d + 2, 96 + d + 3, 96 + d + 4]
+        )
         ctx8, ctx4 = context(config.context, 32, (2, 4, 8)), context(config.context, 24, (2, 4, 8))
         self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=(64, 32), ctx=ctx8)
         self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=32, widths=(24,), ctx=ctx4)
@@ -252,40 +333,53 @@ class FlowMatchNetModule(nn.Module):
         """Encoder features ``[s4, s8, s16]`` of normalised images (cache these for templates)."""
         return self.encoder(rgb)
 
-    def coarse(self, t16: torch.Tensor, c16: torch.Tensor, mask: torch.Tensor):
-        """Stride-16 level: all-pairs correlation and its decoder -> (xy16, conf16, hidden)."""
-        b, _, h, w = t16.shape
-        t = F.normalize(self.proj16(coord_channels(t16)), dim=1).flatten(2)  # [B x D x HW]
-        c = project(self.proj16, c16).flatten(2)
-        corr = torch.bmm(t.transpose(1, 2), c) * self.temperature  # [B x HWt x HWc]
-        prob = corr.softmax(dim=-1)
-        centres = coord_grid(1, h, w, SIZE / h, t16.device).flatten(2)[0].t()  # [HWc x 2]
-        soft = (prob @ centres).transpose(1, 2).reshape(b, 2, h, w)  # expected crop position
-        corr_img = corr.transpose(1, 2).reshape(b, h * w, h, w)  # channels: crop cells
+    def template_side(self, ft: list[torch.Tensor], mask: torch.Tensor) -> TemplateSide:
+        """What the decoders take from templates alone (encoder features ``ft``, masks
+        ``[B x 1 x 256 x 256]``); cache it with a template."""
+        t4, t8, t16 = ft
+        h, w = t16.shape[-2:]
+        t = project(self.proj16, t16)
         m16 = F.adaptive_avg_pool2d(mask, (h, w))
-        feats = [
-            self.corr_proj(corr_img),
-            t.view(b, -1, h, w),
-            soft / SIZE * 2 - 1,
-            coord_channels(m16)[:, 1:],
+        x = torch.cat([t, coord_channels(m16)[:, 1:], m16], 1)
+        pre16 = conv_part(self.dec16[0][0], x, self._channels16[0], True)
+        scaled = (t.flatten(2) * self.temperature).transpose(1, 2)  # [B x HW x D]
+        return TemplateSide(
+            scaled,
+            pre16,
             m16,
-        ]
-        z = self.dec16(torch.cat(feats, 1))
+            *self.ref8.template_side(t8, mask),
+            *self.ref4.template_side(t4, mask),
+        )
+
+    def crop_side(self, fc: list[torch.Tensor]) -> CropSide:
+        """What the decoders take from crops alone (encoder features ``fc``)."""
+        c = project(self.proj16, fc[2]).flatten(2)  # [B x D x HW]
+        cp = torch.matmul(c, self.corr_proj.weight[:, :, 0, 0].t())  # [B x D x 96]
+        return CropSide(c, cp, project(self.ref8.proj, fc[1]), project(self.ref4.proj, fc[0]))
+
+    def coarse(self, ts: TemplateSide, cs: CropSide):
+        """Stride-16 level: all-pairs correlation and its decoder -> (xy16, conf16, hidden)."""
+        b, _, h, w = ts.pre16.shape
+        corr = torch.matmul(ts.t16, cs.c16)  # [B x HWt x HWc], the temperature in t16
+        prob = corr.softmax(dim=-1)
+        centres = coord_grid(1, h, w, SIZE / h, corr.device).flatten(2)[0].t()  # [HWc x 2]
+        soft = (prob @ centres).transpose(1, 2).reshape(b, 2, h, w)  # expected crop position
+        # the 1x1 projection of the correlation's crop-cell channels, through the crop side:
+        # P(t^T c) = t^T (c P^T)
+        projected = torch.matmul(ts.t16, cs.cp16).transpose(1, 2).reshape(b, -1, h, w)
+        projected = projected + self.corr_proj.bias.view(1, -1, 1, 1)
+        first, act = self.dec16[0]
+        x = torch.cat([projected, soft / SIZE * 2 - 1], 1)
+        z = self.dec16[1:](act(conv_part(first, x, self._channels16[1], False) + ts.pre16))
         out = self.head16(z)
         return soft + out[:, :2] * 16, out[:, 2:3], z
 
-    def refine(
-        self, ft: list[torch.Tensor], fc: list[torch.Tensor], mask: torch.Tensor, xy16, z
-    ) -> list:
+    def refine(self, ts: TemplateSide, cs: CropSide, xy16, z) -> list:
         """Strides 8 and 4 from the coarse estimate -> [(8, xy8, conf8), (4, xy4, conf4)]."""
-        t4, t8, _ = ft
-        c4, c8, _ = fc
         xy8 = F.interpolate(xy16, scale_factor=2, mode="bilinear", align_corners=False)
-        m8 = F.adaptive_avg_pool2d(mask, xy8.shape[-2:])
-        xy8, conf8, z8 = self.ref8(t8, c8, xy8, m8, z, 8)
+        xy8, conf8, z8 = self.ref8(ts.t8, ts.pre8, cs.c8, xy8, z, 8)
         xy4 = F.interpolate(xy8, scale_factor=2, mode="bilinear", align_corners=False)
-        m4 = F.adaptive_avg_pool2d(mask, xy4.shape[-2:])
-        xy4, conf4, _ = self.ref4(t4, c4, xy4, m4, z8, 4)
+        xy4, conf4, _ = self.ref4(ts.t4, ts.pre4, cs.c4, xy4, z8, 4)
         return [(8, xy8, conf8), (4, xy4, conf4)]
 
     def forward_features(
@@ -301,8 +395,9 @@ class FlowMatchNetModule(nn.Module):
         ``full_resolution``, ``"flow" [B x 2 x 256 x 256]`` and ``"conf" [B x 1 x 256 x 256]``
         logits (bilinear from stride 4; inference samples the stride-4 maps at its points).
         """
-        xy16, conf16, z = self.coarse(ft[2], fc[2], mask)
-        levels = [(16, xy16, conf16), *self.refine(ft, fc, mask, xy16, z)]
+        ts, cs = self.template_side(ft, mask), self.crop_side(fc)
+        xy16, conf16, z = self.coarse(ts, cs)
+        levels = [(16, xy16, conf16), *self.refine(ts, cs, xy16, z)]
         if not full_resolution:
             return {"levels": levels}
         _, xy4, conf4 = levels[-1]

@@ -286,16 +286,20 @@ def stratified_subset(template_xy: np.ndarray, count: int) -> np.ndarray:
         return np.arange(n)
     lo = xy.min(0)
     cell = np.sqrt(n / count)  # template pixels are one per pixel: n/cell^2 cells are occupied
-    for _ in range(20):  # boundary cells add to the count: grow the cell until it fits
+    for attempt in range(20):  # boundary cells add to the count: grow the cell until it fits
         key = np.floor((xy - lo) / cell).astype(np.int64)
-        centre = (key + 0.5) * cell + lo
-        dist = ((xy - centre) ** 2).sum(1)
         cell_id = key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1]
-        order = np.lexsort((np.arange(n), dist, cell_id))
-        first = order[np.r_[True, cell_id[order][1:] != cell_id[order][:-1]]]
-        if len(first) <= count:
-            return np.sort(first)
+        occupied = np.zeros(int(cell_id.max()) + 1, bool)
+        occupied[cell_id] = True  # (counted without sorting; the points are chosen once)
+        if occupied.sum() <= count or attempt == 19:
+            break
         cell *= 1.05
+    centre = (key + 0.5) * cell + lo
+    dist = ((xy - centre) ** 2).sum(1)
+    order = np.lexsort((np.arange(n), dist, cell_id))
+    first = order[np.r_[True, cell_id[order][1:] != cell_id[order][:-1]]]
+    if len(first) <= count:
+        return np.sort(first)
     return np.sort(first[np.linspace(0, len(first), count, endpoint=False).astype(int)])
 
 
@@ -375,11 +379,21 @@ def guided_ransac_batch(
     k = iterations
     ha = np.concatenate([a, np.ones((len(sel), m, 1))], -1).transpose(0, 2, 1)  # [V' x 3 x M]
     hb = np.concatenate([b, np.ones((len(sel), m, 1))], -1).transpose(0, 2, 1)
-    # one matrix product per viewpoint for all K hypotheses: F a and F^T b, [V' x K x 3 x M]
+    # one matrix product per viewpoint for all K hypotheses: F a [V' x K x 3 x M] and the two
+    # rows of F^T b the Sampson distance reads, [V' x K x 2 x M]
     fa = (f.reshape(len(sel), 3 * k, 3) @ ha).reshape(len(sel), k, 3, m)
-    ftb = (f.transpose(0, 1, 3, 2).reshape(len(sel), 3 * k, 3) @ hb).reshape(len(sel), k, 3, m)
-    num = (fa * hb[:, None]).sum(2) ** 2
-    den = fa[:, :, 0] ** 2 + fa[:, :, 1] ** 2 + ftb[:, :, 0] ** 2 + ftb[:, :, 1] ** 2
+    ftb = f.transpose(0, 1, 3, 2)[:, :, :2].reshape(len(sel), 2 * k, 3) @ hb
+    ftb = ftb.reshape(len(sel), k, 2, m)
+    # b^T F a, and its denominator, summed in place in the order of the whole-array expression
+    # ((F a) . b with b's third coordinate 1): the same numbers, fewer temporary arrays
+    num = fa[:, :, 0] * b[:, None, :, 0]
+    num += fa[:, :, 1] * b[:, None, :, 1]
+    num += fa[:, :, 2]
+    num **= 2
+    den = fa[:, :, 0] ** 2
+    den += fa[:, :, 1] ** 2
+    den += ftb[:, :, 0] ** 2
+    den += ftb[:, :, 1] ** 2
     inl = (num < threshold**2 * np.maximum(den, 1e-12)) & valid[:, None]  # Sampson < threshold
     counts = inl.sum(-1)
     best = np.argmax(counts, axis=1)

@@ -37,8 +37,8 @@ def descriptors(templates: list) -> np.ndarray:
 
     out = []
     for t in templates:
-        f = t.net.features[2][0]  # [C x h x w]
-        m = F.adaptive_avg_pool2d(t.net.mask, f.shape[-2:])[0, 0]
+        f = t.net.features16[0]  # [C x h x w]
+        m = t.net.side.m16[0, 0]  # the mask's share of each cell
         v = (f * m).sum((1, 2)) / m.sum().clamp_min(1e-6)
         out.append(F.normalize(v, dim=0))
     return torch.stack(out).numpy().astype(np.float64)

@@ -418,8 +418,8 @@ class Verifier:
             if "rival" not in done:
                 best = 0.0
                 for r in self.rivals().get(cat, ()):
-                    with self.times("network"):
-                        found = self.backend.match(self._templates(r), crop)
+                    with self.times("network"):  # (what FSame reads: the head's points)
+                        found = self.backend.match(self._templates(r), crop, head_only=True)
                     best = max([best, *(fsame(None, crop, x, box, self.config) for x in found)])
                 done["rival"] = best
             return done["rival"]

@@ -1,5 +1,6 @@
 """Rigidity estimators: known geometry with injected outliers, degenerate input, planar scenes."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -128,6 +129,49 @@ def test_stratified_subset_spreads_over_the_template():
     counts, _, _ = np.histogram2d(xy[idx, 0], xy[idx, 1], bins=(4, 2))
     assert counts.min() > 0.6 * counts.mean()  # no region left out
     assert np.array_equal(stratified_subset(xy[:100], 256), np.arange(100))
+
+
+def _nearest_per_cell(xy: np.ndarray, count: int) -> np.ndarray:
+    """The stratified subset by its definition: grow a square grid's cell by 5 % (at most 20
+    times) until at most ``count`` cells hold points; keep each cell's point nearest its centre
+    (ties: the lower index); more cells than ``count`` after 20 tries: every k-th of them."""
+    lo, cell = xy.min(0), np.sqrt(len(xy) / count)
+    for attempt in range(20):
+        key = np.floor((xy - lo) / cell).astype(int)
+        best: dict = {}
+        for i, (k, p) in enumerate(zip(map(tuple, key), xy, strict=True)):
+            d = float((((np.array(k) + 0.5) * cell + lo - p) ** 2).sum())
+            if k not in best or d < best[k][0]:
+                best[k] = (d, i)
+        chosen = np.array(sorted(i for _, i in best.values()))
+        if len(chosen) <= count or attempt == 19:
+            break
+        cell *= 1.05
+    if len(chosen) > count:
+        order = np.array([i for _, (_, i) in sorted(best.items())])
+        return np.sort(order[np.linspace(0, len(order), count, endpoint=False).astype(int)])
+    return chosen
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_stratified_subset_is_the_nearest_point_of_each_cell(seed):
+    rng = np.random.default_rng(seed)
+    mask = np.zeros((60, 90), np.uint8)
+    cv2.ellipse(
+        mask,
+        (45, 30),
+        (int(rng.integers(10, 44)), int(rng.integers(8, 29))),
+        float(rng.uniform(0, 180)),
+        0,
+        360,
+        1,
+        -1,
+    )
+    mask[rng.random(mask.shape) < 0.2 * seed] = 0  # holes
+    ys, xs = np.nonzero(mask)
+    xy = np.c_[xs + 0.5, ys + 0.5]
+    for count in (8, 64, 256):
+        assert np.array_equal(stratified_subset(xy, count), _nearest_per_cell(xy, count))
 
 
 def test_paper_batch_is_the_single_viewpoint_test_and_independent_of_the_batch():

@@ -254,3 +254,38 @@ def test_the_verdict_of_one_detection_is_its_verdict_among_all(world, all_scores
             assert json.dumps(got.scores) == json.dumps(want.scores)
     with pytest.raises(Exception, match="no detection 6"):
         v.verdict(scene, boxes, 6)
+
+
+def test_parallel_verify_prepares_each_template_once_with_the_same_numbers(world):
+    """``verify_detections`` with 2 processes: the templates are prepared in shares, kept by the
+    parent and inherited by the verifying processes; the scores are those of one process at one
+    thread, to the last bit."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from flowverify.verify.batch import verify_detections
+
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    first = dets[:3]
+    again = [{**d, "image_id": "t", "id": 100 + i} for i, d in enumerate(first)]  # the same scene
+    both = Detections.from_records(first + again)
+    paths = {first[0]["image_id"]: root / "scene.png", "t": root / "scene.png"}
+
+    def verifier():
+        cfg = VerifyConfig(refine_top_k=2)
+        return Verifier(objects, "flowmatchnet", cfg, weights="flowmatchnet-s2c", all_scores=True)
+
+    parallel = verifier()
+    assert parallel.to_prepare(both.category_ids) == sorted(objects)  # FRival: every object
+    got, skipped = verify_detections(parallel, both, paths, jobs=2, progress=False)
+    assert not skipped and parallel.to_prepare(both.category_ids) == []  # kept by the parent
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1, "blas"):
+            want, _ = verify_detections(verifier(), both, paths, jobs=1, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert [v.scores for v in got] == [v.scores for v in want]
+    assert [v.passed for v in got] == [v.passed for v in want]

@@ -21,6 +21,25 @@ from flowverify.verify.verifier import Verdict, Verifier
 _STATE: dict = {}
 
 
+def _prepare(category_ids: list[int]) -> dict:
+    return _STATE["verifier"].prepared(category_ids)
+
+
+def _prepare_shared(verifier: Verifier, dets: Detections, jobs: int) -> None:
+    """Prepare the run's templates in ``jobs`` processes, each a share, and keep them in
+    ``verifier``: the verifying processes, forked after, start with every template prepared
+    once, instead of each preparing all of them (FRival's rivals are chosen from every enrolled
+    object). Each template is prepared in a one-thread process, as it would be in the verifying
+    processes: the same numbers."""
+    todo = verifier.to_prepare(set(dets.category_ids.tolist()))
+    shares = [todo[i::jobs] for i in range(jobs) if todo[i::jobs]]
+    if len(shares) < 2:
+        return
+    with mp.get_context("fork").Pool(len(shares)) as pool:
+        for prepared in pool.map(_prepare, shares, chunksize=1):
+            verifier.adopt(prepared)
+
+
 def _verify_image(job: tuple) -> tuple:
     image_id, path, indices = job
     verifier: Verifier = _STATE["verifier"]
@@ -55,9 +74,11 @@ def verify_detections(
             threads = torch.get_num_threads()
             torch.set_num_threads(1)
             try:  # one thread per process, torch's and NumPy's BLAS (the workers inherit it)
-                with threadpool_limits(1, "blas"), mp.get_context("fork").Pool(jobs) as pool:
-                    results = pool.imap(_verify_image, work, chunksize=1)
-                    outputs = _collect(results, len(work), progress, t0)
+                with threadpool_limits(1, "blas"):
+                    _prepare_shared(verifier, dets, jobs)
+                    with mp.get_context("fork").Pool(jobs) as pool:
+                        results = pool.imap(_verify_image, work, chunksize=1)
+                        outputs = _collect(results, len(work), progress, t0)
             finally:
                 torch.set_num_threads(threads)
         else:

@@ -302,11 +302,30 @@ class Verifier:
     def prepare(self, category_ids) -> None:
         """Compute and cache the templates of these objects now (otherwise on first use), and
         FRival's rivals when it is scored (from every enrolled object's templates)."""
-        for cat in category_ids:
-            if cat in self.objects:
-                self._templates(int(cat))
-        if "FRival" in self.tests and (self.all_scores or "FRival" in self.thresholds):
+        for cat in self.to_prepare(category_ids):
+            self._templates(cat)
+        if self._scores_rivals():
             self.rivals()
+
+    def _scores_rivals(self) -> bool:
+        return "FRival" in self.tests and (self.all_scores or "FRival" in self.thresholds)
+
+    def to_prepare(self, category_ids) -> list[int]:
+        """The enrolled objects whose templates verifying detections of ``category_ids``
+        prepares and that are not prepared yet: those objects, and every enrolled object when
+        FRival is scored (its rivals are chosen from all of them)."""
+        wanted = set(self.objects) if self._scores_rivals() else set(map(int, category_ids))
+        return sorted(c for c in wanted & set(self.objects) if c not in self._cache)
+
+    def prepared(self, category_ids) -> dict[int, list]:
+        """``{object: its prepared templates}`` (prepared now where they are not yet), to hand
+        to another verifier of the same objects and matcher (:meth:`adopt`)."""
+        return {int(c): self._templates(int(c)) for c in category_ids}
+
+    def adopt(self, prepared: dict[int, list]) -> None:
+        """Take templates :meth:`prepared` by a verifier of the same objects and matcher (e.g.
+        in worker processes, each a share: ``flowverify.verify.batch``)."""
+        self._cache.update({c: t for c, t in prepared.items() if c in self.objects})
 
     def rivals(self) -> dict[int, tuple[int, ...]]:
         """``{object: its rivals}``, the enrolled objects most like it (:mod:`rivals`)."""

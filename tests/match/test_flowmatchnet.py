@@ -206,8 +206,9 @@ def _whole_coarse(module, t16, c16, mask):
         fm.coord_channels(m16)[:, 1:],
         m16,
     ]
-    out = module.dec16(torch.cat(x, 1))
-    return soft + module.head16(out)[:, :2] * 16, module.head16(out)[:, 2:3], out
+    z = module.dec16(torch.cat(x, 1))
+    out = module.head16(z)
+    return soft + out[:, :2] * 16, out[:, 2:3], z
 
 
 def test_template_and_crop_sides_give_the_whole_network(net):

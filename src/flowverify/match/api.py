@@ -54,14 +54,10 @@ class PreparedTemplate:
     side: TemplateSide  # batch 1 (FlowMatchNetModule.template_side)
     features16: torch.Tensor  # [1 x C x 16 x 16] (FRival's rival choice reads them)
     template_xy: np.ndarray  # [N x 2] original pixel centres
-    net_xy: torch.Tensor  # [N x 2] the same points in the 256-px network frame
+    grid: torch.Tensor  # [1 x 1 x N x 2] the same points in grid_sample's normalised frame
     sample: np.ndarray  # [n] indices of the points that carry feature products (HEAD_POINTS)
+    head_grid: torch.Tensor  # [1 x 1 x n x 2] those points' part of ``grid``
     sample_features: list[torch.Tensor]  # the template side of those products, per level
-
-    @property
-    def grid(self) -> torch.Tensor:
-        """The points in grid_sample's normalised frame, ``[1 x 1 x N x 2]``."""
-        return (self.net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
 
 
 def _square_transform(h: int, w: int) -> tuple[float, float, float]:
@@ -80,10 +76,10 @@ def _to_network(
     )
 
 
-def _template_point_features(features: list, grid: torch.Tensor, sample) -> list:
+def _template_point_features(features: list, tg: torch.Tensor) -> list:
     """The template side of ``extras["point_features"]``: its encoder features at the sampled
-    points, unit length per level (``[C x n]`` each; computed once, at enrolment)."""
-    tg = grid[:, :, torch.from_numpy(sample)]
+    points (``tg``, their grid), unit length per level (``[C x n]`` each; computed once, at
+    enrolment)."""
     return [
         F.normalize(
             F.grid_sample(t, tg, align_corners=False, padding_mode="border")[0, :, 0], dim=0
@@ -174,15 +170,18 @@ class FlowMatchNet:
         m = _to_network(mask.astype(np.uint8) * 255, s, ox, oy, cv2.INTER_LINEAR) > 127
         ys, xs = np.nonzero(mask)
         template_xy = np.stack([xs + 0.5, ys + 0.5], axis=1).astype(np.float32)
-        net_xy = torch.from_numpy(template_xy * s + np.array([ox, oy], dtype=np.float32))
         with torch.inference_mode():
             feats = self.module.encode(normalise(torch.from_numpy(t).permute(2, 0, 1)[None]))
             mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
             side = self.module.template_side(feats, mask_t)
         sample = np.unique(np.linspace(0, len(template_xy) - 1, HEAD_POINTS).round().astype(int))
+        net_xy = torch.from_numpy(template_xy * s + np.array([ox, oy], dtype=np.float32))
         grid = (net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
-        sample_features = _template_point_features(feats, grid, sample)
-        return PreparedTemplate(side, feats[2], template_xy, net_xy, sample, sample_features)
+        head_grid = grid[:, :, torch.from_numpy(sample)]
+        sample_features = _template_point_features(feats, head_grid)
+        return PreparedTemplate(
+            side, feats[2], template_xy, grid, sample, head_grid, sample_features
+        )
 
     def match_prepared(
         self,
@@ -237,9 +236,7 @@ class FlowMatchNet:
                 for j, i in enumerate(chosen):
                     maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
             # the template points read: all, or those that carry feature products
-            grids = [
-                t.grid[:, :, torch.from_numpy(t.sample)] if head_only else t.grid for t in templates
-            ]
+            grids = [t.head_grid if head_only else t.grid for t in templates]
             heads = [np.arange(len(t.sample)) if head_only else t.sample for t in templates]
             xy, conf = [None] * v, [None] * v
             for stride in {m[0] for m in maps.values()}:  # each level's maps in one call

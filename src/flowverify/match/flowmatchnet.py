@@ -89,7 +89,8 @@ def conv_part(conv: nn.Conv2d, x: torch.Tensor, channels: list[int], bias: bool)
 
 def _split(total: int, template: list[int]) -> tuple[list[int], list[int]]:
     """A decoder input's channels: (the template's, the others) in input order."""
-    return template, [c for c in range(total) if c not in set(template)]
+    own = set(template)
+    return template, [c for c in range(total) if c not in own]
 
 
 @dataclass

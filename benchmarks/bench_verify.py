@@ -47,8 +47,8 @@ def worker(args) -> dict:
     from flowverify.formats.coco import Detections
     from flowverify.formats.templates import load_templates
     from flowverify.io import read_image
-    from flowverify.verify.decide import StageTimes
-    from flowverify.verify.registry import TESTS
+    from flowverify.verify.checks import all_checks
+    from flowverify.verify.context import StageTimes
     from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
     torch.set_num_threads(args.worker)
@@ -112,7 +112,7 @@ def worker(args) -> dict:
         "runs": runs,
         "passed": passed,
         "enrol_s_per_object": enrol / max(len(objects), 1),
-        "stages": ["crop", "network", *TESTS],
+        "stages": ["crop", "network", *all_checks()],
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 

@@ -13,7 +13,7 @@ the rule that accepts the most right detections: the ceiling of what the out-of-
 ``--detector-score`` adds the detector's own score to the grid (out of the rule, or above its
 50th, 70th, 85th or 95th percentile on the split): whether the detector's confidence and the
 tests together reach a precision that the tests alone do not. Every rule keeps one instance per
-image (:func:`flowverify.verify.rerank.one_per_image`, as the shipped default), unless
+image (:func:`flowverify.rule.one_per_image`, as the shipped default), unless
 ``--every-instance``.
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 from flowverify.evaluate.search import accepted
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.formats.scores import ScoreTable
-from flowverify.verify.rerank import Criterion
+from flowverify.rule import Criterion
 from tune_transfer_val import _problem
 
 GRIDS = {

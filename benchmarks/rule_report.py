@@ -24,7 +24,7 @@ from pathlib import Path
 
 from flowverify.evaluate.search import accepted, evaluate_criteria
 from flowverify.experiments.config import ExperimentConfig
-from flowverify.verify.rerank import Criterion, rerank_scores
+from flowverify.rule import Criterion, rerank_scores
 from flowverify.verify.verifier import VerifyConfig
 from tune_transfer_val import _problem
 

@@ -24,7 +24,7 @@ from flowverify.evaluate.auroc import auroc
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
-from flowverify.verify.flow_tests import frigid_batch
+from flowverify.verify.checks import ViewInputs, check
 from flowverify.verify.rigidity import METHODS
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
@@ -50,7 +50,8 @@ def run(
 
         def match_and_guided(prepared, crop):
             ms = match(prepared, crop)
-            rig = frigid_batch([None] * len(ms), crop, ms, None, other)
+            views = [ViewInputs(None, crop, None, other, m) for m in ms]
+            rig = check("FRigid").many(views)
             calls.append([s for s, _ in rig])
             return ms
 

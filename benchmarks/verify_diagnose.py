@@ -26,8 +26,8 @@ from flowverify.evaluate.auroc import auroc
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
 from flowverify.verify.appearance import feature_score, texture_score
+from flowverify.verify.checks import ViewInputs, all_checks
 from flowverify.verify.crop import CropError, square_crop
-from flowverify.verify.registry import PAPER_FLOW, TESTS
 from flowverify.verify.rigidity import rigidity
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
@@ -36,8 +36,10 @@ PAPER = VerifyConfig()
 
 def viewpoint_scores(obj, i, crop, frame, m) -> dict[str, float]:
     s = {}
-    for t in PAPER_FLOW:
-        r = TESTS[t].score(obj.images[i], crop, m, frame.box_in_crop, PAPER)
+    for t, c in all_checks().items():
+        if not c.paper or "dense" not in c.needs:  # the paper's flow tests
+            continue
+        r = c.score(ViewInputs(obj.images[i], crop, frame.box_in_crop, PAPER, m))
         s[t] = r[0] if isinstance(r, tuple) else r
     scale = crop.shape[0] / 256
     for tol in (1.0, 8.0):

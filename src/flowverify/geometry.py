@@ -88,3 +88,30 @@ def nms(boxes_xyxy: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
         overlap = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
         order = rest[overlap <= iou]
     return np.asarray(keep, dtype=int)
+
+
+def stratified_subset(template_xy: np.ndarray, count: int) -> np.ndarray:
+    """Sorted indices of at most ``count`` points spread evenly over ``template_xy [N x 2]``:
+    the point nearest each cell centre of a square grid sized so about ``count`` cells are
+    occupied (all points when there are no more than ``count``). Deterministic."""
+    xy = np.asarray(template_xy, dtype=np.float64).reshape(-1, 2)
+    n = len(xy)
+    if n <= count:
+        return np.arange(n)
+    lo = xy.min(0)
+    cell = np.sqrt(n / count)  # template pixels are one per pixel: n/cell^2 cells are occupied
+    for attempt in range(20):  # boundary cells add to the count: grow the cell until it fits
+        key = np.floor((xy - lo) / cell).astype(np.int64)
+        cell_id = key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1]
+        occupied = np.zeros(int(cell_id.max()) + 1, bool)
+        occupied[cell_id] = True  # (counted without sorting; the points are chosen once)
+        if occupied.sum() <= count or attempt == 19:
+            break
+        cell *= 1.05
+    centre = (key + 0.5) * cell + lo
+    dist = ((xy - centre) ** 2).sum(1)
+    order = np.lexsort((np.arange(n), dist, cell_id))
+    first = order[np.r_[True, cell_id[order][1:] != cell_id[order][:-1]]]
+    if len(first) <= count:
+        return np.sort(first)
+    return np.sort(first[np.linspace(0, len(first), count, endpoint=False).astype(int)])

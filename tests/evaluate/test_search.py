@@ -14,8 +14,8 @@ from flowverify.evaluate.search import (
 )
 from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
+from flowverify.rule import rerank_scores
 from flowverify.verify import Criterion
-from flowverify.verify.rerank import rerank_scores
 
 from cocogen import random_world
 
@@ -93,7 +93,7 @@ def test_bad_objective(text):
 
 
 def test_one_instance_per_image_in_accepted_and_evaluation(world):
-    from flowverify.verify.rerank import one_per_image
+    from flowverify.rule import one_per_image
 
     evaluator, tables = world
     d = evaluator.dets

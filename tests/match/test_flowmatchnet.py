@@ -265,4 +265,3 @@ def test_head_only_matches_are_the_full_matches_at_the_head_points():
         assert np.array_equal(a.confidence[s], b.confidence)
         for key in ("point_features", "head_inputs", "same"):
             assert np.array_equal(a.extras[key], b.extras[key])
-        assert "rigid_subset" not in b.extras

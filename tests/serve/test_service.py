@@ -68,7 +68,7 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
     import torch
 
     from flowverify.io import read_image
-    from flowverify.verify.rerank import rerank_scores
+    from flowverify.rule import rerank_scores
 
     detector, verifier = local
     image = read_image(world / "scene_0.png")

@@ -109,7 +109,7 @@ def test_shifted_box_counts_as_wrong():
 
 def test_shipped_default_and_paper_configs(tmp_path):
     from flowverify.errors import InputError
-    from flowverify.verify.registry import TESTS
+    from flowverify.verify.checks import all_checks
     from flowverify.verify.verifier import Verifier, VerifyConfig
 
     paper = VerifyConfig.named("paper")
@@ -124,7 +124,7 @@ def test_shipped_default_and_paper_configs(tmp_path):
     shipped = VerifyConfig.named(None)
     assert shipped == VerifyConfig.named("default") == VerifyConfig.shipped()
     assert shipped.weights == "flowmatchnet-s2c"
-    assert set(shipped.thresholds) <= set(TESTS)
+    assert set(shipped.thresholds) <= set(all_checks())
     # a user's file overrides the shipped settings, test by test
     f = tmp_path / "mine.json"
     f.write_text('{"thresholds": {"FColor": 0.7}}')
@@ -159,7 +159,8 @@ def test_texture_score_does_not_depend_on_where_the_object_lies_in_the_template(
 
 
 def test_texture_batch_and_spread_equal_the_plain_computation():
-    from flowverify.verify.appearance import _spread, ftex_batch
+    from flowverify.verify.appearance import _spread
+    from flowverify.verify.checks import ViewInputs, check
     from flowverify.verify.verifier import VerifyConfig
 
     rng = np.random.default_rng(4)
@@ -176,6 +177,7 @@ def test_texture_batch_and_spread_equal_the_plain_computation():
             self.template_xy, self.crop_xy = t, c
 
     flows = [grid * 0.7, grid * 0.9 - 5, (grid + rng.normal(0, 3, grid.shape)).astype(np.float32)]
-    got = ftex_batch([img] * 3, crop, [M(grid, f) for f in flows], None, VerifyConfig())
+    views = [ViewInputs(img, crop, None, VerifyConfig(), M(grid, f)) for f in flows]
+    got = check("FTex").many(views)
     assert got == [texture_score(img, crop, grid, f) for f in flows]
     assert len(set(got)) == 3

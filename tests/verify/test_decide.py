@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flowverify.verify.decide import Check, decide
+from flowverify.rule import Check, decide
 
 
 def _checks(table: np.ndarray, calls: list, thresholds=(0.5, 0.5, 0.5)):

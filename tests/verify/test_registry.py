@@ -1,18 +1,23 @@
-"""The registry: every matcher's tests are registered, thresholds resolve by test name."""
+"""The registries: every matcher feeds registered checks, thresholds resolve by check name, every
+matcher is a Matcher."""
 
 import pytest
 
 from flowverify.errors import InputError
-from flowverify.verify.registry import MATCHERS, TESTS, matcher_spec, verifier_tests
+from flowverify.verify.checks import ViewInputs, all_checks, check, paper_checks
+from flowverify.verify.registry import MATCHERS, matcher_spec, verifier_tests
 from flowverify.verify.verifier import VerifyConfig
 
 
 def test_every_matcher_feeds_registered_tests_with_a_score_function():
     for spec in MATCHERS.values():
-        assert spec.tests and all(TESTS[t].score is not None for t in spec.tests)
+        assert all(callable(all_checks()[t].score) for t in spec.checks())
     paper = ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
+    assert paper_checks() == (*paper, "SMatches", "SPrecision")
     assert verifier_tests("flowmatchnet") == (*paper, "FFeat", "FTex", "FSame", "FRival")
     assert verifier_tests("sift") == ("SimObj", "SMatches", "SPrecision")
+    # without a verification head, the checks that need one are not fed
+    assert verifier_tests("flowmatchnet", has_head=False) == (*paper, "FFeat", "FTex")
 
 
 def test_paper_defaults_and_overrides_by_test_name():
@@ -50,7 +55,6 @@ def test_frigid_uses_the_configured_ransac():
     import numpy as np
 
     from flowverify.match.matches import Matches
-    from flowverify.verify.flow_tests import frigid_batch
 
     assert VerifyConfig().rigidity_sample == "paper"  # the paper's RANSAC unless asked
     rng = np.random.default_rng(0)
@@ -63,9 +67,10 @@ def test_frigid_uses_the_configured_ransac():
     out = {}
     for sample in ("paper", "guided"):
         config = VerifyConfig(rigidity_sample=sample)
-        score, _ = TESTS["FRigid"].score(None, crop, m, (0, 0, 256, 256), config)
+        view = ViewInputs(None, crop, (0, 0, 256, 256), config, m)
+        score, _ = check("FRigid").score(view)
         assert abs(score - 0.7) < 0.05
         out[sample] = score
         # batched or alone: the same score
-        assert frigid_batch([None] * 2, crop, [m, m], (0, 0, 256, 256), config)[1][0] == score
+        assert check("FRigid").many([view, view])[1][0] == score
     assert out["paper"] != out["guided"]  # different subsets: the option is used

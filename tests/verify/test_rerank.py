@@ -60,7 +60,7 @@ def test_rerank_records_keep_everything():
 
 
 def test_one_per_image_keeps_each_objects_best_passing_detection():
-    from flowverify.verify.rerank import one_per_image
+    from flowverify.rule import one_per_image
 
     images = ["a", "a", "a", "a", "b", "a"]
     cats = np.array([1, 1, 2, 1, 1, 1])

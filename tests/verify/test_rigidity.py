@@ -4,12 +4,12 @@ import cv2
 import numpy as np
 import pytest
 
+from flowverify.geometry import stratified_subset
 from flowverify.verify.rigidity import (
     METHODS,
     guided_ransac_batch,
     paper_ransac_batch,
     rigidity,
-    stratified_subset,
 )
 
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from flowverify.match.matches import Matches
-from flowverify.verify.rivals import choose_rivals, frival, rival_score
+from flowverify.verify.checks import ViewInputs, check
+from flowverify.verify.rivals import choose_rivals, rival_score
 
 
 def test_rivals_are_the_most_similar_other_objects():
@@ -28,10 +29,12 @@ def test_rival_score_is_the_margin_over_the_best_rival():
     assert rival_score(0.9, 0.3) == pytest.approx(0.8)
     assert rival_score(0.2, 0.9) == pytest.approx(0.15)
     m = Matches(np.zeros((3, 2)), np.zeros((3, 2)), None, 4, {"same": np.array([0.6, 0.8, 1.0])})
-    with pytest.raises(ValueError, match="rivals"):
-        frival(None, None, m, None, None)
-    m.extras["rival_same"] = 0.4
-    assert frival(None, None, m, None, None) == pytest.approx(0.7)
+    rival = Matches(np.zeros((2, 2)), np.zeros((2, 2)), None, 4, {"same": np.array([0.3, 0.5])})
+    view = ViewInputs(None, None, None, None, m, rivals=lambda: [[rival]])
+    assert check("FRival").score(view) == pytest.approx(0.7)  # R = 0.4, own FSame 0.8
+    assert check("FRival").many([view, view]) == [pytest.approx(0.7)] * 2
+    alone = ViewInputs(None, None, None, None, m, rivals=lambda: [])  # no rival: R = 0
+    assert check("FRival").score(alone) == pytest.approx(0.9)
 
 
 def _photo(name, size=160):

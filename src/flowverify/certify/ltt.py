@@ -25,7 +25,7 @@ import numpy as np
 from flowverify.certify.bounds import PVALUES
 from flowverify.certify.rule import AcceptanceFamily
 from flowverify.errors import InputError
-from flowverify.verify.rerank import rerank_scores
+from flowverify.rule import rerank_scores
 
 
 @dataclass

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowverify.errors import InputError
-from flowverify.verify.rerank import rerank_scores
+from flowverify.rule import rerank_scores
 
 # 101 cuts evenly spaced in logit between sigmoid(10) = 0.99995 and sigmoid(-10): fixed before
 # any data is seen, and fine near 0 and 1 where saturated detectors (TDID: median score 0.27,

@@ -19,7 +19,7 @@ from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalConfig
 from flowverify.formats.coco import Detections, GroundTruth
 from flowverify.formats.scores import ScoreTable
-from flowverify.verify.rerank import Criterion, passes, rerank_scores
+from flowverify.rule import Criterion, passes, rerank_scores
 
 
 @dataclass

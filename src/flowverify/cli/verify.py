@@ -58,9 +58,9 @@ def cmd_rerank(args) -> int:
 
 def _result_names() -> set[str]:
     """What ``verify --out-dir`` writes (and so may replace): verdicts, config, score files."""
-    from flowverify.verify.registry import TESTS
+    from flowverify.verify.checks import all_checks
 
-    return {"verified.json", "config.json", *(f"{t}.json" for t in TESTS)}
+    return {"verified.json", "config.json", *(f"{t}.json" for t in all_checks())}
 
 
 def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, outputs=None):

@@ -20,7 +20,7 @@ from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalResult
 from flowverify.formats.scores import ScoreTable
 from flowverify.formats.tables import csv_text
-from flowverify.verify.rerank import (
+from flowverify.rule import (
     Criterion,
     common_viewpoints,
     one_per_image,

@@ -7,6 +7,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from flowverify.bench.family import FAMILIES
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
+from flowverify.verify.checks import all_checks
 
 PRESETS = ("tiny", "small", "full")
 
@@ -19,7 +20,9 @@ class ExperimentConfig:
     measured on the same detections). ``flow_weights``: FlowMatchNet weights per family; one set
     for both, ``flowmatchnet-s2c`` (the best flow on real photos, and the weights the FSame head
     and the shipped thresholds belong to). ``grids``: the threshold grid of each test for
-    ``tune`` on val (objective mAP); FlowVerify+ searches them by coordinate ascent.
+    ``tune`` on val (objective mAP); each check declares its own (:mod:`flowverify.verify.checks`)
+    and a settings file's grids replace those of the tests it names. FlowVerify+ searches them by
+    coordinate ascent.
     """
 
     preset: str = "small"
@@ -34,21 +37,7 @@ class ExperimentConfig:
     viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
     timing_detections: int = 24
     jobs: int = 2
-    grids: dict = field(
-        default_factory=lambda: {
-            "SimObj": (0.0, 0.25, 0.5),
-            "FColor": (0.0, 0.2, 0.4, 0.6, 0.8),
-            "FRigid": (0.0, 0.2, 0.4, 0.5, 0.6, 0.7),
-            "FPrec": (0.0, 0.2, 0.4, 0.6, 0.8),
-            "FRec": (0.0, 0.1, 0.2, 0.3, 0.5),
-            "FFeat": (0.6, 0.65, 0.7, 0.75, 0.8, 0.85),
-            "FTex": (0.55, 0.6, 0.65, 0.7, 0.75, 0.8),
-            "FSame": (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
-            "FRival": (0.45, 0.5, 0.55, 0.6),
-            "SMatches": tuple(round(0.05 * i, 2) for i in range(11)),
-            "SPrecision": tuple(round(0.1 * i, 1) for i in range(11)),
-        }
-    )
+    grids: dict = field(default_factory=lambda: {n: c.grid for n, c in all_checks().items()})
     panels: int = 4
     xfeat: bool = True  # add XFeatVerify when the optional extra is installed
 
@@ -59,7 +48,6 @@ class ExperimentConfig:
         """Refuse settings of the wrong type or out of range, naming ``path`` (the settings
         file) when given."""
         from flowverify.formats.schema import bool_value, int_value, real_value, str_value
-        from flowverify.verify.registry import TESTS
 
         if not isinstance(self.preset, str) or self.preset not in PRESETS:
             raise InputError(f"unknown preset {self.preset!r:.40}: {PRESETS}", path)
@@ -89,9 +77,9 @@ class ExperimentConfig:
         if not isinstance(self.grids, dict):
             raise InputError("'grids' must be an object {test: [thresholds]}", path)
         for test, grid in self.grids.items():
-            if test not in TESTS:
+            if test not in all_checks():
                 raise InputError(
-                    f"unknown test {test!r:.40} in 'grids'; known: {list(TESTS)}", path
+                    f"unknown test {test!r:.40} in 'grids'; known: {list(all_checks())}", path
                 )
             if not isinstance(grid, list | tuple) or not grid:
                 raise InputError(f"'grids.{test}' must be a non-empty list of thresholds", path)
@@ -123,6 +111,8 @@ class ExperimentConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise InputError(f"unknown settings {unknown}; known: {sorted(known)}", path)
+        if isinstance(data.get("grids"), dict):  # over the checks' own grids
+            data["grids"] = {**cls().grids, **data["grids"]}
         for key in ("families", "viewpoints"):
             if key in data:
                 if not isinstance(data[key], list):

@@ -7,6 +7,8 @@ from pathlib import Path
 from flowverify.experiments.results import ExperimentResult, FamilyResult, Transfer
 from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.tables import markdown_table
+from flowverify.verify.checks import paper_checks
+from flowverify.verify.registry import verifier_tests
 
 
 def table1(fam: FamilyResult) -> str:
@@ -19,9 +21,10 @@ def table1(fam: FamilyResult) -> str:
 
 def _family(name: str, fam: FamilyResult, config: dict) -> str:
     out = [f"## {name}\n", f"Benchmark `{fam.bench}`, test split; thresholds tuned on val.\n"]
+    beyond = ", ".join(t for t in verifier_tests("flowmatchnet") if t not in paper_checks())
     out.append(
         "### Table 1: base detector, SIFTVerify, XFeatVerify, FlowVerify (the paper's five "
-        "tests), FlowVerify+ (with FFeat, FTex, FSame, FRival; one instance per image)\n"
+        f"tests), FlowVerify+ (with {beyond}; one instance per image)\n"
     )
     out.append(table1(fam))
     thr = "; ".join(

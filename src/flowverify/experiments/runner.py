@@ -45,8 +45,9 @@ from flowverify.experiments.results import (
     ViewpointRow,
 )
 from flowverify.formats.atomic import write_json_atomic
-from flowverify.verify.registry import MATCHERS, PAPER_FLOW
-from flowverify.verify.rerank import Criterion
+from flowverify.rule import Criterion
+from flowverify.verify.checks import paper_checks
+from flowverify.verify.registry import MATCHERS
 from flowverify.verify.verifier import viewpoint_subset
 
 VERIFIERS = ("sift", "xfeat", "flowmatchnet")  # the report's order
@@ -109,7 +110,7 @@ def run_family(
     for label in methods(config):
         tables = val.verified[label].tables
         # the FlowVerify row is the paper's rule: its five tests
-        names = [n for n in tables if label != "FlowVerify" or n in ("SimObj", *PAPER_FLOW)]
+        names = [n for n in tables if label != "FlowVerify" or n in paper_checks()]
         print(f"tune {family} {label}: {np.prod([len(config.grids[n]) for n in names])} settings")
         best = grid_search(
             ev_val,
@@ -263,11 +264,11 @@ def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> l
     FlowVerify's own rule (the paper's tests, thresholds tuned on val) in verdict mode, what
     ``verify --config`` with that rule costs; score mode would also time FlowVerify+'s tests
     and FRival's rival passes."""
-    from flowverify.verify.registry import PAPER_FLOW
     from flowverify.verify.verifier import VerifyConfig
 
     rule = thresholds["FlowVerify"]
-    paper = {t: rule.get(t) for t in ("SimObj", *PAPER_FLOW)}  # a test outside the rule: None
+    # the paper's tests (a test outside the rule: None)
+    paper = {t: rule.get(t) for t in verifier.tests if t in paper_checks()}
     timed = VerifyConfig.from_dict({"thresholds": paper}, verifier.config)
     verifier = verifier.variant(timed, all_scores=False)
     tables = test.verified["FlowVerify"].tables

@@ -102,11 +102,12 @@ def verify_split(
 ) -> Verified:
     """Verify every detection with one matcher (score files reused when fresh)."""
     from flowverify.match.head import head_for
-    from flowverify.verify.registry import HEAD_TESTS, SCORE_REVISION, verifier_tests
+    from flowverify.verify.checks import SCORE_REVISION
+    from flowverify.verify.registry import verifier_tests
 
     weights = _weights(config, family, matcher)
     has_head = weights is not None and head_for(weights) is not None
-    tests = tuple(t for t in verifier_tests(matcher) if t not in HEAD_TESTS or has_head)
+    tests = verifier_tests(matcher, has_head)
     stamp = {
         "tests": list(tests),
         "matcher": matcher,

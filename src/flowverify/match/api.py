@@ -279,25 +279,24 @@ class FlowMatchNet:
 
 @dataclass
 class FlowTemplate:
-    """What :class:`FlowMatcher` caches of a template viewpoint: the network's preparation,
-    the template's colours at the points that feed the verification head, the template's RGB
-    at every template point (what FColor compares) and the guided FRigid's stratified points
-    (:func:`flowverify.verify.rigidity.stratified_subset`)."""
+    """What :class:`FlowMatcher` caches of a template viewpoint: the network's preparation and
+    the template's colours at the points that feed the verification head."""
 
     net: PreparedTemplate
     colours: np.ndarray  # [n x 3] (flowverify.match.head.template_colours)
-    rigid_subset: np.ndarray  # [N] bool over the template points
-    template_rgb: np.ndarray  # [N x 3] uint8: the template's pixels at template_xy
+
+    @property
+    def template_xy(self) -> np.ndarray:
+        """``[N x 2]`` float32: the template points every match maps (pixel centres)."""
+        return self.net.template_xy
 
 
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
     :meth:`FlowMatchNet.match_prepared`). Every :class:`Matches` carries ``extras``
-    ``point_features``, ``sample``, ``head_inputs``, ``rigid_subset`` (the points the guided
-    FRigid uses, chosen at enrolment), ``template_rgb`` (the template's pixels at
-    ``template_xy``, read at enrolment) and, when the weights have a verification head
-    (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on the
-    template's object."""
+    ``point_features``, ``sample``, ``head_inputs`` and, when the weights have a verification
+    head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on
+    the template's object."""
 
     def __init__(self, net: FlowMatchNet, refine_top_k: int | None = None):
         from flowverify.match.head import head_for
@@ -307,22 +306,16 @@ class FlowMatcher:
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
         from flowverify.match.head import template_colours
-        from flowverify.verify.rigidity import GUIDED_POINTS, stratified_subset
 
         p = self.net.prepare_template(template, mask)
         rgb, _ = as_rgb(template, "template")
-        subset = np.zeros(len(p.template_xy), bool)
-        subset[stratified_subset(p.template_xy, GUIDED_POINTS)] = True
-        cols, rows = (p.template_xy - 0.5).astype(int).T  # pixel centres: exact pixels
-        return FlowTemplate(
-            p, template_colours(rgb, p.template_xy, p.sample), subset, rgb[rows, cols]
-        )
+        return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample))
 
     def match(
         self, prepared: list[FlowTemplate], crop: np.ndarray, head_only: bool = False
     ) -> list[Matches]:
         """``head_only``: only the points the verification head reads, with ``head_inputs``
-        and ``same`` (what FSame needs: FRival's rival passes), see
+        and ``same`` (what FSame needs: the rivals' passes), see
         :meth:`FlowMatchNet.match_prepared`."""
         from flowverify.match.head import head_inputs
 
@@ -333,9 +326,6 @@ class FlowMatcher:
         for p, m in zip(prepared, matches, strict=True):
             x = head_inputs(p.colours, rgb, m)
             m.extras["head_inputs"] = x
-            if not head_only:
-                m.extras["rigid_subset"] = p.rigid_subset
-                m.extras["template_rgb"] = p.template_rgb
             if self.head is not None:
                 m.extras["same"] = self.head.point_probabilities(x)
         return matches

@@ -13,12 +13,15 @@ RATIO = 0.7  # Lowe's ratio test, as in the paper's SIFTVerify (Appendix D)
 
 class SparseMatcher:
     """A :class:`flowverify.match.matches.Matcher` from keypoints: ``describe(rgb, mask)`` gives
-    ``(points, descriptors)``, ``match_pair(template, crop)`` the matched points of two."""
+    ``(points, descriptors)``, ``match_pair(template, crop)`` the matched points of two. It has no
+    verification head."""
+
+    head = None
 
     def prepare(self, template: np.ndarray, mask: np.ndarray):
         return self.describe(template, mask)
 
-    def match(self, prepared: list, crop: np.ndarray) -> list[Matches]:
+    def match(self, prepared: list, crop: np.ndarray, head_only: bool = False) -> list[Matches]:
         crop_desc = self.describe(crop)
         return [Matches(*self.match_pair(t, crop_desc)) for t in prepared]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -37,13 +37,23 @@ class Matches:
         return len(self.template_xy)
 
 
+@runtime_checkable
 class Matcher(Protocol):
-    """Template viewpoints in, :class:`Matches` per viewpoint out."""
+    """Template viewpoints in, :class:`Matches` per viewpoint out: what every matcher of
+    :data:`flowverify.verify.registry.MATCHERS` is (tests check each against this protocol).
+
+    ``head``: the verification head its matches carry per-point probabilities of
+    (``extras["same"]``), or None."""
+
+    head: Any
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> Any:
         """Cache what the matcher needs of one template viewpoint (RGB ``uint8``, bool mask)."""
         ...
 
-    def match(self, prepared: Sequence[Any], crop: np.ndarray) -> list[Matches]:
-        """One crop (RGB ``uint8``) against prepared viewpoints: one :class:`Matches` each."""
+    def match(
+        self, prepared: Sequence[Any], crop: np.ndarray, head_only: bool = False
+    ) -> list[Matches]:
+        """One crop (RGB ``uint8``) against prepared viewpoints: one :class:`Matches` each.
+        ``head_only``: only what the verification head reads (a matcher without one ignores it)."""
         ...

@@ -31,12 +31,12 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
+from flowverify.rule import rerank_scores
 from flowverify.serve.errors import ApiError
 from flowverify.serve.images import decode_image, decode_rgba
 from flowverify.serve.settings import ServeSettings
 from flowverify.serve.store import ObjectStore
 from flowverify.verify.enroll import extract_mask
-from flowverify.verify.rerank import rerank_scores
 from flowverify.verify.verifier import (
     EnrolledObject,
     Verdict,

@@ -16,8 +16,8 @@ correspondences, which is where a look-alike differs (text, logos, texture, shap
 * ``FSame`` = the mean over the sampled points of the verification head's probability that the
   point landed on the template's object (:mod:`flowverify.match.head`, ``extras["same"]``).
 
-All scores lie in [0, 1]; higher passes. ``ffeat``, ``ftex`` and ``fsame`` are the registry's
-score functions (:mod:`flowverify.verify.registry`).
+All scores lie in [0, 1]; higher passes. The checks ``FFeat``, ``FTex`` and ``FSame``
+(:mod:`flowverify.verify.checks`) call these functions.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from flowverify.geometry import inside
-from flowverify.verify.flow_tests import _sample
+from flowverify.verify.flow_scores import _sample
 
 FEATURE_STRIDE = 8  # the encoder level FFeat reads (chosen on val: benchmarks/verify_diagnose.py)
 NCC_WINDOW = 2.5  # Gaussian window sigma in pixels of the coarser image
@@ -44,7 +44,7 @@ def feature_score(point_features: np.ndarray, stride: int = FEATURE_STRIDE) -> f
     return float(np.clip((sim.mean() + 1) / 2, 0.0, 1.0))
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
+def gray(image: np.ndarray) -> np.ndarray:
     img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     return img.astype(np.float32)
 
@@ -74,7 +74,7 @@ def texture_score(
     crop_xy: np.ndarray,
     crop_gray: np.ndarray | None = None,
 ) -> float:
-    """FTex of one viewpoint; ``crop_gray``: the crop's gray levels (``_gray(crop)``), when the
+    """FTex of one viewpoint; ``crop_gray``: the crop's gray levels (``gray(crop)``), when the
     caller shares them between viewpoints."""
     h, w = template.shape[:2]
     ok = inside(crop_xy, (0, 0, crop.shape[1], crop.shape[0]))
@@ -100,15 +100,15 @@ def texture_score(
         span(c.min(), c.max(), w, reach + pre),
     )
     (y0, y1), (x0, x1) = span(r.min(), r.max(), h, reach), span(c.min(), c.max(), w, reach)
-    t = _gray(template[oy0:oy1, ox0:ox1])
+    t = gray(template[oy0:oy1, ox0:ox1])
     if sigma_pre:  # bring the template to the crop's resolution
         t = cv2.GaussianBlur(t, (0, 0), sigma_pre)
     t = np.ascontiguousarray(t[y0 - oy0 : y1 - oy0, x0 - ox0 : x1 - ox0])
     mask = np.zeros(t.shape, np.float32)
     warped = np.zeros(t.shape, np.float32)
     mask[r - y0, c - x0] = 1.0
-    gray = _gray(crop) if crop_gray is None else crop_gray
-    warped[r - y0, c - x0] = _sample(gray[..., None], crop_xy)[:, 0]
+    levels = gray(crop) if crop_gray is None else crop_gray
+    warped[r - y0, c - x0] = _sample(levels[..., None], crop_xy)[:, 0]
 
     def blur(x):
         return cv2.GaussianBlur(x, (0, 0), sigma)
@@ -130,24 +130,9 @@ def texture_score(
     return float(np.clip((np.dot(ncc[valid], weight) / weight.sum() + 1) / 2, 0.0, 1.0))
 
 
-def ftex_batch(templates, crop, matches, box_in_crop, config) -> list[float]:
-    """FTex of several viewpoints of one crop (the crop's gray levels computed once)."""
-    gray = _gray(crop)
-    return [
-        texture_score(t, crop, m.template_xy, m.crop_xy, gray)
-        for t, m in zip(templates, matches, strict=True)
-    ]
-
-
-def ffeat(template, crop, matches, box_in_crop, config) -> float:
-    return feature_score(matches.extras.get("point_features", np.zeros((0, 177))))
-
-
-def ftex(template, crop, matches, box_in_crop, config) -> float:
-    return texture_score(template, crop, matches.template_xy, matches.crop_xy)
-
-
-def fsame(template, crop, matches, box_in_crop, config) -> float:
+def same_score(matches) -> float:
+    """FSame of one viewpoint's :class:`flowverify.match.matches.Matches`: the mean of the head's
+    per-point probabilities (``extras["same"]``); 0 without points."""
     same = matches.extras.get("same")
     if same is None:
         raise ValueError("FSame needs a matcher with a verification head")

@@ -137,7 +137,7 @@ def write_outputs(
     interrupted write leaves the previous folder as it was."""
     from flowverify.formats import write_json_atomic, write_scores
     from flowverify.formats.outputs import staged_dir
-    from flowverify.verify.rerank import rerank_scores
+    from flowverify.rule import rerank_scores
 
     passed = np.array([v.passed for v in verdicts], dtype=bool)
     records = dets.to_records(

@@ -19,7 +19,7 @@ Two ways to pick the correspondences RANSAC sees (``sample``):
   vectorised over hypotheses and viewpoints (:func:`paper_ransac_batch`).
 * ``guided`` (the fast one; batched for ``plain``, ``GUIDED_POINTS`` points and
   ``GUIDED_ITERATIONS`` iterations in the verifier): a spatially stratified subset of the template
-  pixels (one per grid cell, :func:`stratified_subset`, fixed per template so it is computed at
+  pixels (one per grid cell, :func:`flowverify.geometry.stratified_subset`, fixed per template so it is computed at
   enrolment), scored over all of it, with the 8-point hypotheses drawn from its most confident
   half (the network's ``confidence``), so far fewer iterations find the rigid motion. Every
   viewpoint of a crop is fitted in one vectorised pass (:func:`guided_ransac_batch`); a
@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from flowverify.geometry import stratified_subset
 
 MAX_POINTS = 600  # correspondences used (a seeded random subset of the dense flow)
 PAPER_ITERATIONS = 200
@@ -153,7 +155,7 @@ def rigidity(
 ) -> RigidityResult:
     """Rigidity score of the correspondences with the chosen estimator (see module docs).
 
-    ``sample="guided"``: ``subset`` (indices, default :func:`stratified_subset` of
+    ``sample="guided"``: ``subset`` (indices, default :func:`flowverify.geometry.stratified_subset` of
     ``max_points``) and ``confidence [N]`` (default: hypotheses from the whole subset)."""
     if sample not in SAMPLES:
         raise ValueError(f"unknown rigidity sample {sample!r}: use {' or '.join(SAMPLES)}")
@@ -274,33 +276,6 @@ def paper_ransac_batch(
             a[part], b[part], valid[part], conf[:n], threshold, iterations, seed, pool=1.0
         )
     return score, ok, inliers
-
-
-def stratified_subset(template_xy: np.ndarray, count: int) -> np.ndarray:
-    """Sorted indices of at most ``count`` points spread evenly over ``template_xy [N x 2]``:
-    the point nearest each cell centre of a square grid sized so about ``count`` cells are
-    occupied (all points when there are no more than ``count``). Deterministic."""
-    xy = np.asarray(template_xy, dtype=np.float64).reshape(-1, 2)
-    n = len(xy)
-    if n <= count:
-        return np.arange(n)
-    lo = xy.min(0)
-    cell = np.sqrt(n / count)  # template pixels are one per pixel: n/cell^2 cells are occupied
-    for attempt in range(20):  # boundary cells add to the count: grow the cell until it fits
-        key = np.floor((xy - lo) / cell).astype(np.int64)
-        cell_id = key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1]
-        occupied = np.zeros(int(cell_id.max()) + 1, bool)
-        occupied[cell_id] = True  # (counted without sorting; the points are chosen once)
-        if occupied.sum() <= count or attempt == 19:
-            break
-        cell *= 1.05
-    centre = (key + 0.5) * cell + lo
-    dist = ((xy - centre) ** 2).sum(1)
-    order = np.lexsort((np.arange(n), dist, cell_id))
-    first = order[np.r_[True, cell_id[order][1:] != cell_id[order][:-1]]]
-    if len(first) <= count:
-        return np.sort(first)
-    return np.sort(first[np.linspace(0, len(first), count, endpoint=False).astype(int)])
 
 
 def _degenerate(a: np.ndarray, valid: np.ndarray, n: np.ndarray) -> np.ndarray:

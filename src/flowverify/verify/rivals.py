@@ -17,15 +17,14 @@ than those of its **rivals**, the enrolled objects that look most like it?
   rival scores its FSame against R = 0.
 
 It needs the verification head (FSame); with a single enrolled object it has no rival. The
-verifier computes R (:meth:`flowverify.verify.verifier.Verifier.rivals`, ``rival_same`` in its
-``_verify_one``) and hands it to :func:`frival` in ``Matches.extras["rival_same"]``.
+verifier chooses the rivals (:meth:`flowverify.verify.verifier.Verifier.rivals`) and matches
+their templates on the crop when a check needs them (``"rivals"``); the check itself is
+:mod:`flowverify.verify.checks.frival`.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from flowverify.verify.appearance import fsame
 
 RIVALS = 2  # rivals per object (the synthetic families have 3 members, ETH-80's categories 2)
 
@@ -58,13 +57,3 @@ def choose_rivals(desc: dict[int, np.ndarray], k: int = RIVALS) -> dict[int, tup
 def rival_score(own_same: float, rival_same: float) -> float:
     """FRival of a viewpoint whose FSame is ``own_same`` against the best rival's FSame."""
     return float(np.clip(0.5 + (own_same - rival_same) / 2, 0.0, 1.0))
-
-
-def frival(template, crop, matches, box_in_crop, config) -> float:
-    """The registry's score function: ``matches.extras["rival_same"]`` is R, set by the
-    verifier (:class:`flowverify.verify.verifier.Verifier`) once it has matched the rivals."""
-    if "rival_same" not in matches.extras:
-        raise ValueError("FRival needs the rivals' FSame (the verifier computes it)")
-    return rival_score(
-        fsame(template, crop, matches, box_in_crop, config), matches.extras["rival_same"]
-    )

@@ -6,8 +6,8 @@
 one image and gives one :class:`Verdict` per detection: per-test scores per viewpoint, the best
 viewpoint, the verdict and the reasons. A detection that cannot be verified (box outside the
 image, unknown object, too few correspondences) gets ``passed=False`` and a reason, never an
-exception. The tests each matcher feeds, and their default thresholds, are declared in
-:mod:`flowverify.verify.registry`.
+exception. The checks, what they need and their default thresholds are declared in
+:mod:`flowverify.verify.checks`; what each matcher provides in :mod:`flowverify.verify.registry`.
 """
 
 from __future__ import annotations
@@ -17,17 +17,18 @@ import os
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import MIN_SIDE, read_image, read_mask
-from flowverify.verify.appearance import fsame
-from flowverify.verify.crop import CropError, check_box, square_crop
-from flowverify.verify.decide import Check, StageTimes, decide
-from flowverify.verify.registry import HEAD_TESTS, TESTS, matcher_spec
+from flowverify.rule import Check, OnePerImage, best_first, decide
+from flowverify.verify.checks import all_checks
+from flowverify.verify.checks.spec import RIVALS
+from flowverify.verify.context import EnrolledView, StageTimes, VerificationContext
+from flowverify.verify.crop import CropError, check_box
+from flowverify.verify.registry import matcher_spec
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
 SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
@@ -36,8 +37,8 @@ SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command t
 @dataclass(frozen=True)
 class VerifyConfig:
     """Threshold overrides by test name (pass: strictly above; ``None`` leaves a test out of the
-    rule; the defaults are the paper's, in :data:`flowverify.verify.registry.TESTS`, where the
-    tests beyond the paper have none) and the methods' settings.
+    rule; the defaults are the paper's, declared by each check in :mod:`flowverify.verify.checks`,
+    where the checks beyond the paper have none) and the methods' settings.
 
     ``VerifyConfig()`` is the paper's rule; :meth:`shipped` (what :class:`Verifier` and the CLI
     use when given none) the weights and thresholds tuned on the benchmark's val splits."""
@@ -70,9 +71,10 @@ class VerifyConfig:
 
         if not isinstance(self.thresholds, dict):
             raise InputError("verify setting 'thresholds' must be an object {test: value}", path)
-        unknown = sorted(set(self.thresholds) - set(TESTS))
+        known = all_checks()
+        unknown = sorted(set(self.thresholds) - set(known))
         if unknown:
-            raise InputError(f"unknown tests {unknown} in thresholds; known: {list(TESTS)}", path)
+            raise InputError(f"unknown tests {unknown} in thresholds; known: {list(known)}", path)
         for test, value in self.thresholds.items():
             if value is not None:
                 real_value(value, f"threshold of {test}", path, lo=0.0, hi=1.0)
@@ -145,7 +147,7 @@ class VerifyConfig:
         return cls.from_dict(data, cls.shipped(), path=name)
 
     def threshold(self, test: str) -> float | None:
-        value = self.thresholds.get(test, TESTS[test].threshold)
+        value = self.thresholds.get(test, all_checks()[test].threshold)
         return None if value is None else float(value)
 
 
@@ -264,20 +266,23 @@ class Verifier:
         if spec.default_weights is not None:
             weights = weights or config.weights or spec.default_weights
         self.backend = spec.make(config, weights)
-        # FSame and FRival need a verification head, which only some weights have
+        # the checks that need a verification head are scored only where the weights have one
         has_head = getattr(self.backend, "head", None) is not None
-        self.fed = tuple(t for t in spec.tests if t not in HEAD_TESTS or has_head)
-        self.tests = ("SimObj", *self.fed)
-        for test in HEAD_TESTS:
-            if not has_head and test in spec.tests and config.threshold(test) is not None:
+        self.tests = spec.checks(has_head)
+        self.fed = self.tests[1:]  # (after SimObj; kept for callers of the old name)
+        checks = all_checks()
+        for test in spec.checks(True):
+            if test not in self.tests and config.threshold(test) is not None:
                 raise InputError(
                     f"{test} has a threshold but the weights {weights!r} have no verification "
                     f"head: use weights with one (flowmatchnet-s2c) or leave {test} out (null)"
                 )
+        self.checks = {t: checks[t] for t in self.tests}
+        self._hooks = {t: c.prepare for t, c in self.checks.items() if c.prepare is not None}
         # the pass rule: the tests with a threshold
         self.thresholds = {t: thr for t in self.tests if (thr := config.threshold(t)) is not None}
-        self._cache: dict[int, list] = {}
-        # FRival's rivals: (the objects they were chosen among, {object: rivals})
+        self._cache: dict[int, list[EnrolledView]] = {}
+        # the rivals of each object: (the objects they were chosen among, {object: rivals})
         self._rivals: tuple[frozenset, dict] = (frozenset(), {})
 
     def variant(self, config: VerifyConfig | None = None, all_scores: bool | None = None):
@@ -291,29 +296,35 @@ class Verifier:
         v.times = StageTimes()
         return v
 
-    def _templates(self, cat: int) -> list:
+    def _templates(self, cat: int) -> list[EnrolledView]:
+        """The object's enrolled viewpoints: the matcher's preparation and each check's hook."""
         if cat not in self._cache:
             obj = self.objects[cat]
-            self._cache[cat] = [
-                self.backend.prepare(i, m) for i, m in zip(obj.images, obj.masks, strict=True)
-            ]
+            views = []
+            for image, mask in zip(obj.images, obj.masks, strict=True):
+                view = self.backend.prepare(image, mask)
+                kept = {t: hook(image, view) for t, hook in self._hooks.items()}
+                views.append(EnrolledView(image, view, kept))
+            self._cache[cat] = views
         return self._cache[cat]
 
     def prepare(self, category_ids) -> None:
         """Compute and cache the templates of these objects now (otherwise on first use), and
-        FRival's rivals when it is scored (from every enrolled object's templates)."""
+        the rivals when a check needs them (from every enrolled object's templates)."""
         for cat in self.to_prepare(category_ids):
             self._templates(cat)
         if self._scores_rivals():
             self.rivals()
 
     def _scores_rivals(self) -> bool:
-        return "FRival" in self.tests and (self.all_scores or "FRival" in self.thresholds)
+        """Whether a check this verifier computes needs the rivals' matches."""
+        computed = self.tests if self.all_scores else self.thresholds
+        return any(RIVALS in self.checks[t].needs for t in computed)
 
     def to_prepare(self, category_ids) -> list[int]:
         """The enrolled objects whose templates verifying detections of ``category_ids``
-        prepares and that are not prepared yet: those objects, and every enrolled object when
-        FRival is scored (its rivals are chosen from all of them)."""
+        prepares and that are not prepared yet: those objects, and every enrolled object when a
+        check that needs rivals is computed (the rivals are chosen from all of them)."""
         wanted = set(self.objects) if self._scores_rivals() else set(map(int, category_ids))
         return sorted(c for c in wanted & set(self.objects) if c not in self._cache)
 
@@ -333,7 +344,7 @@ class Verifier:
 
         ids = frozenset(self.objects)  # chosen again when the enrolled objects change (serve)
         if self._rivals[0] != ids:
-            desc = {c: descriptors(self._templates(c)) for c in sorted(ids)}
+            desc = {c: descriptors([v.matcher for v in self._templates(c)]) for c in sorted(ids)}
             self._rivals = (ids, choose_rivals(desc))
         return self._rivals[1]
 
@@ -372,22 +383,24 @@ class Verifier:
             raise InputError("verify takes the detections of one image; use Detections.for_image")
         simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
         cats, boxes = detections.category_ids, detections.boxes_xywh
+        scores = detections.scores
         unique = self.config.one_per_image
-        # one instance per image (rerank.one_per_image): best-scored first; once an object is
-        # accepted in this image its other detections are not (score mode verifies them and
+        # one instance per image (flowverify.rule.OnePerImage): best-scored first; once an object
+        # is accepted in this image its other detections are not (score mode verifies them and
         # demotes them; verdict mode does not verify them at all: their scores stay NaN, as every
         # score verdict mode skips; the same verdicts)
-        order = np.argsort(-detections.scores, kind="stable") if unique else range(len(cats))
+        order = best_first(scores) if unique else range(len(cats))
         if wanted is not None and unique:  # what its verdict depends on: its object's best boxes
             same = [j for j in order if cats[j] == cats[wanted]]
             order = same[: same.index(wanted) + 1]
         elif wanted is not None:
             order = [wanted]
         verdicts: dict[int, Verdict] = {}
-        accepted: dict[int, int] = {}
+        first = OnePerImage()
         for i in order:
             cat = int(cats[i])
-            taken = unique and cat in accepted
+            holder = first.holder(cat) if unique else None
+            taken = holder is not None
             if taken and wanted is not None and i != wanted:
                 continue  # (its object is accepted already: only the wanted verdict matters)
             if taken and not self.all_scores:
@@ -395,12 +408,14 @@ class Verifier:
                 if verdicts[i].reasons:  # a bad box says so, as score mode's verdict does
                     continue
             else:
-                verdicts[i] = self._verify_one(image, boxes[i].tolist(), cat, float(simobj[i]))
+                verdicts[i] = self._verify_one(
+                    image, boxes[i].tolist(), cat, float(simobj[i]), float(scores[i])
+                )
             if taken and (verdicts[i].passed or not self.all_scores):
                 verdicts[i].passed = False
-                verdicts[i].reasons.append(_one_instance(cat, boxes[accepted[cat]]))
-            elif verdicts[i].passed:
-                accepted[cat] = i
+                verdicts[i].reasons.append(_one_instance(cat, boxes[holder]))
+            elif verdicts[i].passed and unique:
+                first.claim(cat, int(i))
         return verdicts
 
     def _unverified(self, image: np.ndarray, box_xywh: list, cat: int) -> Verdict:
@@ -413,91 +428,40 @@ class Verifier:
         unscored = {t: [float("nan")] * len(self.objects[cat].images) for t in self.tests}
         return Verdict(unscored, -1, False, [])
 
-    def _verify_one(self, image: np.ndarray, box_xywh: list, cat: int, simobj: float) -> Verdict:
+    def _rival_views(self, cat: int) -> list[list[EnrolledView]]:
+        return [self._templates(r) for r in self.rivals().get(cat, ())]
+
+    def _verify_one(
+        self, image: np.ndarray, box_xywh: list, cat: int, simobj: float, score: float
+    ) -> Verdict:
         empty = {t: [] for t in self.tests}
         if cat not in self.objects:
             return Verdict(empty, -1, False, [f"unknown object id {cat}"])
         try:
-            with self.times("crop"):
-                crop, frame = square_crop(image, box_xywh)
+            ctx = VerificationContext(
+                image,
+                box_xywh,
+                self.backend,
+                self._templates(cat),
+                lambda: self._rival_views(cat),
+                self.config,
+                self.times,
+                simobj,
+                score,
+            )
         except CropError as exc:
             return Verdict(empty, -1, False, [str(exc)])
-        templates = self._templates(cat)
-        images = self.objects[cat].images
-        v, box, done = len(templates), frame.box_in_crop, {}
-        notes: list[str] = []
-
-        def matches() -> list:  # the network runs only once a viewpoint needs it
-            if "matches" not in done:
-                with self.times("network"):
-                    done["matches"] = self.backend.match(templates, crop)
-            return done["matches"]
-
-        def rival_same() -> float:  # FRival's R: the best FSame of the rivals on this crop
-            if "rival" not in done:
-                best = 0.0
-                for r in self.rivals().get(cat, ()):
-                    with self.times("network"):  # (what FSame reads: the head's points)
-                        found = self.backend.match(self._templates(r), crop, head_only=True)
-                    best = max([best, *(fsame(None, crop, x, box, self.config) for x in found)])
-                done["rival"] = best
-            return done["rival"]
+        v = len(ctx.views)
 
         def scorer(test: str):
-            spec = TESTS[test]
-
-            def score(idx: np.ndarray) -> np.ndarray:
-                if test == "SimObj":
-                    return np.full(len(idx), simobj)
-                m = matches()
-                if test == "FRival":  # its score reads R from the matches (rivals.frival)
-                    r = rival_same()
-                    for i in idx:
-                        m[i].extras["rival_same"] = r
-                with self.times(test):
-                    self.times.count(test, len(idx))
-                    try:
-                        if spec.many is not None and len(idx) > 1:
-                            results = spec.many(
-                                [images[i] for i in idx],
-                                crop,
-                                [m[i] for i in idx],
-                                box,
-                                self.config,
-                            )
-                        else:
-                            results = [
-                                spec.score(images[i], crop, m[i], box, self.config) for i in idx
-                            ]
-                    except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
-                        # never crash a batch: one viewpoint at a time, 0 where it fails
-                        if len(idx) > 1:
-                            return np.concatenate([score(np.array([i])) for i in idx])
-                        notes.append(f"viewpoint {idx[0]}: {test} failed ({type(exc).__name__})")
-                        return np.zeros(1)
-                out = np.zeros(len(idx))
-                for j, (i, result) in enumerate(zip(idx, results, strict=True)):
-                    value, reason = result if isinstance(result, tuple) else (result, "")
-                    out[j] = value
-                    if reason:
-                        notes.append(f"viewpoint {i}: {reason}")
-                return out
-
-            return score
-
-        def order() -> list[int]:  # verdict mode: the most confident viewpoints first
-            conf = [
-                float(x.confidence.mean()) if x.confidence is not None and len(x) else 0.0
-                for x in matches()
-            ]
-            return sorted(range(v), key=lambda i: -conf[i])
+            return lambda idx: ctx.score(self.checks[test], idx)
 
         checks = [
-            Check(t, thr, TESTS[t].cost, scorer(t), TESTS[t].batch)
+            Check(t, thr, self.checks[t].cost, scorer(t), self.checks[t].batch)
             for t, thr in self.thresholds.items()
         ]
         try:
-            d = decide(checks, v, order, all_scores=self.all_scores)
+            d = decide(checks, v, ctx.order, all_scores=self.all_scores)
             if self.all_scores:  # the tests outside the rule, for tune / ablate
                 every = np.arange(v)
                 extra = {t: scorer(t)(every) for t in self.tests if t not in self.thresholds}
@@ -507,10 +471,10 @@ class Verifier:
             return Verdict(empty, -1, False, [str(exc)])
         scores = {t: (d.scores[t] if t in d.scores else extra[t]).tolist() for t in self.tests}
         reasons = [f"{t} {scores[t][d.best]:.3f} <= {self.thresholds[t]:g}" for t in d.failed]
-        if not d.passed and notes:
-            reasons += notes[:3]
+        if not d.passed and ctx.notes:
+            reasons += ctx.notes[:3]
         if self.keep_matches:
-            m = done.get("matches")
+            m = ctx.matched
             pair = (m[d.best].template_xy, m[d.best].crop_xy) if m else None
-            return Verdict(scores, d.best, d.passed, reasons, crop, pair)
+            return Verdict(scores, d.best, d.passed, reasons, ctx.crop, pair)
         return Verdict(scores, d.best, d.passed, reasons)

@@ -3,7 +3,7 @@ import pytest
 
 from flowverify.geometry import iou_xywh
 from flowverify.verify.crop import CropError, square_crop
-from flowverify.verify.flow_tests import flow_color, flow_precision, flow_recall
+from flowverify.verify.flow_scores import flow_color, flow_precision, flow_recall
 
 
 def test_square_crop_pads_and_records_the_frame():

@@ -494,3 +494,59 @@ def test_experiment_settings_are_checked_before_any_stage(tmp_path, capsys, sett
     (tmp_path / "cfg.json").write_text(json.dumps(settings))
     argv = ["experiment", "--config", tmp_path / "cfg.json", "--out", tmp_path / "run"]
     assert_refused(main, argv, capsys, tmp_path, message)
+
+
+# --- boxes of absurd size -----------------------------------------------------------------------
+
+EVERY_READER_OF_BOXES = [
+    ["evaluate", "{d}/gt.json", "{d}/dets.json"],
+    ["simobj", "{d}/dets.json", "-o", "{d}/s.json"],
+    ["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:0.5", "-o", "{d}/r.json"],
+    ["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--csv", "{d}/g.csv",
+     "-o", "{d}/b.json"],
+    ["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "-o", "{d}/t.json"],
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("argv", EVERY_READER_OF_BOXES, ids=lambda a: a[0])
+@pytest.mark.parametrize(
+    "bbox",
+    [
+        [0, 0, 1e200, 1e200],  # finite, but its area overflows to inf
+        [1e308, 1e308, 1e308, 1e308],  # its far corner is inf
+        [2e6, 10, 20, 20],  # a million pixels beyond any real image
+        [-5e6, 10, 20, 20],  # ... on the other side of the origin
+    ],
+)
+def test_a_detection_box_of_absurd_size_is_refused(ev, capsys, argv, bbox):
+    _edit_json(ev / "dets.json", lambda d: d[3].update(bbox=bbox))
+    err = assert_refused(main, [a.format(d=ev) for a in argv], capsys, ev, "'bbox'")
+    assert "dets.json: entry 3" in err
+
+
+def test_a_ground_truth_box_of_absurd_size_is_refused(ev, capsys):
+    _edit_json(ev / "gt.json", lambda g: g["annotations"][0].update(bbox=[0, 0, 1e200, 1e200]))
+    err = assert_refused(main, ["evaluate", ev / "gt.json", ev / "dets.json"], capsys, ev, "1e+06")
+    assert "annotations entry 0" in err
+
+
+def test_boxes_outside_the_stated_image_size_still_count(ev, capsys):
+    """A ground-truth box and its detection at x = 5,000 on a 640 x 480 image (as in the published
+    W-RGBD ground truth): matched as a true positive, not refused."""
+    from flowverify.evaluate import CocoEvaluator
+    from flowverify.formats import load_detections, load_ground_truth
+
+    far = [5000.0, 3000.0, 100.0, 80.0]
+
+    def move(g):
+        g["annotations"][0].update(bbox=far, area=8000.0, iscrowd=0)
+
+    _edit_json(ev / "gt.json", move)
+    gt = load_ground_truth(ev / "gt.json")
+    ann = gt.dataset["annotations"][0]
+    dets = [dict(id=0, image_id=ann["image_id"], category_id=ann["category_id"], bbox=far,
+                 score=1.0)]  # fmt: skip
+    (ev / "far.json").write_text(json.dumps(dets))
+    flags = CocoEvaluator(gt, load_detections(ev / "far.json", gt)).match(np.ones(1))
+    assert flags.tp.tolist() == [True]
+    assert main(["evaluate", str(ev / "gt.json"), str(ev / "far.json")]) == 0

@@ -67,6 +67,15 @@ def _outcome(target: str, read) -> object:
     return value
 
 
+def _boxes_bounded(boxes_xywh: np.ndarray) -> None:
+    """Boxes with w, h > 0 whose corners lie within MAX_COORD (so areas are finite)."""
+    from flowverify.formats.coco import MAX_COORD
+
+    xyxy = np.hstack([boxes_xywh[:, :2], boxes_xywh[:, :2] + boxes_xywh[:, 2:]])
+    assert (boxes_xywh[:, 2:] > 0).all() and (np.abs(xyxy) <= MAX_COORD).all()
+    assert np.isfinite(boxes_xywh[:, 2] * boxes_xywh[:, 3]).all()
+
+
 @FUZZ
 @given(st.data())
 def test_ground_truth_reader(valid, data):
@@ -76,7 +85,8 @@ def test_ground_truth_reader(valid, data):
         "read ground truth", lambda: load_ground_truth(_case(malformed_json(data, valid[0]["gt"])))
     )
     if gt is not None:
-        assert (gt.ann_boxes_xywh[:, 2:] > 0).all() and np.isfinite(gt.ann_boxes_xywh).all()
+        _boxes_bounded(gt.ann_boxes_xywh)
+        assert np.isfinite(gt.ann_area).all() and (gt.ann_area >= 0).all()
         assert len({type(i) for i in gt.image_ids}) <= 1  # one id type per file
         assert len(set(gt.image_ids)) == len(gt.image_ids)
 
@@ -89,7 +99,8 @@ def test_detections_reader(valid, data):
     blob = malformed_json(data, valid[0]["dets"])
     dets = _outcome("read detections", lambda: load_detections(_case(blob)))
     if dets is not None:
-        assert np.isfinite(dets.scores).all() and (dets.boxes_xywh[:, 2:] > 0).all()
+        assert np.isfinite(dets.scores).all()
+        _boxes_bounded(dets.boxes_xywh)
         assert len({type(i) for i in dets.ids}) <= 1 and len(set(dets.ids)) == len(dets)
         assert len({type(i) for i in dets.image_ids}) <= 1
 

@@ -42,8 +42,16 @@ from flowverify.geometry import xywh_to_xyxy
 _is_int, _is_real = is_int, is_real  # the names the other readers import
 
 
+MAX_COORD = 1e6  # pixels: no corner of a real image's box lies further from its origin
+
+
 def check_box_xywh(bbox: Any, path: str, entry: str) -> list[float]:
-    """Return ``bbox`` as four floats, or raise: it must be four finite numbers with w, h > 0."""
+    """Return ``bbox`` as four floats, or raise: it must be four finite numbers with w, h > 0
+    and both corners within :data:`MAX_COORD` of the origin.
+
+    The image's stated ``width`` / ``height`` are no limit: detectors' boxes and published ground
+    truth reach past them (the W-RGBD file's 960 x 540 images have boxes out to x = 5,761), but
+    ``[0, 0, 1e200, 1e200]`` is finite and its area is not, and no image has a pixel 1e6 away."""
     if not isinstance(bbox, list | tuple) or len(bbox) != 4 or not all(_is_real(v) for v in bbox):
         raise InputError(f"'bbox' must be [x, y, w, h] (4 numbers), got {bbox!r}", path, entry)
     box = [float(v) for v in bbox]
@@ -52,6 +60,13 @@ def check_box_xywh(bbox: Any, path: str, entry: str) -> list[float]:
     if box[2] <= 0 or box[3] <= 0:
         raise InputError(
             f"'bbox' width and height must be > 0, got w={box[2]:g} h={box[3]:g}", path, entry
+        )
+    corners = (box[0], box[1], box[0] + box[2], box[1] + box[3])
+    if not all(abs(v) <= MAX_COORD for v in corners):
+        raise InputError(
+            f"'bbox' {bbox!r:.80} reaches beyond {MAX_COORD:g} px: no image is that large",
+            path,
+            entry,
         )
     return box
 

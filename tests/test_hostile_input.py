@@ -331,8 +331,10 @@ def test_apply_of_an_untampered_file_works(ev, capsys):
 
 CAL = ["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "-o", "{d}/t.json"]
 OPTIONS = [
-    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:nan", "-o", "{d}/r.json"], "finite"),
-    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:inf", "-o", "{d}/r.json"], "finite"),
+    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:nan", "-o", "{d}/r.json"], "got nan"),
+    (["ablate", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json:-nan"], "got nan"),
+    # a thresholds file holds finite thresholds (JSON has no inf)
+    ([*CAL, "--score", "{d}/FPrec.json:inf"], "finite"),
     ([*CAL, "--starts", "0"], "--starts"),
     ([*CAL, "--starts", "-1"], "--starts"),
     ([*CAL, "--starts", "1000"], "starts must be in 1..202"),
@@ -550,3 +552,24 @@ def test_boxes_outside_the_stated_image_size_still_count(ev, capsys):
     flags = CocoEvaluator(gt, load_detections(ev / "far.json", gt)).match(np.ones(1))
     assert flags.tp.tolist() == [True]
     assert main(["evaluate", str(ev / "gt.json"), str(ev / "far.json")]) == 0
+
+
+# --- legitimate inputs that were refused ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(("threshold", "passing"), [("-inf", "all"), ("inf", "none")])
+def test_an_infinite_rerank_threshold_accepts_every_or_none(ev, capsys, threshold, passing):
+    argv = [
+        "rerank",
+        ev / "dets.json",
+        "--score",
+        f"{ev}/FPrec.json:{threshold}",
+        "-o",
+        ev / "r.json",
+    ]
+    assert main([str(a) for a in argv]) == 0
+    verified = [r["verified"] for r in json.loads((ev / "r.json").read_text())]
+    assert verified == [passing == "all"] * len(verified)
+    argv = ["ablate", ev / "gt.json", ev / "dets.json", "--score", f"{ev}/FPrec.json:{threshold}"]
+    assert main([str(a) for a in argv]) == 0
+    assert f"FPrec > {threshold}" in capsys.readouterr().out

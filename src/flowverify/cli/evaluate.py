@@ -104,12 +104,12 @@ def cmd_ablate(args) -> int:
     from flowverify.formats import load_detections, load_ground_truth
     from flowverify.verify import Criterion
 
-    specs = score_specs(args.score, need_threshold=True)
+    specs = score_specs(args.score, need_threshold=True, infinite=True)
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]
     check_outputs(inputs=inputs, files=[args.md, args.csv])
     gt = load_ground_truth(args.gt)
     dets = load_detections(args.dets, gt)
-    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
+    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True, infinite=True)
     criteria = [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)]
     rows = ablation(CocoEvaluator(gt, dets, eval_config(args)), criteria, jobs=args.jobs)
     header, body = ablation_table(rows)
@@ -157,7 +157,7 @@ def register(sub) -> None:
     p = sub.add_parser("ablate", help="drop each test in turn (paper appendix table)")
     p.add_argument("gt", help="COCO ground-truth JSON")
     p.add_argument("dets", help="COCO results JSON")
-    add_score_option(p, "FILE:THRESH", "a score file and its threshold")
+    add_score_option(p, "FILE:THRESH", "a score file and its threshold (-inf: all pass, inf: none)")
     add_eval_options(p)
     p.add_argument("--md", help="write the table as Markdown")
     p.add_argument("--csv", help="write the table as CSV")

@@ -61,9 +61,9 @@ def cat_ids(text: str) -> tuple[int, ...]:
     return ids
 
 
-def floats(text: str) -> tuple[float, ...]:
-    """Comma-separated finite numbers (``nan`` and ``inf`` are refused: a threshold of NaN makes
-    every comparison false, silently)."""
+def floats(text: str, infinite: bool = False) -> tuple[float, ...]:
+    """Comma-separated finite numbers (``nan`` is refused: a threshold of NaN makes every
+    comparison false, silently; so is ``inf`` and ``-inf`` unless ``infinite``)."""
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
@@ -72,9 +72,10 @@ def floats(text: str) -> tuple[float, ...]:
         ) from None
     if not values:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
-    bad = [v for v in values if not math.isfinite(v)]
+    bad = [v for v in values if math.isnan(v) or (math.isinf(v) and not infinite)]
     if bad:
-        raise argparse.ArgumentTypeError(f"expected finite numbers, got {bad[0]} in {text!r}")
+        kind = "numbers (inf and -inf allowed)" if infinite else "finite numbers"
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {bad[0]} in {text!r}")
     return values
 
 
@@ -113,10 +114,13 @@ def eval_config(args):
     return EvalConfig(iou=args.iou, max_dets=args.max_dets, cat_ids=args.cat_ids)
 
 
-def score_specs(specs: list[str] | None, need_threshold: bool, default_grid=None):
+def score_specs(
+    specs: list[str] | None, need_threshold: bool, default_grid=None, infinite: bool = False
+):
     """``[(path, thresholds)]`` of the ``--score`` options, checked without reading any file
     (so that a command can refuse them, and check its outputs, before its work): a threshold is
-    a finite number, file stems (which name the tests) are distinct."""
+    a number, not NaN, and finite unless ``infinite`` (``-inf``: every detection passes the
+    test, ``inf``: none does); file stems (which name the tests) are distinct."""
     from pathlib import Path
 
     out = []
@@ -125,7 +129,7 @@ def score_specs(specs: list[str] | None, need_threshold: bool, default_grid=None
         if rest is None and need_threshold:
             raise InputError(f"--score needs FILE:THRESHOLD, got {spec!r}")
         try:
-            values = floats(rest) if rest is not None else default_grid
+            values = floats(rest, infinite) if rest is not None else default_grid
         except argparse.ArgumentTypeError as exc:
             raise InputError(f"--score {spec!r}: {exc}") from None
         if need_threshold and len(values) != 1:
@@ -139,12 +143,14 @@ def score_specs(specs: list[str] | None, need_threshold: bool, default_grid=None
     return out
 
 
-def load_score_tables(dets, specs: list[str], need_threshold: bool, default_grid=None):
+def load_score_tables(
+    dets, specs: list[str], need_threshold: bool, default_grid=None, infinite: bool = False
+):
     """Score files with their threshold (rerank, ablate) or threshold grid (tune)."""
     from flowverify.formats import load_scores
 
     tables, thresholds = [], []
-    for path, values in score_specs(specs, need_threshold, default_grid):
+    for path, values in score_specs(specs, need_threshold, default_grid, infinite):
         tables.append(load_scores(path, dets))
         thresholds.append(values[0] if need_threshold else values)
     return tables, thresholds

@@ -45,10 +45,10 @@ def cmd_rerank(args) -> int:
     from flowverify.formats import load_detections, write_json_atomic
     from flowverify.verify import Criterion, rerank
 
-    specs = score_specs(args.score, need_threshold=True)
+    specs = score_specs(args.score, need_threshold=True, infinite=True)
     check_outputs(inputs=[args.dets, *(path for path, _ in specs)], files=[args.output])
     dets = load_detections(args.dets)
-    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
+    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True, infinite=True)
     records = rerank(dets, [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)])
     write_json_atomic(args.output, records)
     n_pass = sum(1 for r in records if r["verified"])
@@ -243,7 +243,11 @@ def register(sub) -> None:
 
     p = sub.add_parser("rerank", help="rank detections that pass all tests above those that fail")
     p.add_argument("dets", help="COCO results JSON")
-    add_score_option(p, "FILE:THRESH", "a score file and its threshold (pass: strictly above)")
+    add_score_option(
+        p,
+        "FILE:THRESH",
+        "a score file and its threshold (pass: strictly above; -inf: all pass, inf: none)",
+    )
     p.add_argument("-o", "--output", required=True, help="re-ranked results JSON")
     p.set_defaults(func=cmd_rerank)
 

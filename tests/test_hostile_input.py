@@ -80,6 +80,14 @@ def test_show_onto_its_detections(world, capsys):
     assert_refused(main, argv, capsys, world, "would overwrite the input")
 
 
+@pytest.mark.parametrize("ids", ["", ",", ",,"])
+def test_show_of_no_detection(world, capsys, ids):
+    argv = verify_args(world)[:-4]  # without --jobs and --out-dir
+    argv[0] = "show"
+    argv += ["--ids", ids, "-o", str(world / "sheet.png")]
+    assert_refused(main, argv, capsys, world, "no detection ids given")
+
+
 def test_show_of_an_unknown_detection_before_the_model(world, capsys, monkeypatch):
     from flowverify.verify import verifier
 

@@ -84,7 +84,9 @@ def draw_verdict(
 
 def detection_rows(dets: Detections, ids: list[str]) -> list[int]:
     """The rows of the detections named on the command line (``"17"`` is id 17, or the string
-    id "17" when no int id 17 exists); an unknown id raises InputError."""
+    id "17" when no int id 17 exists); no id, or an unknown one, raises InputError."""
+    if not ids:
+        raise InputError("no detection ids given (e.g. --ids 3,17)", dets.path)
     rows = []
     for det_id in ids:
         key = det_id

@@ -311,6 +311,53 @@ TAMPERED = {
     "std zero": (lambda t: t["p_correct"].update(std=[0.0] * 3), "'p_correct.std"),
     "cat id huge": (lambda t: t.update(cat_ids=[10**30]), "'cat_ids[0]'"),
     "criteria not a list": (lambda t: t.update(criteria={"FPrec": 0.5}), "'criteria'"),
+    # a target every rule meets
+    "target precision 0": (lambda t: t.update(target_precision=0), "'target_precision' must be in"),
+    "target a string": (lambda t: t.update(target_precision="0.95"), "'target_precision' must be"),
+    "delta 1": (lambda t: t.update(delta=1.0), "'delta' must be in (0, 1)"),
+    # no class to accept detections of
+    "cat ids empty": (lambda t: t.update(cat_ids=[]), "'cat_ids' must be a list of at least 1"),
+    "cat ids repeat": (lambda t: t.update(cat_ids=[1, 1]), "'cat_ids' repeat"),
+    "max per image huge": (
+        lambda t: t["family"].update(max_per_image=10**12),
+        "'family.max_per_image' must be in",
+    ),
+    # the rule's words restate the family's parameters
+    "rule max per image 0": (lambda t: t["rule"].update(max_per_image=0), "'rule.max_per_image'"),
+    "rule cut set": (lambda t: t["rule"].update(min_detector_score=0.5), "'rule.min_detector"),
+    "level without a certificate": (lambda t: t["rule"].update(level=3), "'rule.level'"),
+    "bound unknown": (lambda t: t.update(bound="chernoff"), "'bound' must be one of"),
+    "starts beyond the levels": (lambda t: t.update(starts=10**6), "'starts' must be in"),
+    "seed negative": (lambda t: t.update(seed=-1), "'seed'"),
+    "calibration precision 2": (
+        lambda t: t["calibration"].update(precision=2.0),
+        "'calibration.precision'",
+    ),
+    "config unknown key": (lambda t: t["config"].update(cat_ids=[1]), "'config' has unknown"),
+}
+
+
+def _certified(t: dict, level: int = 3) -> None:
+    """The thresholds as if calibration had certified ``level`` (verified and detector score
+    >= the level's cut), its rule's words to match."""
+    cuts = t["family"]["cuts"]
+    t.update(certified=True, best_certifiable_precision=0.3)
+    t["rule"] = {"verified_only": level < len(cuts), "min_detector_score": cuts[level % len(cuts)],
+                 "max_per_image": t["family"]["max_per_image"], "level": level}  # fmt: skip
+
+
+CERTIFIED_TAMPERED = {
+    "level past the family": (lambda t: t["rule"].update(level=202), "'rule.level' must be in"),
+    "no level": (lambda t: t["rule"].update(level=-1), "'rule.level' must be in [0"),
+    "cut of another level": (
+        lambda t: t["rule"].update(min_detector_score=t["family"]["cuts"][4]),
+        "'rule.min_detector_score'",
+    ),
+    "verified only as 1": (lambda t: t["rule"].update(verified_only=1), "'rule.verified_only'"),
+    "fewer cuts than the level": (
+        lambda t: t["family"].update(cuts=t["family"]["cuts"][:1]),
+        "'rule.level' must be in [0, 1]",
+    ),
 }
 
 
@@ -319,6 +366,18 @@ def test_apply_refuses_a_tampered_thresholds_file(ev, capsys, case):
     t = _thresholds(ev)
     capsys.readouterr()
     edit, message = TAMPERED[case]
+    _edit_json(t, edit)
+    assert_refused(main, _apply(ev, t), capsys, ev, message)
+
+
+@pytest.mark.parametrize("case", sorted(CERTIFIED_TAMPERED))
+def test_apply_refuses_a_tampered_certified_file(ev, capsys, case):
+    t = _thresholds(ev)
+    _edit_json(t, _certified)
+    assert main(_apply(ev, t)) == 0  # the certified file is applied
+    (ev / "a.json").unlink()
+    capsys.readouterr()
+    edit, message = CERTIFIED_TAMPERED[case]
     _edit_json(t, edit)
     assert_refused(main, _apply(ev, t), capsys, ev, message)
 

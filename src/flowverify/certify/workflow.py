@@ -2,12 +2,12 @@
 
 The thresholds file (written by ``flowverify calibrate``) holds everything ``apply`` needs: the
 pass-rule criteria (by score-file name), the evaluated classes, the rule family and the
-certified level, the p_correct model, and the certificate in words.
+certified level, the p_correct model, and the certificate in words; its schema, and its reader,
+are in :mod:`flowverify.certify.thresholds_file`.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,102 +129,6 @@ def calibrate_files(
         "p_correct": dict(model.to_json(), calibration_ece=rel["ece"], reliability=rel["bins"]),
     }
     return cert, out
-
-
-THRESHOLDS_KEYS = (
-    "certified",
-    "certificate",
-    "target_precision",
-    "delta",
-    "bound",
-    "starts",
-    "seed",
-    "rule",
-    "criteria",
-    "cat_ids",
-    "family",
-    "calibration",
-    "best_certifiable_precision",
-    "p_correct",
-    "config",
-)
-
-
-def load_thresholds(path: str) -> dict:
-    """Read and validate a thresholds file (what :func:`calibrate_files` writes, plus the CLI's
-    ``config``): every field ``apply`` uses is checked for type and range, and unknown keys are
-    refused, so a tampered file is refused with one line instead of being half-applied
-    (``"certified": "false"``, a string, is not false)."""
-    from flowverify.formats.atomic import read_json
-    from flowverify.formats.schema import (
-        bool_value,
-        int_value,
-        known_keys,
-        list_value,
-        real_value,
-        str_value,
-    )
-
-    data = read_json(path)
-    if not isinstance(data, dict) or "criteria" not in data:
-        raise InputError("not a thresholds file written by 'flowverify calibrate'", path)
-    required = ("certified", "rule", "criteria", "cat_ids", "family", "p_correct")
-    optional = tuple(k for k in THRESHOLDS_KEYS if k not in required)
-    known_keys(data, "the thresholds file", path, required, optional)
-    bool_value(data["certified"], "'certified'", path)
-    names = []
-    for i, c in enumerate(list_value(data["criteria"], "'criteria'", path)):
-        entry = f"criteria {i}"
-        known_keys(c, "a criterion", path, ("name", "threshold"), ("file",), entry)
-        names.append(str_value(c["name"], "'name'", path, entry))
-        real_value(c["threshold"], "'threshold'", path, entry)
-        if "file" in c:
-            str_value(c["file"], "'file'", path, entry)
-    if len(set(names)) != len(names):
-        raise InputError(f"criteria names repeat: {names}", path)
-    family = known_keys(data["family"], "'family'", path, ("cuts", "max_per_image"))
-    cuts = list_value(family["cuts"], "'family.cuts'", path, min_len=1)
-    for k, cut in enumerate(cuts):
-        real_value(cut, f"'family.cuts[{k}]'", path)
-    if any(b >= a for a, b in itertools.pairwise(cuts)):
-        raise InputError("'family.cuts' must be strictly decreasing", path)
-    int_value(family["max_per_image"], "'family.max_per_image'", path, lo=1, hi=10**9)
-    rule = known_keys(
-        data["rule"],
-        "'rule'",
-        path,
-        ("level",),
-        ("verified_only", "min_detector_score", "max_per_image"),
-    )
-    lo = 0 if data["certified"] else -1
-    int_value(rule["level"], "'rule.level'", path, lo=lo, hi=2 * len(cuts) - 1)
-    for k, c in enumerate(list_value(data["cat_ids"], "'cat_ids'", path)):
-        int_value(c, f"'cat_ids[{k}]'", path)
-    model = data["p_correct"]
-    known_keys(
-        model,
-        "'p_correct'",
-        path,
-        ("features", "mean", "std", "weights", "bias"),
-        ("kind", "calibration_ece", "reliability"),
-    )
-    if model.get("kind", "logistic") != "logistic":
-        raise InputError(f"'p_correct.kind' must be 'logistic', got {model['kind']!r:.40}", path)
-    expected = ["detector_score", "verified"] + [f"max_{n}" for n in names]
-    if model["features"] != expected:
-        raise InputError(
-            f"'p_correct.features' must be {expected} (from the criteria), got "
-            f"{model['features']!r:.80}",
-            path,
-        )
-    for key in ("mean", "std", "weights"):
-        values = list_value(model[key], f"'p_correct.{key}'", path)
-        if len(values) != len(expected):
-            raise InputError(f"'p_correct.{key}' needs {len(expected)} values", path)
-        for k, v in enumerate(values):
-            real_value(v, f"'p_correct.{key}[{k}]'", path, lo=1e-12 if key == "std" else -1e12)
-    real_value(model["bias"], "'p_correct.bias'", path, lo=-1e12, hi=1e12)
-    return data
 
 
 def apply_thresholds(

@@ -78,7 +78,8 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_apply(args) -> int:
-    from flowverify.certify.workflow import apply_thresholds, load_thresholds
+    from flowverify.certify.thresholds_file import load_thresholds
+    from flowverify.certify.workflow import apply_thresholds
     from flowverify.formats import load_detections, load_scores, write_json_atomic
 
     check_outputs(inputs=[args.thresholds, args.dets, *(args.score or [])], files=[args.output])

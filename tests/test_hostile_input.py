@@ -640,3 +640,84 @@ def test_an_infinite_rerank_threshold_accepts_every_or_none(ev, capsys, threshol
     argv = ["ablate", ev / "gt.json", ev / "dets.json", "--score", f"{ev}/FPrec.json:{threshold}"]
     assert main([str(a) for a in argv]) == 0
     assert f"FPrec > {threshold}" in capsys.readouterr().out
+
+
+# --- truncated images ---------------------------------------------------------------------------
+
+
+def _jpeg(progressive: bool = False, exif_thumbnail: bool = False) -> bytes:
+    """A 64 x 96 textured JPEG (baseline or progressive), optionally with an APP1 segment that
+    holds a whole small JPEG, as an EXIF thumbnail does (its end-of-image marker is not the
+    file's)."""
+    import io as bytes_io
+
+    from PIL import Image
+
+    buf = bytes_io.BytesIO()
+    Image.fromarray(_texture_rgb((64, 96))).save(buf, "JPEG", quality=90, progressive=progressive)
+    data = buf.getvalue()
+    if exif_thumbnail:
+        thumb = cv2.imencode(".jpg", np.full((8, 8, 3), 90, np.uint8))[1].tobytes()
+        body = b"Exif\x00\x00" + thumb
+        data = data[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + data[2:]
+    return data
+
+
+def _texture_rgb(shape) -> np.ndarray:
+    rng = np.random.default_rng(5)
+    small = rng.integers(0, 255, (shape[0] // 4, shape[1] // 4, 3), dtype=np.uint8)
+    return cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
+@pytest.mark.parametrize("progressive", [False, True], ids=["baseline", "progressive"])
+@pytest.mark.parametrize("exif_thumbnail", [False, True], ids=["", "thumbnail"])
+@pytest.mark.parametrize("keep", [0.3, 0.6, 0.9, -2])  # of the bytes; -2: all but the EOI
+def test_a_truncated_jpeg_is_unreadable(tmp_path, progressive, exif_thumbnail, keep):
+    from flowverify.errors import InputError
+    from flowverify.io import read_image, read_mask
+
+    data = _jpeg(progressive, exif_thumbnail)
+    whole = tmp_path / "whole.jpg"
+    whole.write_bytes(data + b"\x00trailing bytes after the EOI\n")  # allowed, as libjpeg does
+    assert read_image(whole).shape == (64, 96, 3)
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(data[: int(len(data) * keep)] if keep > 0 else data[:keep])
+    with pytest.raises(InputError, match="truncated JPEG"):
+        read_image(cut)
+    assert read_mask(cut) is None
+
+
+def test_a_truncated_png_is_unreadable(tmp_path):
+    from flowverify.errors import InputError
+    from flowverify.io import read_image
+
+    data = cv2.imencode(".png", _texture_rgb((64, 96)))[1].tobytes()
+    for keep in (len(data) // 2, len(data) - 12):  # half of it; all but the IEND chunk
+        (tmp_path / "cut.png").write_bytes(data[:keep])
+        with pytest.raises(InputError, match="cannot read image"):
+            read_image(tmp_path / "cut.png")
+
+
+def test_every_jpeg_of_the_shared_data_is_whole():
+    """No false alarm on real files: the shared data's JPEGs (eth80, coco128, bsds500: 4,036
+    files) all reach their end-of-image marker."""
+    from flowverify.io import JPEG_SOI, jpeg_truncated
+
+    from conftest import shared_data_dir
+
+    files = [p for p in shared_data_dir().rglob("*") if p.suffix.lower() in (".jpg", ".jpeg")]
+    if not files:
+        pytest.skip("no JPEG in the shared data")
+    blobs = ((p, p.read_bytes()) for p in files)
+    assert [p for p, b in blobs if b[:3] == JPEG_SOI and jpeg_truncated(b)] == []
+
+
+def test_verify_reports_a_truncated_scene(world, capsys):
+    data = _jpeg()
+    (world / "scene.jpg").write_bytes(data[: len(data) * 2 // 3])
+    _edit_json(world / "images.json", lambda c: c["images"][0].update(file_name="scene.jpg"))
+    assert main(verify_args(world)) == 1
+    err = capsys.readouterr().err
+    assert "skipped image 1" in err and "truncated JPEG" in err
+    verified = json.loads((world / "out" / "verified.json").read_text())
+    assert all("truncated JPEG" in r["failed_tests"][0] for r in verified)

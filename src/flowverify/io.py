@@ -6,6 +6,7 @@ Images inside the library are ``[H x W x 3] uint8`` RGB; masks are ``[H x W] boo
 from __future__ import annotations
 
 import os
+import re
 from importlib import resources
 from pathlib import Path
 
@@ -52,10 +53,61 @@ def check_pixels(path: str | os.PathLike) -> tuple[int, int] | None:
     return size
 
 
+# a marker inside entropy-coded data: 0xFF followed by neither a stuffed 0x00, nor RST0-7, nor fill
+_JPEG_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+JPEG_SOI = b"\xff\xd8\xff"
+
+
+def jpeg_truncated(data: bytes) -> bool:
+    """Whether JPEG bytes end before their end-of-image marker (EOI), found by walking the
+    marker segments by their lengths and each scan's entropy-coded data to the next marker (an
+    EXIF thumbnail's EOI inside a segment does not count).
+
+    OpenCV decodes a truncated JPEG file without an error (libjpeg prints "Premature end of JPEG
+    file" and fills the rest grey), so the cut must be found before decoding. Bytes after the
+    EOI (some cameras append data) are allowed, as libjpeg allows them."""
+    pos, n = 2, len(data)
+    while pos < n:
+        ff = data.find(b"\xff", pos)
+        if ff < 0 or ff + 1 >= n:
+            return True
+        marker = data[ff + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos = ff + 1
+        elif marker == 0xD9:  # EOI
+            return False
+        elif marker in (0x00, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
+            pos = ff + 2
+        elif ff + 4 > n:
+            return True
+        else:
+            pos = ff + 2 + int.from_bytes(data[ff + 2 : ff + 4], "big")
+            if marker == 0xDA:  # start of scan: entropy-coded data up to the next marker
+                found = _JPEG_MARKER.search(data, pos)
+                if found is None:
+                    return True
+                pos = found.start()
+    return True
+
+
+def _truncated_jpeg_file(path: str | os.PathLike) -> bool:
+    """Whether the file is a JPEG cut before its end (other formats: False; their decoders
+    refuse a cut file themselves)."""
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(3) != JPEG_SOI:
+                return False
+            return jpeg_truncated(JPEG_SOI + fh.read())
+    except OSError:
+        return False  # the decoder reports it
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """RGB ``uint8`` image; grayscale is repeated to three channels; unreadable or above
-    MAX_PIXELS raises InputError (the size is read from the header before decoding)."""
+    """RGB ``uint8`` image; grayscale is repeated to three channels; unreadable, truncated or
+    above MAX_PIXELS raises InputError (the size is read from the header before decoding)."""
     check_pixels(path)
+    if _truncated_jpeg_file(path):
+        raise InputError("cannot read image: truncated JPEG (no end-of-image marker)", str(path))
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise InputError("cannot read image", str(path))
@@ -82,9 +134,11 @@ def rgb_from_decoded(img: np.ndarray) -> np.ndarray:
 
 
 def read_mask(path: str | os.PathLike) -> np.ndarray | None:
-    """A mask file as ``[H x W] uint8`` gray (None when unreadable; the caller names the object;
-    above MAX_PIXELS raises InputError)."""
+    """A mask file as ``[H x W] uint8`` gray (None when unreadable or truncated; the caller
+    names the object; above MAX_PIXELS raises InputError)."""
     check_pixels(path)
+    if _truncated_jpeg_file(path):
+        return None
     return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
 
 

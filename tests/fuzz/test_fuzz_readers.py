@@ -161,3 +161,25 @@ def test_image_reader(valid, data):
     img = _outcome("read image", lambda: read_image(_case(malformed_image(data, good), name)))
     if img is not None:
         assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+
+
+@FUZZ
+@given(st.data())
+def test_a_cut_jpeg_is_never_read(data):
+    """A JPEG cut anywhere before its end-of-image marker is refused, never decoded in part."""
+    import io
+
+    from PIL import Image
+
+    from flowverify.io import read_image
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 3), label="texture"))
+    pixels = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    buf = io.BytesIO()
+    progressive = data.draw(st.booleans(), label="progressive")
+    Image.fromarray(pixels).save(buf, "JPEG", quality=85, progressive=progressive)
+    whole = buf.getvalue()
+    cut = whole[: data.draw(st.integers(3, len(whole) - 1), label="cut at")]
+    with pytest.raises(InputError):
+        read_image(_case(cut, "cut.jpg"))
+    record("read a cut JPEG", "refused")

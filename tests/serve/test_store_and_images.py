@@ -164,6 +164,8 @@ def test_a_decompression_bomb_is_refused_before_decoding(monkeypatch):
         (b"", 400),  # empty
         (b"hello, world" * 10, 415),  # not an image
         (png(np.zeros((40, 40, 3), np.uint8))[:60], 400),  # a PNG cut short
+        # a JPEG cut in its scan (OpenCV would decode the rest grey from a file)
+        (cv2.imencode(".jpg", np.full((40, 40, 3), 90, np.uint8))[1].tobytes()[:-40], 400),
         (b"GIF89a" + bytes(100), 415),  # a format we do not take
     ],
 )

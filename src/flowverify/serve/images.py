@@ -14,7 +14,7 @@ import warnings
 import cv2
 import numpy as np
 
-from flowverify.io import rgb_from_decoded
+from flowverify.io import jpeg_truncated, rgb_from_decoded
 from flowverify.serve.errors import ApiError
 
 FORMATS = ("PNG", "JPEG", "BMP", "TIFF", "WEBP", "PPM")
@@ -70,6 +70,8 @@ def _decode(data: bytes, max_pixels: int, what: str) -> np.ndarray:
             "too_many_pixels",
             f"{what} is {w} x {h} = {w * h} pixels; the limit is {max_pixels}",
         )
+    if fmt == "JPEG" and jpeg_truncated(data):  # (OpenCV may decode it partly)
+        raise ApiError(400, "corrupt_image", f"{what}: the JPEG data is truncated")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0 or img.shape[0] * img.shape[1] > max_pixels:
         raise ApiError(400, "corrupt_image", f"{what}: the {fmt} data cannot be decoded")

@@ -721,3 +721,81 @@ def test_verify_reports_a_truncated_scene(world, capsys):
     assert "skipped image 1" in err and "truncated JPEG" in err
     verified = json.loads((world / "out" / "verified.json").read_text())
     assert all("truncated JPEG" in r["failed_tests"][0] for r in verified)
+
+
+# --- a batch in which no detection could be verified ---------------------------------------------
+
+
+def _boxes(world: Path, *boxes) -> None:
+    def edit(dets):
+        for rec, box in zip(dets, boxes, strict=True):
+            rec.update(bbox=box)
+
+    _edit_json(world / "dets.json", edit)
+
+
+def _verify(world: Path, capsys, matcher: str = "sift") -> tuple[int, str, list[dict]]:
+    argv = verify_args(world)
+    argv[argv.index("--matcher") + 1] = matcher
+    rc = main(argv)
+    err = capsys.readouterr().err
+    return rc, err, json.loads((world / "out" / "verified.json").read_text())
+
+
+def test_verify_where_every_box_lies_outside_its_image(world, capsys):
+    _boxes(world, [500, 8, 40, 40], [50, -90, 30, 30], [-60, 20, 30, 40])
+    rc, err, verified = _verify(world, capsys)
+    assert rc == 1  # written, reported, non-zero
+    assert "error: none of the 3 detections could be verified (e.g. box [500" in err
+    assert all("outside the 96 x 64 image" in r["failed_tests"][0] for r in verified)
+
+
+def test_verify_where_every_box_is_too_small_for_the_network(world, capsys):
+    # apart from one another (SimObj passes), each crop below FlowMatchNet's 8 x 8 pixels
+    _boxes(world, [10, 8, 4, 5], [50, 30, 5, 4], [80, 10, 3, 3])
+    rc, err, verified = _verify(world, capsys, "flowmatchnet")
+    assert rc == 1
+    assert "none of the 3 detections could be verified (e.g. crop is" in err
+    assert all("at least 8 x 8" in r["failed_tests"][0] for r in verified)
+
+
+def test_verify_where_some_cannot_be_verified_warns(world, capsys):
+    _boxes(world, [10.0, 8.0, 40.0, 40.0], [500, 8, 40, 40], [40.0, 20.0, 30.0, 40.0])
+    rc, err, _ = _verify(world, capsys)
+    assert rc == 0
+    assert "warning: 1 of 3 detections could not be verified (e.g. box [500" in err
+
+
+def test_verify_where_every_verified_detection_fails_is_a_result(world, capsys):
+    """SIFT finds nothing to match on the random textures: "0 of 3 pass" is a result (exit 0)."""
+    rc, err, verified = _verify(world, capsys)
+    assert rc == 0 and not any(r["passed"] for r in verified)
+    assert "could not be verified" not in err
+    assert all(r["best_viewpoint"] >= 0 for r in verified)
+
+
+def test_the_experiment_refuses_a_split_none_of_whose_detections_could_be_verified(
+    tmp_path, monkeypatch
+):
+    from flowverify.errors import InputError
+    from flowverify.experiments import stages
+    from flowverify.experiments.config import ExperimentConfig
+    from flowverify.formats import Detections
+    from flowverify.verify import batch
+    from flowverify.verify.verifier import Verdict
+
+    (tmp_path / "val").mkdir()
+    (tmp_path / "val" / "gt.json").write_text(json.dumps({"images": [], "annotations": []}))
+    dets = Detections.from_records(
+        [{"image_id": 1, "category_id": 1, "bbox": [0, 0, 5, 5], "score": 0.5}] * 2
+    )
+    reason = "box [0, 0, 5, 5] lies outside the 4 x 4 image"
+    monkeypatch.setattr(stages, "make_verifier", lambda *a, **k: None)
+    monkeypatch.setattr(
+        batch, "verify_detections", lambda *a, **k: ([Verdict({}, -1, False, [reason])] * 2, [])
+    )
+    monkeypatch.setattr(batch, "write_outputs", lambda *a: pytest.fail("wrote the scores"))
+    with pytest.raises(InputError, match="none of the 2 detections could be verified"):
+        stages.verify_split(
+            ExperimentConfig(), "eth80", "val", "sift", {}, dets, tmp_path, tmp_path / "out"
+        )

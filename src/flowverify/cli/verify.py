@@ -107,7 +107,7 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
 
 def cmd_verify(args) -> int:
     from flowverify.engine.jobs import VerifySpec
-    from flowverify.verify.batch import write_outputs
+    from flowverify.verify.batch import unverified_note, write_outputs
 
     engine = engine_from_args(args, jobs=args.jobs)
     dets, paths, verifier = _verify_inputs(
@@ -132,7 +132,10 @@ def cmd_verify(args) -> int:
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     for image_id, reason in skipped:
         print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
-    return 1 if skipped else 0
+    none_verified, note = unverified_note(verdicts)
+    if note:  # the reasons of each are in verified.json's failed_tests
+        print(f"{'error' if none_verified else 'warning'}: {note}", file=sys.stderr)
+    return 1 if skipped or none_verified else 0
 
 
 def cmd_enroll(args) -> int:

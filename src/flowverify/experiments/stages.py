@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from flowverify.errors import InputError
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.formats import (
     Detections,
@@ -118,7 +119,12 @@ def verify_split(
     }
     stamp_path = out / "verify_timing.json"
     if not _fresh(stamp_path, stamp):
-        from flowverify.verify.batch import image_paths_from_coco, verify_detections, write_outputs
+        from flowverify.verify.batch import (
+            image_paths_from_coco,
+            unverified_note,
+            verify_detections,
+            write_outputs,
+        )
 
         verifier = make_verifier(config, family, matcher, objects)
         paths = image_paths_from_coco(
@@ -130,6 +136,9 @@ def verify_split(
         wall = time.perf_counter() - t0
         if skipped:
             raise RuntimeError(f"verification skipped images: {skipped[:3]}")
+        none_verified, note = unverified_note(verdicts)
+        if none_verified:  # its scores would be tuned and reported as if they were measured
+            raise InputError(f"{family} {split}, {matcher}: {note}", str(bench / split))
         write_outputs(out, dets, verdicts, tests, {"matcher": matcher, **stamp})
         images = len(set(dets.image_ids))
         write_json_atomic(

@@ -94,6 +94,20 @@ def verify_detections(
     return verdicts, skipped
 
 
+def unverified_note(verdicts: list[Verdict]) -> tuple[bool, str]:
+    """``(none verified, note)``: the note says how many detections could not be verified and
+    why, with the first one's reason ("" when every detection was verified). A batch command
+    whose detections none could be verified says so and exits non-zero; some unverified is a
+    warning."""
+    bad = [v for v in verdicts if not v.verified]
+    if not bad:
+        return False, ""
+    reason = next((v.reasons[0] for v in bad if v.reasons), "no reason given")
+    if len(bad) == len(verdicts):
+        return True, f"none of the {len(bad)} detections could be verified (e.g. {reason})"
+    return False, f"{len(bad)} of {len(verdicts)} detections could not be verified (e.g. {reason})"
+
+
 def _collect(results, total: int, progress: bool, t0: float) -> list:
     out = []
     for k, r in enumerate(results, 1):

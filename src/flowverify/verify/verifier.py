@@ -161,6 +161,13 @@ class Verdict:
     crop: np.ndarray | None = None
     matches: tuple[np.ndarray, np.ndarray] | None = None
 
+    @property
+    def verified(self) -> bool:
+        """Whether the tests could run (False: box outside or too small for its image, unknown
+        object, unreadable image; the reason says which). Failing them is not this: "0 of N
+        pass" among verified detections is a result, "none could be verified" is not."""
+        return self.best_viewpoint >= 0 or any(len(row) for row in self.scores.values())
+
 
 @dataclass
 class EnrolledObject:

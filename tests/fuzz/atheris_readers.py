@@ -15,6 +15,7 @@ import tempfile
 import atheris
 
 with atheris.instrument_imports(include=["flowverify"]):
+    from flowverify.certify.thresholds_file import load_thresholds
     from flowverify.errors import InputError
     from flowverify.formats import (
         Detections,
@@ -41,6 +42,7 @@ JSON_READERS = (
     lambda p: load_scores(p, DETS),
     lambda p: load_image_index(p, SCRATCH),
     VerifyConfig.named,
+    load_thresholds,
 )
 
 

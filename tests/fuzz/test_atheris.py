@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from flowverify.cli import main
+
 from fuzzcount import record
 from hostile import eval_world, image_world
 
@@ -25,7 +27,10 @@ def test_atheris_readers(tmp_path):
     (tmp_path / "ev").mkdir()
     (tmp_path / "img").mkdir()
     ev, world = eval_world(tmp_path / "ev"), image_world(tmp_path / "img")
-    for name in ("gt.json", "dets.json", "FPrec.json"):
+    args = ["calibrate", "--gt", ev / "gt.json", "--dets", ev / "dets.json", "--score"]
+    args += [f"{ev}/FPrec.json:0.5", "--target-precision", "0.3", "-o", ev / "T.json"]
+    assert main([str(a) for a in args]) == 0
+    for name in ("gt.json", "dets.json", "FPrec.json", "T.json"):
         (corpus / name).write_bytes((ev / name).read_bytes())
     for name in ("objects.json", "images.json", "scene.png", "obj1_0_mask.png"):
         (corpus / name).write_bytes((world / name).read_bytes())

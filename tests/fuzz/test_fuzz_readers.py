@@ -43,7 +43,28 @@ def valid(tmp_path_factory):
     docs["objects"] = json.loads((world / "objects.json").read_text())
     docs["images"] = json.loads((world / "images.json").read_text())
     docs["config"] = {"thresholds": {"FColor": 0.6, "FSame": None}, "refine_top_k": 3}
+    docs["thresholds"] = _calibrated(ev)
     return docs, world
+
+
+def _calibrated(ev: Path) -> dict:
+    """A thresholds file from calibrate on the eval world, made certified at level 3 (the
+    world certifies nothing; a certified file reaches the rule's checks)."""
+    from flowverify.cli import main
+
+    args = ["calibrate", "--gt", ev / "gt.json", "--dets", ev / "dets.json", "--score"]
+    args += [f"{ev}/FPrec.json:0.5", "--target-precision", "0.3", "-o", ev / "T.json"]
+    assert main([str(a) for a in args]) == 0
+    t = json.loads((ev / "T.json").read_text())
+    cuts = t["family"]["cuts"]
+    t["certified"], t["best_certifiable_precision"] = True, 0.3
+    t["rule"] = {
+        "verified_only": True,
+        "min_detector_score": cuts[3],
+        "max_per_image": 10,
+        "level": 3,
+    }
+    return t
 
 
 SCRATCH = Path(tempfile.mkdtemp(prefix="flowverify-fuzz-readers-"))
@@ -183,3 +204,29 @@ def test_a_cut_jpeg_is_never_read(data):
     with pytest.raises(InputError):
         read_image(_case(cut, "cut.jpg"))
     record("read a cut JPEG", "refused")
+
+
+@FUZZ
+@given(st.data())
+def test_thresholds_file_reader(valid, data):
+    from flowverify.certify.thresholds_file import load_thresholds
+    from flowverify.certify.workflow import apply_thresholds
+    from flowverify.formats import Detections, load_scores
+
+    blob = malformed_json(data, valid[0]["thresholds"])
+    t = _outcome("read thresholds file", lambda: load_thresholds(str(_case(blob))))
+    if t is None:
+        return
+    assert isinstance(t["certified"], bool) and len(t["cat_ids"]) >= 1
+    for key in ("target_precision", "delta"):
+        assert key not in t or 0 < t[key] < 1
+    level, cuts = t["rule"]["level"], t["family"]["cuts"]
+    assert (0 <= level < 2 * len(cuts)) if t["certified"] else level == -1
+    dets = Detections.from_records(valid[0]["dets"])
+    scores = _case(json.dumps(valid[0]["scores"]).encode(), "FPrec.json")
+    try:  # what apply does with it: mark detections, or refuse (a criterion without its file)
+        records = apply_thresholds(t, dets, {"FPrec": load_scores(scores, dets)}, "t.json")
+    except InputError:
+        return
+    assert len(records) == len(dets)
+    assert t["certified"] or not any(r["accepted"] for r in records)

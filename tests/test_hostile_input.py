@@ -80,6 +80,14 @@ def test_show_onto_its_detections(world, capsys):
     assert_refused(main, argv, capsys, world, "would overwrite the input")
 
 
+@pytest.mark.parametrize("ids", ["", ",", ",,"])
+def test_show_of_no_detection(world, capsys, ids):
+    argv = verify_args(world)[:-4]  # without --jobs and --out-dir
+    argv[0] = "show"
+    argv += ["--ids", ids, "-o", str(world / "sheet.png")]
+    assert_refused(main, argv, capsys, world, "no detection ids given")
+
+
 def test_show_of_an_unknown_detection_before_the_model(world, capsys, monkeypatch):
     from flowverify.verify import verifier
 
@@ -303,6 +311,53 @@ TAMPERED = {
     "std zero": (lambda t: t["p_correct"].update(std=[0.0] * 3), "'p_correct.std"),
     "cat id huge": (lambda t: t.update(cat_ids=[10**30]), "'cat_ids[0]'"),
     "criteria not a list": (lambda t: t.update(criteria={"FPrec": 0.5}), "'criteria'"),
+    # a target every rule meets
+    "target precision 0": (lambda t: t.update(target_precision=0), "'target_precision' must be in"),
+    "target a string": (lambda t: t.update(target_precision="0.95"), "'target_precision' must be"),
+    "delta 1": (lambda t: t.update(delta=1.0), "'delta' must be in (0, 1)"),
+    # no class to accept detections of
+    "cat ids empty": (lambda t: t.update(cat_ids=[]), "'cat_ids' must be a list of at least 1"),
+    "cat ids repeat": (lambda t: t.update(cat_ids=[1, 1]), "'cat_ids' repeat"),
+    "max per image huge": (
+        lambda t: t["family"].update(max_per_image=10**12),
+        "'family.max_per_image' must be in",
+    ),
+    # the rule's words restate the family's parameters
+    "rule max per image 0": (lambda t: t["rule"].update(max_per_image=0), "'rule.max_per_image'"),
+    "rule cut set": (lambda t: t["rule"].update(min_detector_score=0.5), "'rule.min_detector"),
+    "level without a certificate": (lambda t: t["rule"].update(level=3), "'rule.level'"),
+    "bound unknown": (lambda t: t.update(bound="chernoff"), "'bound' must be one of"),
+    "starts beyond the levels": (lambda t: t.update(starts=10**6), "'starts' must be in"),
+    "seed negative": (lambda t: t.update(seed=-1), "'seed'"),
+    "calibration precision 2": (
+        lambda t: t["calibration"].update(precision=2.0),
+        "'calibration.precision'",
+    ),
+    "config unknown key": (lambda t: t["config"].update(cat_ids=[1]), "'config' has unknown"),
+}
+
+
+def _certified(t: dict, level: int = 3) -> None:
+    """The thresholds as if calibration had certified ``level`` (verified and detector score
+    >= the level's cut), its rule's words to match."""
+    cuts = t["family"]["cuts"]
+    t.update(certified=True, best_certifiable_precision=0.3)
+    t["rule"] = {"verified_only": level < len(cuts), "min_detector_score": cuts[level % len(cuts)],
+                 "max_per_image": t["family"]["max_per_image"], "level": level}  # fmt: skip
+
+
+CERTIFIED_TAMPERED = {
+    "level past the family": (lambda t: t["rule"].update(level=202), "'rule.level' must be in"),
+    "no level": (lambda t: t["rule"].update(level=-1), "'rule.level' must be in [0"),
+    "cut of another level": (
+        lambda t: t["rule"].update(min_detector_score=t["family"]["cuts"][4]),
+        "'rule.min_detector_score'",
+    ),
+    "verified only as 1": (lambda t: t["rule"].update(verified_only=1), "'rule.verified_only'"),
+    "fewer cuts than the level": (
+        lambda t: t["family"].update(cuts=t["family"]["cuts"][:1]),
+        "'rule.level' must be in [0, 1]",
+    ),
 }
 
 
@@ -311,6 +366,18 @@ def test_apply_refuses_a_tampered_thresholds_file(ev, capsys, case):
     t = _thresholds(ev)
     capsys.readouterr()
     edit, message = TAMPERED[case]
+    _edit_json(t, edit)
+    assert_refused(main, _apply(ev, t), capsys, ev, message)
+
+
+@pytest.mark.parametrize("case", sorted(CERTIFIED_TAMPERED))
+def test_apply_refuses_a_tampered_certified_file(ev, capsys, case):
+    t = _thresholds(ev)
+    _edit_json(t, _certified)
+    assert main(_apply(ev, t)) == 0  # the certified file is applied
+    (ev / "a.json").unlink()
+    capsys.readouterr()
+    edit, message = CERTIFIED_TAMPERED[case]
     _edit_json(t, edit)
     assert_refused(main, _apply(ev, t), capsys, ev, message)
 
@@ -331,8 +398,10 @@ def test_apply_of_an_untampered_file_works(ev, capsys):
 
 CAL = ["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "-o", "{d}/t.json"]
 OPTIONS = [
-    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:nan", "-o", "{d}/r.json"], "finite"),
-    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:inf", "-o", "{d}/r.json"], "finite"),
+    (["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:nan", "-o", "{d}/r.json"], "got nan"),
+    (["ablate", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json:-nan"], "got nan"),
+    # a thresholds file holds finite thresholds (JSON has no inf)
+    ([*CAL, "--score", "{d}/FPrec.json:inf"], "finite"),
     ([*CAL, "--starts", "0"], "--starts"),
     ([*CAL, "--starts", "-1"], "--starts"),
     ([*CAL, "--starts", "1000"], "starts must be in 1..202"),
@@ -494,3 +563,239 @@ def test_experiment_settings_are_checked_before_any_stage(tmp_path, capsys, sett
     (tmp_path / "cfg.json").write_text(json.dumps(settings))
     argv = ["experiment", "--config", tmp_path / "cfg.json", "--out", tmp_path / "run"]
     assert_refused(main, argv, capsys, tmp_path, message)
+
+
+# --- boxes of absurd size -----------------------------------------------------------------------
+
+EVERY_READER_OF_BOXES = [
+    ["evaluate", "{d}/gt.json", "{d}/dets.json"],
+    ["simobj", "{d}/dets.json", "-o", "{d}/s.json"],
+    ["rerank", "{d}/dets.json", "--score", "{d}/FPrec.json:0.5", "-o", "{d}/r.json"],
+    ["tune", "{d}/gt.json", "{d}/dets.json", "--score", "{d}/FPrec.json", "--csv", "{d}/g.csv",
+     "-o", "{d}/b.json"],
+    ["calibrate", "--gt", "{d}/gt.json", "--dets", "{d}/dets.json", "-o", "{d}/t.json"],
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("argv", EVERY_READER_OF_BOXES, ids=lambda a: a[0])
+@pytest.mark.parametrize(
+    "bbox",
+    [
+        [0, 0, 1e200, 1e200],  # finite, but its area overflows to inf
+        [1e308, 1e308, 1e308, 1e308],  # its far corner is inf
+        [2e6, 10, 20, 20],  # a million pixels beyond any real image
+        [-5e6, 10, 20, 20],  # ... on the other side of the origin
+    ],
+)
+def test_a_detection_box_of_absurd_size_is_refused(ev, capsys, argv, bbox):
+    _edit_json(ev / "dets.json", lambda d: d[3].update(bbox=bbox))
+    err = assert_refused(main, [a.format(d=ev) for a in argv], capsys, ev, "'bbox'")
+    assert "dets.json: entry 3" in err
+
+
+def test_a_ground_truth_box_of_absurd_size_is_refused(ev, capsys):
+    _edit_json(ev / "gt.json", lambda g: g["annotations"][0].update(bbox=[0, 0, 1e200, 1e200]))
+    err = assert_refused(main, ["evaluate", ev / "gt.json", ev / "dets.json"], capsys, ev, "1e+06")
+    assert "annotations entry 0" in err
+
+
+def test_boxes_outside_the_stated_image_size_still_count(ev, capsys):
+    """A ground-truth box and its detection at x = 5,000 on a 640 x 480 image (as in the published
+    W-RGBD ground truth): matched as a true positive, not refused."""
+    from flowverify.evaluate import CocoEvaluator
+    from flowverify.formats import load_detections, load_ground_truth
+
+    far = [5000.0, 3000.0, 100.0, 80.0]
+
+    def move(g):
+        g["annotations"][0].update(bbox=far, area=8000.0, iscrowd=0)
+
+    _edit_json(ev / "gt.json", move)
+    gt = load_ground_truth(ev / "gt.json")
+    ann = gt.dataset["annotations"][0]
+    dets = [dict(id=0, image_id=ann["image_id"], category_id=ann["category_id"], bbox=far,
+                 score=1.0)]  # fmt: skip
+    (ev / "far.json").write_text(json.dumps(dets))
+    flags = CocoEvaluator(gt, load_detections(ev / "far.json", gt)).match(np.ones(1))
+    assert flags.tp.tolist() == [True]
+    assert main(["evaluate", str(ev / "gt.json"), str(ev / "far.json")]) == 0
+
+
+# --- legitimate inputs that were refused ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(("threshold", "passing"), [("-inf", "all"), ("inf", "none")])
+def test_an_infinite_rerank_threshold_accepts_every_or_none(ev, capsys, threshold, passing):
+    argv = [
+        "rerank",
+        ev / "dets.json",
+        "--score",
+        f"{ev}/FPrec.json:{threshold}",
+        "-o",
+        ev / "r.json",
+    ]
+    assert main([str(a) for a in argv]) == 0
+    verified = [r["verified"] for r in json.loads((ev / "r.json").read_text())]
+    assert verified == [passing == "all"] * len(verified)
+    argv = ["ablate", ev / "gt.json", ev / "dets.json", "--score", f"{ev}/FPrec.json:{threshold}"]
+    assert main([str(a) for a in argv]) == 0
+    assert f"FPrec > {threshold}" in capsys.readouterr().out
+
+
+# --- truncated images ---------------------------------------------------------------------------
+
+
+def _jpeg(progressive: bool = False, exif_thumbnail: bool = False) -> bytes:
+    """A 64 x 96 textured JPEG (baseline or progressive), optionally with an APP1 segment that
+    holds a whole small JPEG, as an EXIF thumbnail does (its end-of-image marker is not the
+    file's)."""
+    import io as bytes_io
+
+    from PIL import Image
+
+    buf = bytes_io.BytesIO()
+    Image.fromarray(_texture_rgb((64, 96))).save(buf, "JPEG", quality=90, progressive=progressive)
+    data = buf.getvalue()
+    if exif_thumbnail:
+        thumb = cv2.imencode(".jpg", np.full((8, 8, 3), 90, np.uint8))[1].tobytes()
+        body = b"Exif\x00\x00" + thumb
+        data = data[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + data[2:]
+    return data
+
+
+def _texture_rgb(shape) -> np.ndarray:
+    rng = np.random.default_rng(5)
+    small = rng.integers(0, 255, (shape[0] // 4, shape[1] // 4, 3), dtype=np.uint8)
+    return cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
+@pytest.mark.parametrize("progressive", [False, True], ids=["baseline", "progressive"])
+@pytest.mark.parametrize("exif_thumbnail", [False, True], ids=["", "thumbnail"])
+@pytest.mark.parametrize("keep", [0.3, 0.6, 0.9, -2])  # of the bytes; -2: all but the EOI
+def test_a_truncated_jpeg_is_unreadable(tmp_path, progressive, exif_thumbnail, keep):
+    from flowverify.errors import InputError
+    from flowverify.io import read_image, read_mask
+
+    data = _jpeg(progressive, exif_thumbnail)
+    whole = tmp_path / "whole.jpg"
+    whole.write_bytes(data + b"\x00trailing bytes after the EOI\n")  # allowed, as libjpeg does
+    assert read_image(whole).shape == (64, 96, 3)
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(data[: int(len(data) * keep)] if keep > 0 else data[:keep])
+    with pytest.raises(InputError, match="truncated JPEG"):
+        read_image(cut)
+    assert read_mask(cut) is None
+
+
+def test_a_truncated_png_is_unreadable(tmp_path):
+    from flowverify.errors import InputError
+    from flowverify.io import read_image
+
+    data = cv2.imencode(".png", _texture_rgb((64, 96)))[1].tobytes()
+    for keep in (len(data) // 2, len(data) - 12):  # half of it; all but the IEND chunk
+        (tmp_path / "cut.png").write_bytes(data[:keep])
+        with pytest.raises(InputError, match="cannot read image"):
+            read_image(tmp_path / "cut.png")
+
+
+def test_every_jpeg_of_the_shared_data_is_whole():
+    """No false alarm on real files: the shared data's JPEGs (eth80, coco128, bsds500: 4,036
+    files) all reach their end-of-image marker."""
+    from flowverify.io import JPEG_SOI, jpeg_truncated
+
+    from conftest import shared_data_dir
+
+    files = [p for p in shared_data_dir().rglob("*") if p.suffix.lower() in (".jpg", ".jpeg")]
+    if not files:
+        pytest.skip("no JPEG in the shared data")
+    blobs = ((p, p.read_bytes()) for p in files)
+    assert [p for p, b in blobs if b[:3] == JPEG_SOI and jpeg_truncated(b)] == []
+
+
+def test_verify_reports_a_truncated_scene(world, capsys):
+    data = _jpeg()
+    (world / "scene.jpg").write_bytes(data[: len(data) * 2 // 3])
+    _edit_json(world / "images.json", lambda c: c["images"][0].update(file_name="scene.jpg"))
+    assert main(verify_args(world)) == 1
+    err = capsys.readouterr().err
+    assert "skipped image 1" in err and "truncated JPEG" in err
+    verified = json.loads((world / "out" / "verified.json").read_text())
+    assert all("truncated JPEG" in r["failed_tests"][0] for r in verified)
+
+
+# --- a batch in which no detection could be verified ---------------------------------------------
+
+
+def _boxes(world: Path, *boxes) -> None:
+    def edit(dets):
+        for rec, box in zip(dets, boxes, strict=True):
+            rec.update(bbox=box)
+
+    _edit_json(world / "dets.json", edit)
+
+
+def _verify(world: Path, capsys, matcher: str = "sift") -> tuple[int, str, list[dict]]:
+    argv = verify_args(world)
+    argv[argv.index("--matcher") + 1] = matcher
+    rc = main(argv)
+    err = capsys.readouterr().err
+    return rc, err, json.loads((world / "out" / "verified.json").read_text())
+
+
+def test_verify_where_every_box_lies_outside_its_image(world, capsys):
+    _boxes(world, [500, 8, 40, 40], [50, -90, 30, 30], [-60, 20, 30, 40])
+    rc, err, verified = _verify(world, capsys)
+    assert rc == 1  # written, reported, non-zero
+    assert "error: none of the 3 detections could be verified (e.g. box [500" in err
+    assert all("outside the 96 x 64 image" in r["failed_tests"][0] for r in verified)
+
+
+def test_verify_where_every_box_is_too_small_for_the_network(world, capsys):
+    # apart from one another (SimObj passes), each crop below FlowMatchNet's 8 x 8 pixels
+    _boxes(world, [10, 8, 4, 5], [50, 30, 5, 4], [80, 10, 3, 3])
+    rc, err, verified = _verify(world, capsys, "flowmatchnet")
+    assert rc == 1
+    assert "none of the 3 detections could be verified (e.g. crop is" in err
+    assert all("at least 8 x 8" in r["failed_tests"][0] for r in verified)
+
+
+def test_verify_where_some_cannot_be_verified_warns(world, capsys):
+    _boxes(world, [10.0, 8.0, 40.0, 40.0], [500, 8, 40, 40], [40.0, 20.0, 30.0, 40.0])
+    rc, err, _ = _verify(world, capsys)
+    assert rc == 0
+    assert "warning: 1 of 3 detections could not be verified (e.g. box [500" in err
+
+
+def test_verify_where_every_verified_detection_fails_is_a_result(world, capsys):
+    """SIFT finds nothing to match on the random textures: "0 of 3 pass" is a result (exit 0)."""
+    rc, err, verified = _verify(world, capsys)
+    assert rc == 0 and not any(r["passed"] for r in verified)
+    assert "could not be verified" not in err
+    assert all(r["best_viewpoint"] >= 0 for r in verified)
+
+
+def test_the_experiment_refuses_a_split_none_of_whose_detections_could_be_verified(
+    tmp_path, monkeypatch
+):
+    from flowverify.errors import InputError
+    from flowverify.experiments import stages
+    from flowverify.experiments.config import ExperimentConfig
+    from flowverify.formats import Detections
+    from flowverify.verify import batch
+    from flowverify.verify.verifier import Verdict
+
+    (tmp_path / "val").mkdir()
+    (tmp_path / "val" / "gt.json").write_text(json.dumps({"images": [], "annotations": []}))
+    dets = Detections.from_records(
+        [{"image_id": 1, "category_id": 1, "bbox": [0, 0, 5, 5], "score": 0.5}] * 2
+    )
+    reason = "box [0, 0, 5, 5] lies outside the 4 x 4 image"
+    monkeypatch.setattr(stages, "make_verifier", lambda *a, **k: None)
+    monkeypatch.setattr(
+        batch, "verify_detections", lambda *a, **k: ([Verdict({}, -1, False, [reason])] * 2, [])
+    )
+    monkeypatch.setattr(batch, "write_outputs", lambda *a: pytest.fail("wrote the scores"))
+    with pytest.raises(InputError, match="none of the 2 detections could be verified"):
+        stages.verify_split(
+            ExperimentConfig(), "eth80", "val", "sift", {}, dets, tmp_path, tmp_path / "out"
+        )

@@ -43,7 +43,28 @@ def valid(tmp_path_factory):
     docs["objects"] = json.loads((world / "objects.json").read_text())
     docs["images"] = json.loads((world / "images.json").read_text())
     docs["config"] = {"thresholds": {"FColor": 0.6, "FSame": None}, "refine_top_k": 3}
+    docs["thresholds"] = _calibrated(ev)
     return docs, world
+
+
+def _calibrated(ev: Path) -> dict:
+    """A thresholds file from calibrate on the eval world, made certified at level 3 (the
+    world certifies nothing; a certified file reaches the rule's checks)."""
+    from flowverify.cli import main
+
+    args = ["calibrate", "--gt", ev / "gt.json", "--dets", ev / "dets.json", "--score"]
+    args += [f"{ev}/FPrec.json:0.5", "--target-precision", "0.3", "-o", ev / "T.json"]
+    assert main([str(a) for a in args]) == 0
+    t = json.loads((ev / "T.json").read_text())
+    cuts = t["family"]["cuts"]
+    t["certified"], t["best_certifiable_precision"] = True, 0.3
+    t["rule"] = {
+        "verified_only": True,
+        "min_detector_score": cuts[3],
+        "max_per_image": 10,
+        "level": 3,
+    }
+    return t
 
 
 SCRATCH = Path(tempfile.mkdtemp(prefix="flowverify-fuzz-readers-"))
@@ -67,6 +88,15 @@ def _outcome(target: str, read) -> object:
     return value
 
 
+def _boxes_bounded(boxes_xywh: np.ndarray) -> None:
+    """Boxes with w, h > 0 whose corners lie within MAX_COORD (so areas are finite)."""
+    from flowverify.formats.coco import MAX_COORD
+
+    xyxy = np.hstack([boxes_xywh[:, :2], boxes_xywh[:, :2] + boxes_xywh[:, 2:]])
+    assert (boxes_xywh[:, 2:] > 0).all() and (np.abs(xyxy) <= MAX_COORD).all()
+    assert np.isfinite(boxes_xywh[:, 2] * boxes_xywh[:, 3]).all()
+
+
 @FUZZ
 @given(st.data())
 def test_ground_truth_reader(valid, data):
@@ -76,7 +106,8 @@ def test_ground_truth_reader(valid, data):
         "read ground truth", lambda: load_ground_truth(_case(malformed_json(data, valid[0]["gt"])))
     )
     if gt is not None:
-        assert (gt.ann_boxes_xywh[:, 2:] > 0).all() and np.isfinite(gt.ann_boxes_xywh).all()
+        _boxes_bounded(gt.ann_boxes_xywh)
+        assert np.isfinite(gt.ann_area).all() and (gt.ann_area >= 0).all()
         assert len({type(i) for i in gt.image_ids}) <= 1  # one id type per file
         assert len(set(gt.image_ids)) == len(gt.image_ids)
 
@@ -89,7 +120,8 @@ def test_detections_reader(valid, data):
     blob = malformed_json(data, valid[0]["dets"])
     dets = _outcome("read detections", lambda: load_detections(_case(blob)))
     if dets is not None:
-        assert np.isfinite(dets.scores).all() and (dets.boxes_xywh[:, 2:] > 0).all()
+        assert np.isfinite(dets.scores).all()
+        _boxes_bounded(dets.boxes_xywh)
         assert len({type(i) for i in dets.ids}) <= 1 and len(set(dets.ids)) == len(dets)
         assert len({type(i) for i in dets.image_ids}) <= 1
 
@@ -150,3 +182,51 @@ def test_image_reader(valid, data):
     img = _outcome("read image", lambda: read_image(_case(malformed_image(data, good), name)))
     if img is not None:
         assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+
+
+@FUZZ
+@given(st.data())
+def test_a_cut_jpeg_is_never_read(data):
+    """A JPEG cut anywhere before its end-of-image marker is refused, never decoded in part."""
+    import io
+
+    from PIL import Image
+
+    from flowverify.io import read_image
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 3), label="texture"))
+    pixels = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    buf = io.BytesIO()
+    progressive = data.draw(st.booleans(), label="progressive")
+    Image.fromarray(pixels).save(buf, "JPEG", quality=85, progressive=progressive)
+    whole = buf.getvalue()
+    cut = whole[: data.draw(st.integers(3, len(whole) - 1), label="cut at")]
+    with pytest.raises(InputError):
+        read_image(_case(cut, "cut.jpg"))
+    record("read a cut JPEG", "refused")
+
+
+@FUZZ
+@given(st.data())
+def test_thresholds_file_reader(valid, data):
+    from flowverify.certify.thresholds_file import load_thresholds
+    from flowverify.certify.workflow import apply_thresholds
+    from flowverify.formats import Detections, load_scores
+
+    blob = malformed_json(data, valid[0]["thresholds"])
+    t = _outcome("read thresholds file", lambda: load_thresholds(str(_case(blob))))
+    if t is None:
+        return
+    assert isinstance(t["certified"], bool) and len(t["cat_ids"]) >= 1
+    for key in ("target_precision", "delta"):
+        assert key not in t or 0 < t[key] < 1
+    level, cuts = t["rule"]["level"], t["family"]["cuts"]
+    assert (0 <= level < 2 * len(cuts)) if t["certified"] else level == -1
+    dets = Detections.from_records(valid[0]["dets"])
+    scores = _case(json.dumps(valid[0]["scores"]).encode(), "FPrec.json")
+    try:  # what apply does with it: mark detections, or refuse (a criterion without its file)
+        records = apply_thresholds(t, dets, {"FPrec": load_scores(scores, dets)}, "t.json")
+    except InputError:
+        return
+    assert len(records) == len(dets)
+    assert t["certified"] or not any(r["accepted"] for r in records)

@@ -45,10 +45,10 @@ def cmd_rerank(args) -> int:
     from flowverify.formats import load_detections, write_json_atomic
     from flowverify.verify import Criterion, rerank
 
-    specs = score_specs(args.score, need_threshold=True)
+    specs = score_specs(args.score, need_threshold=True, infinite=True)
     check_outputs(inputs=[args.dets, *(path for path, _ in specs)], files=[args.output])
     dets = load_detections(args.dets)
-    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True)
+    tables, thresholds = load_score_tables(dets, args.score, need_threshold=True, infinite=True)
     records = rerank(dets, [Criterion(t, th) for t, th in zip(tables, thresholds, strict=True)])
     write_json_atomic(args.output, records)
     n_pass = sum(1 for r in records if r["verified"])
@@ -107,7 +107,7 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
 
 def cmd_verify(args) -> int:
     from flowverify.engine.jobs import VerifySpec
-    from flowverify.verify.batch import write_outputs
+    from flowverify.verify.batch import unverified_note, write_outputs
 
     engine = engine_from_args(args, jobs=args.jobs)
     dets, paths, verifier = _verify_inputs(
@@ -132,7 +132,10 @@ def cmd_verify(args) -> int:
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     for image_id, reason in skipped:
         print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
-    return 1 if skipped else 0
+    none_verified, note = unverified_note(verdicts)
+    if note:  # the reasons of each are in verified.json's failed_tests
+        print(f"{'error' if none_verified else 'warning'}: {note}", file=sys.stderr)
+    return 1 if skipped or none_verified else 0
 
 
 def cmd_enroll(args) -> int:
@@ -243,7 +246,11 @@ def register(sub) -> None:
 
     p = sub.add_parser("rerank", help="rank detections that pass all tests above those that fail")
     p.add_argument("dets", help="COCO results JSON")
-    add_score_option(p, "FILE:THRESH", "a score file and its threshold (pass: strictly above)")
+    add_score_option(
+        p,
+        "FILE:THRESH",
+        "a score file and its threshold (pass: strictly above; -inf: all pass, inf: none)",
+    )
     p.add_argument("-o", "--output", required=True, help="re-ranked results JSON")
     p.set_defaults(func=cmd_rerank)
 

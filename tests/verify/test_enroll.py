@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from flowverify.cli import main
+from flowverify.errors import InputError
 from flowverify.formats.templates import load_templates
 from flowverify.verify.enroll import extract_mask
 
@@ -62,3 +63,21 @@ def test_enroll_cli_alpha_maskfile_and_extracted(tmp_path, capsys):
         assert cv2.imread(str(out.parent / m), cv2.IMREAD_GRAYSCALE).max() == 255
     assert main(["enroll", "--out", str(out), "bad", str(tmp_path / "missing.png")]) == 2
     assert "cannot read image" in capsys.readouterr().err
+
+
+def test_load_objects_reads_an_enrolled_list_by_its_path(tmp_path):
+    from flowverify.verify.enroll import enroll
+    from flowverify.verify.verifier import load_objects
+
+    img, _ = _photo()
+    cv2.imwrite(str(tmp_path / "p.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "objects" / "objects.json"
+    enroll(out, "mug", [str(tmp_path / "p.png")])
+    by_path = load_objects(out)  # paths relative to the list's folder
+    by_list = load_objects(load_templates(out), out.parent)
+    assert list(by_path) == list(by_list) == [1] and by_path[1].name == "mug"
+    assert np.array_equal(by_path[1].images[0], img) and np.array_equal(
+        by_path[1].masks[0], by_list[1].masks[0]
+    )
+    with pytest.raises(InputError, match="root"):
+        load_objects(load_templates(out))

@@ -22,7 +22,7 @@ import numpy as np
 
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
-from flowverify.formats.templates import TemplateObject
+from flowverify.formats.templates import TemplateObject, load_templates
 from flowverify.io import MIN_SIDE, read_image, read_mask
 from flowverify.verify.appearance import fsame
 from flowverify.verify.crop import CropError, check_box, square_crop
@@ -203,10 +203,19 @@ def check_viewpoints(objects: list[TemplateObject], wanted: int | None, path: st
 
 
 def load_objects(
-    objects: list[TemplateObject], root: str | os.PathLike, viewpoints: int | None = None
+    objects: list[TemplateObject] | str | os.PathLike,
+    root: str | os.PathLike | None = None,
+    viewpoints: int | None = None,
 ) -> dict[int, EnrolledObject]:
     """Read every object's template images and masks (paths relative to ``root``); with
-    ``viewpoints``, keep that many equally spaced viewpoints."""
+    ``viewpoints``, keep that many equally spaced viewpoints. ``objects`` is a template list
+    read by :func:`flowverify.formats.load_templates`, or the path of one (``OBJECTS.json``, as
+    ``enroll`` writes it), whose paths are then relative to its folder unless ``root`` is given."""
+    if isinstance(objects, str | os.PathLike):
+        root = Path(objects).parent if root is None else root
+        objects = load_templates(objects)
+    if root is None:
+        raise InputError("load_objects: a template list needs the root its paths are relative to")
     out = {}
     for obj in objects:
         idx = viewpoint_subset(obj.num_viewpoints, viewpoints)

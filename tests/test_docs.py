@@ -1,0 +1,70 @@
+"""docs/cli.md names every command that ``flowverify --help`` lists and, in that command's own
+section, every option its ``--help`` prints, so the page cannot fall behind the command line."""
+
+import argparse
+import contextlib
+import io
+import re
+from pathlib import Path
+
+import pytest
+
+from flowverify.cli import build_parser, main
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+# an option line of argparse's help: "  -o OUTPUT, --output OUTPUT" or "  --iou IOU   text"
+OPTION_LINE = re.compile(r"^\s{2,}(?:(-\w)[^,\n]*,\s)?(--[a-z][a-z0-9-]*)", re.M)
+
+
+def _commands(parser: argparse.ArgumentParser, parent: tuple = ()) -> list[tuple[str, ...]]:
+    """Every command the parser's help lists, sub-commands (``bench generate``) too."""
+    found = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found += [(*parent, name), *_commands(sub, (*parent, name))]
+    return found
+
+
+COMMANDS = _commands(build_parser())
+
+
+def _help(*command: str) -> str:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as done:
+        main([*command, "--help"])
+    assert done.value.code == 0
+    return out.getvalue()
+
+
+def test_the_help_lists_the_commands():
+    text = _help()
+    names = [c[0] for c in COMMANDS]
+    assert {"evaluate", "verify", "enroll", "detect", "demo", "serve", "bench"} <= set(names)
+    assert all(name in text for name in names) and ("bench", "generate") in COMMANDS
+
+
+def _section(command: tuple[str, ...]) -> str:
+    """The text of docs/cli.md's sections whose heading names ``flowverify COMMAND``."""
+    sections = re.split(r"^#+ ", (DOCS / "cli.md").read_text(), flags=re.M)
+    name = f"`flowverify {' '.join(command)}"
+    return "\n".join(s for s in sections if name in s.split("\n", 1)[0])
+
+
+def _named(option: str, text: str) -> bool:
+    return re.search(rf"(?<![\w-]){option}(?![\w-])", text) is not None
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=" ".join)
+def test_cli_md_names_the_command_and_its_options(command):
+    text = _section(command)
+    assert text, f"docs/cli.md has no heading naming `flowverify {' '.join(command)}`"
+    options = [(s, o) for s, o in OPTION_LINE.findall(_help(*command)) if o != "--help"]
+    missing = [o for s, o in options if not (_named(o, text) or (s and _named(s, text)))]
+    assert not missing, f"docs/cli.md does not name {missing} of `flowverify {' '.join(command)}`"
+
+
+def test_a_missing_option_is_found():
+    # the check reads the section itself: an option written elsewhere on the page does not count
+    assert _named("--iou", _section(("evaluate",)))
+    assert not _named("--rescore", _section(("evaluate",)))

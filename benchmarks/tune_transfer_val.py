@@ -1,6 +1,6 @@
 """FlowVerify+ thresholds tuned on each family's val split and on both together, each applied to
 every family's val split, and with ``--test`` also to every family's test split (the transfer
-table of the README; the demo's stages must exist; ``--families`` for fewer).
+table of docs/verification.md; the demo's stages must exist; ``--families`` for fewer).
 
     python benchmarks/tune_transfer_val.py [--out demo] [--objective map|accepted@0.95|...] [--test]
 

@@ -1,6 +1,6 @@
 """Small worlds and the refusal contract shared by the hostile-input tests and the fuzz suite.
 
-The contract of a refused command (README, "Bad input"): exit status 2, exactly one line on
+The contract of a refused command (docs/robustness.md): exit status 2, exactly one line on
 stderr starting ``flowverify: error:``, no traceback, every input byte-for-byte unchanged, and no
 new file anywhere in the folders it could write to (no partial output, no temporary file).
 """

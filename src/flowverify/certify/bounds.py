@@ -6,7 +6,7 @@
 * ``wsr``: the Waudby-Smith–Ramdas betting bound (as in LTT, Proposition 5): a capital process
   that bets against the null with predictable, variance-adapted stakes; by Ville's inequality
   ``1 / max capital`` is a valid p-value. It adapts to small variance, which the losses of a
-  precision rule have, so it certifies much looser rules than ``hb`` (measured in the README).
+  precision rule have, so it certifies much looser rules than ``hb`` (measured in docs/benchmarks.md).
 
 Both are valid for any [0, 1] loss and any n; neither needs the losses to be Bernoulli.
 """

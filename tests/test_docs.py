@@ -68,3 +68,13 @@ def test_a_missing_option_is_found():
     # the check reads the section itself: an option written elsewhere on the page does not count
     assert _named("--iou", _section(("evaluate",)))
     assert not _named("--rescore", _section(("evaluate",)))
+
+
+@pytest.mark.parametrize(
+    "page", ["README.md", "CHANGELOG.md", *sorted(p.name for p in DOCS.glob("*.md"))]
+)
+def test_relative_links_resolve(page):
+    path = DOCS.parent / page if (DOCS.parent / page).exists() else DOCS / page
+    links = re.findall(r"\]\(([^)#:\s]+)(?:#[^)]*)?\)", path.read_text())
+    broken = [link for link in links if not (path.parent / link).exists()]
+    assert not broken, f"{page}: links to missing files {broken}"

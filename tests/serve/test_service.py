@@ -64,6 +64,28 @@ def test_health_readiness_docs_and_schema(sift_server):
     assert "swagger-ui" in httpx.get(f"{url}/docs").text
 
 
+def test_docs_load_swagger_ui_from_the_app_itself(sift_server):
+    """/docs works offline: every file the page names is a path on the app, and each loads."""
+    import re
+
+    url = sift_server.url
+    page = httpx.get(f"{url}/docs")
+    assert page.status_code == 200
+    links = re.findall(r'(?:src|href)="([^"]+)"', page.text)
+    assert not [u for u in links if "//" in u], links  # no CDN, no other host
+    assert "url: '/openapi.json'" in page.text
+    kinds = {}
+    for link in links:
+        got = httpx.get(f"{url}{link}")
+        assert got.status_code == 200, link
+        kinds[link.rsplit(".", 1)[-1]] = (got.headers["content-type"], len(got.content))
+    assert kinds["js"][0].startswith(("text/javascript", "application/javascript"))
+    script = next(link for link in links if link.endswith(".js"))
+    assert kinds["js"][1] > 500_000 and "SwaggerUIBundle" in httpx.get(f"{url}{script}").text
+    assert kinds["css"][0].startswith("text/css") and kinds["css"][1] > 50_000
+    assert httpx.get(f"{url}/redoc").status_code == 404  # FastAPI's ReDoc page loads from a CDN
+
+
 def test_detect_returns_what_the_python_api_returns(client, local, world):
     import torch
 

@@ -39,6 +39,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
 from flowverify.errors import InputError
+from flowverify.serve.docs import add_docs
 from flowverify.serve.engine import Engine
 from flowverify.serve.errors import ApiError
 from flowverify.serve.images import encode_png
@@ -418,7 +419,10 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
         version="1",
         summary="Precise object instance detection: a one-shot detector and verifiers.",
         lifespan=lifespan,
+        docs_url=None,  # FastAPI's /docs and /redoc load from a CDN; add_docs serves local files
+        redoc_url=None,
     )
+    add_docs(app)
     app.state.worker = worker
     app.add_middleware(Observe, metrics=metrics, max_body=settings.max_body_bytes)
     secured = [Depends(authorised)]

@@ -68,3 +68,24 @@ def tiny_eth80(tmp_path_factory) -> Path:
     args = ["bench", "generate", "--family", "eth80", "--preset", "tiny", "--out", str(out)]
     assert main([*args, "--data", str(data), "--splits", "val", "test"]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def found(tmp_path_factory):
+    """``find`` run once on :func:`worlds.verify_world`'s two objects and a folder of two photos
+    of its scene (one named ``Scene 2.PNG``): ``(world, photos folder, output folder, exit
+    code)``."""
+    import shutil
+
+    from flowverify.cli import main
+
+    from worlds import verify_world
+
+    world, _ = verify_world(tmp_path_factory.mktemp("found"))
+    photos = world / "photos"
+    photos.mkdir()
+    shutil.copy(world / "scene.png", photos / "scene.png")
+    shutil.copy(world / "scene.png", photos / "Scene 2.PNG")
+    out = world / "out"
+    code = main(["find", "--objects", str(world / "objects.json"), str(photos), "--out", str(out)])
+    return world, photos, out, code

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 
 from flowverify.cli.options import add_data_option, int_range, positive_int
 from flowverify.formats.outputs import check_outputs
@@ -11,18 +10,18 @@ from flowverify.formats.outputs import check_outputs
 
 def cmd_bench_generate(args) -> int:
     from flowverify.bench.family import generate_family
-
-    def progress(split, k, n):
-        print(
-            f"\rgenerate {split}: {k}/{n} scenes",
-            end="" if k < n else "\n",
-            file=sys.stderr,
-            flush=True,
-        )
+    from flowverify.progress import SplitBars
 
     check_outputs(inputs=[args.data], work_dirs=[args.out])
     summary = generate_family(
-        args.family, args.data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
+        args.family,
+        args.data,
+        args.out,
+        args.preset,
+        args.seed,
+        SplitBars("generate"),
+        args.splits,
+        args.scenes,
     )
     print(json.dumps(summary["splits"]))
     return 0

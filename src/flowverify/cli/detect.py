@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from flowverify.cli.options import (
     add_engine_options,
+    add_image_options,
     engine_from_args,
     float_range,
+    image_inputs,
+    image_source,
     int_range,
     positive_int,
+    report_skipped,
 )
 from flowverify.errors import InputError
 from flowverify.formats.outputs import check_outputs
@@ -19,34 +22,40 @@ from flowverify.formats.outputs import check_outputs
 
 def cmd_detect(args) -> int:
     from flowverify.engine.jobs import DetectSpec
-    from flowverify.formats import load_templates, write_json_atomic
-    from flowverify.formats.atomic import read_json
-    from flowverify.formats.coco import load_image_index
-    from flowverify.verify.verifier import check_viewpoints
+    from flowverify.formats import write_json_atomic
 
     weights = args.weights if Path(args.weights).exists() else None
-    check_outputs(inputs=[args.objects, args.coco, args.image_root, weights], files=[args.output])
+    check_outputs(inputs=[args.objects, *image_inputs(args), weights], files=[args.output])
     engine = engine_from_args(args)
+    source = image_source(args)
+    templates = detect_inputs(args, source, files=[args.output])
+    spec = DetectSpec(
+        args.objects, args.weights, args.top_k, args.viewpoints, args.threads, source.root
+    )
+    records, skipped, sec = engine.detect(spec, source.images, source.root, output=args.output)
+    write_json_atomic(args.output, records)
+    engine.finish()
+    print(
+        f"{len(records)} detections of {len(templates)} objects in "
+        f"{len(source.images) - len(skipped)} images ({sec * 1000:.0f} ms per image); "
+        f"wrote {args.output}"
+    )
+    report_skipped(skipped)
+    return 1 if skipped else 0
+
+
+def detect_inputs(args, source, **outputs) -> list:
+    """The templates of ``--objects``, checked with the images (``outputs``: the keywords of
+    :func:`check_outputs`) before any model is loaded."""
+    from flowverify.formats import load_templates
+    from flowverify.verify.verifier import check_viewpoints
+
     templates = load_templates(args.objects)
     if not templates:
         raise InputError("the object list is empty: enroll at least one object", args.objects)
     check_viewpoints(templates, args.viewpoints, args.objects)
-    index = load_image_index(args.coco, args.image_root)  # every entry has an id and file_name
-    check_outputs(inputs=[e.path for e in index.values()], files=[args.output])
-    images = read_json(args.coco)["images"]
-    spec = DetectSpec(
-        args.objects, args.weights, args.top_k, args.viewpoints, args.threads, args.image_root
-    )
-    records, skipped, sec = engine.detect(spec, images, args.image_root, output=args.output)
-    write_json_atomic(args.output, records)
-    engine.finish()
-    print(
-        f"{len(records)} detections of {len(templates)} objects in {len(images) - len(skipped)} "
-        f"images ({sec * 1000:.0f} ms per image); wrote {args.output}"
-    )
-    for image_id, reason in skipped:
-        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
-    return 1 if skipped else 0
+    check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
+    return templates
 
 
 def cmd_train_detector(args) -> int:
@@ -80,8 +89,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("detect", help="one-shot detection of enrolled objects; COCO results")
     p.add_argument("--objects", required=True, help="template list (OBJECTS.json)")
-    p.add_argument("--coco", required=True, help="COCO JSON whose 'images' to detect in")
-    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    add_image_options(p, "to detect in")
     p.add_argument("-o", "--output", required=True, help="COCO results JSON to write")
     p.add_argument(
         "--top-k", type=int_range(1, 10_000), default=100, help="detections kept per image"

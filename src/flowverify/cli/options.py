@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import dataclass
 
 from flowverify.errors import InputError
 
@@ -224,3 +225,85 @@ def engine_from_args(args, jobs: int | None = 1):
         work_dir=args.work_dir,
         shard_images=args.shard_images,
     )
+
+
+def add_image_options(p, what: str) -> None:
+    """The images a command works on: ``--coco FILE --image-root DIR``, or ``--images PATH...``
+    (photos and folders of photos; :mod:`flowverify.formats.photos`)."""
+    group = p.add_mutually_exclusive_group(required=True)
+    group.add_argument(
+        "--coco", help=f"COCO JSON whose 'images' (id, file_name) {what}; with --image-root"
+    )
+    group.add_argument(
+        "--images",
+        nargs="+",
+        metavar="PATH",
+        help="instead of --coco: photos and folders of photos (.jpg, .jpeg, .png), numbered "
+        "1..N in sorted order (the same photos give the same ids in every command)",
+    )
+    p.add_argument(
+        "--image-root",
+        help="with --coco: folder the file names are relative to (default: the file's "
+        "'image_root', which find's images.json records)",
+    )
+
+
+@dataclass(frozen=True)
+class ImageSource:
+    """The images of ``--coco``/``--image-root`` or ``--images``: COCO ``images`` entries, the
+    ``root`` their file names are relative to, ``label`` (what messages name: the COCO file or
+    the photos) and ``index``, ``{image_id: ImageEntry}``, validated."""
+
+    images: list[dict]
+    root: str
+    label: str
+    index: dict
+
+
+def image_inputs(args) -> list:
+    """The paths of the image options, for :func:`check_outputs` before any file is read."""
+    if args.images:
+        return list(args.images)
+    return [args.coco, args.image_root]
+
+
+def image_source(args) -> ImageSource:
+    """The images the image options name (see :func:`add_image_options`); ``--coco`` without
+    ``--image-root`` takes the file's ``image_root`` when it records one (``find``'s
+    ``images.json`` does)."""
+    from flowverify.formats.coco import index_images, read_images_file
+
+    if args.images:
+        if args.image_root is not None:
+            raise InputError("--image-root goes with --coco; --images names the photos themselves")
+        return photo_source(args.images)
+    data = read_images_file(args.coco)
+    root = args.image_root
+    if root is None and isinstance(data.get("image_root"), str):
+        root = data["image_root"]
+    if root is None:
+        raise InputError(
+            "--coco needs --image-root, the folder its file names are relative to", args.coco
+        )
+    index = index_images(data["images"], root, args.coco)  # every entry: an id and a file_name
+    return ImageSource(data["images"], root, args.coco, index)
+
+
+def photo_source(paths: list[str]) -> ImageSource:
+    """The images of photos and folders of photos (:func:`flowverify.formats.photos.photo_list`)."""
+    from flowverify.formats.coco import index_images
+    from flowverify.formats.photos import photo_list
+
+    photos = photo_list(paths)
+    label = "the photos given"
+    return ImageSource(
+        photos.images, photos.root, label, index_images(photos.images, photos.root, label)
+    )
+
+
+def report_skipped(skipped) -> None:
+    """One line per image a command could not read (its other images are done)."""
+    import sys
+
+    for image_id, reason in skipped:
+        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)

@@ -7,12 +7,16 @@ from pathlib import Path
 
 from flowverify.cli.options import (
     add_engine_options,
+    add_image_options,
     add_jobs_option,
     add_score_option,
     engine_from_args,
+    image_inputs,
+    image_source,
     int_range,
     load_score_tables,
     positive_int,
+    report_skipped,
     score_specs,
     unit_interval,
 )
@@ -67,42 +71,68 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     """The detections, image paths and verifier of ``verify`` and ``show``: every input and
     output is checked (``outputs``: the keywords of :func:`check_outputs`) before the template
     images are read and the matcher is loaded."""
-    from flowverify.formats import load_detections, load_templates
-    from flowverify.formats.coco import load_image_index
-    from flowverify.verify.inputs import covered_objects, scene_images
-    from flowverify.verify.verifier import Verifier, VerifyConfig, check_viewpoints, load_objects
+    from flowverify.formats import load_detections
+    from flowverify.verify.verifier import VerifyConfig
 
     config = VerifyConfig.named(args.config)
     if args.weights:
         config = VerifyConfig.from_dict({"weights": args.weights}, config)
     named = [args.config if args.config not in (None, "default", "paper") else None]
     named.append(args.weights if args.weights and Path(args.weights).exists() else None)
-    check_outputs(
-        inputs=[args.coco, args.dets, args.objects, args.image_root, *named], **(outputs or {})
-    )
+    check_outputs(inputs=[*image_inputs(args), args.dets, args.objects, *named], **(outputs or {}))
     dets = load_detections(args.dets)
-    templates = load_templates(args.objects)
-    check_viewpoints(templates, args.viewpoints, args.objects)
+    source = image_source(args)
     if getattr(args, "ids", None) is not None:  # show: the chosen detections exist
         from flowverify.verify.show import detection_rows
 
         detection_rows(dets, args.ids)
-    unknown = covered_objects(dets, templates, args.objects)
-    paths = scene_images(dets, load_image_index(args.coco, args.image_root), args.coco)
-    root = Path(args.objects).parent
+    paths, verifier = build_verifier(
+        dets,
+        source,
+        args.objects,
+        config,
+        args.matcher,
+        args.viewpoints,
+        outputs,
+        keep_matches=keep_matches,
+        all_scores=all_scores,
+    )
+    return dets, paths, verifier
+
+
+def build_verifier(
+    dets,
+    source,
+    objects_path: str,
+    config,
+    matcher: str = "flowmatchnet",
+    viewpoints: int | None = None,
+    outputs=None,
+    **verifier_options,
+):
+    """The image paths of ``dets`` (checked against ``source``, an
+    :class:`~flowverify.cli.options.ImageSource`) and the verifier of the objects in
+    ``objects_path``; the template files are checked (``outputs``: the keywords of
+    :func:`check_outputs`) before they are read and the matcher is loaded."""
+    from flowverify.formats import load_templates
+    from flowverify.verify.inputs import covered_objects, scene_images
+    from flowverify.verify.verifier import Verifier, check_viewpoints, load_objects
+
+    templates = load_templates(objects_path)
+    check_viewpoints(templates, viewpoints, objects_path)
+    unknown = covered_objects(dets, templates, objects_path)
+    paths = scene_images(dets, source.index, source.label)
+    root = Path(objects_path).parent
     template_files = [root / f for o in templates for f in (*o.image_files, *o.mask_files)]
     check_outputs(inputs=[*paths.values(), *template_files], **(outputs or {}))
     if unknown:
         print(
-            f"warning: {unknown} of {len(dets)} detections are of objects not in {args.objects}; "
+            f"warning: {unknown} of {len(dets)} detections are of objects not in {objects_path}; "
             "they fail verification (unknown object)",
             file=sys.stderr,
         )
-    objects = load_objects(templates, root, args.viewpoints)
-    verifier = Verifier(
-        objects, args.matcher, config, keep_matches=keep_matches, all_scores=all_scores
-    )
-    return dets, paths, verifier
+    objects = load_objects(templates, root, viewpoints)
+    return paths, Verifier(objects, matcher, config, **verifier_options)
 
 
 def cmd_verify(args) -> int:
@@ -119,20 +149,24 @@ def cmd_verify(args) -> int:
         args.objects, args.matcher, args.viewpoints, args.config, args.weights, args.all_scores
     )
     verdicts, skipped = engine.verify(spec, dets, paths, verifier, output=args.out_dir)
-    settings = {
-        "matcher": args.matcher,
-        "viewpoints": args.viewpoints,
-        **verifier.config.__dict__,
-        "thresholds": verifier.thresholds,
-        "all_scores": args.all_scores,
-    }
+    settings = verify_settings(verifier, args.matcher, args.viewpoints, args.all_scores)
     tests = verifier.tests if args.all_scores else ()  # verdict mode leaves scores uncomputed
     n_pass = write_outputs(args.out_dir, dets, verdicts, tests, settings)
     engine.finish()
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
-    for image_id, reason in skipped:
-        print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
+    report_skipped(skipped)
     return 1 if skipped else 0
+
+
+def verify_settings(verifier, matcher: str, viewpoints: int | None, all_scores: bool) -> dict:
+    """The resolved settings a verify run writes beside its verdicts (``config.json``)."""
+    return {
+        "matcher": matcher,
+        "viewpoints": viewpoints,
+        **verifier.config.__dict__,
+        "thresholds": verifier.thresholds,
+        "all_scores": all_scores,
+    }
 
 
 def cmd_enroll(args) -> int:
@@ -191,12 +225,7 @@ def cmd_train_head(args) -> int:
 def _add_verify_inputs(p) -> None:
     from flowverify.verify.registry import MATCHERS
 
-    p.add_argument(
-        "--coco",
-        required=True,
-        help="COCO file whose images (id, file_name) resolve the detections",
-    )
-    p.add_argument("--image-root", required=True, help="folder the file names are relative to")
+    add_image_options(p, "the detections are on")
     p.add_argument("--dets", required=True, help="COCO results JSON")
     p.add_argument(
         "--objects", required=True, help="template list (published schema); paths relative to it"

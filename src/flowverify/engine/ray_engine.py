@@ -28,6 +28,7 @@ from collections import deque
 from pathlib import Path
 
 import ray
+from tqdm import tqdm
 
 from flowverify.engine.jobs import (
     detect_shards,
@@ -37,6 +38,7 @@ from flowverify.engine.jobs import (
     verify_shards,
 )
 from flowverify.engine.shards import ShardStore, default_work_dir, fingerprint
+from flowverify.progress import bar, is_quiet
 
 MAX_RESTARTS = 3  # per actor, by Ray
 MAX_TASK_RETRIES = 3  # per shard on a restarted actor, by Ray
@@ -231,6 +233,8 @@ class RayEngine:
         resubmits = dict.fromkeys(todo, 0)
         items = 0
         t1 = time.perf_counter()
+        unit = "detections verified" if kind == "verify" else "detections found"
+        shards_bar = bar(total=len(todo), desc=f"{kind}[ray]", unit="shards", enabled=self.progress)
 
         def fill() -> None:
             for a in range(n):
@@ -251,7 +255,7 @@ class RayEngine:
                 if resubmits[k] > MAX_RESUBMITS:
                     raise
                 self.stats["resubmitted"] += 1
-                self._say(f"\nray: shard {k} lost its worker; again on a fresh actor")
+                self._say(f"ray: shard {k} lost its worker; again on a fresh actor")
                 ray.kill(actors[a], no_restart=True)
                 actors[a] = remote.remote(spec, cwd)
                 pending.appendleft(k)
@@ -263,28 +267,19 @@ class RayEngine:
             items += len(result.get("indices", result.get("records", [])))
             if self.on_shard is not None:
                 self.on_shard(self, k, result)
-            if self.progress:
-                rate = items / max(time.perf_counter() - t1, 1e-9)
-                unit = "detections verified" if kind == "verify" else "detections found"
-                print(
-                    f"\r{kind}[ray]: shard {self.stats['computed']}/{len(todo)} written "
-                    f"({items} {unit}, {rate:.2f}/s)",
-                    end="",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            shards_bar.set_postfix_str(f"{items} {unit}", refresh=False)
+            shards_bar.update(1)
             fill()
+        shards_bar.close()
         self.stats["compute_s"] = time.perf_counter() - t1
-        if self.progress:
-            print(file=sys.stderr)
         self._say(
             f"ray: computed {self.stats['computed']} shards, resumed {self.stats['resumed']}, "
             f"resubmitted {self.stats['resubmitted']}"
         )
 
     def _say(self, line: str) -> None:
-        if self.progress:
-            print(line, file=sys.stderr, flush=True)
+        if self.progress and not is_quiet():
+            tqdm.write(line.strip("\n"), file=sys.stderr)
 
 
 def _check_reachable(address: str, timeout: float = 10.0) -> None:

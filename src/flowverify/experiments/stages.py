@@ -45,6 +45,7 @@ def _fresh(stamp_path: Path, stamp: dict) -> bool:
 def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
     """The family's benchmark (val and test splits) under ``root``, generated when missing."""
     from flowverify.bench.family import generate_family
+    from flowverify.progress import SplitBars
 
     out = root / f"{family}-{config.preset}"
     summary = out / "summary.json"
@@ -53,12 +54,7 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
         if all((out / s / "gt.json").exists() for s in ("val", "test")):
             return out
 
-    def progress(split, k, n):
-        if k == n or k % 10 == 0:
-            print(f"\rbenchmark {family} {split}: {k}/{n} scenes", end="", flush=True)
-            if k == n:
-                print()
-
+    progress = SplitBars(f"benchmark {family}")
     generate_family(family, data, out, config.preset, config.seed, progress, ("val", "test"))
     return out
 

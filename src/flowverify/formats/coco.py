@@ -325,19 +325,29 @@ class ImageEntry:
     height: int | None = None
 
 
-def load_image_index(path: str | os.PathLike, root: str | os.PathLike) -> dict:
-    """``{image_id: ImageEntry}`` from a COCO file's ``images`` (``id``, ``file_name``, optional
-    ``width`` / ``height``), validated: every entry has an id (one type per file, no duplicates)
-    and a non-empty ``file_name``."""
+def read_images_file(path: str | os.PathLike) -> dict:
+    """A COCO file with a list ``images`` (its entries are checked by :func:`index_images`)."""
     path = str(path)
     data = read_json(path)
     if not isinstance(data, dict):
         raise InputError("a COCO file must be a JSON object with a list 'images'", path)
     if not isinstance(data.get("images"), list):
         raise InputError("missing list 'images'", path)
+    return data
+
+
+def load_image_index(path: str | os.PathLike, root: str | os.PathLike) -> dict:
+    """``{image_id: ImageEntry}`` from a COCO file's ``images`` (see :func:`index_images`)."""
+    return index_images(read_images_file(path)["images"], root, str(path))
+
+
+def index_images(images: list, root: str | os.PathLike, path: str) -> dict:
+    """``{image_id: ImageEntry}`` from COCO ``images`` entries (``id``, ``file_name``, optional
+    ``width`` / ``height``), validated: every entry has an id (one type per list, no duplicates)
+    and a non-empty ``file_name``; ``path`` names the list in messages."""
     out: dict = {}
     kind = IdKind("image 'id'", path)
-    for i, img in enumerate(data["images"]):
+    for i, img in enumerate(images):
         entry = f"images {entry_label(i, img)}"
         _require(img, ("id", "file_name"), path, entry)
         image_id = kind.check(img["id"], entry)

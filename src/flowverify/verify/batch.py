@@ -7,8 +7,6 @@ reason, and the image is listed in ``skipped``.
 from __future__ import annotations
 
 import multiprocessing as mp
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.io import read_image
+from flowverify.progress import bar
 from flowverify.verify.verifier import Verdict, Verifier
 
 _STATE: dict = {}
@@ -65,7 +64,6 @@ def verify_detections(
     verdicts: list = [None] * len(dets)
     skipped = []
     _STATE.update(verifier=verifier, dets=dets)
-    t0 = time.perf_counter()
     try:
         if jobs > 1 and len(work) > 1:
             import torch
@@ -78,11 +76,11 @@ def verify_detections(
                     _prepare_shared(verifier, dets, jobs)
                     with mp.get_context("fork").Pool(jobs) as pool:
                         results = pool.imap(_verify_image, work, chunksize=1)
-                        outputs = _collect(results, len(work), progress, t0)
+                        outputs = _collect(results, len(work), progress)
             finally:
                 torch.set_num_threads(threads)
         else:
-            outputs = _collect(map(_verify_image, work), len(work), progress, t0)
+            outputs = _collect(map(_verify_image, work), len(work), progress)
     finally:
         _STATE.clear()
     for image_id, indices, image_verdicts, reason in outputs:
@@ -94,21 +92,8 @@ def verify_detections(
     return verdicts, skipped
 
 
-def _collect(results, total: int, progress: bool, t0: float) -> list:
-    out = []
-    for k, r in enumerate(results, 1):
-        out.append(r)
-        if progress and (k == total or k % max(1, total // 50) == 0):
-            rate = k / max(time.perf_counter() - t0, 1e-9)
-            print(
-                f"\rverify: {k}/{total} images ({rate:.2f} images/s)",
-                end="",
-                file=sys.stderr,
-                flush=True,
-            )
-    if progress:
-        print(file=sys.stderr)
-    return out
+def _collect(results, total: int, progress: bool) -> list:
+    return list(bar(results, total=total, desc="verify", unit="images", enabled=progress))
 
 
 def score_matrix(verdicts: list[Verdict], test: str) -> np.ndarray:
@@ -137,19 +122,27 @@ def write_outputs(
     interrupted write leaves the previous folder as it was."""
     from flowverify.formats import write_json_atomic, write_scores
     from flowverify.formats.outputs import staged_dir
+
+    records = verified_records(dets, verdicts)
+    with staged_dir(out_dir) as out:
+        for test in tests:
+            write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
+        write_json_atomic(out / "verified.json", records)
+        write_json_atomic(out / "config.json", settings, indent=2)
+    return sum(r["passed"] for r in records)
+
+
+def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
+    """``verified.json``'s records: the detections re-ranked (``score``: the passed above the
+    failed, :func:`~flowverify.verify.rerank.rerank_scores`) with ``detector_score``,
+    ``passed``, ``best_viewpoint`` and ``failed_tests`` (the reasons of a failed verdict)."""
     from flowverify.verify.rerank import rerank_scores
 
     passed = np.array([v.passed for v in verdicts], dtype=bool)
-    records = dets.to_records(
+    return dets.to_records(
         score=rerank_scores(dets.scores, passed),
         detector_score=[r.get("detector_score", r["score"]) for r in dets.records],
         passed=passed.tolist(),
         best_viewpoint=[v.best_viewpoint for v in verdicts],
         failed_tests=[v.reasons for v in verdicts],
     )
-    with staged_dir(out_dir) as out:
-        for test in tests:
-            write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
-        write_json_atomic(out / "verified.json", records)
-        write_json_atomic(out / "config.json", settings, indent=2)
-    return int(passed.sum())

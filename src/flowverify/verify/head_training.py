@@ -22,6 +22,7 @@ from flowverify.bench.probes import make_probes
 from flowverify.formats.templates import load_templates
 from flowverify.geometry import iou_xywh
 from flowverify.match.head import VerificationHead
+from flowverify.progress import bar
 from flowverify.verify.crop import CropError, square_crop
 
 STORED_POINTS = 128  # points per viewpoint kept in the cache (of Matches.point_features)
@@ -144,7 +145,7 @@ def fit(
     pos = max(float(labels.mean()), 1e-3)
     weight_pos, weight_neg = 0.5 / pos, 0.5 / max(1 - pos, 1e-3)
     keys = sorted(groups)
-    for _ in range(epochs):
+    for _ in bar(range(epochs), desc="train-head", unit="epochs"):
         plan = [
             (k, order[j : j + batch])
             for k in keys

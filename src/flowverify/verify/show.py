@@ -3,6 +3,7 @@ random correspondence lines, ``score / threshold`` of each test and PASS or FAIL
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import cv2
@@ -119,3 +120,75 @@ def write_sheet(
     )
     _, buf = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     return write_bytes_atomic(out, buf.tobytes())
+
+
+ACCEPTED_RGB = (0, 160, 60)
+REFUSED_RGB = (215, 40, 40)
+PICTURE_SIDES = (800, 1280)  # pixels: the longer side of a drawn photo (labels stay legible)
+
+
+def _dashed_rect(img: np.ndarray, p: tuple, q: tuple, colour, thickness: int, dash: int) -> None:
+    """A rectangle of dashes ``dash`` pixels long (OpenCV draws solid lines only); corners
+    outside the picture are moved to its edge."""
+    h, w = img.shape[:2]
+    (x0, x1), (y0, y1) = np.clip([p[0], q[0]], -1, w), np.clip([p[1], q[1]], -1, h)
+    corners = np.array([(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)], float)
+    for a, b in itertools.pairwise(corners):
+        length = max(1.0, float(np.abs(b - a).max()))
+        for s in np.arange(0.0, length, 2 * dash):
+            u = a + (b - a) * (s / length)
+            v = a + (b - a) * (min(s + dash, length) / length)
+            cv2.line(
+                img, tuple(u.astype(int)), tuple(v.astype(int)), colour, thickness, cv2.LINE_AA
+            )
+
+
+def _label(img: np.ndarray, text: str, corner: tuple, colour, scale: float) -> None:
+    """``text`` in white on a band of ``colour`` above ``corner`` (below it at the top edge)."""
+    thick = max(1, round(scale * 2))
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+    x = int(np.clip(corner[0], 0, max(0, img.shape[1] - w - 4)))
+    y = corner[1] - 4 if corner[1] - h - base - 4 >= 0 else corner[1] + h + base + 4
+    cv2.rectangle(img, (x, y - h - base), (x + w + 4, y + base // 2), colour, -1)
+    cv2.putText(
+        img,
+        text,
+        (x + 2, y - base // 2),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        scale,
+        (255, 255, 255),
+        thick,
+        cv2.LINE_AA,
+    )
+
+
+def draw_found(
+    image: np.ndarray, records: list[dict], names: dict, refused_shown: int
+) -> np.ndarray:
+    """RGB picture of one photo's verified detections (``verified.json`` records of that image;
+    ``names``: ``{category_id: name}``), its longer side in :data:`PICTURE_SIDES`: the
+    accepted in a solid green box labelled ``ACCEPTED <object> (detector <score>)``, the
+    ``refused_shown`` refused of highest detector score in a dashed red box labelled
+    ``REFUSED <object>: <first reason>``."""
+    longest = max(image.shape[:2])
+    scale = float(np.clip(longest, *PICTURE_SIDES)) / longest
+    shrink = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    img = cv2.resize(image, None, fx=scale, fy=scale, interpolation=shrink)
+    side = max(img.shape[:2])
+    thick, font = max(2, side // 320), max(0.4, side / 1600)
+    refused = sorted((r for r in records if not r["passed"]), key=lambda r: -r["detector_score"])
+    accepted = [r for r in records if r["passed"]]
+    for r in [*refused[:refused_shown], *accepted]:
+        x, y, w, h = (v * scale for v in r["bbox"])
+        p, q = (round(x), round(y)), (round(x + w), round(y + h))
+        name = names.get(r["category_id"], str(r["category_id"]))
+        if r["passed"]:
+            cv2.rectangle(img, p, q, ACCEPTED_RGB, 2 * thick, cv2.LINE_AA)
+            _label(
+                img, f"ACCEPTED {name} (detector {r['detector_score']:.2f})", p, ACCEPTED_RGB, font
+            )
+        else:
+            _dashed_rect(img, p, q, REFUSED_RGB, thick, 4 * thick)
+            reason = r["failed_tests"][0] if r["failed_tests"] else "refused"
+            _label(img, f"REFUSED {name}: {reason}"[:70], p, REFUSED_RGB, font * 0.8)
+    return img

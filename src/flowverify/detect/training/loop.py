@@ -22,6 +22,7 @@ from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
 from flowverify.formats.atomic import torch_save_atomic
+from flowverify.progress import bar
 from flowverify.runs import claim_run, cosine_lr, resume
 
 
@@ -113,6 +114,7 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
     figures: dict = {}
     sums: dict[str, float] = {}
     t_last = time.perf_counter()
+    steps = bar(total=config.steps, initial=step, desc="train-detector", unit="steps")
     while step < config.steps:
         t0 = time.perf_counter()
         rng = np.random.default_rng([config.seed, step])
@@ -160,6 +162,8 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
             log.write(json.dumps(record) + "\n")
             log.flush()
             sums, t_last = {}, time.perf_counter()
+            steps.set_postfix_str(f"focal {figures['focal']:.3f}", refresh=False)
+        steps.update(1)
         if step % config.ckpt_every == 0 or step == config.steps:
             torch_save_atomic(
                 {
@@ -171,5 +175,6 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
                 },
                 last,
             )
+    steps.close()
     log.close()
     return figures

@@ -22,6 +22,7 @@ from flowverify.formats.atomic import torch_save_atomic
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import Context, FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.training.loss import flow_loss, pck
+from flowverify.progress import bar
 from flowverify.runs import claim_run, cosine_lr, resume
 
 FROZEN_BLOCKS = 5  # stem and blocks 0-4 (strides 2-8) keep their ImageNet weights
@@ -148,6 +149,7 @@ def train(
     figures: dict = {}
     t_last = time.perf_counter()
     end = config.steps if stop_after is None else min(config.steps, stop_after)
+    steps = bar(total=end, initial=min(step, end), desc="train-flow", unit="steps")
     while step < end:
         t0 = time.perf_counter()
         batch = to_batch([train_pairs.sample(step * config.batch + i) for i in range(config.batch)])
@@ -177,6 +179,8 @@ def train(
             )
             log.flush()
             t_last = time.perf_counter()
+            steps.set_postfix_str(f"loss {float(loss.detach()):.3f}", refresh=False)
+        steps.update(1)
         if step % config.val_every == 0 or step == config.steps:
             figures = validate(model, val)
             log.write(json.dumps({"step": step, "val": figures, "elapsed_s": elapsed}) + "\n")
@@ -192,5 +196,6 @@ def train(
                 },
                 last,
             )
+    steps.close()
     log.close()
     return figures or validate(model, val)

@@ -1,0 +1,177 @@
+"""What ``find`` shows: one picture per photo with its verified detections drawn
+(:func:`flowverify.verify.show.draw_found`) and ``index.html``, a page of all the pictures with a
+summary table per object.
+
+The page works offline: no script, no style sheet or font from elsewhere, the pictures referenced
+by relative paths (``pictures/<NNNN>-<stem>.jpg``, ``NNNN`` the photo's image id), so the folder
+can be moved or sent as a whole.
+"""
+
+from __future__ import annotations
+
+import html
+import re
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import quote
+
+import cv2
+
+from flowverify.io import read_image
+from flowverify.verify.show import ACCEPTED_RGB, REFUSED_RGB, draw_found
+
+JPEG_QUALITY = 90
+
+
+def picture_name(image: dict) -> str:
+    """``pictures/<id>-<stem>.jpg`` of a COCO image entry (the stem's unusual characters as
+    ``_``; the id keeps two photos of one name apart)."""
+    stem = re.sub(r"[^A-Za-z0-9._-]", "_", Path(image["file_name"]).stem)[:60]
+    return f"pictures/{image['id']:04d}-{stem}.jpg"
+
+
+def picture_bytes(path: str, records: list[dict], found: FoundPage) -> bytes:
+    """The JPEG of one photo with its verified detections (``records``) drawn (InputError when
+    unreadable)."""
+    picture = draw_found(read_image(path), records, found.names, found.refused_shown)
+    _, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(picture, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+    )
+    return buf.tobytes()
+
+
+def summary_rows(results: list[dict], names: dict) -> list[dict]:
+    """Per object (every enrolled one, by name): ``found`` (accepted detections), ``refused`` and
+    ``photos`` (photos with an accepted detection of it)."""
+    found = Counter(r["category_id"] for r in results if r["passed"])
+    refused = Counter(r["category_id"] for r in results if not r["passed"])
+    photos = Counter(
+        c for c, _ in {(r["category_id"], r["image_id"]) for r in results if r["passed"]}
+    )
+    return [
+        {"object": name, "found": found[c], "refused": refused[c], "photos": photos[c]}
+        for c, name in sorted(names.items(), key=lambda item: item[1])
+    ]
+
+
+_STYLE = f"""
+body {{ font-family: sans-serif; margin: 1.5em; color: #222; }}
+table {{ border-collapse: collapse; margin-bottom: 1.5em; }}
+th, td {{ border: 1px solid #bbb; padding: 0.3em 0.8em; text-align: right; }}
+th:first-child, td:first-child {{ text-align: left; }}
+.accepted {{ color: rgb{ACCEPTED_RGB}; font-weight: bold; }}
+.refused {{ color: rgb{REFUSED_RGB}; }}
+figure {{ margin: 0 0 2em 0; }}
+figure img {{ max-width: 100%; height: auto; border: 1px solid #ccc; }}
+figcaption {{ margin-top: 0.3em; }}
+"""
+
+
+def _caption(image: dict, records: list[dict], names: dict) -> str:
+    accepted = [r for r in records if r["passed"]]
+    shown = ", ".join(
+        f"{html.escape(names.get(r['category_id'], str(r['category_id'])))} "
+        f"(detector {r['detector_score']:.2f})"
+        for r in accepted
+    )
+    found = f'<span class="accepted">found: {shown}</span>' if accepted else "nothing found"
+    refused = len(records) - len(accepted)
+    return f"<b>{html.escape(image['file_name'])}</b>: {found}; {refused} refused"
+
+
+@dataclass(frozen=True)
+class FoundPage:
+    """What the pictures and the page show: ``verified.json``'s ``results``, the objects'
+    ``names`` (``{category_id: name}``) and how many refused detections a picture draws."""
+
+    results: list[dict]
+    names: dict
+    refused_shown: int
+
+    def by_image(self) -> dict:
+        out: dict = {}
+        for r in self.results:
+            out.setdefault(r["image_id"], []).append(r)
+        return out
+
+
+def write_found(
+    out, images_file: dict, photo_paths: dict, found: FoundPage, skipped: dict, settings: dict
+) -> list[tuple]:
+    """Write ``find``'s folder as a whole (:func:`~flowverify.formats.outputs.staged_dir`):
+    ``results.json``, ``images.json`` (``images_file``), ``config.json`` (``settings``), a picture
+    per photo (``photo_paths``: ``{image_id: path}``) but the ``skipped`` (``{image_id:
+    reason}``), and ``index.html``; gives the photos that could not be drawn
+    ``[(image_id, reason)]`` (read by detect, unreadable now)."""
+    from flowverify.errors import InputError
+    from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
+    from flowverify.formats.outputs import staged_dir
+    from flowverify.progress import bar
+
+    by_image, images = found.by_image(), images_file["images"]
+    unreadable, missing = [], dict(skipped)
+    with staged_dir(out) as stage:
+        (stage / "pictures").mkdir()
+        for img in bar(images, desc="pictures", unit="photos"):
+            if img["id"] in missing:
+                continue
+            records = by_image.get(img["id"], [])
+            try:
+                data = picture_bytes(photo_paths[img["id"]], records, found)
+            except InputError as exc:
+                unreadable.append((img["id"], str(exc)))
+                missing[img["id"]] = str(exc)
+                continue
+            write_bytes_atomic(stage / picture_name(img), data)
+        write_json_atomic(stage / "results.json", found.results)
+        write_json_atomic(stage / "images.json", images_file, indent=2)
+        write_json_atomic(stage / "config.json", settings, indent=2)
+        write_text_atomic(stage / "index.html", index_html(images, found, missing))
+    return unreadable
+
+
+def index_html(images: list[dict], found: FoundPage, skipped: dict) -> str:
+    """The page: the summary table, the legend, the photos that could not be read (``skipped``:
+    ``{image_id: reason}``) and one figure per drawn photo."""
+    results, names, refused_shown = found.results, found.names, found.refused_shown
+    by_image = found.by_image()
+    rows = "\n".join(
+        f"<tr><td>{html.escape(row['object'])}</td><td>{row['found']}</td>"
+        f"<td>{row['refused']}</td><td>{row['photos']}</td></tr>"
+        for row in summary_rows(results, names)
+    )
+    n_found = sum(r["passed"] for r in results)
+    unread = "".join(
+        f"<li>{html.escape(img['file_name'])}: {html.escape(skipped[img['id']])}</li>"
+        for img in images
+        if img["id"] in skipped
+    )
+    figures = "\n".join(
+        f'<figure><img src="{quote(picture_name(img))}" alt="{html.escape(img["file_name"])}">'
+        f"<figcaption>{_caption(img, by_image.get(img['id'], []), names)}</figcaption></figure>"
+        for img in images
+        if img["id"] not in skipped
+    )
+    return f"""<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<title>FlowVerify: {n_found} found in {len(images)} photos</title>
+<style>{_STYLE}</style>
+</head>
+<body>
+<h1>{n_found} found, {len(results) - n_found} refused in {len(images)} photos</h1>
+<table>
+<tr><th>object</th><th>found</th><th>refused</th><th>photos with it</th></tr>
+{rows}
+</table>
+<p><span class="accepted">Solid green box: accepted</span> (the verification passed).
+<span class="refused">Dashed red box: refused</span>, with the first failed test; the
+{refused_shown} refused detections of highest detector score are drawn per photo, every one is
+in results.json.</p>
+{f"<p>Photos that could not be read:</p><ul>{unread}</ul>" if unread else ""}
+{figures}
+</body>
+</html>
+"""

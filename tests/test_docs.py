@@ -44,23 +44,44 @@ def test_the_help_lists_the_commands():
     assert all(name in text for name in names) and ("bench", "generate") in COMMANDS
 
 
+def _sections() -> list[str]:
+    """docs/cli.md cut at its headings, one piece per heading."""
+    return re.split(r"^#+ ", (DOCS / "cli.md").read_text(), flags=re.M)
+
+
+def _intro() -> str:
+    """docs/cli.md before its first command group."""
+    return re.split(r"^## ", (DOCS / "cli.md").read_text(), flags=re.M)[0]
+
+
 def _section(command: tuple[str, ...]) -> str:
     """The text of docs/cli.md's sections whose heading names ``flowverify COMMAND``."""
-    sections = re.split(r"^#+ ", (DOCS / "cli.md").read_text(), flags=re.M)
     name = f"`flowverify {' '.join(command)}"
-    return "\n".join(s for s in sections if name in s.split("\n", 1)[0])
+    return "\n".join(s for s in _sections() if name in s.split("\n", 1)[0])
 
 
 def _named(option: str, text: str) -> bool:
     return re.search(rf"(?<![\w-]){option}(?![\w-])", text) is not None
 
 
+def _options(*command: str) -> list[tuple[str, str]]:
+    """(short, long) of every option the command's ``--help`` prints (short may be '')."""
+    return [(s, o) for s, o in OPTION_LINE.findall(_help(*command)) if o != "--help"]
+
+
 @pytest.mark.parametrize("command", COMMANDS, ids=" ".join)
 def test_cli_md_names_the_command_and_its_options(command):
     text = _section(command)
     assert text, f"docs/cli.md has no heading naming `flowverify {' '.join(command)}`"
-    options = [(s, o) for s, o in OPTION_LINE.findall(_help(*command)) if o != "--help"]
-    missing = [o for s, o in options if not (_named(o, text) or (s and _named(s, text)))]
+    # the options of ``flowverify`` itself, which every command takes, are named once, in the
+    # page's introduction
+    common = {o for _, o in _options()}
+    intro = _intro()
+    missing = [
+        o
+        for s, o in _options(*command)
+        if not any(_named(x, text) or (o in common and _named(x, intro)) for x in (o, s) if x)
+    ]
     assert not missing, f"docs/cli.md does not name {missing} of `flowverify {' '.join(command)}`"
 
 
@@ -68,6 +89,7 @@ def test_a_missing_option_is_found():
     # the check reads the section itself: an option written elsewhere on the page does not count
     assert _named("--iou", _section(("evaluate",)))
     assert not _named("--rescore", _section(("evaluate",)))
+    assert _named("--quiet", _intro()) and not _named("--quiet", _section(("evaluate",)))
 
 
 @pytest.mark.parametrize(

@@ -21,7 +21,7 @@ import numpy as np
 
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
-from flowverify.formats.templates import TemplateObject
+from flowverify.formats.templates import TemplateObject, load_templates
 from flowverify.io import MIN_SIDE, read_image, read_mask
 from flowverify.rule import Check, OnePerImage, best_first, decide
 from flowverify.verify.checks import all_checks
@@ -212,10 +212,19 @@ def check_viewpoints(objects: list[TemplateObject], wanted: int | None, path: st
 
 
 def load_objects(
-    objects: list[TemplateObject], root: str | os.PathLike, viewpoints: int | None = None
+    objects: list[TemplateObject] | str | os.PathLike,
+    root: str | os.PathLike | None = None,
+    viewpoints: int | None = None,
 ) -> dict[int, EnrolledObject]:
     """Read every object's template images and masks (paths relative to ``root``); with
-    ``viewpoints``, keep that many equally spaced viewpoints."""
+    ``viewpoints``, keep that many equally spaced viewpoints. ``objects`` is a template list
+    read by :func:`flowverify.formats.load_templates`, or the path of one (``OBJECTS.json``, as
+    ``enroll`` writes it), whose paths are then relative to its folder unless ``root`` is given."""
+    if isinstance(objects, str | os.PathLike):
+        root = Path(objects).parent if root is None else root
+        objects = load_templates(objects)
+    if root is None:
+        raise InputError("load_objects: a template list needs the root its paths are relative to")
     out = {}
     for obj in objects:
         idx = viewpoint_subset(obj.num_viewpoints, viewpoints)
@@ -262,7 +271,7 @@ class Verifier:
         ``all_scores``: score mode, every test of every viewpoint (what tune, ablate and the
         experiment stages need); otherwise verdict mode, which stops once the pass rule is
         decided and computes only the tests with a threshold (same verdicts, see
-        :mod:`flowverify.verify.decide`; scores not computed are NaN in ``Verdict.scores``)."""
+        :mod:`flowverify.rule`; scores not computed are NaN in ``Verdict.scores``)."""
         spec = matcher_spec(matcher)
         if weights is not None and spec.default_weights is None:
             raise InputError(f"the {matcher} matcher takes no weights, got {weights!r}")

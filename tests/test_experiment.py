@@ -5,12 +5,13 @@ the stages it has already written."""
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
 
 from flowverify.cli import main
 from flowverify.experiments.config import ExperimentConfig
+from flowverify.verify.checks import paper_checks
+from flowverify.verify.registry import verifier_tests
 
 from conftest import shared_data_dir
 
@@ -31,13 +32,13 @@ def run(tiny_eth80, tmp_path_factory):
     }
     config.write_text(json.dumps(settings))
     args = ["experiment", "--config", str(config), "--out", str(out)]
-    t0 = time.perf_counter()
     assert main([*args, "--data", str(shared_data_dir())]) == 0
-    return out, args, time.perf_counter() - t0
+    return out, args
 
 
+@pytest.mark.slow
 def test_report_has_every_table_and_figure(run, capsys):
-    out, _, _ = run
+    out, _ = run
     summary = json.loads((out / "summary.json").read_text())
     fam = summary["families"]["eth80"]
     import importlib.util
@@ -51,9 +52,10 @@ def test_report_has_every_table_and_figure(run, capsys):
         assert row["seconds_per_image"] > 0
     assert [r["viewpoints"] for r in fam["viewpoints"]] == [2, 8]
     paper = fam["ablation"]["FlowVerify"]
+    paper_tests = [t for t in verifier_tests("flowmatchnet") if t in paper_checks()]
     assert [r["method"] for r in paper][:2] == ["Base detector", "All tests"]
-    assert len(paper) == 2 + 5
-    assert set(fam["thresholds"]["FlowVerify"]) == {"SimObj", "FColor", "FRigid", "FPrec", "FRec"}
+    assert len(paper) == 2 + len(paper_tests)  # the rule, then each test left out
+    assert set(fam["thresholds"]["FlowVerify"]) == set(paper_tests)
     plus = fam["thresholds"]["FlowVerify+"]
     assert len(fam["ablation"]["FlowVerify+"]) == 2 + len(plus)
     assert "FlowVerify/FSame" in fam["auroc"] and "SIFTVerify/SMatches" in fam["auroc"]
@@ -62,17 +64,7 @@ def test_report_has_every_table_and_figure(run, capsys):
 
     shipped = json.loads((out / "default_config.json").read_text())
     config = VerifyConfig.from_dict(shipped["config"])
-    assert set(config.thresholds) <= {
-        "SimObj",
-        "FColor",
-        "FRigid",
-        "FPrec",
-        "FRec",
-        "FFeat",
-        "FTex",
-        "FSame",
-        "FRival",
-    }
+    assert set(config.thresholds) <= set(verifier_tests("flowmatchnet"))
     assert config.weights == "flowmatchnet-s2c"
     rows = summary["transfer"]["rows"]
     assert {(r["tuned_on"], r["tested_on"]) for r in rows} == {("all", "eth80")}  # one family
@@ -93,14 +85,18 @@ def test_report_has_every_table_and_figure(run, capsys):
     assert json.loads(capsys.readouterr().out)["map"] == pytest.approx(base["map"])
 
 
+@pytest.mark.slow
 def test_rerun_reuses_stages_and_gives_the_same_numbers(run):
-    out, args, first_seconds = run
+    out, args = run
     before = json.loads((out / "summary.json").read_text())["families"]["eth80"]["table1"]
-    t0 = time.perf_counter()
+    # every stage's outputs (detections, score files, their timing stamps) are left as they are
+    stages = sorted((out / "eth80").rglob("*.json"))
+    written = {p: p.stat().st_mtime_ns for p in stages}
+    assert any(p.name == "verify_timing.json" for p in stages)
     assert main([*args, "--data", str(shared_data_dir())]) == 0
     after = json.loads((out / "summary.json").read_text())["families"]["eth80"]["table1"]
     assert {k: v["map"] for k, v in after.items()} == {k: v["map"] for k, v in before.items()}
-    assert time.perf_counter() - t0 < first_seconds
+    assert {p: p.stat().st_mtime_ns for p in stages} == written
 
 
 def test_config_rejects_unknown_settings(tmp_path):

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from flowverify.bench.eth80 import CATEGORIES, SPLITS, TEMPLATE_VIEWS
 from flowverify.bench.probes import make_probes
 
 from conftest import generate_twice
@@ -27,7 +28,8 @@ def test_splits_are_disjoint_object_sets(bench):
         s: {o["category_id"] for o in json.loads((bench / "a" / f"objects_{s}.json").read_text())}
         for s in ("train", "val", "test")
     }
-    assert len(ids["train"]) == 48 and len(ids["val"]) == 16 and len(ids["test"]) == 16
+    for s, instances in SPLITS.items():  # every category's instances of the split
+        assert len(ids[s]) == len(CATEGORIES) * len(instances)
     assert (
         not (ids["train"] & ids["val"])
         and not (ids["train"] & ids["test"])
@@ -43,7 +45,7 @@ def test_splits_are_disjoint_object_sets(bench):
 def test_templates_have_masks_and_boxes_are_inside(bench):
     objs = json.loads((bench / "a" / "objects_val.json").read_text())
     m = cv2.imread(str(bench / "a" / objs[0]["mask_files"][0]), cv2.IMREAD_GRAYSCALE)
-    assert m is not None and m.max() == 255 and len(objs[0]["image_files"]) == 8
+    assert m is not None and m.max() == 255 and len(objs[0]["image_files"]) == len(TEMPLATE_VIEWS)
     gt = json.loads((bench / "a" / "val" / "gt.json").read_text())
     for a in gt["annotations"]:
         x, y, w, h = a["bbox"]

@@ -4,6 +4,8 @@ import json
 
 import pytest
 
+from flowverify.bench.synthetic import MEMBERS, SPLIT_FAMILIES, TEMPLATE_AZIMUTHS
+
 from conftest import generate_twice, shared_data_dir
 
 
@@ -30,7 +32,7 @@ def test_catalogue_and_splits(bench):
     splits = {
         s: json.loads((a / f"objects_{s}.json").read_text()) for s in ("train", "val", "test")
     }
-    assert sum(len(v) for v in splits.values()) >= 60
+    assert sum(len(v) for v in splits.values()) == MEMBERS * sum(SPLIT_FAMILIES.values())
     families = {s: {o["family"] for o in v} for s, v in splits.items()}
     assert (
         not (families["train"] & families["val"])
@@ -42,7 +44,8 @@ def test_catalogue_and_splits(bench):
         for o in entries:
             counts[o["family"]] = counts.get(o["family"], 0) + 1
         assert min(counts.values()) >= 2
-        assert all(len(o["image_files"]) == 15 == len(o["mask_files"]) for o in entries)
+        views = len(TEMPLATE_AZIMUTHS)
+        assert all(len(o["image_files"]) == views == len(o["mask_files"]) for o in entries)
     gt = json.loads((a / "val" / "gt.json").read_text())
     ids = {o["category_id"] for o in splits["val"]}
     assert gt["annotations"] and {x["category_id"] for x in gt["annotations"]} <= ids

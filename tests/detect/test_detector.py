@@ -24,6 +24,7 @@ def detector(tiny_eth80):
     return det
 
 
+@pytest.mark.slow
 def test_detect_then_evaluate_on_the_tiny_test_split(tiny_eth80, tmp_path, capsys):
     out = tmp_path / "dets.json"
     args = ["detect", "--objects", str(tiny_eth80 / "objects_test.json")]

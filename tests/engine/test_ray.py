@@ -25,6 +25,8 @@ from flowverify.verify.batch import image_paths_from_coco, verify_detections  # 
 
 from worlds import verify_scenes, verify_world  # noqa: E402
 
+pytestmark = pytest.mark.slow  # a Ray head and actors
+
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):

@@ -28,6 +28,8 @@ from flowverify.cli import main  # noqa: E402
 
 from worlds import verify_scenes, verify_world  # noqa: E402
 
+pytestmark = pytest.mark.slow  # a two-node Ray cluster
+
 RAY = str(Path(sys.executable).with_name("ray"))
 # Ray will not run a multi-node cluster on loopback: it replaces 127.0.0.1 with this machine's
 # own address (traffic stays on the machine), so the test cluster requires a token of its own,

@@ -17,6 +17,8 @@ from flowverify.cli import main
 from fuzzcount import record
 from hostile import eval_world, image_world
 
+pytestmark = pytest.mark.slow  # a coverage-guided fuzz run
+
 RUNS = int(os.environ.get("FLOWVERIFY_ATHERIS_RUNS", 3000))  # iterations: about 10 s here
 
 

@@ -43,6 +43,7 @@ def _config(**kw):
     return TrainConfig(**{**base, "ckpt_every": 1, "log_every": 1, **kw})
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
     config = _config()
     train(config, tmp_path / "whole", Pairs(), Pairs())

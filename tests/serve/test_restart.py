@@ -10,10 +10,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import pytest
 import serve_world
 from serve_world import object_photo, running, scene
 
 from flowverify.client import Client, ServiceError, ServiceUnavailable
+
+pytestmark = pytest.mark.slow  # server processes killed and restarted
 
 world = serve_world.world  # the fixture, for pytest
 

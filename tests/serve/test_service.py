@@ -20,6 +20,8 @@ from serve_world import API_KEY, object_photo, png  # noqa: E402
 from flowverify.client import Client, ServiceError  # noqa: E402
 from flowverify.formats.coco import Detections  # noqa: E402
 
+pytestmark = pytest.mark.slow  # real server processes, schemathesis, 16 clients
+
 world, sift_server = serve_world.world, serve_world.sift_server  # fixtures, for pytest
 AUTH = {"Authorization": f"Bearer {API_KEY}"}
 TRUE_BOX = [150.0, 90.0, 130.0, 130.0]  # where scene_0 has the astronaut (object 1)

@@ -1,0 +1,68 @@
+"""The package's layering: no import cycle between its packages (a module-level or an in-function
+import counts alike), and the pass rule in the bottom layer."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import flowverify
+
+ROOT = Path(flowverify.__file__).parent
+
+
+def _unit(path: Path) -> str:
+    """A subpackage's name, or a top-level module's."""
+    rel = path.relative_to(ROOT)
+    return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def import_graph() -> dict[str, set[str]]:
+    """``{unit: the units it imports}`` over every ``flowverify`` import in the package."""
+    graph: dict[str, set[str]] = {}
+    for path in ROOT.rglob("*.py"):
+        me = _unit(path)
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            for name in names:
+                parts = name.split(".")
+                if parts[0] == "flowverify" and len(parts) > 1 and parts[1] != me:
+                    graph.setdefault(me, set()).add(parts[1])
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    def reach(a: str) -> set[str]:
+        seen, todo = set(), [a]
+        while todo:
+            for b in graph.get(todo.pop(), ()):
+                if b not in seen:
+                    seen.add(b)
+                    todo.append(b)
+        return seen
+
+    return sorted({tuple(sorted((a, b))) for a in graph for b in graph[a] if a in reach(b)})
+
+
+def test_no_import_cycle_between_packages():
+    graph = import_graph()
+    assert {"verify", "match", "evaluate", "rule"} <= set(graph)  # (the graph is read)
+    assert _cycles(graph) == []
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [
+        ("a", "b"),
+        ("a", "c"),
+        ("b", "c"),
+    ]
+
+
+def test_the_pass_rule_is_the_bottom_layer():
+    below = {"errors", "formats", "geometry", "io"}
+    assert import_graph()["rule"] <= below

@@ -192,10 +192,10 @@ def test_a_tiny_experiment_tunes_reports_and_scores_the_plugin(plugin, tiny_eth8
     args += ["--out", str(tmp_path), "--data", str(shared_data_dir())]
     subprocess.run(args, check=True, env=_env(plugin), capture_output=True)
     fam = json.loads((tmp_path / "summary.json").read_text())["families"]["eth80"]
-    # its grid is searched (SIFTVerify is fed both, FlowVerify+ FConf) and it is in the tables
-    assert {"FConf", "FKeys"} <= set(fam["thresholds"]["SIFTVerify"])
+    # FlowVerify+ searches its grid; the paper's rows keep the paper's tests
     assert "FConf" in fam["thresholds"]["FlowVerify+"]
-    assert "FConf" not in fam["thresholds"]["FlowVerify"]  # the paper's row: its five tests
+    assert "FConf" not in fam["thresholds"]["FlowVerify"]
+    assert not {"FConf", "FKeys"} & set(fam["thresholds"]["SIFTVerify"])
     assert "SIFTVerify/FKeys" in fam["auroc"] and "FlowVerify/FConf" in fam["auroc"]
     assert "FConf" in (tmp_path / "report.md").read_text()
     for name in ("FConf", "FKeys"):

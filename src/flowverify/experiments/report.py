@@ -20,6 +20,8 @@ def table1(fam: FamilyResult) -> str:
 
 
 def _family(name: str, fam: FamilyResult, config: dict) -> str:
+    """One family's section: Table 1 and its thresholds, Tables 2 and 3, the analyses, the
+    examples and the paper's claims."""
     out = [f"## {name}\n", f"Benchmark `{fam.bench}`, test split; thresholds tuned on val.\n"]
     beyond = ", ".join(t for t in verifier_tests("flowmatchnet") if t not in paper_checks())
     out.append(
@@ -33,6 +35,14 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
     )
     out.append(f"\nThresholds (tuned on val, objective mAP): {thr}.\n")
     out.append(f"\n![PR curves]({fam.pr_figure})\n")
+    out += _tables23(fam, config)
+    out += _analyses(fam)
+    out += _examples(fam)
+    return "".join(out)
+
+
+def _tables23(fam: FamilyResult, config: dict) -> list[str]:
+    out = []
     out.append("\n### Table 2: template viewpoints (FlowVerify)\n")
     out.append(
         markdown_table(
@@ -65,6 +75,11 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
             ],
         )
     )
+    return out
+
+
+def _analyses(fam: FamilyResult) -> list[str]:
+    out = []
     kinds = sorted({k for row in fam.auroc.values() for k in row})
     out.append(
         "\n### Per-test AUROC on test: the detector's true positives against each kind of its "
@@ -91,6 +106,11 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
         for test, r in rates.items():
             rows.append([label, test, r.threshold, r.true_positives, r.false_positives])
     out.append(markdown_table(["method", "test", "threshold", "TP pass", "FP pass"], rows))
+    return out
+
+
+def _examples(fam: FamilyResult) -> list[str]:
+    out = []
     out.append("\n### Examples\n")
     for key, q in fam.qualitative.items():
         title = key.replace("_", " ")
@@ -102,7 +122,7 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
     for c in fam.claims:
         verdict = "holds" if c.holds else "**does not hold**"
         out.append(f"- {c.claim}: {verdict} ({c.numbers})\n")
-    return "".join(out)
+    return out
 
 
 def write_report(result: ExperimentResult, path: str | Path) -> Path:

@@ -85,32 +85,50 @@ def _tables(split: stages.Split, label: str) -> dict:
 def run_family(
     config: ExperimentConfig, family: str, out: Path, data: Path
 ) -> tuple[FamilyResult, dict]:
-    """The family's result, and what the cross-family tuning needs (evaluators and tables)."""
+    """The family's result, and what the cross-family tuning needs (evaluators and tables): its
+    stages in order, :func:`_detect_and_verify`, :func:`_table1`, :func:`_plus`, then the
+    analyses of the test split (:func:`_analyses`)."""
     bench = stages.ensure_bench(family, config, out / "bench", data)
-    splits: dict[str, stages.Split] = {}
-    for split in ("val", "test"):
-        objects = stages.load_split_objects(bench, split)
-        folder = out / family / split
-        d = stages.detect_split(config, bench, split, folder, objects)
-        d.verified = {
-            label: stages.verify_split(
-                config, family, split, matcher, objects, d.dets, bench, folder / matcher
-            )
-            for label, matcher in methods(config).items()
-        }
-        splits[split] = d
-    val, test = splits["val"], splits["test"]
-    ev_val = CocoEvaluator(val.gt, val.dets)
-    ev_test = CocoEvaluator(test.gt, test.dets)
+    val, test = (_detect_and_verify(config, family, bench, out, s) for s in ("val", "test"))
+    ev_val, ev_test = CocoEvaluator(val.gt, val.dets), CocoEvaluator(test.gt, test.dets)
+    thresholds, rows, curves = _table1(config, family, ev_val, ev_test, val, test)
+    _plus(config, ev_val, ev_test, val, test, thresholds, rows, curves)
+    figures = out / "figures"
+    plot_pr_curves(curves, figures / f"pr_{family}.png", f"{family} test split ({config.preset})")
+    result = _analyses(config, family, bench, test, ev_test, thresholds, rows, figures)
+    return result, {
+        "val": ev_val,
+        "test": ev_test,
+        "val_tables": _tables(val, PLUS),
+        "test_tables": _tables(test, PLUS),
+    }
 
-    # Tune every method's thresholds on val (objective mAP), apply them on test.
+
+def _detect_and_verify(
+    config: ExperimentConfig, family: str, bench: Path, out: Path, split: str
+) -> stages.Split:
+    """One split's detections and every verifier's scores of them (stages reused when fresh)."""
+    objects = stages.load_split_objects(bench, split)
+    folder = out / family / split
+    d = stages.detect_split(config, bench, split, folder, objects)
+    d.verified = {
+        label: stages.verify_split(
+            config, family, split, matcher, objects, d.dets, bench, folder / matcher
+        )
+        for label, matcher in methods(config).items()
+    }
+    return d
+
+
+def _table1(config: ExperimentConfig, family: str, ev_val, ev_test, val, test):
+    """The base detector's row and each verifier's, the paper's tests with thresholds tuned on
+    val (objective mAP) and applied on test: ``(thresholds, rows, PR curves)``."""
     base = ev_test.evaluate()
     thresholds, curves = {}, [("Base detector", base)]
     rows = {"Base detector": MethodRow(base.map, base.max_precision, None, test.seconds)}
     for label in methods(config):
         tables = val.verified[label].tables
-        # the FlowVerify row is the paper's rule: its five tests
-        names = [n for n in tables if label != "FlowVerify" or n in paper_checks()]
+        names = [n for n in tables if n in paper_checks()]  # the paper's rows: its tests
         print(f"tune {family} {label}: {np.prod([len(config.grids[n]) for n in names])} settings")
         best = grid_search(
             ev_val,
@@ -126,7 +144,12 @@ def run_family(
         curves.append((label, result))
         seconds = test.seconds + test.verified[label].seconds
         rows[label] = MethodRow(result.map, result.max_precision, best["map"], seconds)
-    # FlowVerify+: every test, the paper's and those beyond it, tuned on val
+    return thresholds, rows, curves
+
+
+def _plus(config: ExperimentConfig, ev_val, ev_test, val, test, thresholds, rows, curves) -> None:
+    """FlowVerify+'s row: every check, the paper's and those beyond it, tuned on val by
+    coordinate search (added to ``thresholds``, ``rows`` and ``curves``)."""
     plus = coordinate_search(
         [Problem(ev_val, _tables(val, PLUS), unique=PLUS_UNIQUE)],
         config.plus_grids(),
@@ -139,9 +162,13 @@ def run_family(
     curves.append((PLUS, result))
     seconds = rows["FlowVerify"].seconds_per_image
     rows[PLUS] = MethodRow(result.map, result.max_precision, plus["objective"], seconds)
-    figures = out / "figures"
-    plot_pr_curves(curves, figures / f"pr_{family}.png", f"{family} test split ({config.preset})")
 
+
+def _analyses(
+    config: ExperimentConfig, family, bench: Path, test, ev_test, thresholds, rows, figures: Path
+) -> FamilyResult:
+    """The test split's pass rates, false positives by kind, ablations, AUROC, the viewpoint
+    trade-off, the qualitative panels and the paper's claims, with Table 1's rows."""
     flags = ev_test.match()
     passed = {
         label: rule_passes(ev_test, _criteria(_tables(test, label), thr), _unique(label))
@@ -179,12 +206,7 @@ def run_family(
         viewpoints=viewpoints,
         qualitative=_qualitative(config, verifier, family, bench, test, flags, passed, figures),
         claims=paper_claims(rows, viewpoints),
-    ), {
-        "val": ev_val,
-        "test": ev_test,
-        "val_tables": _tables(val, PLUS),
-        "test_tables": _tables(test, PLUS),
-    }
+    )
 
 
 def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, float]]:

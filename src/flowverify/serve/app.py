@@ -22,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, Path, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -386,26 +386,13 @@ async def _image_body(request: Request) -> bytes:
 
 
 def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI:
-    """The application of one worker; models load in the background (``/readyz`` says when)."""
+    """The application of one worker; models load in the background (``/readyz`` says when):
+    the error handlers (:func:`_add_error_handlers`) and three routers, detections
+    (:func:`_detection_routes`), objects (:func:`_object_routes`) and health
+    (:func:`_health_routes`), the first two behind the API key (:func:`_authorisation`)."""
     engine = engine or Engine(settings)
     metrics = Metrics()
     worker = Worker(engine, settings, metrics)
-    bearer = HTTPBearer(auto_error=False)
-
-    def authorised(creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
-        if not settings.api_keys:
-            return
-        given = (creds.credentials if creds else "").encode()
-        ok = False
-        for key in settings.api_keys:  # compare with every key, in constant time each
-            ok |= hmac.compare_digest(given, key.encode())
-        if not ok:
-            raise ApiError(
-                401,
-                "unauthorized",
-                "missing or wrong API key (Authorization: Bearer KEY)",
-                {"WWW-Authenticate": "Bearer"},
-            )
 
     @asynccontextmanager
     async def lifespan(app):
@@ -425,7 +412,38 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
     add_docs(app)
     app.state.worker = worker
     app.add_middleware(Observe, metrics=metrics, max_body=settings.max_body_bytes)
-    secured = [Depends(authorised)]
+    _add_error_handlers(app, settings)
+    secured = [Depends(_authorisation(settings))]
+    app.include_router(_detection_routes(settings, engine, worker, metrics, secured))
+    app.include_router(_object_routes(settings, engine, worker, secured))
+    app.include_router(_health_routes(settings, engine, worker, metrics))
+    return app
+
+
+def _authorisation(settings: ServeSettings):
+    """The dependency that checks the API key (none configured: every request passes)."""
+    bearer = HTTPBearer(auto_error=False)
+
+    def authorised(creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+        if not settings.api_keys:
+            return
+        given = (creds.credentials if creds else "").encode()
+        ok = False
+        for key in settings.api_keys:  # compare with every key, in constant time each
+            ok |= hmac.compare_digest(given, key.encode())
+        if not ok:
+            raise ApiError(
+                401,
+                "unauthorized",
+                "missing or wrong API key (Authorization: Bearer KEY)",
+                {"WWW-Authenticate": "Bearer"},
+            )
+
+    return authorised
+
+
+def _add_error_handlers(app: FastAPI, settings: ServeSettings) -> None:
+    """Every error as the service's JSON body: ``{"error": code, "message": ...}``."""
 
     @app.exception_handler(ApiError)
     async def _api_error(request, exc: ApiError):
@@ -470,6 +488,11 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
         log.exception("internal error on %s %s", request.method, request.url.path)
         return _json(500, {"error": "internal", "message": f"{type(exc).__name__} (logged)"}, {})
 
+
+def _detection_routes(settings, engine: Engine, worker: Worker, metrics: Metrics, secured):
+    """``/v1/detect`` and ``/v1/verify``."""
+    router = APIRouter()
+
     def _respond(records: list[dict], ms: dict, queue_ms: float, t0: float) -> dict:
         for stage in ("decode", "detect", "verify"):
             if f"{stage}_ms" in ms:
@@ -487,7 +510,7 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
         "dependencies": secured,
     }
 
-    @app.post(
+    @router.post(
         "/v1/detect",
         openapi_extra=IMAGE_BODY,
         summary="Detect (and verify) the enrolled objects in an image",
@@ -510,7 +533,7 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
         )
         return _respond(records, ms, queue_ms, t0)
 
-    @app.post(
+    @router.post(
         "/v1/verify",
         openapi_extra=VERIFY_BODY,
         summary="Verify the caller's boxes (any detector's) in an image",
@@ -525,11 +548,18 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
         (records, ms), queue_ms = await worker.run(engine.verify, image, detections, viewpoints)
         return _respond(records, ms, queue_ms, t0)
 
+    return router
+
+
+def _object_routes(settings, engine: Engine, worker: Worker, secured):
+    """``/v1/objects``: enrol, list, get, a template's PNG, delete."""
+    router = APIRouter()
+
     def _info(row: dict) -> dict:
         urls = [f"/v1/objects/{row['id']}/templates/{i}" for i in range(row["views"])]
         return {**row, "templates": urls}
 
-    @app.post(
+    @router.post(
         "/v1/objects",
         response_model=ObjectInfo,
         status_code=201,
@@ -557,11 +587,11 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
         row = next(r for r in engine.catalog() if r["id"] == entry["category_id"])
         return _info(row)
 
-    @app.get("/v1/objects", response_model=ObjectList, responses=ERRORS, dependencies=secured)
+    @router.get("/v1/objects", response_model=ObjectList, responses=ERRORS, dependencies=secured)
     def list_objects():
         return {"objects": [_info(r) for r in engine.catalog()]}
 
-    @app.get(
+    @router.get(
         "/v1/objects/{object_id}", response_model=ObjectInfo, responses=ERRORS, dependencies=secured
     )
     def get_object(object_id: ObjectId):
@@ -570,7 +600,7 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
             raise ApiError(404, "unknown_object", f"no object with id {object_id}")
         return _info(row)
 
-    @app.get(
+    @router.get(
         "/v1/objects/{object_id}/templates/{view}",
         responses={200: {"content": {"image/png": {}}}, **ERRORS},
         response_class=Response,
@@ -584,32 +614,33 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
             raise ApiError(404, "unknown_object", f"no object with id {object_id}") from None
         return Response(encode_png(rgba), media_type="image/png")
 
-    @app.delete(
+    @router.delete(
         "/v1/objects/{object_id}", response_model=Deleted, responses=ERRORS, dependencies=secured
     )
     async def delete_object(object_id: ObjectId):
         await worker.run(engine.delete, object_id)
         return {"deleted": object_id}
 
-    @app.get("/healthz", summary="Liveness: the process answers")
+    return router
+
+
+def _health_routes(settings, engine: Engine, worker: Worker, metrics: Metrics):
+    """``/healthz``, ``/readyz`` and ``/metrics`` (no API key)."""
+    router = APIRouter()
+
+    @router.get("/healthz", summary="Liveness: the process answers")
     def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz", responses={503: {"model": ErrorBody}}, summary="Readiness: models loaded")
+    @router.get("/readyz", responses={503: {"model": ErrorBody}}, summary="Readiness: models loaded")
     def readyz():
         if not worker.ready:
             message = worker.load_error or "the models are loading"
             return _json(503, {"error": "not_ready", "message": message}, {"Retry-After": "5"})
         return {"ready": True, "objects": len(engine.catalog()), "matcher": settings.matcher}
 
-    @app.get("/metrics", response_class=Response, summary="Prometheus metrics (text format)")
+    @router.get("/metrics", response_class=Response, summary="Prometheus metrics (text format)")
     def prometheus():
         return Response(metrics.text(), media_type=CONTENT_TYPE_LATEST)
 
-    return app
-
-
-def app_from_env() -> FastAPI:
-    """The uvicorn factory: settings from ``$FLOWVERIFY_SERVE_SETTINGS`` (set by the CLI)."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return create_app(ServeSettings.from_env())
+    return router

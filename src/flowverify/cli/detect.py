@@ -8,6 +8,7 @@ from pathlib import Path
 
 from flowverify.cli.options import (
     add_engine_options,
+    add_runtime_option,
     engine_from_args,
     float_range,
     int_range,
@@ -35,7 +36,13 @@ def cmd_detect(args) -> int:
     check_outputs(inputs=[e.path for e in index.values()], files=[args.output])
     images = read_json(args.coco)["images"]
     spec = DetectSpec(
-        args.objects, args.weights, args.top_k, args.viewpoints, args.threads, args.image_root
+        args.objects,
+        args.weights,
+        args.top_k,
+        args.viewpoints,
+        args.threads,
+        args.image_root,
+        args.runtime,
     )
     records, skipped, sec = engine.detect(spec, images, args.image_root, output=args.output)
     write_json_atomic(args.output, records)
@@ -96,6 +103,7 @@ def register(sub) -> None:
     p.add_argument(
         "--threads", type=int_range(1, 256), default=2, help="torch threads (per actor with Ray)"
     )
+    add_runtime_option(p)
     add_engine_options(p)
     p.set_defaults(func=cmd_detect)
 

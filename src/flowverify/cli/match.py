@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from flowverify.cli.options import (
     add_data_option,
@@ -45,6 +46,29 @@ def cmd_export_flow(args) -> int:
 
     check_outputs(inputs=[args.checkpoint], files=[args.output])
     print(f"wrote {export_weights(args.checkpoint, args.output)}")
+    return 0
+
+
+def cmd_export_onnx(args) -> int:
+    from flowverify.detect.features import Encoder
+    from flowverify.io import resolve_weights
+    from flowverify.match.api import WEIGHTS, FlowMatchNet
+    from flowverify.match.onnx_export import export
+
+    out = Path(args.out)
+    parts = {"flowmatchnet": out / "flowmatchnet", "detector": out / "detector"}
+    names = {"manifest.json", *(f"{g}.onnx" for g in ("template", "crop", "coarse", "refine"))}
+    names |= {"head.onnx", "encoder.onnx"}
+    check_outputs(dirs=list(parts.values()), dir_contents=names)
+    path = resolve_weights(args.weights, "flowverify.match", WEIGHTS, "FlowMatchNet")
+    net = FlowMatchNet.from_pretrained(args.weights, runtime="torch")
+    manifests = {
+        "flowmatchnet": export(net, "flowmatchnet", parts["flowmatchnet"], args.weights, path),
+        "detector": export(Encoder(), "detector", parts["detector"], "efficientnet-lite0", None),
+    }
+    for model, m in manifests.items():
+        graphs = ", ".join(m["graphs"])
+        print(f"{model} ({m['weights']}, opset {m['opset']}): {graphs}; wrote {parts[model]}")
     return 0
 
 
@@ -126,6 +150,16 @@ def register(sub) -> None:
         help="weights file, e.g. src/flowverify/match/weights/flowmatchnet_s1.pt",
     )
     p.set_defaults(func=cmd_export_flow)
+
+    p = sub.add_parser(
+        "export-onnx",
+        help="write FlowMatchNet's and the detector encoder's ONNX graphs and their manifests",
+    )
+    p.add_argument("--weights", default="flowmatchnet-s2c", help="shipped weights name or a file")
+    p.add_argument(
+        "-o", "--out", required=True, help="folder to write flowmatchnet/ and detector/ in"
+    )
+    p.set_defaults(func=cmd_export_onnx)
 
     p = sub.add_parser(
         "flow-eval", help="EPE and PCK of FlowMatchNet against SIFT + homography and identity"

@@ -178,6 +178,19 @@ def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:
     )
 
 
+def add_runtime_option(p) -> None:
+    from flowverify.match.runtime import DEFAULT_RUNTIME, ENV, RUNTIMES
+
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default=None,
+        help=f"where the networks run (default: ${ENV}, else {DEFAULT_RUNTIME}); onnx and "
+        "openvino need the 'runtime' extra (without it: torch, said in one line); their graphs "
+        "are exported on first use and cached",
+    )
+
+
 def add_engine_options(p, jobs_note: str = "") -> None:
     """``--engine local|ray`` and the Ray engine's options (:mod:`flowverify.engine`)."""
     p.add_argument(

@@ -8,6 +8,7 @@ from pathlib import Path
 from flowverify.cli.options import (
     add_engine_options,
     add_jobs_option,
+    add_runtime_option,
     add_score_option,
     engine_from_args,
     int_range,
@@ -100,7 +101,12 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
         )
     objects = load_objects(templates, root, args.viewpoints)
     verifier = Verifier(
-        objects, args.matcher, config, keep_matches=keep_matches, all_scores=all_scores
+        objects,
+        args.matcher,
+        config,
+        keep_matches=keep_matches,
+        all_scores=all_scores,
+        runtime=args.runtime,
     )
     return dets, paths, verifier
 
@@ -116,7 +122,13 @@ def cmd_verify(args) -> int:
         outputs={"dirs": [args.out_dir], "dir_contents": _result_names()},
     )
     spec = VerifySpec(
-        args.objects, args.matcher, args.viewpoints, args.config, args.weights, args.all_scores
+        args.objects,
+        args.matcher,
+        args.viewpoints,
+        args.config,
+        args.weights,
+        args.all_scores,
+        args.runtime,
     )
     verdicts, skipped = engine.verify(spec, dets, paths, verifier, output=args.out_dir)
     settings = {
@@ -215,6 +227,7 @@ def _add_verify_inputs(p) -> None:
         "default",
     )
     p.add_argument("--weights", help="FlowMatchNet weights: a shipped name or a file")
+    add_runtime_option(p)
 
 
 def register(sub) -> None:

@@ -23,6 +23,7 @@ from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
 from flowverify.io import as_rgb, load_checkpoint, resolve_weights
+from flowverify.match.runtime import Graph, cached_export, resolve
 
 WEIGHTS = {"detector-s1": "detector_s1.pt"}
 DEFAULT_WEIGHTS = "detector-s1"
@@ -41,10 +42,16 @@ class Detector:
         top_k: int = 100,
         score_floor: float = 0.01,
         per_object: int = 50,
+        runtime: str | None = None,
     ):
+        """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
+        :func:`flowverify.match.runtime.resolve`; the heads run in PyTorch)."""
         self.head = head.eval()
         self.rescorer = rescorer
         self.encoder = Encoder()
+        self.runtime = resolve(runtime)
+        if self.runtime != "torch":
+            self.encoder.graph = encoder_graph(self.encoder, self.runtime)
         self.nms_iou, self.top_k = nms_iou, top_k
         self.score_floor, self.per_object = score_floor, per_object
         self._queries: dict[int, QueryFeatures] = {}
@@ -52,7 +59,8 @@ class Detector:
 
     @classmethod
     def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
-        """Load shipped weights by name (``WEIGHTS``) or a file written by ``export-detector``."""
+        """Load shipped weights by name (``WEIGHTS``) or a file written by ``export-detector``;
+        ``kwargs``: :class:`Detector`'s settings (``runtime`` among them)."""
         state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
         head = DetectorHead(DetectorConfig(**state["config"]))
         head.load_state_dict(state["model"])
@@ -137,3 +145,17 @@ class Detector:
                     continue
                 feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
                 yield cat, bx[keep], sc[keep], feats
+
+
+ENCODER_WEIGHTS = "efficientnet-lite0"  # the encoder graph's weights (ImageNet, frozen)
+
+
+def encoder_graph(encoder: Encoder, runtime: str) -> Graph:
+    """The detector's encoder as an exported graph on ``runtime``, built on first use."""
+    from flowverify.match.onnx_export import export, read_manifest
+
+    def build(folder):
+        export(encoder, "detector", folder, ENCODER_WEIGHTS, None)
+
+    folder = cached_export("detector", build, ENCODER_WEIGHTS, None)
+    return Graph(folder / read_manifest(folder)["graphs"]["encoder"]["file"], runtime)

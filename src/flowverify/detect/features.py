@@ -16,19 +16,24 @@ SCENE_LONG_SIDE = 960  # the training scenes' size; other images are resized to 
 
 
 class Encoder:
-    """EfficientNet-Lite0 (ImageNet weights, frozen) to stride 16."""
+    """EfficientNet-Lite0 (ImageNet weights, frozen) to stride 16, in PyTorch or (``graph``, a
+    :class:`flowverify.match.runtime.Graph` of :mod:`flowverify.match.onnx_export`'s detector
+    encoder) on ONNX Runtime or OpenVINO."""
 
-    def __init__(self):
+    def __init__(self, graph=None):
         tune_allocator()  # (flowverify.memory: page faults cost a quarter of a scene's time)
         # frozen: batch norms folded into the convolutions (the same features, a quarter faster)
         self.net = EfficientNetLite0.pretrained(num_blocks=LAST_S16 + 1, head=False)
         self.net.fold_batchnorm()
+        self.graph = graph
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray | torch.Tensor) -> torch.Tensor:
         """``[H x W x 3]`` uint8 (or ``[B x 3 x H x W]``) -> features ``[B x 112 x H/16 x W/16]``."""
         if isinstance(rgb, np.ndarray):
             rgb = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
+        if self.graph is not None:
+            return self.graph(normalise(rgb))[0]
         return self.net.features(normalise(rgb))[-1]
 
     def templates(

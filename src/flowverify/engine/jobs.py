@@ -48,6 +48,7 @@ class VerifySpec:
     config: str | None = None
     weights: str | None = None
     all_scores: bool = False
+    runtime: str | None = None  # flowverify.match.runtime (None: its default)
 
     def build(self):
         """The :class:`~flowverify.verify.verifier.Verifier` the local ``verify`` builds."""
@@ -59,7 +60,9 @@ class VerifySpec:
             config = VerifyConfig.from_dict({"weights": self.weights}, config)
         templates = load_templates(self.objects)
         objects = load_objects(templates, Path(self.objects).parent, self.viewpoints)
-        return Verifier(objects, self.matcher, config, all_scores=self.all_scores)
+        return Verifier(
+            objects, self.matcher, config, all_scores=self.all_scores, runtime=self.runtime
+        )
 
     def build_runner(self) -> VerifyRunner:
         return VerifyRunner(self.build())
@@ -76,6 +79,7 @@ class DetectSpec:
     viewpoints: int | None = None
     threads: int = 2
     root: str = "."
+    runtime: str | None = None  # flowverify.match.runtime (None: its default)
 
     def build(self):
         """The enrolled :class:`~flowverify.detect.api.Detector` the local ``detect`` builds."""
@@ -89,7 +93,7 @@ class DetectSpec:
         objects = load_objects(
             load_templates(self.objects), Path(self.objects).parent, self.viewpoints
         )
-        detector = Detector.from_pretrained(self.weights, top_k=self.top_k)
+        detector = Detector.from_pretrained(self.weights, top_k=self.top_k, runtime=self.runtime)
         detector.enroll(objects)
         return detector
 

@@ -31,6 +31,8 @@ from flowverify.match.flowmatchnet import (
     TemplateSide,
 )
 from flowverify.match.matches import Matches
+from flowverify.match.runtime import cached_export, resolve
+from flowverify.match.stages import TorchStages
 from flowverify.memory import tune_allocator
 
 # The weights this package ships, by name (files beside this module, in weights/).
@@ -122,11 +124,20 @@ class FlowMatchNet:
     """Dense correspondences from template pixels to a detection crop (paper Appendix B)."""
 
     def __init__(
-        self, module: FlowMatchNetModule, threads: int | None = None, weights: str = "custom"
+        self,
+        module: FlowMatchNetModule,
+        threads: int | None = None,
+        weights: str = "custom",
+        stages=None,
+        runtime: str = "torch",
     ):
+        """``stages``: where the network's stages run (:mod:`flowverify.match.stages`; None:
+        eager PyTorch), ``runtime`` their name (:mod:`flowverify.match.runtime`)."""
         tune_allocator()  # (flowverify.memory: fewer page faults per match)
         self.module = module.eval()
         self.weights = weights  # the shipped name or the file the weights came from
+        self.stages = TorchStages(self.module) if stages is None else stages
+        self.runtime = runtime
         # the last crop's network input, its encoder features and crop side: a crop matched again
         # (FRival matches the rivals' templates on the crop just matched) is not encoded again
         self._last_crop: tuple[np.ndarray, tuple] | None = None
@@ -135,15 +146,30 @@ class FlowMatchNet:
 
     @classmethod
     def from_pretrained(
-        cls, weights: str | Path = DEFAULT_WEIGHTS, threads: int | None = None
+        cls,
+        weights: str | Path = DEFAULT_WEIGHTS,
+        threads: int | None = None,
+        runtime: str | None = None,
     ) -> FlowMatchNet:
-        """Load shipped weights by name (``WEIGHTS``) or a user's file by path (``weights_only``)."""
-        state = load_checkpoint(
-            resolve_weights(weights, "flowverify.match", WEIGHTS, "FlowMatchNet")
-        )
+        """Load shipped weights by name (``WEIGHTS``) or a user's file by path (``weights_only``);
+        ``runtime``: "torch", "onnx" or "openvino" (None: :func:`flowverify.match.runtime.resolve`),
+        the exported graphs built on first use and cached."""
+        path = resolve_weights(weights, "flowverify.match", WEIGHTS, "FlowMatchNet")
+        state = load_checkpoint(path)
         module = FlowMatchNetModule(FlowMatchConfig(**state["config"]))
         module.load_state_dict(state["model"])
-        return cls(module.for_inference(), threads, str(weights))
+        net = cls(module.for_inference(), threads, str(weights))
+        runtime = resolve(runtime)
+        if runtime != "torch":
+            from flowverify.match.onnx_export import export
+            from flowverify.match.stages import GraphStages
+
+            def build(folder):
+                export(net, "flowmatchnet", folder, str(weights), path)
+
+            folder = cached_export("flowmatchnet", build, str(weights), path)
+            net.stages, net.runtime = GraphStages(folder, runtime), runtime
+        return net
 
     def prepare_template(
         self, template_rgb: np.ndarray, template_mask: np.ndarray | None = None
@@ -171,9 +197,9 @@ class FlowMatchNet:
         ys, xs = np.nonzero(mask)
         template_xy = np.stack([xs + 0.5, ys + 0.5], axis=1).astype(np.float32)
         with torch.inference_mode():
-            feats = self.module.encode(normalise(torch.from_numpy(t).permute(2, 0, 1)[None]))
             mask_t = torch.from_numpy(m.astype(np.float32))[None, None]
-            side = self.module.template_side(feats, mask_t)
+            image = normalise(torch.from_numpy(t).permute(2, 0, 1)[None])
+            feats, side = self.stages.template(image, mask_t)
         sample = np.unique(np.linspace(0, len(template_xy) - 1, HEAD_POINTS).round().astype(int))
         net_xy = torch.from_numpy(template_xy * s + np.array([ox, oy], dtype=np.float32))
         grid = (net_xy / SIZE * 2 - 1).view(1, 1, -1, 2)
@@ -220,7 +246,7 @@ class FlowMatchNet:
         with torch.inference_mode():
             fc, cs = self._crop_features(crop)
             ts = TemplateSide.cat([t.side for t in templates])
-            xy16, conf16, z = self.module.coarse(ts, cs)
+            xy16, conf16, z = self.stages.coarse(ts, cs)
             chosen = list(range(v))
             if refine_top_k is not None and refine_top_k < v:
                 m16 = ts.m16
@@ -231,7 +257,7 @@ class FlowMatchNet:
             maps = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
             if chosen:
                 idx = torch.tensor(chosen)
-                fine = self.module.refine(ts[idx], cs, xy16[idx], z[idx])
+                fine = self.stages.refine(ts[idx], cs, xy16[idx], z[idx])
                 _, xy4, conf4 = fine[-1]
                 for j, i in enumerate(chosen):
                     maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
@@ -264,8 +290,8 @@ class FlowMatchNet:
         last = self._last_crop
         if last is not None and np.array_equal(last[0], crop):
             return last[1]
-        fc = self.module.encode(normalise(torch.from_numpy(crop).permute(2, 0, 1)[None]))
-        self._last_crop = (crop.copy(), (fc, self.module.crop_side(fc)))
+        features = self.stages.crop(normalise(torch.from_numpy(crop).permute(2, 0, 1)[None]))
+        self._last_crop = (crop.copy(), features)
         return self._last_crop[1]
 
     def match(
@@ -304,6 +330,10 @@ class FlowMatcher:
 
         self.net, self.refine_top_k = net, refine_top_k
         self.head = head_for(net.weights)
+        if self.head is not None and net.runtime != "torch":
+            from flowverify.match.stages import GraphHead
+
+            self.head = GraphHead(net.stages.graphs["head"])
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
         from flowverify.match.head import template_colours

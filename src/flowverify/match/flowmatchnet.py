@@ -87,6 +87,12 @@ def conv_part(conv: nn.Conv2d, x: torch.Tensor, channels: list[int], bias: bool)
     return F.conv2d(x, weight, conv.bias if bias else None, conv.stride, conv.padding)
 
 
+def _size(x: torch.Tensor) -> tuple[int, int]:
+    """``x``'s height and width as plain integers (fixed in an exported graph, where the
+    adaptive pooling needs them constant)."""
+    return int(x.shape[-2]), int(x.shape[-1])
+
+
 def _split(total: int, template: list[int]) -> tuple[list[int], list[int]]:
     """A decoder input's channels: (the template's, the others) in input order."""
     own = set(template)
@@ -239,7 +245,7 @@ class Refine(nn.Module):
         """(unit projected template features, the first decoder convolution over them and the
         mask's share of each cell, bias included) for features ``ft`` and a full-size mask."""
         t = project(self.proj, ft)
-        m = F.adaptive_avg_pool2d(mask, ft.shape[-2:])
+        m = F.adaptive_avg_pool2d(mask, _size(ft))
         return t, conv_part(self.decoder[0][0], torch.cat([t, m], 1), self._channels[0], True)
 
     @staticmethod
@@ -338,9 +344,8 @@ class FlowMatchNetModule(nn.Module):
         """What the decoders take from templates alone (encoder features ``ft``, masks
         ``[B x 1 x 256 x 256]``); cache it with a template."""
         t4, t8, t16 = ft
-        h, w = t16.shape[-2:]
         t = project(self.proj16, t16)
-        m16 = F.adaptive_avg_pool2d(mask, (h, w))
+        m16 = F.adaptive_avg_pool2d(mask, _size(t16))
         x = torch.cat([t, coord_channels(m16)[:, 1:], m16], 1)
         pre16 = conv_part(self.dec16[0][0], x, self._channels16[0], True)
         scaled = (t.flatten(2) * self.temperature).transpose(1, 2)  # [B x HW x D]

@@ -246,9 +246,11 @@ class Verifier:
         weights: str | None = None,
         keep_matches: bool = False,
         all_scores: bool = False,
+        runtime: str | None = None,
     ):
         """``config`` None: :meth:`VerifyConfig.shipped`; ``weights`` None: ``config.weights``,
-        else the matcher's default.
+        else the matcher's default; ``runtime``: where FlowMatchNet runs, "torch", "onnx" or
+        "openvino" (None: :func:`flowverify.match.runtime.resolve`'s default).
 
         ``all_scores``: score mode, every test of every viewpoint (what tune, ablate and the
         experiment stages need); otherwise verdict mode, which stops once the pass rule is
@@ -263,7 +265,10 @@ class Verifier:
         self.times = StageTimes()  # seconds and calls per stage, summed over verify calls
         if spec.default_weights is not None:
             weights = weights or config.weights or spec.default_weights
-        self.backend = spec.make(config, weights)
+        from flowverify.match.runtime import chosen
+
+        with chosen(runtime):
+            self.backend = spec.make(config, weights)
         # FSame and FRival need a verification head, which only some weights have
         has_head = getattr(self.backend, "head", None) is not None
         self.fed = tuple(t for t in spec.tests if t not in HEAD_TESTS or has_head)

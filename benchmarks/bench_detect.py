@@ -4,11 +4,14 @@ runs the shipped rule in verdict mode (what ``flowverify verify`` does with no f
 paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
-        [--images 10] [--top-k 10] [--threads 2]
+        [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino]
 
 The benchmark folder comes from ``flowverify bench generate --family synthetic --preset small``
 (or ``flowverify demo``, which writes ``demo/bench/synthetic-small``). Reports medians over the
-images after one warm-up image.
+images after one warm-up image. With ``--runtimes``, the detector and FlowVerify run on each
+(:mod:`flowverify.match.runtime`), every step of every runtime on the same image in turn (the
+order rotating from image to image), with ratios to torch's in the same run and how many
+detections and verdicts differ from torch's.
 """
 
 from __future__ import annotations
@@ -32,6 +35,71 @@ def _median_ms(values: list[float]) -> float:
     return 1000 * statistics.median(values)
 
 
+def _runtimes(args, objects, detector, verifiers, images, bench) -> None:
+    """The detector and FlowVerify (shipped rule, verdict mode) on each runtime, interleaved
+    (see the module docstring); SIFTVerify beside them."""
+    names = ["torch", *(r for r in dict.fromkeys(args.runtimes) if r != "torch")]
+    detectors, flow = {"torch": detector}, {"torch": verifiers["FlowVerify"]}
+    for r in names[1:]:
+        detectors[r] = Detector.from_pretrained(top_k=args.top_k, runtime=r)
+        detectors[r].enroll(objects)
+        flow[r] = Verifier(objects, "flowmatchnet", runtime=r)
+        flow[r].prepare(objects)
+    sift = verifiers["SIFTVerify"]
+    times: dict[str, list[float]] = {}
+    differ = {"detections": 0, "verdicts": 0}
+    n_dets = 0
+    for k, img in enumerate(images):
+        rgb = read_image(bench / img["file_name"])
+        order = names[k % len(names) :] + names[: k % len(names)]
+        dets, verdicts, measured = {}, {}, {}
+        for r in order:
+            t0 = time.perf_counter()
+            dets[r] = detectors[r].detect(rgb)
+            measured[f"detect, {r}"] = time.perf_counter() - t0
+        for r in order:  # every FlowVerify on torch's detections
+            t0 = time.perf_counter()
+            verdicts[r] = [v.passed for v in flow[r].verify(rgb, dets["torch"])]
+            measured[f"FlowVerify, {r}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sift.verify(rgb, dets["torch"])
+        measured["SIFTVerify"] = time.perf_counter() - t0
+        for r in names[1:]:
+            a, b = dets["torch"], dets[r]
+            same = len(a) == len(b) and (a.category_ids == b.category_ids).all()
+            same = same and abs(a.boxes_xywh - b.boxes_xywh).max(initial=0) < 0.01
+            differ["detections"] += 0 if same else 1
+            differ["verdicts"] += sum(
+                x != y for x, y in zip(verdicts["torch"], verdicts[r], strict=True)
+            )
+        if k > 0:  # the first image warms up
+            n_dets += len(dets["torch"])
+            for key, value in measured.items():
+                times.setdefault(key, []).append(value)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        f"{len(objects)} enrolled objects, {len(images) - 1} images of {images[0]['width']} x "
+        f"{images[0]['height']}, {args.threads} threads, top-{args.top_k} detections verified; "
+        "runtimes interleaved image by image"
+    )
+    print("| step | runtime | median per image | × torch | per detection | × SIFTVerify |")
+    print("|---|---|---|---|---|---|")
+    sift_ms = _median_ms(times["SIFTVerify"])
+    per = n_dets / (len(images) - 1)
+    for step in ("detect", "FlowVerify"):
+        base = _median_ms(times[f"{step}, torch"])
+        for r in names:
+            ms = _median_ms(times[f"{step}, {r}"])
+            tail = f"{ms / per:.0f} ms | {ms / sift_ms:.2f}" if step == "FlowVerify" else "- | -"
+            print(f"| {step} | {r} | {ms:.0f} ms | {ms / base:.2f} | {tail} |")
+    print(f"| SIFTVerify | - | {sift_ms:.0f} ms | - | {sift_ms / per:.0f} ms | 1.00 |")
+    print(
+        f"images whose detections differ from torch's (other runtimes): {differ['detections']}; "
+        f"verdicts that differ: {differ['verdicts']}; peak resident memory {peak:.0f} MB (all "
+        "loaded)"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bench", required=True, help="a generated benchmark folder")
@@ -40,6 +108,12 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=10)
     parser.add_argument("--top-k", type=int, default=10, help="detections verified per image")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--runtimes",
+        nargs="+",
+        choices=("torch", "onnx", "openvino"),
+        help="compare the detector and FlowVerify on these runtimes (torch always)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     bench = Path(args.bench)
@@ -58,6 +132,9 @@ def main() -> None:
     for v in verifiers.values():
         v.prepare(objects)
     images = read_json(bench / args.split / "gt.json")["images"][: args.images + 1]
+    if args.runtimes:
+        _runtimes(args, objects, detector, verifiers, images, bench)
+        return
     times: dict[str, list[float]] = {"detect": [], **{k: [] for k in verifiers}}
     for k, img in enumerate(images):
         rgb = read_image(bench / img["file_name"])

@@ -1,10 +1,12 @@
 """Latency of matching one crop against 15 cached template viewpoints, next to SIFT, same run.
 
     python benchmarks/bench_flowmatch.py [--weights flowmatchnet-s1] [--runs 30] [--threads 2]
-        [--crops 10]
+        [--crops 10] [--runtimes torch onnx openvino]
 
 Pairs are stage-1 validation pairs (real photos). Reports the median over ``--runs`` after three
-warm-up runs, and the process's peak resident memory.
+warm-up runs, and the process's peak resident memory. With ``--runtimes``, FlowMatchNet runs on
+each (:mod:`flowverify.match.runtime`), the runtimes interleaved call by call in one process,
+with their times as ratios to torch's in the same runs and the largest flow difference.
 
 Also: is one batched pass over the ``--crops`` detections of an image faster than a pass per
 detection? The network's stages (crop encoder, coarse level over 15 viewpoints, refinement of
@@ -30,6 +32,66 @@ from flowverify.match.backbone import normalise
 from flowverify.match.baselines import SiftMatcher
 from flowverify.match.flowmatchnet import CropSide, TemplateSide
 from flowverify.match.training.pairs import stage1_pairs
+
+
+def _interleaved_ms(funcs: dict, runs: int) -> dict[str, float]:
+    """Median ms per call of each function, called in turn (the order rotating) ``runs`` times
+    after three warm-up rounds: on a shared machine every one meets the same load."""
+    names = list(funcs)
+    times: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(runs + 3):
+        for k in names[r % len(names) :] + names[: r % len(names)]:
+            t0 = time.perf_counter()
+            funcs[k]()
+            if r >= 3:
+                times[k].append(time.perf_counter() - t0)
+    return {k: 1000 * statistics.median(v) for k, v in times.items()}
+
+
+def _runtimes(args, samples, crop, run_sift) -> None:
+    """FlowMatchNet on each of ``args.runtimes``, interleaved with SIFT (see the module
+    docstring); every call encodes its crop, as a new detection would."""
+    import numpy as np
+
+    nets = {r: FlowMatchNet.from_pretrained(args.weights, runtime=r) for r in args.runtimes}
+    prepared = {
+        r: [n.prepare_template(s["template"], s["mask"]) for s in samples[:15]]
+        for r, n in nets.items()
+    }
+    funcs = {"SIFT": run_sift}
+    for r, n in nets.items():
+        funcs[f"{r}, all"] = _fresh(lambda n=n, r=r: n.match_prepared(prepared[r], crop), nets)
+        funcs[f"{r}, top 3"] = _fresh(lambda n=n, r=r: n.match_prepared(prepared[r], crop, 3), nets)
+    ms = _interleaved_ms(funcs, args.runs)
+    ref = nets["torch"].match_prepared(prepared["torch"], crop)
+    print(f"\nruntimes, {args.threads} threads, interleaved, median of {args.runs} runs")
+    print(f"SIFT (crop keypoints + 15 matchings + RANSAC): {ms['SIFT']:.1f} ms")
+    print(
+        "| runtime | all 15 refined, ms | × torch | top 3 refined, ms | × torch | × SIFT "
+        "| flow vs torch, px |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for r, n in nets.items():
+        got = n.match_prepared(prepared[r], crop)
+        diff = max(
+            float(np.abs(a.crop_xy - b.crop_xy).max()) for a, b in zip(ref, got, strict=True)
+        )
+        a, b = ms[f"{r}, all"], ms[f"{r}, top 3"]
+        print(
+            f"| {r} | {a:.1f} | {a / ms['torch, all']:.2f} | {b:.1f} | "
+            f"{b / ms['torch, top 3']:.2f} | {b / ms['SIFT']:.2f} | {diff:.2g} |"
+        )
+
+
+def _fresh(func, nets):
+    """``func`` with every net's last-crop cache cleared first (each call encodes its crop)."""
+
+    def call():
+        for n in nets.values():
+            n._last_crop = None
+        return func()
+
+    return call
 
 
 def _median_ms(func, runs: int) -> float:
@@ -119,7 +181,16 @@ def main() -> None:
         "--data",
         default=shared_data_dir(),
     )
+    parser.add_argument(
+        "--runtimes",
+        nargs="+",
+        default=["torch"],
+        choices=("torch", "onnx", "openvino"),
+        help="also compare FlowMatchNet on these runtimes (torch, the baseline, always)",
+    )
+    parser.add_argument("--runtimes-only", action="store_true", help="only the runtimes' table")
     args = parser.parse_args()
+    args.runtimes = ["torch", *(r for r in dict.fromkeys(args.runtimes) if r != "torch")]
     torch.set_num_threads(args.threads)
     pairs = stage1_pairs(args.data, "val", seed=0)
     samples = [pairs.sample(i) for i in range(15 + args.crops)]
@@ -134,6 +205,9 @@ def main() -> None:
         for t in sift_templates:
             sift.dense_homography_flow(t, c, t[0][:1] if len(t[0]) else t[0])
 
+    if args.runtimes_only:
+        _runtimes(args, samples, crop, run_sift)
+        return
     rows = [
         (
             "FlowMatchNet, all 15 viewpoints refined",
@@ -158,6 +232,8 @@ def main() -> None:
         print(f"| {name} | {ms:.1f} | {ms / rows[-1][1]:.2f} |")
     print(f"peak resident memory of this process: {peak_mb:.0f} MB")
     _batching(net, templates, [s["crop"] for s in samples[15:]], max(3, args.runs // 5))
+    if args.runtimes != ["torch"]:
+        _runtimes(args, samples, crop, run_sift)
 
 
 if __name__ == "__main__":

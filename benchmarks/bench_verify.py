@@ -1,7 +1,8 @@
 """FlowVerify's cost per detection by stage: paper / guided FRigid, score / verdict mode, SIFTVerify.
 
     python benchmarks/bench_verify.py --bench demo/bench/synthetic-small \\
-        --dets demo/synthetic/test/detections.json [--images 8] [--threads 1 2] [--repeats 5]
+        --dets demo/synthetic/test/detections.json [--images 8] [--threads 1 2] [--repeats 5] \\
+        [--runtimes onnx openvino]
 
 On the test split's detector output (``--dets``: COCO results of the split), for each thread
 count (a fresh process with torch and BLAS limited to that many threads), the variants run
@@ -15,7 +16,10 @@ milliseconds per detection:
   batched over viewpoints);
 * ``verdict, paper`` / ``verdict, guided``: verdict mode (the default), which stops once the
   pass rule is decided and computes only the tests with a threshold;
-* ``SIFTVerify``.
+* ``SIFTVerify``;
+* with ``--runtimes onnx openvino``: ``score, paper, RUNTIME`` and ``verdict, paper, RUNTIME``,
+  FlowMatchNet's graphs on ONNX Runtime / OpenVINO (:mod:`flowverify.match.runtime`), in the same
+  interleaved runs; their verdicts are compared with torch's.
 
 All FlowVerify variants share one matcher and its prepared templates (:meth:`Verifier.variant`);
 the rule is ``--config`` (default: the shipped one).
@@ -87,10 +91,17 @@ def worker(args) -> dict:
     }
     verifiers["SIFTVerify"] = Verifier(objects, "sift")
     verifiers["SIFTVerify"].prepare(objects)
-    runs: dict = {k: [] for k in VARIANTS}
+    for runtime in _extra(args.runtimes):
+        other = Verifier(objects, "flowmatchnet", cfg, weights=args.weights, runtime=runtime)
+        other.prepare(objects)
+        for mode in ("score", "verdict"):
+            paper = VerifyConfig.from_dict({"rigidity_sample": "paper"}, cfg)
+            verifiers[f"{mode}, paper, {runtime}"] = other.variant(paper, mode == "score")
+    variants = tuple(verifiers)
+    runs: dict = {k: [] for k in variants}
     passed: dict = {}
     for r in range(args.repeats):
-        order = VARIANTS[r % len(VARIANTS) :] + VARIANTS[: r % len(VARIANTS)]
+        order = variants[r % len(variants) :] + variants[: r % len(variants)]
         for v in verifiers.values():
             v.times = StageTimes()
         for j, (image, dets) in enumerate(work):
@@ -103,8 +114,9 @@ def worker(args) -> dict:
                 got = [x.passed for x in v.verify(image, dets)]
                 v.times["total"] = v.times.get("total", 0.0) + time.perf_counter() - t
                 passed.setdefault(k, []).extend(got if r == 0 else [])
-        runs = {k: runs[k] + [dict(verifiers[k].times)] for k in VARIANTS}
+        runs = {k: runs[k] + [dict(verifiers[k].times)] for k in variants}
     return {
+        "variants": variants,
         "threads": args.worker,
         "detections": n_dets,
         "images": len(work),
@@ -117,6 +129,11 @@ def worker(args) -> dict:
     }
 
 
+def _extra(runtimes: list[str]) -> list[str]:
+    """The runtimes measured beside torch (always measured: the baseline)."""
+    return [r for r in dict.fromkeys(runtimes) if r != "torch"]
+
+
 def _median_ms(runs: list[dict], key: str, n: int) -> float | None:
     vals = [r[key] for r in runs if key in r]
     return 1000 * float(np.median(vals)) / n if vals else None
@@ -125,16 +142,17 @@ def _median_ms(runs: list[dict], key: str, n: int) -> float | None:
 def report(res: dict) -> None:
     n = res["detections"]
     runs = res["runs"]
+    variants = res["variants"]
     print(
         f"\n### {res['threads']} thread(s): {n} detections on {res['images']} images, "
         f"{res['viewpoints']} viewpoints, median of {len(runs['SIFTVerify'])} runs "
         "(ms per detection)\n"
     )
-    print("| stage | " + " | ".join(VARIANTS) + " |")
-    print("|---|" + "---|" * len(VARIANTS))
+    print("| stage | " + " | ".join(variants) + " |")
+    print("|---|" + "---|" * len(variants))
     for stage in (*res["stages"], "total"):
         cells = []
-        for k in VARIANTS:
+        for k in variants:
             v = _median_ms(runs[k], stage, n)
             cells.append("-" if v is None else f"{v:.1f}")
         if any(c != "-" for c in cells):
@@ -142,28 +160,41 @@ def report(res: dict) -> None:
             print(f"| {label} | " + " | ".join(cells) + " |")
     fits = [
         "-" if not runs[k] or "#FRigid" not in runs[k][0] else f"{runs[k][0]['#FRigid'] / n:.1f}"
-        for k in VARIANTS
+        for k in variants
     ]
     print("| FRigid fits per detection | " + " | ".join(fits) + " |")
-    total = {k: _median_ms(runs[k], "total", n) for k in VARIANTS}
+    total = {k: _median_ms(runs[k], "total", n) for k in variants}
     print(
         "| × SIFTVerify | "
-        + " | ".join(f"{total[k] / total['SIFTVerify']:.2f}" for k in VARIANTS)
+        + " | ".join(f"{total[k] / total['SIFTVerify']:.2f}" for k in variants)
         + " |"
     )
     print(
         "| speed-up vs score, paper | "
-        + " | ".join(f"{total['score, paper'] / total[k]:.2f}" for k in VARIANTS)
+        + " | ".join(f"{total['score, paper'] / total[k]:.2f}" for k in variants)
         + " |"
     )
+    torch_ratio = [
+        "-"
+        if k == "SIFTVerify"
+        else f"{total[k] / total[k.rsplit(', ', 1)[0]]:.2f}"
+        if k.count(",") == 2
+        else "1.00"
+        for k in variants
+    ]
+    print("| × torch, same mode | " + " | ".join(torch_ratio) + " |")
     p = res["passed"]
     same = all(p[f"verdict, {s}"] == p[f"score, {s}"] for s in ("paper", "guided"))
     changed = sum(a != b for a, b in zip(p["score, guided"], p["score, paper"], strict=True))
     print(
         f"\nverdict mode = score mode on all {n} verdicts (both FRigid): {same}; passing: "
-        + ", ".join(f"{k} {sum(p[k])}" for k in VARIANTS)
+        + ", ".join(f"{k} {sum(p[k])}" for k in variants)
         + f"; guided vs paper FRigid verdicts differ on {changed}"
     )
+    for k in variants:
+        if k.count(",") == 2:
+            differ = sum(a != b for a, b in zip(p[k], p[k.rsplit(", ", 1)[0]], strict=True))
+            print(f"{k}: {differ} of {n} verdicts differ from torch's")
     print(
         f"enrolment {1000 * res['enrol_s_per_object']:.0f} ms per object; "
         f"peak RSS {res['peak_rss_mb']:.0f} MB"
@@ -187,6 +218,13 @@ def main() -> None:
         "--weights", default=None, help="FlowMatchNet weights (default: the config's)"
     )
     parser.add_argument("--config", default=None, help="verify config: default, paper or a file")
+    parser.add_argument(
+        "--runtimes",
+        nargs="+",
+        default=["torch"],
+        choices=("torch", "onnx", "openvino"),
+        help="FlowMatchNet's runtimes measured beside torch (the baseline)",
+    )
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--json", type=Path, help="write the raw results here")
     args = parser.parse_args()

@@ -11,6 +11,7 @@ from flowverify.errors import InputError
 
 def add_parser(sub) -> None:
     """Register ``serve`` on the ``flowverify`` subcommands."""
+    from flowverify.cli.options import add_runtime_option
     from flowverify.verify.registry import MATCHERS
 
     p = sub.add_parser(
@@ -30,6 +31,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--verify-weights", help="FlowMatchNet weights: a shipped name or a file")
     p.add_argument("--weights", default="detector-s1", help="detector weights name or file")
+    add_runtime_option(p)
     p.add_argument(
         "--threads",
         type=int,
@@ -76,6 +78,7 @@ def settings_from_args(args: argparse.Namespace):
         max_pixels=args.max_pixels,
         max_photos=args.max_photos,
         api_keys=tuple(args.api_key) + api_keys_from_env(),
+        runtime=args.runtime,
     )
 
 

@@ -92,10 +92,12 @@ class Engine:
         if self.settings.threads:
             torch.set_num_threads(self.settings.threads)
         self.detector = Detector.from_pretrained(
-            self.settings.weights, top_k=self.settings.max_top_k
+            self.settings.weights, top_k=self.settings.max_top_k, runtime=self.settings.runtime
         )
-        self.verifier = Verifier(self.objects, self.settings.matcher, self.config)  # its weights:
-        # config.weights, else the matcher's default
+        # its weights: config.weights, else the matcher's default
+        self.verifier = Verifier(
+            self.objects, self.settings.matcher, self.config, runtime=self.settings.runtime
+        )
         if self.base:
             self.detector.enroll(self.base)
             self.verifier.prepare(list(self.base))

@@ -39,6 +39,7 @@ class ServeSettings:
     max_top_k: int = 100
     default_top_k: int = 10
     api_keys: tuple[str, ...] = ()  # empty: no authentication
+    runtime: str | None = None  # where the networks run (flowverify.match.runtime; None: default)
 
     def __post_init__(self) -> None:
         positive = ("queue_size", "max_body_bytes", "max_pixels", "max_photos", "max_boxes")
@@ -50,6 +51,10 @@ class ServeSettings:
         from flowverify.verify.registry import matcher_spec
 
         matcher_spec(self.matcher)  # an unknown matcher raises InputError
+        if self.runtime is not None:
+            from flowverify.match.runtime import check
+
+            check(self.runtime)
         if any(not k for k in self.api_keys):
             raise InputError("an API key is empty")
 

@@ -214,3 +214,38 @@ def test_an_unknown_runtime_is_refused_on_the_command_line(capsys):
         == 2
     )
     assert "--runtime" in capsys.readouterr().err
+
+
+def test_the_engines_and_the_service_carry_the_runtime(cache, world):
+    # the recipes workers build from (local pool, Ray actors) and the service's settings
+    from flowverify.engine.jobs import DetectSpec, VerifySpec
+    from flowverify.serve.settings import ServeSettings
+
+    pytest.importorskip("onnxruntime")
+    root, _ = world
+    spec = VerifySpec(str(root / "objects.json"), "flowmatchnet", runtime="onnx")
+    assert spec.build().backend.net.runtime == "onnx"
+    detector = DetectSpec(str(root / "objects.json"), threads=1, runtime="onnx").build()
+    assert detector.runtime == "onnx" and detector.encoder.graph is not None
+    assert ServeSettings.from_dict({"objects": "o.json", "runtime": "onnx"}).runtime == "onnx"
+    with pytest.raises(InputError, match="unknown runtime"):
+        ServeSettings(objects="o.json", runtime="tpu")
+
+
+@pytest.mark.parametrize("name", ["onnx", "openvino"])
+def test_the_detector_on_the_runtime_finds_what_torch_finds(cache, world, name):
+    from flowverify.engine.jobs import DetectSpec
+
+    _needs(name)
+    root, _ = world
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    found = {
+        r: DetectSpec(str(root / "objects.json"), top_k=20, threads=1, runtime=r)
+        .build()
+        .detect(scene)
+        for r in ("torch", name)
+    }
+    a, b = found["torch"], found[name]
+    assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
+    assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.01  # px
+    assert np.abs(a.scores - b.scores).max() < 1e-4

@@ -124,20 +124,14 @@ class FlowMatchNet:
     """Dense correspondences from template pixels to a detection crop (paper Appendix B)."""
 
     def __init__(
-        self,
-        module: FlowMatchNetModule,
-        threads: int | None = None,
-        weights: str = "custom",
-        stages=None,
-        runtime: str = "torch",
+        self, module: FlowMatchNetModule, threads: int | None = None, weights: str = "custom"
     ):
-        """``stages``: where the network's stages run (:mod:`flowverify.match.stages`; None:
-        eager PyTorch), ``runtime`` their name (:mod:`flowverify.match.runtime`)."""
         tune_allocator()  # (flowverify.memory: fewer page faults per match)
         self.module = module.eval()
         self.weights = weights  # the shipped name or the file the weights came from
-        self.stages = TorchStages(self.module) if stages is None else stages
-        self.runtime = runtime
+        # where the network's stages run (flowverify.match.stages; from_pretrained's runtime=
+        # puts them on exported graphs) and that runtime's name (flowverify.match.runtime)
+        self.stages, self.runtime = TorchStages(self.module), "torch"
         # the last crop's network input, its encoder features and crop side: a crop matched again
         # (FRival matches the rivals' templates on the crop just matched) is not encoded again
         self._last_crop: tuple[np.ndarray, tuple] | None = None

@@ -4,6 +4,9 @@
 ``net.match(template_rgb, template_mask, crop_rgb)`` gives a :class:`Matches`. For one crop and V
 templates, ``net.prepare_template`` once per template (features cached) and then
 ``net.match_prepared(templates, crop_rgb)``: one encoder pass per crop.
+``FlowMatchNet.from_pretrained(runtime="onnx")`` (or ``"openvino"``) runs the network's stages as
+exported graphs on ONNX Runtime or OpenVINO, the same numbers to float rounding
+(:mod:`flowverify.match.runtime`).
 
 Images are ``[H x W x 3] uint8`` RGB (grayscale ``[H x W]`` is repeated to three channels; RGBA
 drops its alpha, which becomes the mask when none is given). Coordinates are pixels of the

@@ -8,6 +8,7 @@ from pathlib import Path
 from flowverify.cli.options import (
     add_engine_options,
     add_image_options,
+    add_runtime_option,
     engine_from_args,
     float_range,
     image_inputs,
@@ -30,7 +31,13 @@ def cmd_detect(args) -> int:
     source = image_source(args)
     templates = detect_inputs(args, source, files=[args.output])
     spec = DetectSpec(
-        args.objects, args.weights, args.top_k, args.viewpoints, args.threads, source.root
+        args.objects,
+        args.weights,
+        args.top_k,
+        args.viewpoints,
+        args.threads,
+        source.root,
+        args.runtime,
     )
     records, skipped, sec = engine.detect(spec, source.images, source.root, output=args.output)
     write_json_atomic(args.output, records)
@@ -104,6 +111,7 @@ def register(sub) -> None:
     p.add_argument(
         "--threads", type=int_range(1, 256), default=2, help="torch threads (per actor with Ray)"
     )
+    add_runtime_option(p)
     add_engine_options(p)
     p.set_defaults(func=cmd_detect)
 

@@ -9,6 +9,7 @@ from flowverify.cli.options import (
     add_engine_options,
     add_image_options,
     add_jobs_option,
+    add_runtime_option,
     add_score_option,
     engine_from_args,
     image_inputs,
@@ -96,6 +97,7 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
         outputs,
         keep_matches=keep_matches,
         all_scores=all_scores,
+        runtime=getattr(args, "runtime", None),
     )
     return dets, paths, verifier
 
@@ -146,7 +148,13 @@ def cmd_verify(args) -> int:
         outputs={"dirs": [args.out_dir], "dir_contents": _result_names()},
     )
     spec = VerifySpec(
-        args.objects, args.matcher, args.viewpoints, args.config, args.weights, args.all_scores
+        args.objects,
+        args.matcher,
+        args.viewpoints,
+        args.config,
+        args.weights,
+        args.all_scores,
+        args.runtime,
     )
     verdicts, skipped = engine.verify(spec, dets, paths, verifier, output=args.out_dir)
     settings = verify_settings(verifier, args.matcher, args.viewpoints, args.all_scores)
@@ -247,6 +255,7 @@ def _add_verify_inputs(p) -> None:
         "default",
     )
     p.add_argument("--weights", help="FlowMatchNet weights: a shipped name or a file")
+    add_runtime_option(p)
 
 
 def register(sub) -> None:

@@ -39,7 +39,7 @@ COMMAND_GROUPS = {
     "verify": ("verify", "show", "simobj", "rerank", "calibrate", "apply"),
     "evaluate": ("evaluate", "tune", "ablate", "flow-eval", "experiment"),
     "train": ("train-detector", "export-detector", "train-flow", "export-flow", "train-head"),
-    "serve": ("serve",),
+    "serve": ("serve", "export-onnx"),
 }
 QUIET_HELP = "no progress bars or progress lines (results, warnings and errors are still printed)"
 

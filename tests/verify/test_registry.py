@@ -74,3 +74,34 @@ def test_frigid_uses_the_configured_ransac():
         # batched or alone: the same score
         assert check("FRigid").many([view, view])[1][0] == score
     assert out["paper"] != out["guided"]  # different subsets: the option is used
+
+
+def test_moved_names_still_import_with_a_deprecation_warning():
+    from importlib import import_module
+
+    import flowverify.rule
+
+    # (flowverify.verify's own name ``rerank`` is the function: import the modules by path)
+    rerank = import_module("flowverify.verify.rerank")
+    decide = import_module("flowverify.verify.decide")
+
+    with pytest.warns(DeprecationWarning, match="moved to flowverify.rule.rerank_scores"):
+        assert rerank.rerank_scores is flowverify.rule.rerank_scores
+    with pytest.warns(DeprecationWarning, match="flowverify.verify.context.StageTimes"):
+        assert decide.StageTimes.__name__ == "StageTimes"
+    with pytest.raises(AttributeError):
+        rerank.no_such_name  # noqa: B018
+
+
+def test_every_matcher_is_a_matcher():
+    import inspect
+
+    from flowverify.match.api import FlowMatcher
+    from flowverify.match.baselines import SiftMatcher, XFeatMatcher
+    from flowverify.match.matches import Matcher
+
+    for cls in (FlowMatcher, SiftMatcher, XFeatMatcher):
+        assert all(hasattr(cls, name) for name in ("prepare", "match"))
+        params = inspect.signature(cls.match).parameters
+        assert list(params)[:3] == ["self", "prepared", "crop"] and "head_only" in params
+    assert isinstance(SiftMatcher(), Matcher)

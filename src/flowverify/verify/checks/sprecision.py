@@ -3,13 +3,8 @@ detector's box (the same share as FPrec)."""
 
 from __future__ import annotations
 
-from flowverify.verify.checks.spec import SPARSE, VerificationCheck, ViewInputs
-from flowverify.verify.flow_scores import flow_precision
-
-
-def score(inputs: ViewInputs) -> float:
-    return flow_precision(inputs.matches.crop_xy, inputs.box_in_crop)
-
+from flowverify.verify.checks.fprec import score
+from flowverify.verify.checks.spec import SPARSE, VerificationCheck
 
 CHECK = VerificationCheck(
     name="SPrecision",

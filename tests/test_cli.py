@@ -1,3 +1,4 @@
+import argparse
 import json
 import subprocess
 import sys
@@ -209,3 +210,22 @@ def test_a_library_bug_is_not_reported_as_bad_input(files, monkeypatch):
     monkeypatch.setattr(CocoEvaluator, "evaluate", broken)
     with pytest.raises(ValueError, match="a bug"):
         main(["evaluate", str(files / "gt.json"), str(files / "dets.json")])
+
+
+def test_help_opens_for_a_user_and_groups_every_command(capsys):
+    from flowverify.cli import COMMAND_GROUPS, build_parser
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    description = text.split("\n\n")[1]
+    assert description.startswith("Find your own objects in photos")
+    assert "parses arguments" not in text and "--quiet" in text
+    sub = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    commands = sub[0].choices
+    listing = text[text.index("set up:") :]
+    titles = [line[:-1] for line in listing.splitlines() if line and not line.startswith(" ")]
+    assert titles == ["set up", "find", "verify", "evaluate", "train", "serve"]
+    listed = [line.split()[0] for line in listing.splitlines() if line.startswith("  ")]
+    assert sorted(listed) == sorted(commands)  # every command, each once
+    assert [c for names in COMMAND_GROUPS.values() for c in names] == listed

@@ -30,6 +30,15 @@ def test_a_log_gets_whole_lines(monkeypatch):
     lines = log.getvalue().split("\n")
     assert "\r" not in log.getvalue() and lines[-1] == ""
     assert lines[0].startswith("verify: 0/3 images") and lines[-2].startswith("verify: 3/3 images")
+    log.seek(0), log.truncate()
+    counted = progress.bar(total=2, desc="detect", unit="images")
+    counted.update(2)
+    counted.refresh()  # a redraw of the same count (tqdm's monitor thread, the closing refresh)
+    counted.close()
+    assert [line.split(" [")[0] for line in log.getvalue().splitlines()] == [
+        "detect: 0/2 images",
+        "detect: 2/2 images",
+    ]
 
 
 def test_a_terminal_gets_a_bar(monkeypatch):

@@ -29,16 +29,18 @@ def is_quiet() -> bool:
 
 class _Lines:
     """A stream for tqdm that writes each status update as a line of its own (tqdm starts one
-    with ``\\r`` and pads it with spaces); an update that repeats the last line is dropped."""
+    with ``\\r`` and pads it with spaces); an update whose count is the last line's (tqdm's
+    monitor thread and the closing refresh redraw the same count) is dropped."""
 
     def __init__(self, stream):
         self.stream, self.last = stream, ""
 
     def write(self, text: str) -> None:
         line = text.replace("\r", "").strip()
-        if line and line != self.last:
+        count = line.split(" [", 1)[0]  # "desc: n/total unit"
+        if line and count != self.last:
             self.stream.write(line + "\n")
-            self.last = line
+            self.last = count
 
     def flush(self) -> None:
         self.stream.flush()

@@ -33,5 +33,5 @@ def test_the_page_links_pictures_relatively_and_escapes_what_users_named():
     assert page.count("<img ") == 2  # the unreadable photo is listed, not drawn
     assert "&lt;bad&gt;.png: cannot read image" in page
     assert "&lt;b&gt;cup&lt;/b&gt;" in page and "<b>cup</b>" not in page
-    assert "<h1>3 found, 2 refused in 3 photos</h1>" in page
+    assert "<h1>3 found in 3 photos (2 candidates refused)</h1>" in page
     assert "http" not in page and "<script" not in page

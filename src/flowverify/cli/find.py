@@ -43,8 +43,8 @@ def cmd_find(args) -> int:
     unreadable = write_found(args.out, images_file, photo_paths, found, skipped, settings)
     n_found = sum(r["passed"] for r in results)
     print(
-        f"{n_found} found, {len(results) - n_found} refused in {len(source.images)} photos; "
-        f"open {args.out}/index.html"
+        f"{n_found} found in {len(source.images)} photos ({len(results) - n_found} candidates "
+        f"refused); open {args.out}/index.html"
     )
     report_skipped([*skipped.items(), *unreadable])
     return 1 if skipped or unreadable else 0

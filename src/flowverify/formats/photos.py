@@ -31,10 +31,6 @@ class PhotoList:
     images: list[dict]
     root: str
 
-    def coco(self) -> dict:
-        """The COCO images file: ``{"image_root": root, "images": [...]}``."""
-        return {"image_root": self.root, "images": self.images}
-
 
 def _absolute(path: Path) -> Path:
     return Path(os.path.abspath(path))  # links kept: the names are the user's

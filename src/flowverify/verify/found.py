@@ -161,7 +161,7 @@ def index_html(images: list[dict], found: FoundPage, skipped: dict) -> str:
 <style>{_STYLE}</style>
 </head>
 <body>
-<h1>{n_found} found, {len(results) - n_found} refused in {len(images)} photos</h1>
+<h1>{n_found} found in {len(images)} photos ({len(results) - n_found} candidates refused)</h1>
 <table>
 <tr><th>object</th><th>found</th><th>refused</th><th>photos with it</th></tr>
 {rows}

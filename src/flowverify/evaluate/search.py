@@ -20,6 +20,7 @@ from flowverify.errors import InputError
 from flowverify.evaluate.coco_eval import CocoEvaluator, EvalResult
 from flowverify.formats.scores import ScoreTable
 from flowverify.formats.tables import csv_text
+from flowverify.progress import bar
 from flowverify.verify.rerank import (
     Criterion,
     common_viewpoints,
@@ -153,14 +154,15 @@ def _run_settings(chunk: list[tuple[float, ...]]) -> list[tuple[float, float, fl
     return out
 
 
-def _parallel(settings: list, jobs: int, func) -> list:
-    """Run ``func`` over chunks of ``settings`` on ``jobs`` forked processes, in order."""
+def _parallel(settings: list, jobs: int, func, desc: str) -> list:
+    """Run ``func`` over chunks of ``settings`` on ``jobs`` forked processes, in order (a
+    progress bar ``desc`` over the chunks)."""
     if jobs <= 1 or len(settings) < 2:
         return func(settings)
     size = max(1, -(-len(settings) // (jobs * 4)))
     chunks = [settings[i : i + size] for i in range(0, len(settings), size)]
     with mp.get_context("fork").Pool(jobs) as pool:
-        parts = pool.map(func, chunks)
+        parts = list(bar(pool.imap(func, chunks), total=len(chunks), desc=desc, unit="chunks"))
     return [row for part in parts for row in part]
 
 
@@ -238,7 +240,7 @@ def grid_search(
     settings = list(itertools.product(*[tuple(float(v) for v in g) for g in grids]))
     _STATE.update(evaluator=evaluator, tables=tables, objective=objective)
     try:
-        figures = _parallel(settings, jobs or default_jobs(), _run_settings)
+        figures = _parallel(settings, jobs or default_jobs(), _run_settings, "grid search")
     finally:
         _STATE.clear()
     rows = []
@@ -269,7 +271,7 @@ def ablation(
     labels = ["Base detector", "All tests"] + [f"All tests - {c.name}" for c in criteria]
     _STATE.update(evaluator=evaluator, criteria=criteria, unique=unique)
     try:
-        results = _parallel(settings, jobs or default_jobs(), _run_ablation)
+        results = _parallel(settings, jobs or default_jobs(), _run_ablation, "ablation")
     finally:
         _STATE.clear()
     return list(zip(labels, results, strict=True))

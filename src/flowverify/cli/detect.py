@@ -23,12 +23,13 @@ from flowverify.formats.outputs import check_outputs
 def cmd_detect(args) -> int:
     from flowverify.engine.jobs import DetectSpec
     from flowverify.formats import write_json_atomic
+    from flowverify.verify.inputs import detect_templates
 
     weights = args.weights if Path(args.weights).exists() else None
     check_outputs(inputs=[args.objects, *image_inputs(args), weights], files=[args.output])
     engine = engine_from_args(args)
     source = image_source(args)
-    templates = detect_inputs(args, source, files=[args.output])
+    templates = detect_templates(args.objects, args.viewpoints, source, files=[args.output])
     spec = DetectSpec(
         args.objects, args.weights, args.top_k, args.viewpoints, args.threads, source.root
     )
@@ -42,20 +43,6 @@ def cmd_detect(args) -> int:
     )
     report_skipped(skipped)
     return 1 if skipped else 0
-
-
-def detect_inputs(args, source, **outputs) -> list:
-    """The templates of ``--objects``, checked with the images (``outputs``: the keywords of
-    :func:`check_outputs`) before any model is loaded."""
-    from flowverify.formats import load_templates
-    from flowverify.verify.verifier import check_viewpoints
-
-    templates = load_templates(args.objects)
-    if not templates:
-        raise InputError("the object list is empty: enroll at least one object", args.objects)
-    check_viewpoints(templates, args.viewpoints, args.objects)
-    check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
-    return templates
 
 
 def cmd_train_detector(args) -> int:

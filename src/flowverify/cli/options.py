@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass
 
 from flowverify.errors import InputError
 
@@ -248,18 +247,6 @@ def add_image_options(p, what: str) -> None:
     )
 
 
-@dataclass(frozen=True)
-class ImageSource:
-    """The images of ``--coco``/``--image-root`` or ``--images``: COCO ``images`` entries, the
-    ``root`` their file names are relative to, ``label`` (what messages name: the COCO file or
-    the photos) and ``index``, ``{image_id: ImageEntry}``, validated."""
-
-    images: list[dict]
-    root: str
-    label: str
-    index: dict
-
-
 def image_inputs(args) -> list:
     """The paths of the image options, for :func:`check_outputs` before any file is read."""
     if args.images:
@@ -267,11 +254,13 @@ def image_inputs(args) -> list:
     return [args.coco, args.image_root]
 
 
-def image_source(args) -> ImageSource:
-    """The images the image options name (see :func:`add_image_options`); ``--coco`` without
+def image_source(args):
+    """The :class:`~flowverify.formats.photos.ImageSource` of the image options (see
+    :func:`add_image_options`); ``--coco`` without
     ``--image-root`` takes the file's ``image_root`` when it records one (``find``'s
     ``images.json`` does)."""
     from flowverify.formats.coco import index_images, read_images_file
+    from flowverify.formats.photos import ImageSource, photo_source
 
     if args.images:
         if args.image_root is not None:
@@ -287,18 +276,6 @@ def image_source(args) -> ImageSource:
         )
     index = index_images(data["images"], root, args.coco)  # every entry: an id and a file_name
     return ImageSource(data["images"], root, args.coco, index)
-
-
-def photo_source(paths: list[str]) -> ImageSource:
-    """The images of photos and folders of photos (:func:`flowverify.formats.photos.photo_list`)."""
-    from flowverify.formats.coco import index_images
-    from flowverify.formats.photos import photo_list
-
-    photos = photo_list(paths)
-    label = "the photos given"
-    return ImageSource(
-        photos.images, photos.root, label, index_images(photos.images, photos.root, label)
-    )
 
 
 def report_skipped(skipped) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from flowverify.cli.options import (
@@ -86,6 +85,8 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
         from flowverify.verify.show import detection_rows
 
         detection_rows(dets, args.ids)
+    from flowverify.verify.inputs import build_verifier
+
     paths, verifier = build_verifier(
         dets,
         source,
@@ -100,44 +101,9 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     return dets, paths, verifier
 
 
-def build_verifier(
-    dets,
-    source,
-    objects_path: str,
-    config,
-    matcher: str = "flowmatchnet",
-    viewpoints: int | None = None,
-    outputs=None,
-    **verifier_options,
-):
-    """The image paths of ``dets`` (checked against ``source``, an
-    :class:`~flowverify.cli.options.ImageSource`) and the verifier of the objects in
-    ``objects_path``; the template files are checked (``outputs``: the keywords of
-    :func:`check_outputs`) before they are read and the matcher is loaded."""
-    from flowverify.formats import load_templates
-    from flowverify.verify.inputs import covered_objects, scene_images
-    from flowverify.verify.verifier import Verifier, check_viewpoints, load_objects
-
-    templates = load_templates(objects_path)
-    check_viewpoints(templates, viewpoints, objects_path)
-    unknown = covered_objects(dets, templates, objects_path)
-    paths = scene_images(dets, source.index, source.label)
-    root = Path(objects_path).parent
-    template_files = [root / f for o in templates for f in (*o.image_files, *o.mask_files)]
-    check_outputs(inputs=[*paths.values(), *template_files], **(outputs or {}))
-    if unknown:
-        print(
-            f"warning: {unknown} of {len(dets)} detections are of objects not in {objects_path}; "
-            "they fail verification (unknown object)",
-            file=sys.stderr,
-        )
-    objects = load_objects(templates, root, viewpoints)
-    return paths, Verifier(objects, matcher, config, **verifier_options)
-
-
 def cmd_verify(args) -> int:
     from flowverify.engine.jobs import VerifySpec
-    from flowverify.verify.batch import write_outputs
+    from flowverify.verify.batch import verify_settings, write_outputs
 
     engine = engine_from_args(args, jobs=args.jobs)
     dets, paths, verifier = _verify_inputs(
@@ -156,17 +122,6 @@ def cmd_verify(args) -> int:
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     report_skipped(skipped)
     return 1 if skipped else 0
-
-
-def verify_settings(verifier, matcher: str, viewpoints: int | None, all_scores: bool) -> dict:
-    """The resolved settings a verify run writes beside its verdicts (``config.json``)."""
-    return {
-        "matcher": matcher,
-        "viewpoints": viewpoints,
-        **verifier.config.__dict__,
-        "thresholds": verifier.thresholds,
-        "all_scores": all_scores,
-    }
 
 
 def cmd_enroll(args) -> int:

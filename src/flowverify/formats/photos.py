@@ -9,6 +9,9 @@ that order, so that the same photos give the same ids in every command. An entry
 ``file_name`` (relative to the root, ``/``-separated) and, when the file's header gives them,
 ``width`` and ``height``; a photo whose header cannot be read is listed without them, and the
 command that reads it reports it (its other photos are done).
+
+:class:`ImageSource` is what a command works on either way: a COCO file's images (with
+``--image-root``) or these (:func:`photo_source`).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flowverify.errors import InputError
+from flowverify.formats.coco import index_images
 from flowverify.io import image_size
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -79,3 +83,24 @@ def photo_list(paths: list[str | os.PathLike]) -> PhotoList:
             entry["width"], entry["height"] = size
         images.append(entry)
     return PhotoList(images, str(root))
+
+
+@dataclass(frozen=True)
+class ImageSource:
+    """The images a command works on (a COCO file's, or photos'): COCO ``images`` entries, the
+    ``root`` their file names are relative to, ``label`` (what messages name: the COCO file or
+    the photos) and ``index``, ``{image_id: ImageEntry}``, validated."""
+
+    images: list[dict]
+    root: str
+    label: str
+    index: dict
+
+
+def photo_source(paths: list[str | os.PathLike]) -> ImageSource:
+    """The :class:`ImageSource` of photos and folders of photos (:func:`photo_list`)."""
+    photos = photo_list(paths)
+    label = "the photos given"
+    return ImageSource(
+        photos.images, photos.root, label, index_images(photos.images, photos.root, label)
+    )

@@ -146,3 +146,14 @@ def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
         best_viewpoint=[v.best_viewpoint for v in verdicts],
         failed_tests=[v.reasons for v in verdicts],
     )
+
+
+def verify_settings(verifier, matcher: str, viewpoints: int | None, all_scores: bool) -> dict:
+    """The resolved settings a verify run writes beside its verdicts (``config.json``)."""
+    return {
+        "matcher": matcher,
+        "viewpoints": viewpoints,
+        **verifier.config.__dict__,
+        "thresholds": verifier.thresholds,
+        "all_scores": all_scores,
+    }

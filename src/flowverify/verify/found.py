@@ -1,4 +1,7 @@
-"""What ``find`` shows: one picture per photo with its verified detections drawn
+"""``find``: from enrolled objects and photos to verified detections drawn on the photos
+(:func:`find`). It writes one folder: ``results.json`` (``verify``'s records), ``images.json``
+(the image list, with its ``image_root``, for ``--coco`` of the other commands),
+``config.json``, one picture per photo with its verified detections drawn
 (:func:`flowverify.verify.show.draw_found`) and ``index.html``, a page of all the pictures with a
 summary table per object.
 
@@ -22,6 +25,65 @@ from flowverify.io import read_image
 from flowverify.verify.show import ACCEPTED_RGB, REFUSED_RGB, draw_found
 
 JPEG_QUALITY = 90
+FIND_FILES = ("results.json", "images.json", "config.json", "index.html", "pictures")
+
+
+@dataclass(frozen=True)
+class FindRun:
+    """What :func:`find` did: the verified records (``results.json``), the number of photos and
+    the photos it could not read ``[(image_id, reason)]`` (the others are done)."""
+
+    results: list[dict]
+    photos: int
+    skipped: list[tuple]
+
+
+def find(
+    objects: str,
+    photos: list,
+    out,
+    top_k: int = 100,
+    jobs: int = 2,
+    refused_shown: int = 3,
+) -> FindRun:
+    """Detect the objects of the template list ``objects`` in ``photos`` (photos and folders of
+    photos), verify every detection (the shipped detector and verifier, their defaults) and write
+    the folder ``out`` as a whole (see the module docstring)."""
+    from flowverify.engine import make_engine
+    from flowverify.engine.jobs import DetectSpec, VerifySpec
+    from flowverify.formats.coco import Detections
+    from flowverify.formats.outputs import check_outputs
+    from flowverify.formats.photos import photo_source
+    from flowverify.verify.batch import verified_records, verify_settings
+    from flowverify.verify.inputs import build_verifier, detect_templates
+    from flowverify.verify.verifier import VerifyConfig
+
+    outputs = {"dirs": [out], "dir_contents": FIND_FILES}
+    check_outputs(inputs=[objects, *photos], **outputs)
+    source = photo_source(photos)
+    templates = detect_templates(objects, None, source, **outputs)
+    engine = make_engine("local", jobs=jobs)
+    detect_spec = DetectSpec(str(objects), top_k=top_k, root=source.root)
+    records, skipped, _ = engine.detect(detect_spec, source.images, source.root)
+    dets = Detections.from_records(records, "<detections>")
+    config = VerifyConfig.shipped()
+    paths, verifier = build_verifier(dets, source, str(objects), config, outputs=outputs)
+    verdicts, unverified = engine.verify(VerifySpec(str(objects)), dets, paths, verifier)
+    found = FoundPage(
+        verified_records(dets, verdicts),
+        {o.category_id: o.category_name for o in templates},
+        refused_shown,
+    )
+    settings = {
+        "detect": detect_spec.__dict__,
+        "verify": verify_settings(verifier, "flowmatchnet", None, False),
+        "refused_shown": refused_shown,
+    }
+    skipped = dict(skipped) | dict(unverified)
+    images_file = {"image_root": source.root, "images": source.images}  # --coco reads the root
+    photo_paths = {image_id: entry.path for image_id, entry in source.index.items()}
+    unreadable = write_found(out, images_file, photo_paths, found, skipped, settings)
+    return FindRun(found.results, len(source.images), [*skipped.items(), *unreadable])
 
 
 def picture_name(image: dict) -> str:

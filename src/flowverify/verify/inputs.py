@@ -1,5 +1,6 @@
-"""What ``verify`` and ``show`` check before any model is loaded: the scene images and the
-objects the detections refer to.
+"""What ``detect``, ``verify``, ``show`` and ``find`` check before any model is loaded: the scene
+images and the objects the detections refer to (:func:`detect_templates`,
+:func:`build_verifier`, which then builds the verifier).
 
 Limits are derived from the inputs, not fixed: a box may extend past its image (a detector's
 boxes often do), but a box whose side is more than :data:`MAX_BOX_FACTOR` times the image's
@@ -12,8 +13,12 @@ sizes come from the files' headers (no decoding), so an image above
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 from flowverify.errors import InputError, entry_label
 from flowverify.formats.coco import Detections, ImageEntry
+from flowverify.formats.outputs import check_outputs
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import check_pixels
 from flowverify.verify.crop import MAX_BOX_FACTOR
@@ -70,3 +75,51 @@ def covered_objects(dets: Detections, objects: list[TemplateObject], objects_pat
             objects_path,
         )
     return unknown
+
+
+def detect_templates(objects_path: str, viewpoints: int | None, source, **outputs) -> list:
+    """The templates of ``objects_path`` for detection, checked with the images of ``source``
+    (``outputs``: the keywords of :func:`check_outputs`) before any model is loaded."""
+    from flowverify.formats import load_templates
+    from flowverify.verify.verifier import check_viewpoints
+
+    templates = load_templates(objects_path)
+    if not templates:
+        raise InputError("the object list is empty: enroll at least one object", objects_path)
+    check_viewpoints(templates, viewpoints, objects_path)
+    check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
+    return templates
+
+
+def build_verifier(
+    dets,
+    source,
+    objects_path: str,
+    config,
+    matcher: str = "flowmatchnet",
+    viewpoints: int | None = None,
+    outputs=None,
+    **verifier_options,
+):
+    """The image paths of ``dets`` (checked against ``source``, an
+    :class:`~flowverify.formats.photos.ImageSource`) and the verifier of the objects in
+    ``objects_path``; the template files are checked (``outputs``: the keywords of
+    :func:`check_outputs`) before they are read and the matcher is loaded."""
+    from flowverify.formats import load_templates
+    from flowverify.verify.verifier import Verifier, check_viewpoints, load_objects
+
+    templates = load_templates(objects_path)
+    check_viewpoints(templates, viewpoints, objects_path)
+    unknown = covered_objects(dets, templates, objects_path)
+    paths = scene_images(dets, source.index, source.label)
+    root = Path(objects_path).parent
+    template_files = [root / f for o in templates for f in (*o.image_files, *o.mask_files)]
+    check_outputs(inputs=[*paths.values(), *template_files], **(outputs or {}))
+    if unknown:
+        print(
+            f"warning: {unknown} of {len(dets)} detections are of objects not in {objects_path}; "
+            "they fail verification (unknown object)",
+            file=sys.stderr,
+        )
+    objects = load_objects(templates, root, viewpoints)
+    return paths, Verifier(objects, matcher, config, **verifier_options)

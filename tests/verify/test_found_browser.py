@@ -13,10 +13,13 @@ import pytest
 webdriver = pytest.importorskip("selenium.webdriver")  # the dev extra
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None or CHROMEDRIVER is None,
-    reason="needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        CHROMIUM is None or CHROMEDRIVER is None,
+        reason="needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)",
+    ),
+    pytest.mark.slow,  # a browser and a find run
+]
 # the flags that work on these machines as root, with no network (Chromium's own connections off)
 FLAGS = (
     "--headless --no-sandbox --disable-gpu --disable-quic --no-first-run "

@@ -144,9 +144,7 @@ def _ort_session(path: str, threads: int):
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.log_severity_level = 3
-    # no memory arena: with the batch and image sizes changing from call to call it only grows
-    # (a detect run's peak memory 0.81 GB with it, against torch's 0.69 GB)
-    options.enable_cpu_mem_arena = False
+    # (the memory arena stays on: without it a match took 1.4x as long, measured interleaved)
     session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
 

@@ -21,8 +21,8 @@ head       ``x [N x 186]`` head inputs                          ``logit [N]`` (t
 ========== ==================================================== =====================================
 
 The detector becomes one graph, ``encoder``: ``image [B x 3 x H x W]`` normalised (H, W
-dynamic) -> ``f16 [B x 112 x H/16 x W/16]`` (:class:`flowverify.detect.features.Encoder`, what
-most of a detection's time goes to; the heads stay in PyTorch).
+dynamic) -> ``f16 [B x 112 x H/16 x W/16]`` (:class:`flowverify.detect.features.Encoder`; the
+heads stay in PyTorch).
 
 :func:`export` writes the graphs and ``manifest.json``: the model, the weights' name and the
 sha256 of every file they came from, the opset, each graph's file, inputs (shape, ``B``/``H``/

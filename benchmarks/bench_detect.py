@@ -35,9 +35,17 @@ def _median_ms(values: list[float]) -> float:
     return 1000 * statistics.median(values)
 
 
+def _timed(func, *args):
+    """``func(*args)``'s result, wall seconds and this process's CPU seconds (on a shared machine the
+    CPU time is the steadier figure: it leaves out the time others' processes ran)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = func(*args)
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
 def _runtimes(args, objects, detector, verifiers, images, bench) -> None:
     """The detector and FlowVerify (shipped rule, verdict mode) on each runtime, interleaved
-    (see the module docstring); SIFTVerify beside them."""
+    (see the module docstring); SIFTVerify beside them. Wall and CPU time both."""
     names = ["torch", *(r for r in dict.fromkeys(args.runtimes) if r != "torch")]
     detectors, flow = {"torch": detector}, {"torch": verifiers["FlowVerify"]}
     for r in names[1:]:
@@ -46,7 +54,7 @@ def _runtimes(args, objects, detector, verifiers, images, bench) -> None:
         flow[r] = Verifier(objects, "flowmatchnet", runtime=r)
         flow[r].prepare(objects)
     sift = verifiers["SIFTVerify"]
-    times: dict[str, list[float]] = {}
+    times: dict[tuple, list[float]] = {}
     differ = {"detections": 0, "verdicts": 0}
     n_dets = 0
     for k, img in enumerate(images):
@@ -54,16 +62,11 @@ def _runtimes(args, objects, detector, verifiers, images, bench) -> None:
         order = names[k % len(names) :] + names[: k % len(names)]
         dets, verdicts, measured = {}, {}, {}
         for r in order:
-            t0 = time.perf_counter()
-            dets[r] = detectors[r].detect(rgb)
-            measured[f"detect, {r}"] = time.perf_counter() - t0
+            dets[r], *measured[("detect", r)] = _timed(detectors[r].detect, rgb)
         for r in order:  # every FlowVerify on torch's detections
-            t0 = time.perf_counter()
-            verdicts[r] = [v.passed for v in flow[r].verify(rgb, dets["torch"])]
-            measured[f"FlowVerify, {r}"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        sift.verify(rgb, dets["torch"])
-        measured["SIFTVerify"] = time.perf_counter() - t0
+            found, *measured[("FlowVerify", r)] = _timed(flow[r].verify, rgb, dets["torch"])
+            verdicts[r] = [v.passed for v in found]
+        _, *measured[("SIFTVerify", "-")] = _timed(sift.verify, rgb, dets["torch"])
         for r in names[1:]:
             a, b = dets["torch"], dets[r]
             same = len(a) == len(b) and (a.category_ids == b.category_ids).all()
@@ -74,25 +77,31 @@ def _runtimes(args, objects, detector, verifiers, images, bench) -> None:
             )
         if k > 0:  # the first image warms up
             n_dets += len(dets["torch"])
-            for key, value in measured.items():
-                times.setdefault(key, []).append(value)
+            for key, (wall, cpu) in measured.items():
+                times.setdefault((*key, "wall"), []).append(wall)
+                times.setdefault((*key, "cpu"), []).append(cpu)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         f"{len(objects)} enrolled objects, {len(images) - 1} images of {images[0]['width']} x "
         f"{images[0]['height']}, {args.threads} threads, top-{args.top_k} detections verified; "
-        "runtimes interleaved image by image"
+        "runtimes interleaved image by image; medians per image"
     )
-    print("| step | runtime | median per image | × torch | per detection | × SIFTVerify |")
-    print("|---|---|---|---|---|---|")
-    sift_ms = _median_ms(times["SIFTVerify"])
+    print("| step | runtime | wall | × torch | CPU | × torch | CPU per detection | × SIFTVerify |")
+    print("|---|---|---|---|---|---|---|---|")
     per = n_dets / (len(images) - 1)
-    for step in ("detect", "FlowVerify"):
-        base = _median_ms(times[f"{step}, torch"])
-        for r in names:
-            ms = _median_ms(times[f"{step}, {r}"])
-            tail = f"{ms / per:.0f} ms | {ms / sift_ms:.2f}" if step == "FlowVerify" else "- | -"
-            print(f"| {step} | {r} | {ms:.0f} ms | {ms / base:.2f} | {tail} |")
-    print(f"| SIFTVerify | - | {sift_ms:.0f} ms | - | {sift_ms / per:.0f} ms | 1.00 |")
+    sift = {c: _median_ms(times[("SIFTVerify", "-", c)]) for c in ("wall", "cpu")}
+    for step, runtimes in (("detect", names), ("FlowVerify", names), ("SIFTVerify", ["-"])):
+        for r in runtimes:
+            ms = {c: _median_ms(times[(step, r, c)]) for c in ("wall", "cpu")}
+            base = {c: _median_ms(times[(step, runtimes[0], c)]) for c in ("wall", "cpu")}
+            verify = step != "detect"
+            tail = (
+                f"{ms['cpu'] / per:.0f} ms | {ms['cpu'] / sift['cpu']:.2f}" if verify else "- | -"
+            )
+            print(
+                f"| {step} | {r} | {ms['wall']:.0f} ms | {ms['wall'] / base['wall']:.2f} | "
+                f"{ms['cpu']:.0f} ms | {ms['cpu'] / base['cpu']:.2f} | {tail} |"
+            )
     print(
         f"images whose detections differ from torch's (other runtimes): {differ['detections']}; "
         f"verdicts that differ: {differ['verdicts']}; peak resident memory {peak:.0f} MB (all "

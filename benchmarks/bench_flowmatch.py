@@ -34,17 +34,19 @@ from flowverify.match.flowmatchnet import CropSide, TemplateSide
 from flowverify.match.training.pairs import stage1_pairs
 
 
-def _interleaved_ms(funcs: dict, runs: int) -> dict[str, float]:
+def _interleaved_ms(funcs: dict, runs: int, clock=time.perf_counter) -> dict[str, float]:
     """Median ms per call of each function, called in turn (the order rotating) ``runs`` times
-    after three warm-up rounds: on a shared machine every one meets the same load."""
+    after three warm-up rounds: on a shared machine every one meets the same load. ``clock``:
+    wall time, or ``time.process_time`` (this process's CPU time, which leaves out the time
+    others' processes ran)."""
     names = list(funcs)
     times: dict[str, list[float]] = {k: [] for k in names}
     for r in range(runs + 3):
         for k in names[r % len(names) :] + names[: r % len(names)]:
-            t0 = time.perf_counter()
+            t0 = clock()
             funcs[k]()
             if r >= 3:
-                times[k].append(time.perf_counter() - t0)
+                times[k].append(clock() - t0)
     return {k: 1000 * statistics.median(v) for k, v in times.items()}
 
 
@@ -62,9 +64,12 @@ def _runtimes(args, samples, crop, run_sift) -> None:
     for r, n in nets.items():
         funcs[f"{r}, all"] = _fresh(lambda n=n, r=r: n.match_prepared(prepared[r], crop), nets)
         funcs[f"{r}, top 3"] = _fresh(lambda n=n, r=r: n.match_prepared(prepared[r], crop, 3), nets)
-    ms = _interleaved_ms(funcs, args.runs)
+    ms = _interleaved_ms(funcs, args.runs, time.process_time)
     ref = nets["torch"].match_prepared(prepared["torch"], crop)
-    print(f"\nruntimes, {args.threads} threads, interleaved, median of {args.runs} runs")
+    print(
+        f"\nruntimes, {args.threads} threads, interleaved, median of {args.runs} runs, "
+        "CPU time of this process"
+    )
     print(f"SIFT (crop keypoints + 15 matchings + RANSAC): {ms['SIFT']:.1f} ms")
     print(
         "| runtime | all 15 refined, ms | × torch | top 3 refined, ms | × torch | × SIFT "

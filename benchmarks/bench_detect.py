@@ -43,17 +43,18 @@ def _timed(func, *args):
     return out, time.perf_counter() - t0, time.process_time() - c0
 
 
-def _runtimes(args, objects, detector, verifiers, images, bench) -> None:
+def _runtimes(args, objects, images, bench) -> None:
     """The detector and FlowVerify (shipped rule, verdict mode) on each runtime, interleaved
     (see the module docstring); SIFTVerify beside them. Wall and CPU time both."""
     names = ["torch", *(r for r in dict.fromkeys(args.runtimes) if r != "torch")]
-    detectors, flow = {"torch": detector}, {"torch": verifiers["FlowVerify"]}
-    for r in names[1:]:
+    detectors, flow = {}, {}
+    for r in names:
         detectors[r] = Detector.from_pretrained(top_k=args.top_k, runtime=r)
         detectors[r].enroll(objects)
         flow[r] = Verifier(objects, "flowmatchnet", runtime=r)
         flow[r].prepare(objects)
-    sift = verifiers["SIFTVerify"]
+    sift = Verifier(objects, "sift")
+    sift.prepare(objects)
     times: dict[tuple, list[float]] = {}
     differ = {"detections": 0, "verdicts": 0}
     n_dets = 0
@@ -128,6 +129,10 @@ def main() -> None:
     bench = Path(args.bench)
     templates = load_templates(bench / f"objects_{args.split}.json")[: args.objects]
     objects = load_objects(templates, bench)
+    images = read_json(bench / args.split / "gt.json")["images"][: args.images + 1]
+    if args.runtimes:
+        _runtimes(args, objects, images, bench)
+        return
     detector = Detector.from_pretrained(top_k=args.top_k)
     t0 = time.perf_counter()
     detector.enroll(objects)
@@ -140,10 +145,6 @@ def main() -> None:
     }
     for v in verifiers.values():
         v.prepare(objects)
-    images = read_json(bench / args.split / "gt.json")["images"][: args.images + 1]
-    if args.runtimes:
-        _runtimes(args, objects, detector, verifiers, images, bench)
-        return
     times: dict[str, list[float]] = {"detect": [], **{k: [] for k in verifiers}}
     for k, img in enumerate(images):
         rgb = read_image(bench / img["file_name"])

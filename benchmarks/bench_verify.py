@@ -78,7 +78,7 @@ def worker(args) -> dict:
     n_dets = sum(len(d) for _, d in work)
     rule = VerifyConfig.named(args.config)
     cfg = VerifyConfig.from_dict({"refine_top_k": args.refine_top_k}, rule)
-    flow = Verifier(objects, "flowmatchnet", cfg, weights=args.weights)
+    flow = Verifier(objects, "flowmatchnet", cfg, weights=args.weights, runtime="torch")
     t0 = time.perf_counter()
     flow.prepare(objects)
     enrol = time.perf_counter() - t0  # FlowVerify's enrolment

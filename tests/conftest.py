@@ -13,6 +13,23 @@ from fuzzcount import (  # noqa: F401 (the fuzz suite's hooks)
 )
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _networks_on_torch():
+    """The suite runs the networks on eager PyTorch (``$FLOWVERIFY_RUNTIME`` unless set: the
+    detector's default is ONNX Runtime where installed); tests/match/test_runtime.py checks
+    every runtime against it."""
+    import os
+
+    if os.environ.get("FLOWVERIFY_RUNTIME"):
+        yield
+        return
+    os.environ["FLOWVERIFY_RUNTIME"] = "torch"
+    yield
+    del os.environ["FLOWVERIFY_RUNTIME"]
+
+
 WRGBD_CATS = (1004, 1005, 1007, 1053, 1055, 1050, 1052, 1054, 1252)
 
 

@@ -176,17 +176,22 @@ def test_without_the_extra_torch_runs_and_says_so_once(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize(
-    "setting, expected",
+    "setting, network, expected",
     [
-        (None, runtime.DEFAULT_RUNTIME),  # nothing chosen: the default
-        ("torch", "torch"),  # the environment's choice
+        (None, "flowmatchnet", runtime.DEFAULTS["flowmatchnet"]),  # nothing chosen: the default
+        (None, "detector", runtime.DEFAULTS["detector"]),  # the detector's own default
+        ("torch", "detector", "torch"),  # the environment's choice, for every network
     ],
 )
-def test_the_runtime_is_chosen_by_argument_context_or_environment(monkeypatch, setting, expected):
+def test_the_runtime_is_chosen_by_argument_context_or_environment(
+    monkeypatch, setting, network, expected
+):
     monkeypatch.delenv(runtime.ENV, raising=False)
     if setting:
         monkeypatch.setenv(runtime.ENV, setting)
-    assert runtime.resolve() == expected
+    if not runtime.available(expected):
+        pytest.skip(f"{expected} is not installed")
+    assert runtime.resolve(None, network) == expected
     with runtime.chosen("torch"):
         assert runtime.resolve() == "torch"
     monkeypatch.setenv(runtime.ENV, "tpu")

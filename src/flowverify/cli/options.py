@@ -179,15 +179,16 @@ def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:
 
 
 def add_runtime_option(p) -> None:
-    from flowverify.match.runtime import DEFAULT_RUNTIME, ENV, RUNTIMES
+    from flowverify.match.runtime import DEFAULTS, ENV, RUNTIMES
 
+    defaults = ", ".join(f"{v} for {k}" for k, v in DEFAULTS.items())
     p.add_argument(
         "--runtime",
         choices=RUNTIMES,
         default=None,
-        help=f"where the networks run (default: ${ENV}, else {DEFAULT_RUNTIME}); onnx and "
-        "openvino need the 'runtime' extra (without it: torch, said in one line); their graphs "
-        "are exported on first use and cached",
+        help=f"where the networks run (default: ${ENV}, else {defaults}); onnx and openvino "
+        "need the 'runtime' extra (without it: torch, said in one line); their graphs are "
+        "exported on first use and cached",
     )
 
 

@@ -45,11 +45,12 @@ class Detector:
         runtime: str | None = None,
     ):
         """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
-        :func:`flowverify.match.runtime.resolve`; the heads run in PyTorch)."""
+        :func:`flowverify.match.runtime.resolve`, ONNX Runtime where the ``runtime`` extra is
+        installed; the heads run in PyTorch)."""
         self.head = head.eval()
         self.rescorer = rescorer
         self.encoder = Encoder()
-        self.runtime = resolve(runtime)
+        self.runtime = resolve(runtime, "detector")
         if self.runtime != "torch":
             self.encoder.graph = encoder_graph(self.encoder, self.runtime)
         self.nms_iou, self.top_k = nms_iou, top_k

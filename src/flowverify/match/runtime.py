@@ -7,8 +7,8 @@ The cache is ``$FLOWVERIFY_CACHE``, else ``$XDG_CACHE_HOME/flowverify``, else
 ``~/.cache/flowverify``.
 
 The runtime is chosen per call (``runtime=``), else by :func:`chosen` (a context), else by
-``$FLOWVERIFY_RUNTIME``, else :data:`DEFAULT_RUNTIME`. Without the ``runtime`` extra an ONNX
-runtime falls back to torch, saying so in one line on stderr.
+``$FLOWVERIFY_RUNTIME``, else per network by :data:`DEFAULTS`. Without the ``runtime`` extra an
+ONNX runtime falls back to torch, saying so in one line on stderr.
 """
 
 from __future__ import annotations
@@ -26,7 +26,12 @@ import numpy as np
 from flowverify.errors import InputError
 
 RUNTIMES = ("torch", "onnx", "openvino")
-DEFAULT_RUNTIME = "torch"
+# Chosen by measurement on the shared 2-core machine, every runtime interleaved in one process
+# (benchmarks/bench_detect.py --runtimes onnx openvino): the detector's encoder on ONNX Runtime
+# took 0.69x torch's CPU time with the same 1,000 detections on the eth80 test split
+# (OpenVINO 0.70x); FlowVerify on the exported graphs, with the same 1,000 verdicts, took
+# 0.90-1.07x (ONNX Runtime) and 0.90-1.17x (OpenVINO) across runs, no steady gain: torch.
+DEFAULTS = {"detector": "onnx", "flowmatchnet": "torch"}
 ENV = "FLOWVERIFY_RUNTIME"
 PACKAGES = {"onnx": "onnxruntime", "openvino": "openvino"}  # runtime -> the module it needs
 INSTALL = "pip install -c constraints.txt -e '.[runtime]'"
@@ -46,10 +51,10 @@ def available(runtime: str) -> bool:
     return all(importlib.util.find_spec(m) is not None for m in (PACKAGES[runtime], "onnx"))
 
 
-def resolve(runtime: str | None = None) -> str:
-    """The runtime to use (see the module docstring); torch, with one line on stderr, where the
-    chosen one is not installed."""
-    name = check(runtime or _chosen.get() or os.environ.get(ENV) or DEFAULT_RUNTIME)
+def resolve(runtime: str | None = None, network: str = "flowmatchnet") -> str:
+    """The runtime to use for ``network`` ("flowmatchnet" or "detector"; see the module
+    docstring); torch, with one line on stderr, where the chosen one is not installed."""
+    name = check(runtime or _chosen.get() or os.environ.get(ENV) or DEFAULTS[network])
     if not available(name):
         _fall_back(name)
         return "torch"

@@ -254,3 +254,11 @@ def test_the_detector_on_the_runtime_finds_what_torch_finds(cache, world, name):
     assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
     assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.01  # px
     assert np.abs(a.scores - b.scores).max() < 1e-4
+
+
+def test_an_unwritable_cache_is_one_clear_error(tmp_path, monkeypatch):
+    pytest.importorskip("onnxruntime")
+    (tmp_path / "file").write_text("not a folder")
+    monkeypatch.setenv("FLOWVERIFY_CACHE", str(tmp_path / "file" / "cache"))
+    with pytest.raises(InputError, match="FLOWVERIFY_CACHE"):
+        FlowMatchNet.from_pretrained(runtime="onnx")

@@ -98,7 +98,14 @@ def cached_export(model: str, build, weights_name: str, weights_path: str | None
     if (folder / onnx_export.MANIFEST).is_file():
         return folder
     scratch = folder.with_name(f"{folder.name}.{os.getpid()}")
-    build(scratch)
+    try:
+        build(scratch)
+    except OSError as exc:
+        raise InputError(
+            f"cannot write the exported graphs' cache ({exc.strerror or exc}): set "
+            "FLOWVERIFY_CACHE to a writable folder, or use the runtime torch",
+            str(folder.parent),
+        ) from None
     try:
         os.replace(scratch, folder)
     except OSError:  # another process finished first: its graphs are the same

@@ -176,17 +176,22 @@ def test_without_the_extra_torch_runs_and_says_so_once(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize(
-    "setting, expected",
+    "setting, network, expected",
     [
-        (None, runtime.DEFAULT_RUNTIME),  # nothing chosen: the default
-        ("torch", "torch"),  # the environment's choice
+        (None, "flowmatchnet", runtime.DEFAULTS["flowmatchnet"]),  # nothing chosen: the default
+        (None, "detector", runtime.DEFAULTS["detector"]),  # the detector's own default
+        ("torch", "detector", "torch"),  # the environment's choice, for every network
     ],
 )
-def test_the_runtime_is_chosen_by_argument_context_or_environment(monkeypatch, setting, expected):
+def test_the_runtime_is_chosen_by_argument_context_or_environment(
+    monkeypatch, setting, network, expected
+):
     monkeypatch.delenv(runtime.ENV, raising=False)
     if setting:
         monkeypatch.setenv(runtime.ENV, setting)
-    assert runtime.resolve() == expected
+    if not runtime.available(expected):
+        pytest.skip(f"{expected} is not installed")
+    assert runtime.resolve(None, network) == expected
     with runtime.chosen("torch"):
         assert runtime.resolve() == "torch"
     monkeypatch.setenv(runtime.ENV, "tpu")
@@ -249,3 +254,11 @@ def test_the_detector_on_the_runtime_finds_what_torch_finds(cache, world, name):
     assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
     assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.01  # px
     assert np.abs(a.scores - b.scores).max() < 1e-4
+
+
+def test_an_unwritable_cache_is_one_clear_error(tmp_path, monkeypatch):
+    pytest.importorskip("onnxruntime")
+    (tmp_path / "file").write_text("not a folder")
+    monkeypatch.setenv("FLOWVERIFY_CACHE", str(tmp_path / "file" / "cache"))
+    with pytest.raises(InputError, match="FLOWVERIFY_CACHE"):
+        FlowMatchNet.from_pretrained(runtime="onnx")

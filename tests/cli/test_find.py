@@ -11,7 +11,7 @@ import pytest
 
 from flowverify.cli import main
 from flowverify.formats.atomic import read_json
-from flowverify.verify.found import picture_name
+from flowverify.found import picture_name
 
 
 def test_find_writes_results_the_image_list_pictures_and_a_page(found):

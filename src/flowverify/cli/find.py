@@ -6,7 +6,7 @@ from flowverify.cli.options import add_jobs_option, int_range, report_skipped
 
 
 def cmd_find(args) -> int:
-    from flowverify.verify.found import find
+    from flowverify.found import find
 
     run = find(args.objects, args.photos, args.out, args.top_k, args.jobs, args.refused_shown)
     n_found = sum(r["passed"] for r in run.results)

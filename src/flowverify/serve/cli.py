@@ -9,9 +9,10 @@ import tempfile
 from flowverify.errors import InputError
 
 
-def add_parser(sub) -> None:
-    """Register ``serve`` on the ``flowverify`` subcommands."""
-    from flowverify.cli.options import add_runtime_option
+def add_parser(sub, add_runtime_option) -> None:
+    """Register ``serve`` on the ``flowverify`` subcommands (``add_runtime_option``: the CLI's
+    ``--runtime`` option, shared with detect and verify; passed in, so that this package does not
+    import the CLI's)."""
     from flowverify.verify.registry import MATCHERS
 
     p = sub.add_parser(

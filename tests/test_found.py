@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from flowverify.verify.found import FoundPage, index_html, picture_name, summary_rows
+from flowverify.found import FoundPage, index_html, picture_name, summary_rows
 
 
 def _r(image_id, cat, passed):

@@ -53,22 +53,27 @@ def paste(
     owner[y0:y1, x0:x1][m] = index
 
 
-def finish(scene: np.ndarray, rng: np.random.Generator) -> bytes:
-    """Scene-wide lighting gradient, blur, noise; JPEG bytes."""
-    x = scene.astype(np.float32)
+def gradient(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A scene-wide lighting gradient over ``x`` (float32)."""
     gx = np.linspace(-1, 1, WIDTH)[None, :, None] * rng.normal(0, 0.12)
     gy = np.linspace(-1, 1, HEIGHT)[:, None, None] * rng.normal(0, 0.12)
-    x = x * (1 + gx + gy)
+    return x * (1 + gx + gy)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    _, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
+    return buf.tobytes()
+
+
+def finish(scene: np.ndarray, rng: np.random.Generator) -> bytes:
+    """Scene-wide lighting gradient, blur, noise; JPEG bytes."""
+    x = gradient(scene.astype(np.float32), rng)
     if rng.random() < 0.3:
         x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.5))
     x = x + rng.normal(0, rng.uniform(0, 5), x.shape)
-    out = np.clip(x, 0, 255).astype(np.uint8)
-    _, buf = cv2.imencode(
-        ".jpg",
-        cv2.cvtColor(out, cv2.COLOR_RGB2BGR),
-        [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(60, 95))],
-    )
-    return buf.tobytes()
+    return encode_jpeg(np.clip(x, 0, 255).astype(np.uint8), int(rng.integers(60, 95)))
 
 
 MIN_VISIBLE = 0.3
@@ -79,7 +84,8 @@ def visible_annotations(owner: np.ndarray, placed: list[dict]) -> list[dict]:
 
     ``placed[i]``: ``{"category_id", "annotated", "full_pixels", **extra}`` for the object pasted
     with index i; extra fields are copied. The box is the visible extent; objects less than
-    ``MIN_VISIBLE`` visible are ``iscrowd`` (neither right nor wrong to detect).
+    ``MIN_VISIBLE`` visible, or shown from a view no template shows (``shifts`` with
+    ``unseen_view``), are ``iscrowd`` (neither right nor wrong to detect).
     """
     anns = []
     for index, item in enumerate(placed):
@@ -103,7 +109,7 @@ def visible_annotations(owner: np.ndarray, placed: list[dict]) -> list[dict]:
                 "category_id": item["category_id"],
                 "bbox": box,
                 "area": float(len(xs)),
-                "iscrowd": int(visible < MIN_VISIBLE),
+                "iscrowd": int(visible < MIN_VISIBLE or "unseen_view" in item.get("shifts", {})),
                 "visible_fraction": round(visible, 4),
                 "occlusion": round(1 - visible, 4),
                 **extra,

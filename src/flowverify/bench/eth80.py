@@ -12,6 +12,10 @@ have little texture: the hard real case.
   occluding each other, with photometric changes, blur, noise and JPEG. Ground truth in COCO:
   the visible box, the visible fraction, the view; objects less than 30 % visible are marked
   ``iscrowd`` (matching them is neither right nor wrong).
+* Shifted (``shift="realistic"``, :mod:`flowverify.bench.shifts`): each object is enrolled from
+  one real side view and four near copies of it (:func:`enrolment`); its scenes show the views
+  within 36 degrees of that view (``COVERED``), or, as the separate ``unseen_view`` case, one
+  more than 60 degrees from it (``UNSEEN``), with the shifts' rates and ranges.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flowverify.bench import shifts
 from flowverify.bench.compose import (
     HEIGHT,
     WIDTH,
@@ -90,11 +95,10 @@ def _load_view(root: str, name: str, view: str) -> tuple[np.ndarray, np.ndarray]
     return img[y0:y1, x0:x1], mask[y0:y1, x0:x1]
 
 
-def write_templates(root: str, out: Path, objs: list[dict]) -> None:
-    """Template images (object on white) and masks, and one template list per split."""
-    (out / "templates").mkdir(parents=True, exist_ok=True)
-    lists: dict[str, list] = {s: [] for s in SPLITS}
-    for o in objs:
+def _template_views(root: str, o: dict, out: Path, entry: dict | None, seed: int):
+    """``(files, masks, vp_names, extra entry fields)`` of one object's templates; ``entry``:
+    its enrolment draws in the shifted family (:func:`enrolment`)."""
+    if entry is None:
         files, masks = [], []
         for v in TEMPLATE_VIEWS:
             img = cv2.imread(os.path.join(root, o["name"], f"{o['name']}-{v}.jpg"))
@@ -108,18 +112,88 @@ def write_templates(root: str, out: Path, objs: list[dict]) -> None:
             cv2.imwrite(str(out / mf), ((m > 127) * 255).astype(np.uint8))
             files.append(f)
             masks.append(mf)
+        return files, masks, list(TEMPLATE_VIEWS), {}
+    rng = np.random.default_rng([seed, 79, o["id"]])
+    centre = entry["view"]
+    photo = cv2.cvtColor(
+        cv2.imread(os.path.join(root, o["name"], f"{o['name']}-{centre}.jpg")), cv2.COLOR_BGR2RGB
+    )
+    exact = (
+        cv2.imread(
+            os.path.join(root, o["name"], "masks", f"{o['name']}-{centre}-map.png"),
+            cv2.IMREAD_GRAYSCALE,
+        )
+        > 127
+    )
+    files, masks, names = [], [], []
+    for k in range(shifts.VIEWS):
+        view, mask = (photo, exact) if k == 0 else shifts.near_copy(photo, exact, rng)
+        rgb, mask = shifts.enrol_view(view, mask, entry, k, rng)
+        f, mf = (
+            f"templates/{o['name']}-{centre}-{k}.png",
+            f"templates/{o['name']}-{centre}-{k}-mask.png",
+        )
+        cv2.imwrite(str(out / f), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(out / mf), mask.astype(np.uint8) * 255)
+        files.append(f)
+        masks.append(mf)
+        names.append(f"{centre}-{k}")
+    return files, masks, names, {"enrolment": entry}
+
+
+def write_templates(
+    root: str, out: Path, objs: list[dict], enrolled: dict | None = None, seed: int = 0
+) -> None:
+    """Template images (object on white) and masks, and one template list per split;
+    ``enrolled``: ``{object id: its enrolment draws}`` in the shifted family."""
+    (out / "templates").mkdir(parents=True, exist_ok=True)
+    lists: dict[str, list] = {s: [] for s in SPLITS}
+    for o in objs:
+        entry = None if enrolled is None else enrolled[o["id"]]
+        files, masks, names, extra = _template_views(root, o, out, entry, seed)
         lists[o["split"]].append(
             {
                 "category_id": o["id"],
                 "category_name": o["name"],
                 "image_files": files,
                 "mask_files": masks,
-                "vp_names": list(TEMPLATE_VIEWS),
+                "vp_names": names,
                 "split": o["split"],
+                **extra,
             }
         )
     for split, entries in lists.items():
         write_json_atomic(out / f"objects_{split}.json", entries, indent=1)
+
+
+def _direction(view: str) -> np.ndarray:
+    polar, azimuth = (np.deg2rad(int(v)) for v in view.split("-"))
+    return np.array(
+        [np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)]
+    )
+
+
+def _angle(a: str, b: str) -> float:
+    return float(np.degrees(np.arccos(np.clip(_direction(a) @ _direction(b), -1, 1))))
+
+
+COVERED, UNSEEN = 36.0, 60.0  # degrees from the enrolled view: a scene's view / an unseen one
+
+
+def enrolment(seed: int, o: dict) -> dict:
+    """An object's enrolment in the shifted family: its one enrolled view (``view``, a side
+    view: polar angle >= 45) and its enrolment shifts (:func:`shifts.enrolment`)."""
+    side = [v for v in o["views"] if int(v.split("-")[0]) >= 45]
+    view = side[int(np.random.default_rng([seed, 78, o["id"]]).integers(len(side)))]
+    return {"view": view, **shifts.enrolment(seed, o["id"])}
+
+
+def scene_views(o: dict, centre: str, unseen: bool) -> list[str]:
+    """The views a shifted scene may show: within ``COVERED`` degrees of the enrolled view (not
+    itself), or with ``unseen`` more than ``UNSEEN`` degrees from it."""
+    if unseen:
+        return [v for v in o["views"] if _angle(v, centre) > UNSEEN]
+    return [v for v in o["views"] if 0 < _angle(v, centre) <= COVERED]
 
 
 def make_scene(
@@ -128,28 +202,36 @@ def make_scene(
     catalogue: list[dict],
     distractors: list[dict],
     backgrounds: list[str],
+    enrolled: dict | None = None,
 ):
+    """One scene; ``enrolled`` (``{object id: its enrolment entry}``) makes it a shifted one."""
     scene = background(rng, backgrounds)
     owner = np.full((HEIGHT, WIDTH), -1, np.int32)
-    placed = []
+    placed, boxes = [], []
+    scene_shifts = shifts.draw(rng, "scene") if enrolled is not None else {}
     for o, annotated in scene_items(rng, catalogue, distractors):
-        views = [v for v in o["views"] if v not in TEMPLATE_VIEWS]
-        view = views[int(rng.integers(len(views)))]
-        img, mask = _load_view(root, o["name"], view)
-        size = float(np.exp(rng.uniform(np.log(40), np.log(400))))
-        s = size / max(mask.shape)
-        img = cv2.resize(
-            img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-        )
-        mask = (
-            cv2.resize(
-                mask.astype(np.uint8), (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST
-            )
-            > 0
-        )
-        x, y = place(rng, mask)
+        if enrolled is None:
+            views = [v for v in o["views"] if v not in TEMPLATE_VIEWS]
+            view = views[int(rng.integers(len(views)))]
+            img, mask = _load_view(root, o["name"], view)
+            img, mask = _resize(img, mask, float(np.exp(rng.uniform(np.log(40), np.log(400)))))
+            x, y = place(rng, mask)
+            extra = {}
+        else:
+            drawn = shifts.draw(rng, "object")
+            entry = enrolled[o["id"]]
+            views = scene_views(o, entry["view"], "unseen_view" in drawn)
+            view = views[int(rng.integers(len(views)))]
+            img, mask = _load_view(root, o["name"], view)
+            img, mask = shifts.pose(img, mask, drawn, shifts.side(drawn, rng))
+            x, y = shifts.place(rng, mask, drawn)
+            extra = {"shifts": shifts.labels(scene_shifts, drawn, entry)}
         index = len(placed)
         paste(scene, owner, index, object_photometric(img, rng), mask, x, y)
+        if enrolled is not None:
+            box = (x, y, mask.shape[1], mask.shape[0])
+            shifts.occlude(scene, owner, rng, drawn, box, backgrounds)
+            boxes.append((drawn, box))
         elevation, azimuth = (int(v) for v in view.split("-"))
         placed.append(
             {
@@ -158,10 +240,28 @@ def make_scene(
                 "full_pixels": int(mask.sum()),
                 "pose": {"elevation": elevation, "azimuth": azimuth},
                 "view": f"{o['name']}-{view}",
+                **extra,
             }
         )
     anns = visible_annotations(owner, placed)
-    return finish(scene, rng), anns
+    if enrolled is None:
+        return finish(scene, rng), anns
+    shifts.shadows(scene, rng, boxes)
+    return shifts.finish(scene, rng, scene_shifts), anns
+
+
+def _resize(img: np.ndarray, mask: np.ndarray, size: float):
+    s = size / max(mask.shape)
+    img = cv2.resize(
+        img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    )
+    mask = (
+        cv2.resize(
+            mask.astype(np.uint8), (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST
+        )
+        > 0
+    )
+    return img, mask
 
 
 def generate(
@@ -173,22 +273,25 @@ def generate(
     progress=None,
     splits: tuple[str, ...] | None = None,
     scenes: int | None = None,
+    shift: str | None = None,
 ) -> dict:
-    """Write the benchmark; return a summary. Same seed, same bytes."""
+    """Write the benchmark; return a summary. Same seed, same bytes. ``shift="realistic"``:
+    the shifted variant (:mod:`flowverify.bench.shifts`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: {sorted(PRESETS)}")
     out = Path(out)
     if out.exists():
         shutil.rmtree(out)
     objs = objects(root)
-    write_templates(root, out, objs)
-    summary = {"family": "eth80", "preset": preset, "seed": seed, "splits": {}}
+    enrolled = None if shift is None else {o["id"]: enrolment(seed, o) for o in objs}
+    write_templates(root, out, objs, enrolled, seed)
+    summary = {"family": "eth80", "preset": preset, "seed": seed, **shifts.summary_key(shift)}
     categories = [{"id": o["id"], "name": o["name"], "supercategory": o["category"]} for o in objs]
     by_id = {c["id"]: c for c in categories}
 
     def make(si, split, catalogue, distractors, k):
         rng = np.random.default_rng([seed, si, k])
-        return make_scene(rng, root, catalogue, distractors, backgrounds_by_split[split])
+        return make_scene(rng, root, catalogue, distractors, backgrounds_by_split[split], enrolled)
 
     summary["splits"] = write_splits(
         out,

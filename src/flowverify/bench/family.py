@@ -23,16 +23,19 @@ def generate_family(
     progress=None,
     splits: tuple[str, ...] | None = None,
     scenes: int | None = None,
+    shift: str | None = None,
 ) -> dict:
-    """Generate a family from the shared data folder (``eth80/``, ``bsds500/``, ``coco128/``)."""
-    from flowverify.bench import eth80, synthetic
+    """Generate a family from the shared data folder (``eth80/``, ``bsds500/``, ``coco128/``);
+    ``shift="realistic"``: its shifted variant (:mod:`flowverify.bench.shifts`)."""
+    from flowverify.bench import eth80, shifts, synthetic
 
+    shifts.check(shift)
     data = Path(data)
     bsds = data / "bsds500" / "images"
     if not bsds.exists():
         raise InputError(f"BSDS500 not found under {data}")
     if family == "synthetic":
-        return synthetic.generate(data, out, preset, seed, progress, splits, scenes)
+        return synthetic.generate(data, out, preset, seed, progress, splits, scenes, shift)
     if family != "eth80":
         raise InputError(f"unknown benchmark family {family!r}: {FAMILIES}")
     if not (data / "eth80").exists():
@@ -44,7 +47,7 @@ def generate_family(
         "test": sorted(glob.glob(str(bsds / "test" / "*.jpg")) + coco_val),
     }
     return eth80.generate(
-        str(data / "eth80"), backgrounds, out, preset, seed, progress, splits, scenes
+        str(data / "eth80"), backgrounds, out, preset, seed, progress, splits, scenes, shift
     )
 
 

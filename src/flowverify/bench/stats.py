@@ -1,5 +1,5 @@
 """Statistics of a generated benchmark, as Markdown: objects, scenes, boxes per scene, sizes and
-the occlusion histogram, per split."""
+the occlusion histogram, per split; for a shifted family each shift's stated and measured rate."""
 
 from __future__ import annotations
 
@@ -7,6 +7,50 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+
+def shift_rates(root: str | Path, splits=("train", "val", "test")) -> dict[str, tuple[int, int]]:
+    """``{shift: (units with it, units)}`` measured in a shifted benchmark's files (the splits
+    that exist): scenes (with an annotation), annotations, or enrolled objects, by its unit."""
+    from flowverify.bench.shifts import SHIFTS
+
+    root = Path(root)
+    found = {s.name: [0, 0] for s in SHIFTS}
+    for split in splits:
+        objects_file = root / f"objects_{split}.json"
+        enrolled = json.loads(objects_file.read_text()) if objects_file.exists() else []
+        gt_file = root / split / "gt.json"
+        anns = json.loads(gt_file.read_text())["annotations"] if gt_file.exists() else []
+        first = {}
+        for a in anns:
+            first.setdefault(a["image_id"], a)
+        units = {
+            "scene": [a["shifts"] for a in first.values()],
+            "object": [a["shifts"] for a in anns],
+            "enrolled": [o["enrolment"] for o in enrolled],
+        }
+        for s in SHIFTS:
+            found[s.name][0] += sum(s.name in u for u in units[s.unit])
+            found[s.name][1] += len(units[s.unit])
+    return {k: (v[0], v[1]) for k, v in found.items()}
+
+
+def _shift_table(root: Path) -> list[str]:
+    from flowverify.bench.shifts import SHIFTS
+
+    rates = shift_rates(root)
+    lines = [
+        "",
+        "Shifts (`bench/shifts.py`; unit: scene, pasted object, or enrolled object):",
+        "",
+        "| shift | group | unit | stated rate | measured | range |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in SHIFTS:
+        k, n = rates[s.name]
+        measured = f"{k / n:.2f} ({k}/{n})" if n else "-"
+        lines.append(f"| {s.name} | {s.group} | {s.unit} | {s.rate:.2f} | {measured} | {s.range} |")
+    return lines
 
 
 def bench_stats(root: str | Path) -> str:
@@ -41,4 +85,7 @@ def bench_stats(root: str | Path) -> str:
         "|---|---|---|---|---|---|",
         *hist_rows,
     ]
+    summary = root / "summary.json"
+    if summary.exists() and json.loads(summary.read_text()).get("shift"):
+        lines += _shift_table(root)
     return "\n".join(lines) + "\n"

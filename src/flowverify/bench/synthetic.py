@@ -7,6 +7,10 @@ family (12 / 4 / 4 families = 36 / 12 / 12 objects), so look-alikes compete with
 test objects never appear in training. Templates: 15 views equally spaced in azimuth at 20
 degrees elevation, 256 px on white, with masks. Scenes: as the eth80 family, with each object
 rendered at a random azimuth, elevation (5-45 degrees), roll and light direction.
+Shifted (``shift="realistic"``, :mod:`flowverify.bench.shifts`): five templates 5 degrees apart
+about one azimuth (``NARROW``), rendered on an enrolment photo and cut by its mask; scenes show the
+object within 40 degrees of that azimuth, or, as the separate ``unseen_view`` case, 120-240
+degrees from it, with the shifts' rates and ranges.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flowverify.bench import shifts
 from flowverify.bench.compose import (
     HEIGHT,
     WIDTH,
@@ -120,42 +125,92 @@ def render_object(
     return rgb, owner >= 0
 
 
+def enrolment(seed: int, o: dict) -> dict:
+    """An object's enrolment in the shifted family: the centre azimuth of its templates
+    (``azimuth``) and its enrolment shifts (:func:`shifts.enrolment`)."""
+    azimuth = round(float(np.random.default_rng([seed, 78, o["id"]]).uniform(0, 360)), 2)
+    return {"azimuth": azimuth, **shifts.enrolment(seed, o["id"])}
+
+
+NARROW = (-10, -5, 0, 5, 10)  # the shifted family's template azimuths about the centre
+
+
+def _template_views(o: dict, tex: np.ndarray, entry: dict | None, photos: list[str], seed: int):
+    """``[(file tag, viewpoint name, rgb on white, mask)]`` of one object's templates; ``entry``: its enrolment
+    draws in the shifted family (:func:`enrolment`), rendered on one enrolment photo."""
+    if entry is None:
+        out = []
+        for az in TEMPLATE_AZIMUTHS:
+            rgb, mask = render_object(o, tex, az, TEMPLATE_ELEVATION, 0.0, 256)
+            rgb[~mask] = 255
+            out.append((f"{az:03d}", f"{az:03d}-{TEMPLATE_ELEVATION:02d}", rgb, mask))
+        return out
+    rng = np.random.default_rng([seed, 79, o["id"]])
+    photo = background(rng, photos)
+    photo = cv2.resize(photo[:, :HEIGHT], (256, 256), interpolation=cv2.INTER_AREA)
+    out = []
+    for k, d in enumerate(NARROW):
+        az = (entry["azimuth"] + d) % 360
+        rgb, mask = render_object(o, tex, az, TEMPLATE_ELEVATION, 0.0, 256)
+        shown = photo.copy()
+        shown[mask] = rgb[mask]
+        rgb, mask = shifts.enrol_view(shown, mask, entry, k, rng)
+        out.append((f"v{k}", f"{az:06.2f}-{TEMPLATE_ELEVATION:02d}", rgb, mask))
+    return out
+
+
 def write_templates(
-    out: Path, objs: list[dict], textures: dict, splits: tuple[str, ...] | None = None
+    out: Path,
+    objs: list[dict],
+    textures: dict,
+    splits: tuple[str, ...] | None = None,
+    enrolled: dict | None = None,
+    photos: list[str] | None = None,
+    seed: int = 0,
 ) -> None:
     """Every object's template views and ``objects_{split}.json``, for the ``splits`` asked for
-    (all when None): a split's files are the same whichever others are written."""
+    (all when None): a split's files are the same whichever others are written. ``enrolled``:
+    ``{object id: its enrolment draws}`` in the shifted family, ``photos`` its backgrounds."""
     (out / "templates").mkdir(parents=True, exist_ok=True)
     lists: dict[str, list] = {s: [] for s in SPLIT_FAMILIES if splits is None or s in splits}
     for o in objs:
         if o["split"] not in lists:
             continue
-        tex = textures[o["id"]]
-        files, masks = [], []
-        for az in TEMPLATE_AZIMUTHS:
-            rgb, mask = render_object(o, tex, az, TEMPLATE_ELEVATION, 0.0, 256)
-            rgb[~mask] = 255
-            f, mf = (
-                f"templates/{o['name']}-{az:03d}.png",
-                f"templates/{o['name']}-{az:03d}-mask.png",
-            )
+        entry = None if enrolled is None else enrolled[o["id"]]
+        files, masks, names = [], [], []
+        for tag, name, rgb, mask in _template_views(o, textures[o["id"]], entry, photos, seed):
+            f, mf = f"templates/{o['name']}-{tag}.png", f"templates/{o['name']}-{tag}-mask.png"
             cv2.imwrite(str(out / f), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             cv2.imwrite(str(out / mf), mask.astype(np.uint8) * 255)
             files.append(f)
             masks.append(mf)
+            names.append(name)
         lists[o["split"]].append(
             {
                 "category_id": o["id"],
                 "category_name": o["name"],
                 "image_files": files,
                 "mask_files": masks,
-                "vp_names": [f"{a:03d}-{TEMPLATE_ELEVATION:02d}" for a in TEMPLATE_AZIMUTHS],
+                "vp_names": names,
                 "split": o["split"],
                 "family": o["family"],
+                **({} if entry is None else {"enrolment": entry}),
             }
         )
     for split, entries in lists.items():
         write_json_atomic(out / f"objects_{split}.json", entries, indent=1)
+
+
+def _scene_pose(rng: np.random.Generator, entry: dict | None, unseen: bool) -> tuple:
+    """``(azimuth, elevation, roll)`` of an object in a scene: any azimuth (unshifted), within
+    40 degrees of its templates' centre (shifted), or with ``unseen`` 120-240 degrees from it."""
+    if entry is None:
+        az = float(rng.uniform(0, 360))
+    else:
+        az = entry["azimuth"] + (
+            180 + float(rng.uniform(-60, 60)) if unseen else float(rng.uniform(-40, 40))
+        )
+    return az % 360 if entry is not None else az, float(rng.uniform(5, 45)), float(rng.normal(0, 8))
 
 
 def make_scene(
@@ -164,21 +219,34 @@ def make_scene(
     distractors: list[dict],
     textures: dict,
     backgrounds: list[str],
+    enrolled: dict | None = None,
 ):
+    """One scene; ``enrolled`` (``{object id: its enrolment draws}``) makes it a shifted one."""
     scene = background(rng, backgrounds)
     owner = np.full((HEIGHT, WIDTH), -1, np.int32)
-    placed = []
+    placed, boxes = [], []
+    scene_shifts = shifts.draw(rng, "scene") if enrolled is not None else {}
     for o, annotated in scene_items(rng, catalogue_objs, distractors):
-        az, el, roll = (
-            float(rng.uniform(0, 360)),
-            float(rng.uniform(5, 45)),
-            float(rng.normal(0, 8)),
-        )
-        size = int(np.exp(rng.uniform(np.log(50), np.log(480))))
+        drawn = shifts.draw(rng, "object") if enrolled is not None else {}
+        entry = None if enrolled is None else enrolled[o["id"]]
+        az, el, roll = _scene_pose(rng, entry, "unseen_view" in drawn)
+        if entry is None:
+            size = int(np.exp(rng.uniform(np.log(50), np.log(480))))
+        else:
+            longest = shifts.side(drawn, rng)
+            size = int(longest / 0.6) + 8  # the render fills at most about 80 % of its canvas
         light = (float(rng.normal(0.3, 0.5)), float(rng.uniform(-1, 0)), -1.0)
         rgb, mask = render_object(o, textures[o["id"]], az, el, roll, size, light)
-        x, y = place(rng, mask)
+        if entry is None:
+            x, y = place(rng, mask)
+        else:
+            rgb, mask = shifts.pose(rgb, mask, drawn, longest)
+            x, y = shifts.place(rng, mask, drawn)
         paste(scene, owner, len(placed), object_photometric(rgb, rng), mask, x, y)
+        if entry is not None:
+            box = (x, y, mask.shape[1], mask.shape[0])
+            shifts.occlude(scene, owner, rng, drawn, box, backgrounds)
+            boxes.append((drawn, box))
         placed.append(
             {
                 "category_id": o["id"],
@@ -190,9 +258,14 @@ def make_scene(
                     "roll": round(roll, 2),
                 },
                 "family": o["family"],
+                **({} if entry is None else {"shifts": shifts.labels(scene_shifts, drawn, entry)}),
             }
         )
-    return finish(scene, rng), visible_annotations(owner, placed)
+    anns = visible_annotations(owner, placed)
+    if enrolled is None:
+        return finish(scene, rng), anns
+    shifts.shadows(scene, rng, boxes)
+    return shifts.finish(scene, rng, scene_shifts), anns
 
 
 def generate(
@@ -203,8 +276,10 @@ def generate(
     progress=None,
     splits: tuple[str, ...] | None = None,
     scenes: int | None = None,
+    shift: str | None = None,
 ) -> dict:
-    """Write the family; return a summary. Same seed, same bytes."""
+    """Write the family; return a summary. Same seed, same bytes. ``shift="realistic"``: the
+    shifted variant (:mod:`flowverify.bench.shifts`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: {sorted(PRESETS)}")
     data, out = Path(data), Path(out)
@@ -219,12 +294,13 @@ def generate(
         shutil.rmtree(out)
     objs = catalogue(seed, photos)
     textures = {o["id"]: _texture(o) for o in objs}
-    write_templates(out, objs, textures, splits)
-    summary = {"family": "synthetic", "preset": preset, "seed": seed, "splits": {}}
+    enrolled = None if shift is None else {o["id"]: enrolment(seed, o) for o in objs}
+    write_templates(out, objs, textures, splits, enrolled, photos, seed)
+    summary = {"family": "synthetic", "preset": preset, "seed": seed, **shifts.summary_key(shift)}
 
     def make(si, split, catalogue_objs, distractors, k):
         rng = np.random.default_rng([seed, 10 + si, k])
-        return make_scene(rng, catalogue_objs, distractors, textures, backgrounds[split])
+        return make_scene(rng, catalogue_objs, distractors, textures, backgrounds[split], enrolled)
 
     def category(o):
         return {"id": o["id"], "name": o["name"], "supercategory": o["kind"]}

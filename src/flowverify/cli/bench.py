@@ -22,7 +22,15 @@ def cmd_bench_generate(args) -> int:
 
     check_outputs(inputs=[args.data], work_dirs=[args.out])
     summary = generate_family(
-        args.family, args.data, args.out, args.preset, args.seed, progress, args.splits, args.scenes
+        args.family,
+        args.data,
+        args.out,
+        args.preset,
+        args.seed,
+        progress,
+        args.splits,
+        args.scenes,
+        args.shift,
     )
     print(json.dumps(summary["splits"]))
     return 0
@@ -53,6 +61,12 @@ def register(sub) -> None:
         help="only these splits (scene k is the same as in a full run)",
     )
     p.add_argument("--scenes", type=positive_int, help="scenes per split (overrides the preset's)")
+    p.add_argument(
+        "--shift",
+        choices=("realistic",),
+        help="the shifted variant: scenes that differ from the enrolment photos as real ones do "
+        "(photometric, geometric, poorer enrolment; rates in `bench stats`)",
+    )
     p.set_defaults(func=cmd_bench_generate)
     p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
     p.add_argument("dir")

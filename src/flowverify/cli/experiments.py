@@ -12,7 +12,7 @@ def cmd_demo(args) -> int:
     from flowverify.experiments.runner import run_experiment
 
     check_outputs(work_dirs=[args.out])
-    config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs)
+    config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs, shift=args.shift)
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")
     return 0
 
@@ -37,6 +37,11 @@ def register(sub) -> None:
     p.add_argument("--preset", choices=("tiny", "small"), default="small")
     p.add_argument("--out", default="demo", help="report folder (default: demo)")
     p.add_argument("--jobs", type=int_range(1, 256), default=2, help="processes for verification")
+    p.add_argument(
+        "--shift",
+        choices=("realistic",),
+        help="run on the families' shifted variants (bench generate --shift realistic)",
+    )
     add_data_option(p)
     p.set_defaults(func=cmd_demo)
 

@@ -19,10 +19,13 @@ class ExperimentConfig:
     measured on the same detections). ``flow_weights``: FlowMatchNet weights per family; one set
     for both, ``flowmatchnet-s2c`` (the best flow on real photos, and the weights the FSame head
     and the shipped thresholds belong to). ``grids``: the threshold grid of each test for
-    ``tune`` on val (objective mAP); FlowVerify+ searches them by coordinate ascent.
+    ``tune`` on val (objective mAP); FlowVerify+ searches them by coordinate ascent. ``shift``:
+    None, the families as they are, or ``"realistic"``, their shifted variants
+    (:mod:`flowverify.bench.shifts`).
     """
 
     preset: str = "small"
+    shift: str | None = None
     families: tuple[str, ...] = FAMILIES
     seed: int = 0
     top_k: int = 10
@@ -69,6 +72,8 @@ class ExperimentConfig:
             raise InputError(
                 f"families must be distinct, among {FAMILIES}, got {self.families!r:.60}", path
             )
+        if self.shift is not None and self.shift != "realistic":
+            raise InputError(f"'shift' must be null or 'realistic', got {self.shift!r:.40}", path)
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
         int_value(self.top_k, "'top_k'", path, lo=1, hi=10_000)
         str_value(self.detector_weights, "'detector_weights'", path)

@@ -46,9 +46,9 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
     """The family's benchmark (val and test splits) under ``root``, generated when missing."""
     from flowverify.bench.family import generate_family
 
-    out = root / f"{family}-{config.preset}"
+    out = root / f"{family}-{config.preset}{'-' + config.shift if config.shift else ''}"
     summary = out / "summary.json"
-    want = {"family": family, "preset": config.preset, "seed": config.seed}
+    want = {"family": family, "preset": config.preset, "seed": config.seed, "shift": config.shift}
     if summary.exists() and all(read_json(summary).get(k) == v for k, v in want.items()):
         if all((out / s / "gt.json").exists() for s in ("val", "test")):
             return out
@@ -59,7 +59,9 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
             if k == n:
                 print()
 
-    generate_family(family, data, out, config.preset, config.seed, progress, ("val", "test"))
+    generate_family(
+        family, data, out, config.preset, config.seed, progress, ("val", "test"), shift=config.shift
+    )
     return out
 
 

@@ -82,7 +82,9 @@ def scenes(verifier: Verifier, bench: Path, split: str, images: int, groups: dic
             crop, frame = square_crop(image, a["bbox"])
             box = frame.box_in_crop
             right = max(_scores(verifier, a["category_id"], crop, box))
-            same = [c for c in cats if c != a["category_id"] and groups[c] == groups[a["category_id"]]]
+            same = [
+                c for c in cats if c != a["category_id"] and groups[c] == groups[a["category_id"]]
+            ]
             other = [c for c in cats if groups[c] != groups[a["category_id"]]]
             wrong = [int(rng.choice(pool)) for pool in (same, other) if pool]
             wrong_scores = [max(_scores(verifier, c, crop, box)) for c in wrong]
@@ -120,14 +122,19 @@ def main() -> None:
         objects = load_objects(load_templates(bench / f"objects_{args.split}.json"), bench)
         verifier = Verifier(objects, "flowmatchnet", VerifyConfig.shipped(), weights=args.weights)
         summary = json.loads((bench / "summary.json").read_text())
-        print(f"\n{bench.name} ({summary['family']}, shift {summary.get('shift')}), {args.split} split")
+        print(
+            f"\n{bench.name} ({summary['family']}, shift {summary.get('shift')}), {args.split} split"
+        )
         print("| crops | n right | FSame right median | right 25-75 % | FSame wrong median |")
         print("|---|---|---|---|---|")
-        print(_row("own photos (leave one view out)", own_photos(verifier, args.wrong_per_crop, rng)))
+        print(
+            _row("own photos (leave one view out)", own_photos(verifier, args.wrong_per_crop, rng)),
+            flush=True,
+        )
         found = scenes(verifier, bench, args.split, args.images, groups, rng)
         order = ["all", "none", *(s.name for s in SHIFTS)]
         for k in sorted(found, key=lambda k: order.index(k) if k in order else len(order)):
-            print(_row(f"scenes: {k}", found[k]))
+            print(_row(f"scenes: {k}", found[k]), flush=True)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
 import pytest
 
 from flowverify.cli import main
@@ -83,6 +84,11 @@ def test_report_has_every_table_and_figure(run, capsys):
     report = (out / "report.md").read_text()
     assert "Table 1" in report and "Table 2" in report and "Table 3" in report
     assert "Thresholds that transfer" in report and "FlowVerify+" in report
+    # AP per test object: their mean is the method's mAP; the share below 0.2 is reported
+    assert set(fam["per_object"]) == methods
+    for label, aps in fam["per_object"].items():
+        assert np.mean(list(aps.values())) == pytest.approx(fam["table1"][label]["map"])
+    assert "AP per test object" in report and "share of objects with AP < 0.2" in report
     assert summary["versions"]["torch"] and summary["peak_memory_mb"] > 0
     # The base row is the detector's own results file, evaluated independently.
     base = fam["table1"]["Base detector"]
@@ -112,6 +118,10 @@ def test_config_rejects_unknown_settings(tmp_path):
         ExperimentConfig.from_file(str(path))
     with pytest.raises(InputError, match="families"):
         ExperimentConfig(families=("kitchen",))
+    path.write_text(json.dumps({"preset": "tiny", "shift": "cartoon"}))
+    with pytest.raises(InputError, match="'shift'"):
+        ExperimentConfig.from_file(str(path))
+    assert ExperimentConfig(shift="realistic").shift == "realistic"
 
 
 def test_tiny_preset_is_the_light_one_and_small_the_default():

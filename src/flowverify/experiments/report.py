@@ -4,7 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from flowverify.experiments.results import ExperimentResult, FamilyResult, Transfer
+from flowverify.experiments.results import (
+    LOW_AP,
+    ExperimentResult,
+    FamilyResult,
+    Transfer,
+    low_ap_share,
+)
 from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.tables import markdown_table
 
@@ -15,6 +21,17 @@ def table1(fam: FamilyResult) -> str:
         for name, r in fam.table1.items()
     ]
     return markdown_table(["Method", "mAP", "max Precision", "time per image"], rows)
+
+
+def per_object_table(per_object: dict[str, dict[str, float]]) -> str:
+    """Each test object's AP per method, and the share of objects below ``LOW_AP``."""
+    methods = list(per_object)
+    names = list(per_object[methods[0]])
+    rows = [[n, *[per_object[m][n] for m in methods]] for n in names]
+    rows.append(
+        [f"share of objects with AP < {LOW_AP:g}", *[low_ap_share(per_object[m]) for m in methods]]
+    )
+    return "\n### AP per test object\n\n" + markdown_table(["object", *methods], rows)
 
 
 def _family(name: str, fam: FamilyResult, config: dict) -> str:
@@ -30,6 +47,8 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
     )
     out.append(f"\nThresholds (tuned on val, objective mAP): {thr}.\n")
     out.append(f"\n![PR curves]({fam.pr_figure})\n")
+    if fam.per_object:
+        out.append(per_object_table(fam.per_object))
     out.append("\n### Table 2: template viewpoints (FlowVerify)\n")
     out.append(
         markdown_table(
@@ -105,7 +124,8 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
 def write_report(result: ExperimentResult, path: str | Path) -> Path:
     config = result.config
     head = [
-        f"# FlowVerify experiment report (preset `{config['preset']}`)\n\n",
+        f"# FlowVerify experiment report (preset `{config['preset']}`"
+        f"{', shift `' + config['shift'] + '`' if config.get('shift') else ''})\n\n",
         f"Wall time {result.wall_seconds / 60:.1f} min, peak resident memory "
         f"{result.peak_memory_mb:.0f} MB; versions {result.versions}.\n\n",
         "Every number below is in `summary.json`, with the resolved configuration.\n\n",

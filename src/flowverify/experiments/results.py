@@ -58,6 +58,15 @@ class FamilyResult:
     viewpoints: list[ViewpointRow]
     qualitative: dict[str, Panel]
     claims: list[Claim]
+    per_object: dict[str, dict[str, float]] | None = None  # method -> object name -> AP on test
+
+
+LOW_AP = 0.2  # an object the method as good as fails on (the report counts them)
+
+
+def low_ap_share(aps: dict[str, float]) -> float:
+    """The share of objects whose AP is below ``LOW_AP``."""
+    return sum(v < LOW_AP for v in aps.values()) / max(len(aps), 1)
 
 
 @dataclass(frozen=True)

@@ -178,11 +178,20 @@ def run_family(
         viewpoints=viewpoints,
         qualitative=_qualitative(config, verifier, family, bench, test, flags, passed, figures),
         claims=paper_claims(rows, viewpoints),
+        per_object=_per_object(curves, test.gt.category_names),
     ), {
         "val": ev_val,
         "test": ev_test,
         "val_tables": _tables(val, PLUS),
         "test_tables": _tables(test, PLUS),
+    }
+
+
+def _per_object(curves: list, names: dict[int, str]) -> dict[str, dict[str, float]]:
+    """Every method's AP per test object (by name), from its evaluation on test."""
+    return {
+        label: {names.get(c, str(c)): float(row["ap"]) for c, row in sorted(r.per_class.items())}
+        for label, r in curves
     }
 
 

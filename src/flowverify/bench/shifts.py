@@ -63,11 +63,11 @@ class Shift:
 
 
 SHIFTS = (
-    Shift("white_balance", "photometric", "scene", 0.5, "red / blue gains 1 +- 0.12-0.30 (colour temperature), green tint +- 0.05"),
-    Shift("exposure", "photometric", "scene", 0.5, "gain 0.5-0.8 or 1.25-1.6, then gamma 0.6-1.6"),
-    Shift("defocus", "photometric", "scene", 0.25, "Gaussian blur, sigma 1.2-3 px"),
+    Shift("white_balance", "photometric", "scene", 0.6, "red / blue gains 1 +- 0.12-0.30 (colour temperature), green tint +- 0.05"),
+    Shift("exposure", "photometric", "scene", 0.6, "gain 0.5-0.8 or 1.25-1.6, then gamma 0.6-1.6"),
+    Shift("defocus", "photometric", "scene", 0.3, "Gaussian blur, sigma 1.2-3 px"),
     Shift("motion_blur", "photometric", "scene", 0.2, "a line kernel of 7-17 px at any angle"),
-    Shift("noise", "photometric", "scene", 0.4, "sensor noise: Gaussian sigma 4-12 plus shot noise"),
+    Shift("noise", "photometric", "scene", 0.5, "sensor noise: Gaussian sigma 4-12 plus shot noise"),
     Shift("jpeg_low", "photometric", "scene", 0.5, "JPEG quality 40-60 (otherwise 60-90)"),
     Shift("shadow", "photometric", "object", 0.3, "a soft-edged shadow over 30-70 % of its box, x0.35-0.65"),
     Shift("rotation", "geometric", "object", 0.4, "in the image plane: on its side or upside down (90, 180, 270 +- 5 deg) in 60 %, else 0-360 deg"),

@@ -62,6 +62,8 @@ def bench_stats(root: str | Path) -> str:
     hist_rows = []
     edges = np.array([0, 0.1, 0.3, 0.5, 0.7, 1.0001])
     for split in ("train", "val", "test"):
+        if not (root / split / "gt.json").exists():  # (bench generate --splits)
+            continue
         gt = json.loads((root / split / "gt.json").read_text())
         objs = json.loads((root / f"objects_{split}.json").read_text())
         anns = gt["annotations"]

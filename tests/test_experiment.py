@@ -129,3 +129,19 @@ def test_tiny_preset_is_the_light_one_and_small_the_default():
     assert tiny.top_k < small.top_k and len(tiny.viewpoints) < len(small.viewpoints)
     assert small == ExperimentConfig(preset="small")
     assert ExperimentConfig.for_preset("tiny", top_k=7).top_k == 7
+
+
+def test_a_shifted_run_generates_the_shifted_families_in_their_own_folder(tmp_path, monkeypatch):
+    from flowverify.bench import family
+    from flowverify.experiments import stages
+
+    calls = []
+
+    def generate(fam, data, out, preset, seed, progress, splits, shift=None):
+        calls.append((fam, out.name, splits, shift))
+
+    monkeypatch.setattr(family, "generate_family", generate)
+    config = ExperimentConfig.for_preset("tiny", shift="realistic")
+    out = stages.ensure_bench("eth80", config, tmp_path, tmp_path)
+    assert out.name == "eth80-tiny-realistic"
+    assert calls == [("eth80", "eth80-tiny-realistic", ("val", "test"), "realistic")]

@@ -95,7 +95,7 @@ def run_family(
     _plus(config, ev_val, ev_test, val, test, thresholds, rows, curves)
     figures = out / "figures"
     plot_pr_curves(curves, figures / f"pr_{family}.png", f"{family} test split ({config.preset})")
-    result = _analyses(config, family, bench, test, ev_test, thresholds, rows, figures)
+    result = _analyses(config, family, bench, test, ev_test, thresholds, rows, curves, figures)
     return result, {
         "val": ev_val,
         "test": ev_test,
@@ -165,10 +165,19 @@ def _plus(config: ExperimentConfig, ev_val, ev_test, val, test, thresholds, rows
 
 
 def _analyses(
-    config: ExperimentConfig, family, bench: Path, test, ev_test, thresholds, rows, figures: Path
+    config: ExperimentConfig,
+    family,
+    bench: Path,
+    test,
+    ev_test,
+    thresholds,
+    rows,
+    curves,
+    figures: Path,
 ) -> FamilyResult:
     """The test split's pass rates, false positives by kind, ablations, AUROC, the viewpoint
-    trade-off, the qualitative panels and the paper's claims, with Table 1's rows."""
+    trade-off, the qualitative panels, the paper's claims and each object's AP, with Table 1's
+    rows."""
     flags = ev_test.match()
     passed = {
         label: rule_passes(ev_test, _criteria(_tables(test, label), thr), _unique(label))
@@ -206,7 +215,16 @@ def _analyses(
         viewpoints=viewpoints,
         qualitative=_qualitative(config, verifier, family, bench, test, flags, passed, figures),
         claims=paper_claims(rows, viewpoints),
+        per_object=_per_object(curves, test.gt.category_names),
     )
+
+
+def _per_object(curves: list, names: dict[int, str]) -> dict[str, dict[str, float]]:
+    """Every method's AP per test object (by name), from its evaluation on test."""
+    return {
+        label: {names.get(c, str(c)): float(row["ap"]) for c, row in sorted(r.per_class.items())}
+        for label, r in curves
+    }
 
 
 def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, float]]:

@@ -73,6 +73,22 @@ def test_one_template_objects_and_unknown_ids(tiny_eth80):
         det.detect(image[:20, :20])
 
 
+def test_negatives_are_not_searched_for(tiny_eth80):
+    from dataclasses import replace
+
+    objects = load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80, 1)
+    negative = sorted(objects)[0]
+    objects[negative] = replace(objects[negative], negative=True)
+    det = Detector.from_pretrained()
+    det.enroll(objects)
+    assert det.enrolled == sorted(objects)[1:]
+    image = read_image(tiny_eth80 / "test" / "images" / "test_00001.jpg")
+    found = det.detect(image)
+    assert len(found) and negative not in found.category_ids.tolist()
+    with pytest.raises(InputError, match="not enrolled"):
+        det.detect(image, object_ids=[negative])
+
+
 def test_nothing_enrolled_is_refused():
     with pytest.raises(InputError, match="no objects enrolled"):
         Detector.from_pretrained().detect(np.zeros((100, 100, 3), np.uint8))

@@ -152,6 +152,34 @@ def test_templates(tmp_path):
         load_templates(_write(tmp_path, "t3.json", [obj, obj]))
 
 
+@pytest.mark.parametrize(
+    "extra, negative",
+    [
+        ({}, False),  # a list written before negatives existed reads as positive objects
+        ({"negative": False}, False),
+        ({"negative": True}, True),  # a distractor the user enrolled as "not this one"
+        ({"negative": "yes"}, None),  # not a bool: refused
+        ({"negative": 1}, None),  # an int is not a bool either
+        ({"negative": None}, None),
+    ],
+)
+def test_templates_negative_flag(tmp_path, extra, negative):
+    obj = {
+        "category_id": 1,
+        "category_name": "mug",
+        "image_files": ["a.png"],
+        "mask_files": ["a_m.png"],
+        "vp_names": ["0"],
+        **extra,
+    }
+    path = _write(tmp_path, "t.json", [obj])
+    if negative is None:
+        with pytest.raises(InputError, match="'negative' must be true or false"):
+            load_templates(path)
+    else:
+        assert load_templates(path)[0].negative is negative
+
+
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     path = tmp_path / "out.json"
     write_json_atomic(path, {"ok": 1})

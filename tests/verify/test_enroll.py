@@ -81,3 +81,19 @@ def test_load_objects_reads_an_enrolled_list_by_its_path(tmp_path):
     )
     with pytest.raises(InputError, match="root"):
         load_objects(load_templates(out))
+
+
+def test_enroll_negative_round_trips_to_the_enrolled_objects(tmp_path, capsys):
+    from flowverify.verify.verifier import load_objects
+
+    img, _ = _photo()
+    cv2.imwrite(str(tmp_path / "p.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "objects" / "objects.json"
+    assert main(["enroll", "--out", str(out), "mug", str(tmp_path / "p.png")]) == 0
+    args = ["enroll", "--out", str(out), "--negative", "other mug", str(tmp_path / "p.png")]
+    assert main(args) == 0
+    assert "negative (distractor) other mug" in capsys.readouterr().out
+    entries = json.loads(out.read_text())
+    assert "negative" not in entries[0] and entries[1]["negative"] is True
+    assert [o.negative for o in load_templates(out)] == [False, True]
+    assert [o.negative for o in load_objects(out).values()] == [False, True]

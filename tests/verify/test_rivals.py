@@ -81,3 +81,44 @@ def test_the_verifier_scores_frival_against_the_enrolled_look_alike():
     # verdict mode: the same verdicts, and the rivals are only matched when FRival is reached
     assert [v.passed for v in verdicts.verify(scene, dets)] == [v.passed for v in full]
     assert verdicts.times["#FRival"] <= scores.times["#FRival"]
+
+
+def test_a_negative_joins_the_rivals_and_refuses_its_look_alike():
+    pytest.importorskip("torch")
+    from flowverify.formats.coco import Detections
+    from flowverify.verify.verifier import EnrolledObject, Verifier, VerifyConfig
+
+    mask = np.zeros((160, 160), bool)
+    mask[16:144, 16:144] = True
+    astronaut, coffee, chelsea = _photo("astronaut"), _photo("coffee"), _photo("chelsea")
+    tinted = np.clip(astronaut.astype(int) * [1.0, 0.8, 0.6], 0, 255).astype(np.uint8)
+    positives = {
+        c: EnrolledObject(c, f"o{c}", [p], [mask])
+        for c, p in {1: astronaut, 3: coffee, 4: chelsea}.items()
+    }
+    gallery = {**positives, 2: EnrolledObject(2, "tinted", [tinted], [mask], negative=True)}
+    rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped())
+    scene = np.full((400, 600, 3), 90, np.uint8)
+    scene[40:200, 300:460] = tinted
+    records = [
+        {"image_id": 1, "bbox": [300, 40, 160, 160], "category_id": 1, "score": 0.9},  # wrong
+        {"image_id": 1, "bbox": [300, 40, 160, 160], "category_id": 2, "score": 0.8},  # negative
+    ]
+    dets = Detections.from_records(records)
+    without = Verifier(positives, "flowmatchnet", rule, all_scores=True)
+    with_negative = Verifier(gallery, "flowmatchnet", rule, all_scores=True)
+    rivals = with_negative.rivals()
+    assert rivals[1][0] == 2 and 2 not in rivals  # a negative is a rival, never has rivals
+    assert 2 not in without.rivals()[1]
+    # the unenrolled look-alike passes FRival; once it is a negative, it does not
+    alone = without.verify(scene, dets.select(np.array([0])))[0]
+    found = with_negative.verify(scene, dets)
+    assert max(alone.scores["FRival"]) > 0.5 > max(found[0].scores["FRival"])
+    assert alone.passed and not found[0].passed
+    # a detection of the negative itself is refused, unverified, saying why
+    assert not found[1].passed and not found[1].verified
+    assert found[1].reasons == ["object 2 is a negative (distractor) object"]
+    # as extra rivals: the object's rivals among the positive objects, then the negatives
+    extra = VerifyConfig.from_dict({"negative_rivals": 1}, rule)
+    beyond = Verifier(gallery, "flowmatchnet", extra).rivals()
+    assert sorted(beyond[1][:2]) == [3, 4] and beyond[1][2:] == (2,)

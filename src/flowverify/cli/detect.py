@@ -57,9 +57,13 @@ def detect_inputs(args, source, **outputs) -> list:
     from flowverify.formats import load_templates
     from flowverify.verify.verifier import check_viewpoints
 
-    templates = load_templates(args.objects)
+    templates = [t for t in load_templates(args.objects) if not t.negative]
     if not templates:
-        raise InputError("the object list is empty: enroll at least one object", args.objects)
+        raise InputError(
+            "the object list has no object to detect (negatives are not searched for): "
+            "enroll at least one object",
+            args.objects,
+        )
     check_viewpoints(templates, args.viewpoints, args.objects)
     check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
     return templates

@@ -183,9 +183,10 @@ def verify_settings(verifier, matcher: str, viewpoints: int | None, all_scores: 
 def cmd_enroll(args) -> int:
     from flowverify.verify.enroll import enroll
 
-    entry = enroll(args.out, args.name, args.images, args.category_id, replace=args.replace)
+    entry = enroll(args.out, args.name, args.images, args.category_id, args.replace, args.negative)
+    kind = "the negative (distractor) " if args.negative else ""
     print(
-        f"enrolled {entry['category_name']} (category {entry['category_id']}, {len(entry['image_files'])} views; "
+        f"enrolled {kind}{entry['category_name']} (category {entry['category_id']}, {len(entry['image_files'])} views; "
         f"masks: {', '.join(entry['mask_sources'])}) in {args.out}; inspect the masks in {Path(args.out).parent / 'masks'}"
     )
     return 0
@@ -339,6 +340,12 @@ def register(sub) -> None:
         "--replace",
         action="store_true",
         help="replace an object of this name (otherwise enrolling an existing name is refused)",
+    )
+    p.add_argument(
+        "--negative",
+        action="store_true",
+        help="a distractor, 'not this one': the verifier compares the other objects with it "
+        "(a rival), the detector does not search for it, its detections are refused",
     )
     p.add_argument("name", help="object name")
     p.add_argument(

@@ -74,8 +74,11 @@ class Detector:
     @torch.no_grad()
     def enroll(self, objects: dict) -> None:
         """Cache the template features of ``{category_id: EnrolledObject}`` (from
-        :func:`flowverify.verify.verifier.load_objects`); objects with one view work too."""
+        :func:`flowverify.verify.verifier.load_objects`); objects with one view work too. A
+        negative object (a distractor, ``EnrolledObject.negative``) is not searched for."""
         for cat, obj in objects.items():
+            if obj.negative:
+                continue
             if not obj.images:
                 raise InputError(f"object {cat} has no templates")
             self.enroll_features(int(cat), *self.encoder.templates(obj.images, obj.masks))

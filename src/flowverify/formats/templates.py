@@ -1,7 +1,10 @@
 """Object template lists, in the schema of the authors' ``RGBD_N1_15vp.json``.
 
 ``[{"category_id": int, "category_name": str, "image_files": [V paths], "mask_files": [V paths],
-"vp_names": [V str], "split": optional str}, ...]``. Paths are relative to a template root.
+"vp_names": [V str], "split": optional str, "negative": optional bool}, ...]``. Paths are
+relative to a template root. A ``negative`` object (default false) is one the user says is "not
+this one", a distractor: the verifier compares the positive objects against it (it can be their
+rival), the detector does not search for it and a detection of it is never accepted.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ class TemplateObject:
     mask_files: tuple[str, ...]
     vp_names: tuple[str, ...]
     split: str | None = None
+    negative: bool = False  # a distractor: a rival of the positive objects, never detected
 
     @property
     def num_viewpoints(self) -> int:
@@ -58,6 +62,10 @@ def load_templates(path: str | os.PathLike) -> list[TemplateObject]:
         str_value(rec["category_name"], "'category_name'", path, entry)
         if rec.get("split") is not None:
             str_value(rec["split"], "'split'", path, entry)
+        if not isinstance(rec.get("negative", False), bool):
+            raise InputError(
+                f"'negative' must be true or false, got {rec['negative']!r:.40}", path, entry
+            )
         lists = {k: rec[k] for k in ("image_files", "mask_files", "vp_names")}
         for key, value in lists.items():
             if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
@@ -85,6 +93,7 @@ def load_templates(path: str | os.PathLike) -> list[TemplateObject]:
                 mask_files=tuple(rec["mask_files"]),
                 vp_names=tuple(rec["vp_names"]),
                 split=rec.get("split"),
+                negative=rec.get("negative", False),
             )
         )
     return objects

@@ -119,9 +119,12 @@ def enroll(
     images: list[str],
     category_id: int | None = None,
     replace: bool = False,
+    negative: bool = False,
 ) -> dict:
     """Add object ``name`` to the template list ``out`` (with ``replace``, replace an object of
-    that name; otherwise an existing name is refused); return its entry.
+    that name; otherwise an existing name is refused); return its entry. ``negative``: a
+    distractor, "not this one" (``"negative": true``: the verifier compares the other objects
+    with it, the detector does not search for it).
 
     Every photo is read and its mask made before anything is written; then the masks and the
     list are written atomically, and a failure while writing removes the masks it created, so
@@ -164,6 +167,8 @@ def enroll(
         "vp_names": [str(i) for i in range(len(files))],
         "mask_sources": [how for _, _, how in photos],
     }
+    if negative:
+        entry["negative"] = True
     created = [m for m in mask_paths if not m.exists()]
     try:
         for (_, mask, _), mask_path in zip(photos, mask_paths, strict=True):

@@ -16,6 +16,12 @@ than those of its **rivals**, the enrolled objects that look most like it?
   the viewpoint explains the crop better than every rival viewpoint does. An object without a
   rival scores its FSame against R = 0.
 
+**Negatives** (a distractor gallery): objects enrolled with ``"negative": true`` (``enroll
+--negative``), the look-alikes the user says are "not this one", are candidates for the positive
+objects' rivals and have none of their own; ``VerifyConfig.negative_rivals`` says whether they
+compete with the positive objects for the ``RIVALS`` places (0) or each positive object gets
+that many of its most similar negatives besides them.
+
 It needs the verification head (FSame); with a single enrolled object it has no rival. The
 verifier chooses the rivals (:meth:`flowverify.verify.verifier.Verifier.rivals`) and matches
 their templates on the crop when a check needs them (``"rivals"``); the check itself is
@@ -23,6 +29,8 @@ their templates on the crop when a check needs them (``"rivals"``); the check it
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -43,13 +51,20 @@ def descriptors(templates: list) -> np.ndarray:
     return torch.stack(out).numpy().astype(np.float64)
 
 
-def choose_rivals(desc: dict[int, np.ndarray], k: int = RIVALS) -> dict[int, tuple[int, ...]]:
+def choose_rivals(
+    desc: dict[int, np.ndarray],
+    k: int = RIVALS,
+    of: Iterable[int] | None = None,
+    among: Iterable[int] | None = None,
+) -> dict[int, tuple[int, ...]]:
     """``{object: its k most similar other objects}`` (most similar first; ties by id) from
-    :func:`descriptors` of every enrolled object."""
-    ids = sorted(desc)
+    :func:`descriptors` of every enrolled object: for the objects ``of`` (default: all), among
+    the objects ``among`` (default: all)."""
+    of = sorted(desc) if of is None else sorted(of)
+    among = sorted(desc) if among is None else sorted(among)
     out = {}
-    for a in ids:
-        sims = [(-float((desc[a] @ desc[b].T).max()), b) for b in ids if b != a]
+    for a in of:
+        sims = [(-float((desc[a] @ desc[b].T).max()), b) for b in among if b != a]
         out[a] = tuple(b for _, b in sorted(sims)[:k])
     return out
 

@@ -56,6 +56,10 @@ class VerifyConfig:
     # of one object's passing detections in one image, only the detector's best stays passing
     # (rerank.one_per_image; beyond the paper, on in the shipped default)
     one_per_image: bool = False
+    # the negative objects' share of the rivals (verify/rivals.py): 0, they compete with the
+    # positive objects for each object's RIVALS places; n > 0, each object gets its RIVALS
+    # rivals among the positive objects and its n most similar negatives besides
+    negative_rivals: int = 0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -65,7 +69,7 @@ class VerifyConfig:
         settings file, when given): thresholds are null or numbers in [0, 1] (every score is),
         ``simobj_iou`` in (0, 1], ``rigidity_threshold_px`` in (0, 256] (crop pixels),
         ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1,
-        ``one_per_image`` a boolean."""
+        ``one_per_image`` a boolean, ``negative_rivals`` 0..16."""
         from flowverify.formats.schema import int_value, real_value, str_value
         from flowverify.verify.rigidity import METHODS, SAMPLES
 
@@ -95,6 +99,7 @@ class VerifyConfig:
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
         if not isinstance(self.one_per_image, bool):
             raise InputError("verify setting 'one_per_image' must be true or false", path)
+        int_value(self.negative_rivals, "'negative_rivals'", path, lo=0, hi=16)
 
     @classmethod
     def from_dict(
@@ -173,12 +178,15 @@ class Verdict:
 
 @dataclass
 class EnrolledObject:
-    """An object's template viewpoints in memory: RGB images and boolean masks."""
+    """An object's template viewpoints in memory: RGB images and boolean masks; ``negative``:
+    a distractor the user enrolled as "not this one" (a rival of the positive objects, never
+    detected nor accepted)."""
 
     category_id: int
     name: str
     images: list[np.ndarray]
     masks: list[np.ndarray]
+    negative: bool = False
 
 
 def _one_instance(cat: int, box) -> str:
@@ -248,7 +256,9 @@ def load_objects(
                     obj.image_files[i],
                 )
             masks.append(m > 0)
-        out[obj.category_id] = EnrolledObject(obj.category_id, obj.category_name, images, masks)
+        out[obj.category_id] = EnrolledObject(
+            obj.category_id, obj.category_name, images, masks, obj.negative
+        )
     return out
 
 
@@ -346,8 +356,14 @@ class Verifier:
         """The enrolled objects whose templates verifying detections of ``category_ids``
         prepares and that are not prepared yet: those objects, and every enrolled object when a
         check that needs rivals is computed (the rivals are chosen from all of them)."""
-        wanted = set(self.objects) if self._scores_rivals() else set(map(int, category_ids))
+        if self._scores_rivals():
+            wanted = set(self.objects)
+        else:  # (a negative's detections are refused unverified)
+            wanted = {c for c in map(int, category_ids) if not self._negative(c)}
         return sorted(c for c in wanted & set(self.objects) if c not in self._cache)
+
+    def _negative(self, cat: int) -> bool:
+        return cat in self.objects and self.objects[cat].negative
 
     def prepared(self, category_ids) -> dict[int, list]:
         """``{object: its prepared templates}`` (prepared now where they are not yet), to hand
@@ -360,13 +376,26 @@ class Verifier:
         self._cache.update({c: t for c, t in prepared.items() if c in self.objects})
 
     def rivals(self) -> dict[int, tuple[int, ...]]:
-        """``{object: its rivals}``, the enrolled objects most like it (:mod:`rivals`)."""
+        """``{object: its rivals}``, the enrolled objects most like it (:mod:`rivals`), for
+        every positive object; negatives are among the candidates (``config.negative_rivals``
+        says how many places they take) and have no rivals of their own."""
         from flowverify.verify.rivals import choose_rivals, descriptors
 
-        ids = frozenset(self.objects)  # chosen again when the enrolled objects change (serve)
-        if self._rivals[0] != ids:
-            desc = {c: descriptors([v.matcher for v in self._templates(c)]) for c in sorted(ids)}
-            self._rivals = (ids, choose_rivals(desc))
+        # chosen again when the enrolled objects change (serve)
+        key = frozenset((c, o.negative) for c, o in self.objects.items())
+        if self._rivals[0] != key:
+            ids = sorted(self.objects)
+            desc = {c: descriptors([v.matcher for v in self._templates(c)]) for c in ids}
+            negative = [c for c in ids if self.objects[c].negative]
+            positive = [c for c in ids if not self.objects[c].negative]
+            extra = self.config.negative_rivals
+            if not extra:
+                chosen = choose_rivals(desc, of=positive)
+            else:
+                chosen = choose_rivals(desc, of=positive, among=positive)
+                more = choose_rivals(desc, extra, of=positive, among=negative)
+                chosen = {c: chosen[c] + more[c] for c in positive}
+            self._rivals = (key, chosen)
         return self._rivals[1]
 
     def subset(self, viewpoints: int | None) -> Verifier:
@@ -377,8 +406,8 @@ class Verifier:
         sub.objects, sub._cache = {}, {}  # (rivals, once chosen, are shared)
         for cat, obj in self.objects.items():
             idx = viewpoint_subset(len(obj.images), viewpoints)
-            sub.objects[cat] = EnrolledObject(
-                cat, obj.name, [obj.images[i] for i in idx], [obj.masks[i] for i in idx]
+            sub.objects[cat] = replace(
+                obj, images=[obj.images[i] for i in idx], masks=[obj.masks[i] for i in idx]
             )
             if cat in self._cache:
                 sub._cache[cat] = [self._cache[cat][i] for i in idx]
@@ -458,6 +487,8 @@ class Verifier:
         empty = {t: [] for t in self.tests}
         if cat not in self.objects:
             return Verdict(empty, -1, False, [f"unknown object id {cat}"])
+        if self.objects[cat].negative:
+            return Verdict(empty, -1, False, [f"object {cat} is a negative (distractor) object"])
         try:
             ctx = VerificationContext(
                 image,

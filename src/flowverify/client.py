@@ -196,13 +196,17 @@ class Client:
         photos: list[ImageLike],
         masks: list[ImageLike] | None = None,
         category_id: int | None = None,
+        negative: bool = False,
     ) -> dict:
-        """Enrol an object from photos (masks: given, else alpha channel, else extracted)."""
+        """Enrol an object from photos (masks: given, else alpha channel, else extracted);
+        ``negative``: a distractor, "not this one" (a rival of the others, never detected)."""
         files = [("photos", (f"photo_{i}", *_png(p))) for i, p in enumerate(photos)]
         files += [("masks", (f"mask_{i}", *_png(m))) for i, m in enumerate(masks or [])]
         data = {"name": name}
         if category_id is not None:
             data["category_id"] = str(category_id)
+        if negative:
+            data["negative"] = "true"
         return self._check(self.http.post("/v1/objects", files=files, data=data)).json()
 
     def objects(self) -> list[dict]:

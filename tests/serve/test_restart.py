@@ -40,6 +40,8 @@ def test_objects_survive_restart_and_kill_9_and_a_full_queue_says_503(world, tmp
     ask = {"top_k": 1, "viewpoints": 1}
     with running(args, tmp_path / "first.log") as server, Client(server.url) as client:
         cat = client.enroll("cat", photos[:2], masks=masks[:2])
+        other = client.enroll("not a cat", photos[2:], masks=masks[2:], negative=True)
+        assert other["negative"] and not cat["negative"]
         ids = [1, cat["id"]]
         before = client.detect(image, object_ids=ids, **ask).records
         assert {r["category_id"] for r in before} <= set(ids) and len(before) == 1
@@ -76,6 +78,12 @@ def test_objects_survive_restart_and_kill_9_and_a_full_queue_says_503(world, tmp
     with running(args, tmp_path / "second.log") as server, Client(server.url) as client:
         names = {o["name"]: o for o in client.objects()}
         assert names["cat"]["id"] == cat["id"] and names["cat"]["views"] == 2
+        assert names["not a cat"]["negative"] and not names["cat"]["negative"]  # kept as it was
+        with pytest.raises(ServiceError) as err:  # a negative is never searched for
+            client.detect(image, object_ids=[other["id"]], **ask)
+        assert err.value.status == 422 and "negative" in str(err.value)
+        found = client.detect(image, top_k=20, verify=False).records
+        assert found and other["id"] not in {r["category_id"] for r in found}
         if "cat 2" in names:  # the kill came after the commit: then the object is whole
             assert names["cat 2"]["views"] == 3
             assert client.template(names["cat 2"]["id"], 2).shape[2] == 4

@@ -48,9 +48,22 @@ def test_add_load_remove_and_ids_are_never_reused(tmp_path):
     assert [e["category_id"] for e in ObjectStore(tmp_path).entries()] == [7]  # reopened
 
 
+def test_a_negative_stays_negative_when_the_store_is_reopened(tmp_path):
+    store = ObjectStore(tmp_path)
+    imgs, masks = _photos(1)
+    mug = store.add("mug", imgs, masks, ["alpha"])
+    other = store.add("other mug", imgs, masks, ["alpha"], negative=True)
+    assert "negative" not in mug and other["negative"] is True  # an old entry has no field
+    again = {e["category_name"]: e for e in ObjectStore(tmp_path).entries()}  # a restart
+    assert not again["mug"].get("negative", False) and again["other mug"]["negative"]
+    assert ObjectStore(tmp_path).load(again["other mug"]).negative
+    assert not ObjectStore(tmp_path).load(again["mug"]).negative
+
+
 @pytest.mark.parametrize(
     "field, value",
     [
+        ("negative", "yes"),  # not a bool
         ("dir", "../outside"),  # a folder outside the store
         ("image_files", ["/etc/passwd"]),  # an absolute path
         ("mask_files", ["objects/" + "0" * 32 + "/../../x.png"]),  # climbing out

@@ -98,6 +98,7 @@ class ObjectInfo(BaseModel):
     views: int
     source: str  # "objects" (the --objects list, read-only) or "store" (enrolled through the API)
     mask_sources: list[str] | None
+    negative: bool  # a distractor, "not this one": a rival of the others, never detected
     templates: list[str]  # URLs of the template images (RGBA PNG, mask in alpha)
 
 
@@ -163,6 +164,7 @@ ENROLL_BODY = {
                         },
                         "masks": {"type": "array", "items": {"type": "string", "format": "binary"}},
                         "category_id": {"type": "integer"},
+                        "negative": {"type": "boolean"},
                     },
                 }
             }
@@ -570,9 +572,14 @@ def _object_routes(settings, engine: Engine, worker: Worker, secured):
     )
     async def enroll(request: Request):
         worker.admit()
-        fields = {"name", "photos", "masks", "category_id"}
+        fields = {"name", "photos", "masks", "category_id", "negative"}
         form = await _form(request, 2 * settings.max_photos, fields, {"name", "photos"})
         name = _text(form, "name") or ""
+        negative = _text(form, "negative") or "false"
+        if negative not in ("true", "false"):
+            raise ApiError(
+                422, "invalid_parameter", f"negative must be true or false, got {negative[:20]!r}"
+            )
         cid_text = _text(form, "category_id")
         try:
             cid = None if cid_text is None else int(cid_text)
@@ -583,7 +590,9 @@ def _object_routes(settings, engine: Engine, worker: Worker, secured):
         if cid is not None and not 0 < cid < 2**31:
             raise ApiError(422, "invalid_parameter", "category_id must be in 1 .. 2^31 - 1")
         photos, masks = await _file(form, "photos"), await _file(form, "masks")
-        entry, _ = await worker.run(engine.enroll, name, photos, masks or None, cid)
+        entry, _ = await worker.run(
+            engine.enroll, name, photos, masks or None, cid, negative == "true"
+        )
         row = next(r for r in engine.catalog() if r["id"] == entry["category_id"])
         return _info(row)
 

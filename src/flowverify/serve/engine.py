@@ -166,8 +166,10 @@ class Engine:
         photos: list[bytes],
         masks: list[bytes] | None,
         category_id: int | None = None,
+        negative: bool = False,
     ) -> dict:
-        """Add an object from photos (masks: given, else alpha, else extracted as ``enroll``)."""
+        """Add an object from photos (masks: given, else alpha, else extracted as ``enroll``);
+        ``negative``: a distractor (a rival of the others, never detected)."""
         if self.store is None:
             raise ApiError(409, "read_only", "enrolment needs a store: start with --store DIR")
         name = check_name(name)
@@ -188,7 +190,9 @@ class Engine:
             bools.append(mask)
             sources.append(how)
         try:
-            entry = self.store.add(name, images, bools, sources, set(self.base), category_id)
+            entry = self.store.add(
+                name, images, bools, sources, set(self.base), category_id, negative
+            )
         except InputError as exc:
             raise ApiError(409, "conflict", str(exc)) from None
         self.sync()
@@ -211,6 +215,7 @@ class Engine:
                 "views": len(o.images),
                 "source": "objects",
                 "mask_sources": None,
+                "negative": o.negative,
             }
             for c, o in self.base.items()
         ]
@@ -222,6 +227,7 @@ class Engine:
                     "views": len(e["image_files"]),
                     "source": "store",
                     "mask_sources": e.get("mask_sources"),
+                    "negative": e.get("negative", False),
                 }
             )
         return sorted(rows, key=lambda r: r["id"])
@@ -285,12 +291,20 @@ class Engine:
         return rgb, mask, how
 
     def _check_ids(self, object_ids: list[int] | None) -> list[int]:
-        ids = sorted(self.objects) if object_ids is None else list(dict.fromkeys(object_ids))
-        if not self.objects:
+        positive = sorted(c for c, o in self.objects.items() if not o.negative)
+        ids = positive if object_ids is None else list(dict.fromkeys(object_ids))
+        if not positive:
             raise ApiError(409, "no_objects", "no objects enrolled: POST /v1/objects first")
         unknown = [i for i in ids if i not in self.objects]
         if unknown:
             raise ApiError(422, "unknown_object", f"object ids not enrolled: {unknown[:10]}")
+        negative = [i for i in ids if self.objects[i].negative]
+        if negative:
+            raise ApiError(
+                422,
+                "negative_object",
+                f"objects {negative[:10]} are negatives (distractors): they are not detected",
+            )
         if not ids:
             raise ApiError(422, "no_objects", "object_ids is empty")
         return ids

@@ -7,7 +7,8 @@ Layout of ``--store DIR``::
     DIR/.lock                      flock, held by whichever worker writes
 
 ``objects`` entries are template-list entries (``category_id``, ``category_name``,
-``image_files``, ``mask_files``, ``vp_names``, ``mask_sources``) with paths relative to DIR, so
+``image_files``, ``mask_files``, ``vp_names``, ``mask_sources``, ``negative`` when true) with
+paths relative to DIR, so
 :func:`flowverify.verify.verifier.load_objects` reads them as it reads any OBJECTS.json.
 
 Why a crash leaves the old or the new state: an enrolment writes its photos into a fresh folder
@@ -92,6 +93,7 @@ class ObjectStore:
                     for f in [*e.get("image_files", []), *e.get("mask_files", [])]
                 )
                 and len(e.get("image_files", [])) == len(e.get("mask_files", [])) > 0
+                and isinstance(e.get("negative", False), bool)
             )
             if not ok:
                 raise InputError("malformed or unsafe object entry", path, f"entry {i}")
@@ -110,6 +112,7 @@ class ObjectStore:
             tuple(entry["image_files"][keep]),
             tuple(entry["mask_files"][keep]),
             tuple(entry["vp_names"][keep]),
+            negative=entry.get("negative", False),
         )
         return load_objects([t], self.root)[t.category_id]
 
@@ -121,11 +124,13 @@ class ObjectStore:
         sources: list[str],
         taken: set[int] = frozenset(),
         category_id: int | None = None,
+        negative: bool = False,
     ) -> dict:
         """Write a new object (RGB images, bool masks) and commit it; return its entry.
 
         ``taken``: ids used outside the store (the ``--objects`` list); ``category_id``: a wanted
-        id (refused when taken or already used by the store), else the next free one.
+        id (refused when taken or already used by the store), else the next free one;
+        ``negative``: a distractor (the entry says ``"negative": true``).
         """
         rel = f"objects/{uuid.uuid4().hex}"
         with self._locked():
@@ -157,6 +162,8 @@ class ObjectStore:
                 "vp_names": [str(i) for i in range(len(files))],
                 "mask_sources": list(sources),
             }
+            if negative:
+                entry["negative"] = True
             self._write(cid + 1, [*entries, entry])
         return entry
 

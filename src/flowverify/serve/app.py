@@ -387,6 +387,12 @@ async def _image_body(request: Request) -> bytes:
     )
 
 
+def app_from_env() -> FastAPI:
+    """The uvicorn factory: settings from ``$FLOWVERIFY_SERVE_SETTINGS`` (set by the CLI)."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return create_app(ServeSettings.from_env())
+
+
 def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI:
     """The application of one worker; models load in the background (``/readyz`` says when):
     the error handlers (:func:`_add_error_handlers`) and three routers, detections

@@ -120,5 +120,6 @@ def test_a_negative_joins_the_rivals_and_refuses_its_look_alike():
     assert found[1].reasons == ["object 2 is a negative (distractor) object"]
     # as extra rivals: the object's rivals among the positive objects, then the negatives
     extra = VerifyConfig.from_dict({"negative_rivals": 1}, rule)
-    beyond = Verifier(gallery, "flowmatchnet", extra).rivals()
+    beyond = with_negative.variant(extra).rivals()  # (chosen again: not the shared places)
     assert sorted(beyond[1][:2]) == [3, 4] and beyond[1][2:] == (2,)
+    assert with_negative.rivals() == rivals

@@ -314,7 +314,7 @@ class Verifier:
         self.thresholds = {t: thr for t in self.tests if (thr := config.threshold(t)) is not None}
         self._cache: dict[int, list[EnrolledView]] = {}
         # the rivals of each object: (the objects they were chosen among, {object: rivals})
-        self._rivals: tuple[frozenset, dict] = (frozenset(), {})
+        self._rivals: tuple[tuple, dict] = ((), {})
 
     def variant(self, config: VerifyConfig | None = None, all_scores: bool | None = None):
         """A verifier sharing this one's matcher and prepared templates with another rule or
@@ -381,8 +381,10 @@ class Verifier:
         says how many places they take) and have no rivals of their own."""
         from flowverify.verify.rivals import choose_rivals, descriptors
 
-        # chosen again when the enrolled objects change (serve)
-        key = frozenset((c, o.negative) for c, o in self.objects.items())
+        # chosen again when the enrolled objects change (serve) or a variant counts negatives
+        # otherwise
+        enrolled = frozenset((c, o.negative) for c, o in self.objects.items())
+        key = (enrolled, self.config.negative_rivals)
         if self._rivals[0] != key:
             ids = sorted(self.objects)
             desc = {c: descriptors([v.matcher for v in self._templates(c)]) for c in ids}

@@ -83,9 +83,13 @@ def detect_templates(objects_path: str, viewpoints: int | None, source, **output
     from flowverify.formats import load_templates
     from flowverify.verify.verifier import check_viewpoints
 
-    templates = load_templates(objects_path)
+    templates = [t for t in load_templates(objects_path) if not t.negative]
     if not templates:
-        raise InputError("the object list is empty: enroll at least one object", objects_path)
+        raise InputError(
+            "the object list has no object to detect (negatives are not searched for): "
+            "enroll at least one object",
+            objects_path,
+        )
     check_viewpoints(templates, viewpoints, objects_path)
     check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
     return templates

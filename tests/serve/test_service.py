@@ -234,7 +234,8 @@ BAD = [
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": {"detections": "[{"}}, 422, "invalid_json"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, bbox=[5, 5, 0, 10]))}, 422, "invalid_detections"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, bbox=[900, 5, 10, 10]))}, 422, "box_outside"),
-    ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, bbox=[0, 0, 1e9, 1e9]))}, 422, "box_too_large"),
+    ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, bbox=[0, 0, 5e3, 5e3]))}, 422, "box_too_large"),
+    ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, bbox=[0, 0, 1e9, 1e9]))}, 422, "invalid_detections"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, category_id=77))}, 422, "unknown_object"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, category_id=True))}, 422, "invalid_detections"),
     ("POST", "/v1/verify", lambda w: {"files": {"image": _scene(w)}, "data": _boxes(dict(BOX, category_id=10**30))}, 422, "invalid_detections"),  # was an OverflowError

@@ -192,11 +192,19 @@ def test_a_tiny_experiment_tunes_reports_and_scores_the_plugin(plugin, tiny_eth8
     args += ["--out", str(tmp_path), "--data", str(shared_data_dir())]
     subprocess.run(args, check=True, env=_env(plugin), capture_output=True)
     fam = json.loads((tmp_path / "summary.json").read_text())["families"]["eth80"]
-    # FlowVerify+ searches its grid; the paper's rows keep the paper's tests
-    assert "FConf" in fam["thresholds"]["FlowVerify+"]
+    # FlowVerify+'s search is given its grid (it may leave it out of the rule it picks); the
+    # paper's rows keep the paper's tests
+    from flowverify.experiments.config import ExperimentConfig
+
+    with_plugin = subprocess.run(
+        [sys.executable, "-c", "from flowverify.experiments.config import ExperimentConfig as E;"
+         "print(sorted(E().plus_grids()))"],
+        check=True, env=_env(plugin), capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    assert "FConf" in with_plugin and "FConf" not in ExperimentConfig().plus_grids()
     assert "FConf" not in fam["thresholds"]["FlowVerify"]
     assert not {"FConf", "FKeys"} & set(fam["thresholds"]["SIFTVerify"])
     assert "SIFTVerify/FKeys" in fam["auroc"] and "FlowVerify/FConf" in fam["auroc"]
-    assert "FConf" in (tmp_path / "report.md").read_text()
+    assert "FRival, FConf; one instance per image" in (tmp_path / "report.md").read_text()
     for name in ("FConf", "FKeys"):
         assert (tmp_path / "eth80" / "test" / "sift" / f"{name}.json").exists()

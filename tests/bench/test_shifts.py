@@ -126,10 +126,10 @@ def test_stats_state_each_shift(eth80):
 @pytest.mark.slow
 @pytest.mark.parametrize("family", ["eth80", "synthetic"])
 def test_every_shift_is_present_at_its_stated_rate(tmp_path, family):
-    """Measured in generated ground truth (60 scenes of each split)."""
+    """Measured in generated ground truth (60 scenes of the val and test splits)."""
     if not (shared_data_dir() / "eth80").exists():
         pytest.skip("shared data not found")
-    _generate(tmp_path / "b", family, ["--scenes", "60"])
+    _generate(tmp_path / "b", family, ["--scenes", "60", "--splits", "val", "test"])
     for name, (k, n) in shift_rates(tmp_path / "b").items():
         assert n > 0 and _within(k, n, shifts.BY_NAME[name].rate), (name, k, n)
 

@@ -104,7 +104,7 @@ def test_scores_and_verdicts_on_the_runtime_agree_with_torch(scene_and_verifiers
     scene, dets, verifier = scene_and_verifiers
     assert verifier(name).backend.net.runtime == name and verifier(name).backend.head is not None
     points = {
-        c: np.array([len(p.net.template_xy) for p in t], float)
+        c: np.array([len(p.matcher.template_xy) for p in t], float)
         for c, t in verifier("torch").prepared([1, 2]).items()
     }
     for sample, drawn in (("paper", MAX_POINTS), ("guided", GUIDED_POINTS)):

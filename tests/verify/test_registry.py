@@ -105,3 +105,12 @@ def test_every_matcher_is_a_matcher():
         params = inspect.signature(cls.match).parameters
         assert list(params)[:3] == ["self", "prepared", "crop"] and "head_only" in params
     assert isinstance(SiftMatcher(), Matcher)
+
+
+def test_importing_a_moved_module_leaves_the_package_names_alone():
+    from importlib import import_module
+
+    import flowverify.verify
+
+    import_module("flowverify.verify.rerank")
+    assert callable(flowverify.verify.rerank)  # the function, not the deprecated module

@@ -45,7 +45,7 @@ def cmd_calibrate(args) -> int:
     from flowverify.certify.rule import DEFAULT_CUTS, AcceptanceFamily
     from flowverify.certify.workflow import calibrate_files, prepare
     from flowverify.formats import load_detections, load_ground_truth, write_json_atomic
-    from flowverify.verify import Criterion
+    from flowverify.rule import Criterion
 
     specs = score_specs(args.score, need_threshold=True)
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]

@@ -102,7 +102,7 @@ def cmd_ablate(args) -> int:
     from flowverify.evaluate import CocoEvaluator
     from flowverify.evaluate.search import ablation, ablation_table
     from flowverify.formats import load_detections, load_ground_truth
-    from flowverify.verify import Criterion
+    from flowverify.rule import Criterion
 
     specs = score_specs(args.score, need_threshold=True, infinite=True)
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]

@@ -153,7 +153,7 @@ def register(sub) -> None:
 
     p = sub.add_parser(
         "export-onnx",
-        help="write FlowMatchNet's and the detector encoder's ONNX graphs and their manifests",
+        help="FlowMatchNet's and the detector's ONNX graphs, with a manifest",
     )
     p.add_argument("--weights", default="flowmatchnet-s2c", help="shipped weights name or a file")
     p.add_argument(

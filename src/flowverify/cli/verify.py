@@ -48,7 +48,7 @@ def cmd_simobj(args) -> int:
 
 def cmd_rerank(args) -> int:
     from flowverify.formats import load_detections, write_json_atomic
-    from flowverify.verify import Criterion, rerank
+    from flowverify.rule import Criterion, rerank
 
     specs = score_specs(args.score, need_threshold=True, infinite=True)
     check_outputs(inputs=[args.dets, *(path for path, _ in specs)], files=[args.output])

@@ -36,8 +36,8 @@ from flowverify.bench.compose import (
     visible_annotations,
     write_splits,
 )
-from flowverify.bench.packaging import TEX_H, TEX_W, family_spec, texture
 from flowverify.bench.render import View, box, cylinder, render, revolution, rotation
+from flowverify.bench.textures import TEX_H, TEX_W, family_spec, texture
 from flowverify.formats.atomic import write_json_atomic
 
 PRESETS = {"tiny": 8, "small": 100, "full": 2000}

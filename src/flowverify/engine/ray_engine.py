@@ -47,7 +47,7 @@ LOCAL_OBJECT_STORE = 200 * 2**20  # bytes, for the instance started when no addr
 DEFAULT_SHARD_IMAGES = 4
 
 
-class Worker:
+class ShardActor:
     """What an actor holds: the runner built once from the recipe."""
 
     def __init__(self, spec, cwd: str):
@@ -207,7 +207,7 @@ class RayEngine:
             max_restarts=MAX_RESTARTS,
             max_task_retries=MAX_TASK_RETRIES,
             runtime_env={"env_vars": env},
-        )(Worker)
+        )(ShardActor)
         cwd = os.getcwd()
         actors = [remote.remote(spec, cwd) for _ in range(n)]
         try:

@@ -264,7 +264,7 @@ def _json(status: int, body: dict, headers: dict) -> JSONResponse:
     return JSONResponse(body, status_code=status, headers=headers)
 
 
-class Worker:
+class InferenceQueue:
     """The inference thread and its bounded queue."""
 
     def __init__(self, engine: Engine, settings: ServeSettings, metrics: Metrics):
@@ -400,7 +400,7 @@ def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI
     (:func:`_health_routes`), the first two behind the API key (:func:`_authorisation`)."""
     engine = engine or Engine(settings)
     metrics = Metrics()
-    worker = Worker(engine, settings, metrics)
+    worker = InferenceQueue(engine, settings, metrics)
 
     @asynccontextmanager
     async def lifespan(app):
@@ -497,7 +497,7 @@ def _add_error_handlers(app: FastAPI, settings: ServeSettings) -> None:
         return _json(500, {"error": "internal", "message": f"{type(exc).__name__} (logged)"}, {})
 
 
-def _detection_routes(settings, engine: Engine, worker: Worker, metrics: Metrics, secured):
+def _detection_routes(settings, engine: Engine, worker: InferenceQueue, metrics: Metrics, secured):
     """``/v1/detect`` and ``/v1/verify``."""
     router = APIRouter()
 
@@ -559,7 +559,7 @@ def _detection_routes(settings, engine: Engine, worker: Worker, metrics: Metrics
     return router
 
 
-def _object_routes(settings, engine: Engine, worker: Worker, secured):
+def _object_routes(settings, engine: Engine, worker: InferenceQueue, secured):
     """``/v1/objects``: enrol, list, get, a template's PNG, delete."""
     router = APIRouter()
 
@@ -639,7 +639,7 @@ def _object_routes(settings, engine: Engine, worker: Worker, secured):
     return router
 
 
-def _health_routes(settings, engine: Engine, worker: Worker, metrics: Metrics):
+def _health_routes(settings, engine: Engine, worker: InferenceQueue, metrics: Metrics):
     """``/healthz``, ``/readyz`` and ``/metrics`` (no API key)."""
     router = APIRouter()
 
@@ -647,7 +647,9 @@ def _health_routes(settings, engine: Engine, worker: Worker, metrics: Metrics):
     def healthz():
         return {"status": "ok"}
 
-    @router.get("/readyz", responses={503: {"model": ErrorBody}}, summary="Readiness: models loaded")
+    @router.get(
+        "/readyz", responses={503: {"model": ErrorBody}}, summary="Readiness: models loaded"
+    )
     def readyz():
         if not worker.ready:
             message = worker.load_error or "the models are loading"

@@ -28,6 +28,7 @@ from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
 from flowverify.io import read_image
+from flowverify.match.runtime import add_comparison_option, compared
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
 
@@ -46,7 +47,7 @@ def _timed(func, *args):
 def _runtimes(args, objects, images, bench) -> None:
     """The detector and FlowVerify (shipped rule, verdict mode) on each runtime, interleaved
     (see the module docstring); SIFTVerify beside them. Wall and CPU time both."""
-    names = ["torch", *(r for r in dict.fromkeys(args.runtimes) if r != "torch")]
+    names = compared(args.runtimes)
     detectors, flow = {}, {}
     for r in names:
         detectors[r] = Detector.from_pretrained(top_k=args.top_k, runtime=r)
@@ -118,11 +119,8 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=10)
     parser.add_argument("--top-k", type=int, default=10, help="detections verified per image")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument(
-        "--runtimes",
-        nargs="+",
-        choices=("torch", "onnx", "openvino"),
-        help="compare the detector and FlowVerify on these runtimes (torch always)",
+    add_comparison_option(
+        parser, "compare the detector and FlowVerify on these runtimes (torch always)", default=None
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

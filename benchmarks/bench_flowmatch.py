@@ -31,6 +31,7 @@ from flowverify.match.api import SIZE, FlowMatchNet
 from flowverify.match.backbone import normalise
 from flowverify.match.baselines import SiftMatcher
 from flowverify.match.flowmatchnet import CropSide, TemplateSide
+from flowverify.match.runtime import add_comparison_option, compared
 from flowverify.match.training.pairs import stage1_pairs
 
 
@@ -186,16 +187,12 @@ def main() -> None:
         "--data",
         default=shared_data_dir(),
     )
-    parser.add_argument(
-        "--runtimes",
-        nargs="+",
-        default=["torch"],
-        choices=("torch", "onnx", "openvino"),
-        help="also compare FlowMatchNet on these runtimes (torch, the baseline, always)",
+    add_comparison_option(
+        parser, "also compare FlowMatchNet on these runtimes (torch, the baseline, always)"
     )
     parser.add_argument("--runtimes-only", action="store_true", help="only the runtimes' table")
     args = parser.parse_args()
-    args.runtimes = ["torch", *(r for r in dict.fromkeys(args.runtimes) if r != "torch")]
+    args.runtimes = compared(args.runtimes)
     torch.set_num_threads(args.threads)
     pairs = stage1_pairs(args.data, "val", seed=0)
     samples = [pairs.sample(i) for i in range(15 + args.crops)]

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flowverify.match.runtime import add_comparison_option, compared
+
 VARIANTS = ("score, paper", "score, guided", "verdict, paper", "verdict, guided", "SIFTVerify")
 
 
@@ -131,7 +133,7 @@ def worker(args) -> dict:
 
 def _extra(runtimes: list[str]) -> list[str]:
     """The runtimes measured beside torch (always measured: the baseline)."""
-    return [r for r in dict.fromkeys(runtimes) if r != "torch"]
+    return compared(runtimes)[1:]
 
 
 def _median_ms(runs: list[dict], key: str, n: int) -> float | None:
@@ -218,13 +220,7 @@ def main() -> None:
         "--weights", default=None, help="FlowMatchNet weights (default: the config's)"
     )
     parser.add_argument("--config", default=None, help="verify config: default, paper or a file")
-    parser.add_argument(
-        "--runtimes",
-        nargs="+",
-        default=["torch"],
-        choices=("torch", "onnx", "openvino"),
-        help="FlowMatchNet's runtimes measured beside torch (the baseline)",
-    )
+    add_comparison_option(parser, "FlowMatchNet's runtimes measured beside torch (the baseline)")
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--json", type=Path, help="write the raw results here")
     args = parser.parse_args()

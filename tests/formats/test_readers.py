@@ -136,14 +136,17 @@ def test_scores_round_trip_in_detection_order(tmp_path):
     assert np.array_equal(table.values, values) and table.name == "s"
 
 
+TEMPLATE_ENTRY = {
+    "category_id": 1,
+    "category_name": "mug",
+    "image_files": ["a.png"],
+    "mask_files": ["a_m.png"],
+    "vp_names": ["0"],
+}
+
+
 def test_templates(tmp_path):
-    obj = {
-        "category_id": 1,
-        "category_name": "mug",
-        "image_files": ["a.png"],
-        "mask_files": ["a_m.png"],
-        "vp_names": ["0"],
-    }
+    obj = dict(TEMPLATE_ENTRY)
     objs = load_templates(_write(tmp_path, "t.json", [obj]))
     assert objs[0].num_viewpoints == 1
     with pytest.raises(InputError, match="same length"):
@@ -164,14 +167,7 @@ def test_templates(tmp_path):
     ],
 )
 def test_templates_negative_flag(tmp_path, extra, negative):
-    obj = {
-        "category_id": 1,
-        "category_name": "mug",
-        "image_files": ["a.png"],
-        "mask_files": ["a_m.png"],
-        "vp_names": ["0"],
-        **extra,
-    }
+    obj = {**TEMPLATE_ENTRY, **extra}
     path = _write(tmp_path, "t.json", [obj])
     if negative is None:
         with pytest.raises(InputError, match="'negative' must be true or false"):

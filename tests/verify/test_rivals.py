@@ -44,15 +44,21 @@ def _photo(name, size=160):
     return cv2.resize(img[..., :3], (size, size), interpolation=cv2.INTER_AREA)
 
 
+def _look_alikes():
+    """A square mask, three photos, and the first one tinted: its look-alike."""
+    mask = np.zeros((160, 160), bool)
+    mask[16:144, 16:144] = True
+    astronaut, coffee, chelsea = _photo("astronaut"), _photo("coffee"), _photo("chelsea")
+    tinted = np.clip(astronaut.astype(int) * [1.0, 0.8, 0.6], 0, 255).astype(np.uint8)
+    return mask, astronaut, tinted, coffee, chelsea
+
+
 def test_the_verifier_scores_frival_against_the_enrolled_look_alike():
     pytest.importorskip("torch")
     from flowverify.formats.coco import Detections
     from flowverify.verify.verifier import EnrolledObject, Verifier, VerifyConfig
 
-    mask = np.zeros((160, 160), bool)
-    mask[16:144, 16:144] = True
-    astronaut, coffee, chelsea = _photo("astronaut"), _photo("coffee"), _photo("chelsea")
-    tinted = np.clip(astronaut.astype(int) * [1.0, 0.8, 0.6], 0, 255).astype(np.uint8)
+    mask, astronaut, tinted, coffee, chelsea = _look_alikes()
     photos = {1: astronaut, 2: tinted, 3: coffee, 4: chelsea}
     objects = {c: EnrolledObject(c, f"o{c}", [p], [mask]) for c, p in photos.items()}
     rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped())
@@ -88,10 +94,7 @@ def test_a_negative_joins_the_rivals_and_refuses_its_look_alike():
     from flowverify.formats.coco import Detections
     from flowverify.verify.verifier import EnrolledObject, Verifier, VerifyConfig
 
-    mask = np.zeros((160, 160), bool)
-    mask[16:144, 16:144] = True
-    astronaut, coffee, chelsea = _photo("astronaut"), _photo("coffee"), _photo("chelsea")
-    tinted = np.clip(astronaut.astype(int) * [1.0, 0.8, 0.6], 0, 255).astype(np.uint8)
+    mask, astronaut, tinted, coffee, chelsea = _look_alikes()
     positives = {
         c: EnrolledObject(c, f"o{c}", [p], [mask])
         for c, p in {1: astronaut, 3: coffee, 4: chelsea}.items()

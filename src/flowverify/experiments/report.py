@@ -40,7 +40,8 @@ def _family(name: str, fam: FamilyResult, config: dict) -> str:
     """One family's section: Table 1 and its thresholds, Tables 2 and 3, the analyses, the
     examples and the paper's claims."""
     out = [f"## {name}\n", f"Benchmark `{fam.bench}`, test split; thresholds tuned on val.\n"]
-    beyond = ", ".join(t for t in verifier_tests("flowmatchnet") if t not in paper_checks())
+    in_paper = paper_checks()
+    beyond = ", ".join(t for t in verifier_tests("flowmatchnet") if t not in in_paper)
     out.append(
         "### Table 1: base detector, SIFTVerify, XFeatVerify, FlowVerify (the paper's five "
         f"tests), FlowVerify+ (with {beyond}; one instance per image)\n"

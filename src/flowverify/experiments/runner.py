@@ -126,9 +126,10 @@ def _table1(config: ExperimentConfig, family: str, ev_val, ev_test, val, test):
     base = ev_test.evaluate()
     thresholds, curves = {}, [("Base detector", base)]
     rows = {"Base detector": MethodRow(base.map, base.max_precision, None, test.seconds)}
+    paper = paper_checks()
     for label in methods(config):
         tables = val.verified[label].tables
-        names = [n for n in tables if n in paper_checks()]  # the paper's rows: its tests
+        names = [n for n in tables if n in paper]  # the paper's rows: its tests
         print(f"tune {family} {label}: {np.prod([len(config.grids[n]) for n in names])} settings")
         best = grid_search(
             ev_val,
@@ -308,7 +309,8 @@ def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> l
 
     rule = thresholds["FlowVerify"]
     # the paper's tests (a test outside the rule: None)
-    paper = {t: rule.get(t) for t in verifier.tests if t in paper_checks()}
+    in_paper = paper_checks()
+    paper = {t: rule.get(t) for t in verifier.tests if t in in_paper}
     timed = VerifyConfig.from_dict({"thresholds": paper}, verifier.config)
     verifier = verifier.variant(timed, all_scores=False)
     tables = test.verified["FlowVerify"].tables

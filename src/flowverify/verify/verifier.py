@@ -300,7 +300,6 @@ class Verifier:
         # the checks that need a verification head are scored only where the weights have one
         has_head = getattr(self.backend, "head", None) is not None
         self.tests = spec.checks(has_head)
-        self.fed = self.tests[1:]  # (after SimObj; kept for callers of the old name)
         checks = all_checks()
         for test in spec.checks(True):
             if test not in self.tests and config.threshold(test) is not None:

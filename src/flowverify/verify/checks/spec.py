@@ -32,7 +32,7 @@ from flowverify.match.matches import Matches
 
 DETECTIONS, DENSE, SPARSE, HEAD, RIVALS = "detections", "dense", "sparse", "head", "rivals"
 NEEDS = (DETECTIONS, DENSE, SPARSE, HEAD, RIVALS)
-MATCHES = frozenset({DENSE, SPARSE})  # the needs that a matcher's pass answers
+MATCHES = frozenset({DENSE, SPARSE, HEAD})  # the needs that a matcher's pass answers
 
 
 @dataclass(frozen=True)

@@ -45,10 +45,12 @@ def find(
     top_k: int = 100,
     jobs: int = 2,
     refused_shown: int = 3,
+    min_probability: float | None = None,
 ) -> FindRun:
     """Detect the objects of the template list ``objects`` in ``photos`` (photos and folders of
-    photos), verify every detection (the shipped detector and verifier, their defaults) and write
-    the folder ``out`` as a whole (see the module docstring)."""
+    photos), verify every detection (the shipped detector and verifier, their defaults; the
+    operating point ``min_probability`` when given) and write the folder ``out`` as a whole (see
+    the module docstring)."""
     from flowverify.engine import make_engine
     from flowverify.engine.jobs import DetectSpec, VerifySpec
     from flowverify.formats.coco import Detections
@@ -66,9 +68,10 @@ def find(
     detect_spec = DetectSpec(str(objects), top_k=top_k, root=source.root)
     records, skipped, _ = engine.detect(detect_spec, source.images, source.root)
     dets = Detections.from_records(records, "<detections>")
-    config = VerifyConfig.shipped()
+    config = VerifyConfig.resolve(None, min_probability=min_probability)
     paths, verifier = build_verifier(dets, source, str(objects), config, outputs=outputs)
-    verdicts, unverified = engine.verify(VerifySpec(str(objects)), dets, paths, verifier)
+    spec = VerifySpec(str(objects), min_probability=min_probability)
+    verdicts, unverified = engine.verify(spec, dets, paths, verifier)
     found = FoundPage(
         verified_records(dets, verdicts),
         {o.category_id: o.category_name for o in templates},

@@ -289,3 +289,47 @@ def test_parallel_verify_prepares_each_template_once_with_the_same_numbers(world
         torch.set_num_threads(threads)
     assert [v.scores for v in got] == [v.scores for v in want]
     assert [v.passed for v in got] == [v.passed for v in want]
+
+
+def test_the_probability_decides_ranks_and_says_why(world, tmp_path):
+    """With a combiner: every detection gets a probability from its own evidence and its image's;
+    passed is above the operating point, one instance per image by probability; a box that
+    cannot be verified gets 0 with its reason; verified.json ranks by the probability."""
+    from flowverify.verify.batch import verified_records
+    from flowverify.verify.probability import Combiner
+
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    low = {**dets[0], "score": 0.3, "id": 99}
+    boxes = Detections.from_records([low, *dets[:4]])  # object 1 twice, wrong, background, outside
+    model = Combiner(("FSame", "FSame@object"), (3.0, 1.0), 0.0, (0.5, 0.0), (0.2, 0.2), 0.5)
+    path = tmp_path / "combiner.json"
+    path.write_text(json.dumps(model.to_json()))
+    config = VerifyConfig.from_dict({"combiner": str(path), "one_per_image": True})
+    verifier = Verifier(objects, "flowmatchnet", config, weights="flowmatchnet-s2c")
+    assert verifier.thresholds == {} and verifier.combiner == model
+    verdicts = verifier.verify(scene, boxes)
+    p = [v.probability for v in verdicts]
+    same = np.array([max(v.scores["FSame"]) if v.scores["FSame"] else np.nan for v in verdicts])
+    # the true box's own evidence beats the others', and it alone passes
+    assert p[1] == max(p) and p[1] > 0.5 and verdicts[1].passed
+    assert same[1] == np.nanmax(same)
+    assert p[4] == 0.0 and not verdicts[4].passed and "outside" in verdicts[4].reasons[-1]
+    for v in verdicts[2:4]:  # the wrong object and the background: improbable
+        assert v.reasons[0].startswith("probability") and v.probability < 0.5
+    # the same box at a lower detector score: as probable, refused as the object's second box
+    assert p[0] == p[1] and not verdicts[0].passed
+    assert "one instance per image" in verdicts[0].reasons[-1]
+    # score mode: the same probabilities (the combiner's checks are on every viewpoint in both)
+    full = verifier.variant(all_scores=True).verify(scene, boxes)
+    assert [v.probability for v in full] == p
+    records = verified_records(boxes, verdicts)
+    assert [r["score"] for r in records] == p
+    assert [r["detector_score"] for r in records] == boxes.scores.tolist()
+    # a lower operating point accepts more, one per object in the image
+    low_point = VerifyConfig.from_dict({"min_probability": 0.0}, config)
+    loose = verifier.variant(low_point).verify(scene, boxes)
+    kept = [v.passed for v in loose]
+    assert sum(kept) >= sum(v.passed for v in verdicts)
+    assert not (loose[0].passed and loose[1].passed)

@@ -12,7 +12,8 @@ def cmd_demo(args) -> int:
     from flowverify.experiments.runner import run_experiment
 
     check_outputs(work_dirs=[args.out])
-    config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs, shift=args.shift)
+    shift = None if args.shift == "none" else args.shift
+    config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs, shift=shift)
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")
     return 0
 
@@ -39,8 +40,11 @@ def register(sub) -> None:
     p.add_argument("--jobs", type=int_range(1, 256), default=2, help="processes for verification")
     p.add_argument(
         "--shift",
-        choices=("realistic",),
-        help="run on the families' shifted variants (bench generate --shift realistic)",
+        choices=("none", "realistic", "both"),
+        default="both",
+        help="the families as they are (none), their shifted variants (realistic: bench generate "
+        "--shift realistic) or both (the default: every choice is then measured on shifted and "
+        "unshifted test splits)",
     )
     add_data_option(p)
     p.set_defaults(func=cmd_demo)

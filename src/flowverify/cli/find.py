@@ -2,13 +2,26 @@
 
 from __future__ import annotations
 
-from flowverify.cli.options import add_jobs_option, int_range, report_skipped
+from flowverify.cli.options import (
+    add_jobs_option,
+    add_min_probability_option,
+    int_range,
+    report_skipped,
+)
 
 
 def cmd_find(args) -> int:
     from flowverify.found import find
 
-    run = find(args.objects, args.photos, args.out, args.top_k, args.jobs, args.refused_shown)
+    run = find(
+        args.objects,
+        args.photos,
+        args.out,
+        args.top_k,
+        args.jobs,
+        args.refused_shown,
+        args.min_probability,
+    )
     n_found = sum(r["passed"] for r in run.results)
     print(
         f"{n_found} found in {run.photos} photos ({len(run.results) - n_found} candidates "
@@ -47,5 +60,6 @@ def register(sub) -> None:
         help="refused detections drawn per photo, highest detector score first (default 3; "
         "results.json has them all)",
     )
+    add_min_probability_option(p)
     add_jobs_option(p, 2)
     p.set_defaults(func=cmd_find)

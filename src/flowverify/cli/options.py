@@ -184,6 +184,17 @@ def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:
     )
 
 
+def add_min_probability_option(p) -> None:
+    p.add_argument(
+        "--min-probability",
+        type=unit_interval,
+        default=None,
+        help="the operating point: a detection passes when its verification probability (its "
+        "score) is above this (default: the combiner's own, in its file; needs settings with a "
+        "combiner, as the default has)",
+    )
+
+
 def add_runtime_option(p) -> None:
     from flowverify.match.runtime import DEFAULTS, ENV, RUNTIMES
 

@@ -7,7 +7,7 @@ import argparse
 import os
 import tempfile
 
-from flowverify.cli.options import add_runtime_option
+from flowverify.cli.options import add_min_probability_option, add_runtime_option
 from flowverify.errors import InputError
 
 
@@ -32,6 +32,7 @@ def register(sub) -> None:
     )
     p.add_argument("--verify-weights", help="FlowMatchNet weights: a shipped name or a file")
     p.add_argument("--weights", default="detector-s1", help="detector weights name or file")
+    add_min_probability_option(p)
     add_runtime_option(p)
     p.add_argument(
         "--threads",
@@ -64,9 +65,8 @@ def settings_from_args(args: argparse.Namespace):
     load_templates(args.objects)  # a bad list stops here, with exit status 2, not in a worker
     if args.workers < 1:
         raise InputError("--workers must be at least 1")
-    config = VerifyConfig.named(args.config)  # a bad file or key stops here too
-    if args.verify_weights:
-        config = VerifyConfig.from_dict({"weights": args.verify_weights}, config)
+    # a bad file or key stops here too
+    config = VerifyConfig.resolve(args.config, args.verify_weights, args.min_probability)
     return ServeSettings(
         objects=os.path.abspath(args.objects),
         store=os.path.abspath(args.store) if args.store else None,

@@ -9,6 +9,7 @@ from flowverify.cli.options import (
     add_engine_options,
     add_image_options,
     add_jobs_option,
+    add_min_probability_option,
     add_runtime_option,
     add_score_option,
     engine_from_args,
@@ -75,9 +76,7 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     from flowverify.formats import load_detections
     from flowverify.verify.verifier import VerifyConfig
 
-    config = VerifyConfig.named(args.config)
-    if args.weights:
-        config = VerifyConfig.from_dict({"weights": args.weights}, config)
+    config = VerifyConfig.resolve(args.config, args.weights, args.min_probability)
     named = [args.config if args.config not in (None, "default", "paper") else None]
     named.append(args.weights if args.weights and Path(args.weights).exists() else None)
     check_outputs(inputs=[*image_inputs(args), args.dets, args.objects, *named], **(outputs or {}))
@@ -122,6 +121,7 @@ def cmd_verify(args) -> int:
         args.weights,
         args.all_scores,
         args.runtime,
+        args.min_probability,
     )
     verdicts, skipped = engine.verify(spec, dets, paths, verifier, output=args.out_dir)
     settings = verify_settings(verifier, args.matcher, args.viewpoints, args.all_scores)
@@ -212,6 +212,7 @@ def _add_verify_inputs(p) -> None:
         "default",
     )
     p.add_argument("--weights", help="FlowMatchNet weights: a shipped name or a file")
+    add_min_probability_option(p)
     add_runtime_option(p)
 
 

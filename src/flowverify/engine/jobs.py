@@ -49,15 +49,14 @@ class VerifySpec:
     weights: str | None = None
     all_scores: bool = False
     runtime: str | None = None  # flowverify.match.runtime (None: its default)
+    min_probability: float | None = None  # the operating point (None: the combiner's own)
 
     def build(self):
         """The :class:`~flowverify.verify.verifier.Verifier` the local ``verify`` builds."""
         from flowverify.formats import load_templates
         from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
-        config = VerifyConfig.named(self.config)
-        if self.weights:
-            config = VerifyConfig.from_dict({"weights": self.weights}, config)
+        config = VerifyConfig.resolve(self.config, self.weights, self.min_probability)
         templates = load_templates(self.objects)
         objects = load_objects(templates, Path(self.objects).parent, self.viewpoints)
         return Verifier(

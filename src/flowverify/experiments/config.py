@@ -8,8 +8,19 @@ from flowverify.bench.family import FAMILIES
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.verify.checks import all_checks
+from flowverify.verify.probability import feature_source
 
 PRESETS = ("tiny", "small", "full")
+SHIFTS = (None, "realistic", "both")
+# the shipped verification probability's features (verify/weights/probability.json)
+COMBINER_FEATURES = (
+    "FRival",
+    "FSame@object",
+    "FSame@scene",
+    "FColor@scene",
+    "detector@object",
+    "detector@scene",
+)
 
 
 @dataclass(frozen=True)
@@ -22,8 +33,12 @@ class ExperimentConfig:
     and the shipped thresholds belong to). ``grids``: the threshold grid of each test for
     ``tune`` on val (objective mAP); each check declares its own (:mod:`flowverify.verify.checks`)
     and a settings file's grids replace those of the tests it names. FlowVerify+ searches them by
-    coordinate ascent. ``shift``: None, the families as they are, or ``"realistic"``, their
-    shifted variants (:mod:`flowverify.bench.shifts`).
+    coordinate ascent. ``shift``: None, the families as they are; ``"realistic"``, their
+    shifted variants (:mod:`flowverify.bench.shifts`); ``"both"``, both (the demo's: the
+    transfer tables then measure every choice on shifted and unshifted test splits).
+    ``combiner_features``: the verification probability's features
+    (:mod:`flowverify.verify.probability`), fitted on the val split of ``combiner_source``
+    (a family's label: ``eth80-shifted`` is eth80's shifted variant) for ``OUT/probability.json``.
     """
 
     preset: str = "small"
@@ -42,6 +57,8 @@ class ExperimentConfig:
     grids: dict = field(default_factory=lambda: {n: c.grid for n, c in all_checks().items()})
     panels: int = 4
     xfeat: bool = True  # add XFeatVerify when the optional extra is installed
+    combiner_features: tuple[str, ...] = COMBINER_FEATURES
+    combiner_source: str = "eth80-shifted"
 
     def __post_init__(self):
         self.validate()
@@ -59,8 +76,16 @@ class ExperimentConfig:
             raise InputError(
                 f"families must be distinct, among {FAMILIES}, got {self.families!r:.60}", path
             )
-        if self.shift is not None and self.shift != "realistic":
-            raise InputError(f"'shift' must be null or 'realistic', got {self.shift!r:.40}", path)
+        if self.shift not in SHIFTS:
+            raise InputError(
+                f"'shift' must be null, 'realistic' or 'both', got {self.shift!r:.40}", path
+            )
+        if not isinstance(self.combiner_features, tuple) or not self.combiner_features:
+            raise InputError("'combiner_features' must be a non-empty list of features", path)
+        for name in self.combiner_features:
+            str_value(name, "each of 'combiner_features'", path)
+            feature_source(name)
+        str_value(self.combiner_source, "'combiner_source'", path)
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
         int_value(self.top_k, "'top_k'", path, lo=1, hi=10_000)
         str_value(self.detector_weights, "'detector_weights'", path)
@@ -90,6 +115,10 @@ class ExperimentConfig:
             for value in grid:
                 real_value(value, f"a threshold in 'grids.{test}'", path, lo=0.0, hi=1.0)
 
+    def shifts(self) -> tuple[str | None, ...]:
+        """The variants this run measures: unshifted (None) and / or ``"realistic"``."""
+        return (None, "realistic") if self.shift == "both" else (self.shift,)
+
     def plus_grids(self) -> dict:
         """FlowVerify+'s grids: every FlowVerify test, the paper's and those beyond it."""
         from flowverify.verify.registry import verifier_tests
@@ -117,7 +146,7 @@ class ExperimentConfig:
             raise InputError(f"unknown settings {unknown}; known: {sorted(known)}", path)
         if isinstance(data.get("grids"), dict):  # over the checks' own grids
             data["grids"] = {**cls().grids, **data["grids"]}
-        for key in ("families", "viewpoints"):
+        for key in ("families", "viewpoints", "combiner_features"):
             if key in data:
                 if not isinstance(data[key], list):
                     raise InputError(f"'{key}' must be a list, got {data[key]!r:.40}", path)

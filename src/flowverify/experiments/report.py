@@ -8,6 +8,7 @@ from flowverify.experiments.results import (
     LOW_AP,
     ExperimentResult,
     FamilyResult,
+    ProbabilityTransfer,
     Transfer,
     low_ap_share,
 )
@@ -156,7 +157,65 @@ def write_report(result: ExperimentResult, path: str | Path) -> Path:
     ]
     body = [_family(name, fam, config) for name, fam in result.families.items()]
     body.append(transfer_table(result.transfer))
+    if result.probability is not None:
+        body.append(probability_table(result.probability))
     return write_text_atomic(path, "".join(head) + "\n".join(body))
+
+
+def probability_table(tr: ProbabilityTransfer) -> str:
+    """The verification probability, chosen on one val split -> measured on each test split."""
+    from flowverify.experiments.probability import HELD_OUT, TARGET_PRECISION
+
+    out = [
+        "## The verification probability: chosen on one val split, measured on every test split"
+        "\n\n",
+        "A logistic combiner of relative evidence (`flowverify.verify.probability`) is fitted on "
+        f"one val split without its `{HELD_OUT}` images, and its operating point is the lowest "
+        f"at which {TARGET_PRECISION:.0%} of the accepted detections are right there. *mAP*: "
+        "ranked by the probability; *rule mAP*: the shipped pass rule's re-ranking; *accepted: "
+        "right / right: accepted* at the operating point, and the rule's; *ECE*: expected "
+        f"calibration error. Rows marked `{HELD_OUT} only` are the images of the shift that no "
+        "choice saw.\n\n",
+    ]
+    if tr.shipped:
+        feats = ", ".join(f"`{n}`" for n in tr.shipped["features"])
+        out.append(
+            f"Written to `probability.json` (chosen on {tr.source}): {feats}; operating point "
+            f"{tr.shipped['min_probability']:g}.\n\n"
+        )
+    header = [
+        "chosen on",
+        "measured on",
+        "mAP",
+        "max Precision",
+        "base mAP",
+        "rule mAP",
+        "accepted",
+        "accepted: right",
+        "right: accepted",
+        "rule: right",
+        "rule: accepted",
+        "ECE",
+    ]
+    rows = [
+        [
+            r.chosen_on,
+            r.measured_on,
+            r.map,
+            r.max_precision,
+            r.base_map,
+            r.rule_map,
+            r.accepted.accepted,
+            r.accepted.precision,
+            r.accepted.recall,
+            r.rule_accepted.precision if r.rule_accepted else None,
+            r.rule_accepted.recall if r.rule_accepted else None,
+            r.ece,
+        ]
+        for r in tr.rows
+    ]
+    out.append(markdown_table(header, rows))
+    return "".join(out)
 
 
 def transfer_table(tr: Transfer) -> str:

@@ -90,6 +90,17 @@ class Transfer:
 
 
 @dataclass(frozen=True)
+class ProbabilityTransfer:
+    """The verification probability chosen on each val split and measured on every test split
+    (:mod:`flowverify.experiments.probability`); ``shipped``: the combiner chosen on
+    ``source``, as written to ``OUT/probability.json``."""
+
+    source: str
+    shipped: dict
+    rows: list  # [ProbabilityRow]
+
+
+@dataclass(frozen=True)
 class ExperimentResult:
     config: dict  # ExperimentConfig.to_json()
     families: dict[str, FamilyResult]
@@ -97,6 +108,7 @@ class ExperimentResult:
     wall_seconds: float
     peak_memory_mb: float
     versions: dict[str, str]
+    probability: ProbabilityTransfer | None = None
 
     def to_json(self) -> dict:
         return _json(self)

@@ -11,11 +11,13 @@ from __future__ import annotations
 import platform
 import resource
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from flowverify.bench.family import look_alike_groups
+from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rates
 from flowverify.evaluate.fp_kinds import fp_kinds
@@ -31,7 +33,7 @@ from flowverify.evaluate.search import (
     grid_search,
     rule_passes,
 )
-from flowverify.experiments import stages
+from flowverify.experiments import probability, stages
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.report import write_report
 from flowverify.experiments.results import (
@@ -40,6 +42,7 @@ from flowverify.experiments.results import (
     FamilyResult,
     MethodRow,
     Panel,
+    ProbabilityTransfer,
     Transfer,
     TransferRow,
     ViewpointRow,
@@ -88,13 +91,14 @@ def run_family(
     """The family's result, and what the cross-family tuning needs (evaluators and tables): its
     stages in order, :func:`_detect_and_verify`, :func:`_table1`, :func:`_plus`, then the
     analyses of the test split (:func:`_analyses`)."""
+    label = stages.family_label(family, config.shift)
     bench = stages.ensure_bench(family, config, out / "bench", data)
     val, test = (_detect_and_verify(config, family, bench, out, s) for s in ("val", "test"))
     ev_val, ev_test = CocoEvaluator(val.gt, val.dets), CocoEvaluator(test.gt, test.dets)
-    thresholds, rows, curves = _table1(config, family, ev_val, ev_test, val, test)
+    thresholds, rows, curves = _table1(config, label, ev_val, ev_test, val, test)
     _plus(config, ev_val, ev_test, val, test, thresholds, rows, curves)
     figures = out / "figures"
-    plot_pr_curves(curves, figures / f"pr_{family}.png", f"{family} test split ({config.preset})")
+    plot_pr_curves(curves, figures / f"pr_{label}.png", f"{label} test split ({config.preset})")
     result = _analyses(config, family, bench, test, ev_test, thresholds, rows, curves, figures)
     return result, {
         "val": ev_val,
@@ -109,7 +113,7 @@ def _detect_and_verify(
 ) -> stages.Split:
     """One split's detections and every verifier's scores of them (stages reused when fresh)."""
     objects = stages.load_split_objects(bench, split)
-    folder = out / family / split
+    folder = out / stages.family_label(family, config.shift) / split
     d = stages.detect_split(config, bench, split, folder, objects)
     d.verified = {
         label: stages.verify_split(
@@ -208,7 +212,7 @@ def _analyses(
         bench=str(bench),
         table1=rows,
         thresholds=thresholds,
-        pr_figure=f"figures/pr_{family}.png",
+        pr_figure=f"figures/pr_{stages.family_label(family, config.shift)}.png",
         pass_rates=rates,
         false_positives=false_positives(test.dets, kinds, passed),
         ablation=ablated,
@@ -279,6 +283,55 @@ def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
         out / "default_config.json", _shipped(config, tuned["all"]["thresholds"]), indent=2
     )
     return Transfer({k: v["thresholds"] for k, v in tuned.items()}, rows)
+
+
+def _probability(config: ExperimentConfig, tuning: dict, out: Path) -> ProbabilityTransfer:
+    """The verification probability chosen on each family's val split (its combiner fitted and
+    its operating point chosen there, the held-out shift's images left out), measured on every
+    test split and, on the shifted ones, on the held-out shift's images alone; the one chosen on
+    ``config.combiner_source`` is written to ``OUT/probability.json`` (what ships as
+    ``verify/weights/probability.json``)."""
+    names = list(config.combiner_features)
+    val = {k: probability.evidence(k, t["val"], t["val_tables"]) for k, t in tuning.items()}
+    test = {k: probability.evidence(k, t["test"], t["test_tables"]) for k, t in tuning.items()}
+    rule = {k: _shipped_rule(t["test"], t["test_tables"]) for k, t in tuning.items()}
+    source = config.combiner_source if config.combiner_source in val else next(iter(val))
+    rows, chosen = [], {}
+    for label, ev in val.items():
+        try:
+            model = probability.choose(names, ev)
+        except InputError as exc:  # (a tiny split without right or without wrong detections)
+            print(f"no verification probability fitted on {label} val: {exc}")
+            continue
+        chosen[label] = model
+        for target, tev in test.items():
+            rows.append(probability.measure(model, tev, rule[target]))
+            if tev.held.any():
+                rows.append(probability.measure(model, tev, rule[target], held_only=True))
+    if source not in chosen:
+        return ProbabilityTransfer(source, {}, rows)
+    shipped = chosen[source]
+    made_by = (
+        f"flowverify demo --preset {config.preset} --shift {config.shift or 'none'}: a logistic "
+        f"combiner of {', '.join(names)} fitted on the {source} val split without its "
+        f"{probability.HELD_OUT} images, at the lowest operating point whose accepted detections "
+        f"are {probability.TARGET_PRECISION:.0%} right there (OUT/probability.json, copied here)"
+    )
+    shipped = replace(shipped, made_by=made_by)
+    write_json_atomic(out / "probability.json", shipped.to_json(), indent=2)
+    return ProbabilityTransfer(source, shipped.to_json(), rows)
+
+
+def _shipped_rule(evaluator: CocoEvaluator, tables: dict):
+    """``(passed, re-ranked scores)`` of the shipped pass rule (thresholds, one per image) on a
+    split's score tables, for comparison with the probability."""
+    from flowverify.rule import rerank_scores
+    from flowverify.verify.verifier import VerifyConfig
+
+    config = VerifyConfig.shipped()
+    thresholds = {t: x for t in tables if (x := config.threshold(t)) is not None}
+    passed = rule_passes(evaluator, _criteria(tables, thresholds), config.one_per_image)
+    return passed, rerank_scores(evaluator.dets.scores, passed)
 
 
 def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
@@ -383,7 +436,7 @@ def _qualitative(
         ids = [str(dets.ids[i]) for i in order if mask[i]][: config.panels]
         figure = None
         if ids:
-            path = figures / f"{family}_{name}.png"
+            path = figures / f"{stages.family_label(family, config.shift)}_{name}.png"
             write_sheet(verifier, dets, paths, ids, path)
             figure = f"figures/{path.name}"
         out[name] = Panel(int(mask.sum()), figure)
@@ -418,12 +471,16 @@ def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) 
     out, data = Path(out), Path(data)
     t0 = time.perf_counter()
     families, tuning = {}, {}
-    for family in config.families:
-        families[family], tuning[family] = run_family(config, family, out, data)
+    for shift in config.shifts():
+        variant = replace(config, shift=shift)
+        for family in config.families:
+            label = stages.family_label(family, shift)
+            families[label], tuning[label] = run_family(variant, family, out, data)
     transfer = _transfer(config, tuning, out)
+    probability = _probability(config, tuning, out)
     wall = time.perf_counter() - t0
     result = ExperimentResult(
-        config.to_json(), families, transfer, wall, peak_memory_mb(), _versions()
+        config.to_json(), families, transfer, wall, peak_memory_mb(), _versions(), probability
     )
     write_json_atomic(out / "summary.json", result.to_json(), indent=2)
     write_report(result, out / "report.md")

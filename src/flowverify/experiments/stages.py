@@ -43,6 +43,11 @@ def _fresh(stamp_path: Path, stamp: dict) -> bool:
     return stamp_path.exists() and read_json(stamp_path).get("stamp") == stamp
 
 
+def family_label(family: str, shift: str | None) -> str:
+    """A family variant's name in the report and its folder: ``eth80``, ``eth80-shifted``."""
+    return family if shift is None else f"{family}-shifted"
+
+
 def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
     """The family's benchmark (val and test splits) under ``root``, generated when missing."""
     from flowverify.bench.family import generate_family

@@ -10,8 +10,9 @@ Result records (``/v1/detect`` and ``/v1/verify``), COCO conventions, boxes ``[x
 image pixels::
 
     {"id": 0, "category_id": 3, "category_name": "mug", "bbox": [x, y, w, h],
-     "score": re-ranked score in (0, 1] (passing above failing, detector order within; the
-              library's rerank_scores), or the detector score when not verified,
+     "score": the verification score (the library's verification_scores: the probability
+              that the detection is right with a combiner, else the re-ranked score in (0, 1],
+              passing above failing), or the detector score when not verified,
      "detector_score": float, "passed": bool | None (None: not verified),
      "best_viewpoint": int | None (index into the object's templates), "viewpoints": [int],
      "scores": {test: [one float per used viewpoint]}, "failed_tests": [str]}
@@ -31,11 +32,11 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
-from flowverify.rule import rerank_scores
 from flowverify.serve.errors import ApiError
 from flowverify.serve.images import decode_image, decode_rgba
 from flowverify.serve.settings import ServeSettings
 from flowverify.serve.store import ObjectStore
+from flowverify.verify.batch import verification_scores
 from flowverify.verify.enroll import extract_mask
 from flowverify.verify.verifier import (
     EnrolledObject,
@@ -359,8 +360,7 @@ class Engine:
     ) -> list[dict]:
         scores = dets.scores
         if verdicts is not None:
-            passed = np.array([v.passed for v in verdicts], dtype=bool)
-            ranked = rerank_scores(scores, passed)
+            ranked = verification_scores(dets, verdicts)
         out = []
         for i in range(len(dets)):
             cat = int(dets.category_ids[i])

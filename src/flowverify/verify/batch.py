@@ -146,15 +146,24 @@ def write_outputs(
     return sum(r["passed"] for r in records)
 
 
-def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
-    """``verified.json``'s records: the detections re-ranked (``score``: the passed above the
-    failed, :func:`~flowverify.rule.rerank_scores`) with ``detector_score``,
-    ``passed``, ``best_viewpoint`` and ``failed_tests`` (the reasons of a failed verdict)."""
+def verification_scores(dets: Detections, verdicts: list[Verdict]) -> np.ndarray:
+    """``[N]`` what the detections rank by after verification: each one's probability of being
+    right when a combiner gave one (every verdict has it), else the passed above the failed
+    (:func:`~flowverify.rule.rerank_scores`)."""
     from flowverify.rule import rerank_scores
 
+    if verdicts and all(v.probability is not None for v in verdicts):
+        return np.array([v.probability for v in verdicts], dtype=np.float64)
+    return rerank_scores(dets.scores, np.array([v.passed for v in verdicts], dtype=bool))
+
+
+def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
+    """``verified.json``'s records: the detections re-ranked (``score``:
+    :func:`verification_scores`) with ``detector_score``, ``passed``, ``best_viewpoint`` and
+    ``failed_tests`` (the reasons of a failed verdict)."""
     passed = np.array([v.passed for v in verdicts], dtype=bool)
     return dets.to_records(
-        score=rerank_scores(dets.scores, passed),
+        score=verification_scores(dets, verdicts),
         detector_score=[r.get("detector_score", r["score"]) for r in dets.records],
         passed=passed.tolist(),
         best_viewpoint=[v.best_viewpoint for v in verdicts],

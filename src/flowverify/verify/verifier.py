@@ -60,6 +60,12 @@ class VerifyConfig:
     # positive objects for each object's RIVALS places; n > 0, each object gets its RIVALS
     # rivals among the positive objects and its n most similar negatives besides
     negative_rivals: int = 0
+    # the verification score (verify/probability.py): None, the pass rule of ``thresholds``
+    # (score: the dense re-rank); "shipped" or a combiner file, the probability that a detection
+    # is right (score), passed when above ``min_probability`` (None: the combiner's own
+    # operating point), one instance per image by probability
+    combiner: str | None = None
+    min_probability: float | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -69,7 +75,8 @@ class VerifyConfig:
         settings file, when given): thresholds are null or numbers in [0, 1] (every score is),
         ``simobj_iou`` in (0, 1], ``rigidity_threshold_px`` in (0, 256] (crop pixels),
         ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1,
-        ``one_per_image`` a boolean, ``negative_rivals`` 0..16."""
+        ``one_per_image`` a boolean, ``negative_rivals`` 0..16, ``combiner`` null or a name,
+        ``min_probability`` null or in [0, 1]."""
         from flowverify.formats.schema import int_value, real_value, str_value
         from flowverify.verify.rigidity import METHODS, SAMPLES
 
@@ -100,6 +107,10 @@ class VerifyConfig:
         if not isinstance(self.one_per_image, bool):
             raise InputError("verify setting 'one_per_image' must be true or false", path)
         int_value(self.negative_rivals, "'negative_rivals'", path, lo=0, hi=16)
+        if self.combiner is not None:
+            str_value(self.combiner, "'combiner'", path)
+        if self.min_probability is not None:
+            real_value(self.min_probability, "'min_probability'", path, lo=0.0, hi=1.0)
 
     @classmethod
     def from_dict(
@@ -151,6 +162,39 @@ class VerifyConfig:
             raise InputError("a verify config must be a JSON object of settings", name)
         return cls.from_dict(data, cls.shipped(), path=name)
 
+    @classmethod
+    def resolve(
+        cls, name: str | None, weights: str | None = None, min_probability: float | None = None
+    ) -> VerifyConfig:
+        """The settings of the command-line options: ``--config`` (:meth:`named`), then
+        ``--weights`` and ``--min-probability`` over them (the latter needs a combiner)."""
+        config = cls.named(name)
+        if weights:
+            config = cls.from_dict({"weights": weights}, config)
+        if min_probability is not None:
+            if config.combiner is None:
+                raise InputError(
+                    "--min-probability needs a verification probability: these settings use "
+                    "the pass rule of thresholds (set 'combiner' in --config, or use the default)"
+                )
+            config = cls.from_dict({"min_probability": min_probability}, config)
+        return config
+
+    def combiner_model(self):
+        """The :class:`flowverify.verify.probability.Combiner` of ``combiner`` (None: the pass
+        rule), at the operating point ``min_probability`` when set."""
+        from flowverify.verify.probability import SHIPPED_NAME, Combiner
+
+        if self.combiner is None:
+            return None
+        if self.combiner == SHIPPED_NAME:
+            model = Combiner.shipped()
+        else:
+            from flowverify.formats.atomic import read_json
+
+            model = Combiner.from_json(read_json(self.combiner), self.combiner)
+        return model.with_operating_point(self.min_probability)
+
     def threshold(self, test: str) -> float | None:
         value = self.thresholds.get(test, all_checks()[test].threshold)
         return None if value is None else float(value)
@@ -167,6 +211,8 @@ class Verdict:
     # with Verifier(keep_matches=True): the crop and the best viewpoint's correspondences
     crop: np.ndarray | None = None
     matches: tuple[np.ndarray, np.ndarray] | None = None
+    # with a combiner (VerifyConfig.combiner): the probability that the detection is right
+    probability: float | None = None
 
     @property
     def verified(self) -> bool:
@@ -189,10 +235,10 @@ class EnrolledObject:
     negative: bool = False
 
 
-def _one_instance(cat: int, box) -> str:
+def _one_instance(cat: int, box, by: str = "higher-scored") -> str:
     """Why a detection is not accepted though another box of its object is (one per image)."""
     where = "x {:.0f}, y {:.0f}, w {:.0f}, h {:.0f}".format(*box)
-    return f"one instance per image: object {cat} is accepted at a higher-scored box ({where})"
+    return f"one instance per image: object {cat} is accepted at a {by} box ({where})"
 
 
 def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
@@ -309,8 +355,7 @@ class Verifier:
                 )
         self.checks = {t: checks[t] for t in self.tests}
         self._hooks = {t: c.prepare for t, c in self.checks.items() if c.prepare is not None}
-        # the pass rule: the tests with a threshold
-        self.thresholds = {t: thr for t in self.tests if (thr := config.threshold(t)) is not None}
+        self._set_rule(config)
         self._cache: dict[int, list[EnrolledView]] = {}
         # the rivals of each object: (the objects they were chosen among, {object: rivals})
         self._rivals: tuple[tuple, dict] = ((), {})
@@ -320,11 +365,26 @@ class Verifier:
         test setting (``config``; its matcher settings, weights and ``refine_top_k``, stay this
         one's) or mode (``all_scores``); its own :attr:`times`."""
         v = copy.copy(self)
-        v.config = self.config if config is None else config
         v.all_scores = self.all_scores if all_scores is None else all_scores
-        v.thresholds = {t: x for t in self.tests if (x := v.config.threshold(t)) is not None}
+        v._set_rule(self.config if config is None else config)
         v.times = StageTimes()
         return v
+
+    def _set_rule(self, config: VerifyConfig) -> None:
+        """The decision of ``config``: the pass rule (:attr:`thresholds`, the tests with a
+        threshold) or, with a combiner, its probability (:attr:`combiner`; no thresholds)."""
+        self.config = config
+        self.combiner = config.combiner_model()
+        if self.combiner is not None:
+            missing = [t for t in self.combiner.checks if t not in self.tests]
+            if missing:
+                raise InputError(
+                    f"the combiner reads {missing}, which the {self.matcher} matcher with these "
+                    f"weights does not score (it scores {list(self.tests)})"
+                )
+            self.thresholds = {}
+        else:
+            self.thresholds = {t: x for t in self.tests if (x := config.threshold(t)) is not None}
 
     def _templates(self, cat: int) -> list[EnrolledView]:
         """The object's enrolled viewpoints: the matcher's preparation and each check's hook."""
@@ -346,10 +406,16 @@ class Verifier:
         if self._scores_rivals():
             self.rivals()
 
+    def _computed(self) -> tuple[str, ...]:
+        """The tests this verifier scores: every one in score mode, else the rule's or the
+        combiner's."""
+        if self.all_scores:
+            return tuple(self.tests)
+        return self.combiner.checks if self.combiner is not None else tuple(self.thresholds)
+
     def _scores_rivals(self) -> bool:
         """Whether a check this verifier computes needs the rivals' matches."""
-        computed = self.tests if self.all_scores else self.thresholds
-        return any(RIVALS in self.checks[t].needs for t in computed)
+        return any(RIVALS in self.checks[t].needs for t in self._computed())
 
     def to_prepare(self, category_ids) -> list[int]:
         """The enrolled objects whose templates verifying detections of ``category_ids``
@@ -435,6 +501,8 @@ class Verifier:
         simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
         cats, boxes = detections.category_ids, detections.boxes_xywh
         scores = detections.scores
+        if self.combiner is not None:  # (every detection: its features compare it with the rest)
+            return self._probabilities(image, detections, simobj)
         unique = self.config.one_per_image
         # one instance per image (flowverify.rule.OnePerImage): best-scored first; once an object
         # is accepted in this image its other detections are not (score mode verifies them and
@@ -468,6 +536,42 @@ class Verifier:
             elif verdicts[i].passed and unique:
                 first.claim(cat, int(i))
         return verdicts
+
+    def _probabilities(self, image: np.ndarray, detections: Detections, simobj) -> dict:
+        """Every detection's verdict by the combiner: its checks on every viewpoint, the
+        probability from the image's detections together, passed above the operating point,
+        one instance per image by probability (when ``one_per_image``)."""
+        from flowverify.verify.probability import best_viewpoint_scores
+
+        cats, boxes, scores = detections.category_ids, detections.boxes_xywh, detections.scores
+        verdicts = [
+            self._verify_one(image, boxes[i].tolist(), int(cats[i]), float(simobj[i]), score)
+            for i, score in enumerate(scores.tolist())
+        ]
+        model = self.combiner
+        width = max(len(v.images) for v in self.objects.values())
+        tables = {
+            t: np.array([(v.scores[t] + [np.nan] * width)[:width] for v in verdicts])
+            for t in model.checks
+        }
+        best = best_viewpoint_scores(tables)
+        p = model.score(best, scores, detections.image_ids, cats)
+        first = OnePerImage()
+        for i in np.lexsort((-scores, -p)):  # (by probability; ties: the detector's score)
+            v = verdicts[i]
+            v.probability = float(p[i]) if v.verified else 0.0
+            if not v.verified:
+                continue
+            lead = tables[model.checks[0]][i] if model.checks else np.zeros(1)
+            v.best_viewpoint = int(np.nanargmax(lead)) if np.isfinite(lead).any() else 0
+            v.passed = bool(p[i] > model.min_probability)
+            if not v.passed:
+                v.reasons = [f"probability {p[i]:.3f} <= {model.min_probability:g}", *v.reasons]
+            elif self.config.one_per_image and not first.claim(int(cats[i]), int(i)):
+                v.passed = False
+                holder = boxes[first.holder(int(cats[i]))]
+                v.reasons.append(_one_instance(int(cats[i]), holder, "more probable"))
+        return dict(enumerate(verdicts))
 
     def _unverified(self, image: np.ndarray, box_xywh: list, cat: int) -> Verdict:
         """A verdict mode's failing verdict without scores (NaN) for a detection it need not
@@ -515,11 +619,14 @@ class Verifier:
         ]
         try:
             d = decide(checks, v, ctx.order, all_scores=self.all_scores)
-            if self.all_scores:  # the tests outside the rule, for tune / ablate
-                every = np.arange(v)
-                extra = {t: scorer(t)(every) for t in self.tests if t not in self.thresholds}
-            else:
-                extra = {t: np.full(v, np.nan) for t in self.tests if t not in self.thresholds}
+            # the tests outside the rule: every one for tune / ablate, the combiner's for its
+            # probability, none in verdict mode
+            every, computed = np.arange(v), self._computed()
+            extra = {
+                t: scorer(t)(every) if t in computed else np.full(v, np.nan)
+                for t in self.tests
+                if t not in self.thresholds
+            }
         except InputError as exc:
             return Verdict(empty, -1, False, [str(exc)])
         scores = {t: (d.scores[t] if t in d.scores else extra[t]).tolist() for t in self.tests}

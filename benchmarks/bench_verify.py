@@ -16,6 +16,9 @@ milliseconds per detection:
   batched over viewpoints);
 * ``verdict, paper`` / ``verdict, guided``: verdict mode (the default), which stops once the
   pass rule is decided and computes only the tests with a threshold;
+* ``verdict, rule`` / ``verdict, probability``: verdict mode with the pass rule of thresholds
+  (``combiner`` null) and with the shipped verification probability (which scores its checks on
+  every viewpoint of every detection), both with the paper's FRigid;
 * ``SIFTVerify``;
 * with ``--runtimes onnx openvino``: ``score, paper, RUNTIME`` and ``verdict, paper, RUNTIME``,
   FlowMatchNet's graphs on ONNX Runtime / OpenVINO (:mod:`flowverify.match.runtime`), in the same
@@ -44,8 +47,6 @@ import numpy as np
 
 from flowverify.match.runtime import add_comparison_option, compared
 
-VARIANTS = ("score, paper", "score, guided", "verdict, paper", "verdict, guided", "SIFTVerify")
-
 
 def worker(args) -> dict:
     import torch
@@ -55,6 +56,7 @@ def worker(args) -> dict:
     from flowverify.io import read_image
     from flowverify.verify.checks import all_checks
     from flowverify.verify.context import StageTimes
+    from flowverify.verify.probability import SHIPPED_NAME
     from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
     torch.set_num_threads(args.worker)
@@ -91,6 +93,11 @@ def worker(args) -> dict:
         for mode in ("score", "verdict")
         for sample in ("paper", "guided")
     }
+    # the two decisions, in verdict mode: the pass rule of thresholds and the probability
+    decisions = {"rule": None, "probability": SHIPPED_NAME}
+    for name, combiner in decisions.items():
+        paper = {"rigidity_sample": "paper", "combiner": combiner}
+        verifiers[f"verdict, {name}"] = flow.variant(VerifyConfig.from_dict(paper, cfg), False)
     verifiers["SIFTVerify"] = Verifier(objects, "sift")
     verifiers["SIFTVerify"].prepare(objects)
     for runtime in _extra(args.runtimes):
@@ -174,6 +181,11 @@ def report(res: dict) -> None:
     print(
         "| speed-up vs score, paper | "
         + " | ".join(f"{total['score, paper'] / total[k]:.2f}" for k in variants)
+        + " |"
+    )
+    print(
+        "| × verdict, rule | "
+        + " | ".join(f"{total[k] / total['verdict, rule']:.2f}" for k in variants)
         + " |"
     )
     torch_ratio = [

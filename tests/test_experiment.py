@@ -82,6 +82,17 @@ def test_report_has_every_table_and_figure(run, capsys):
         assert np.mean(list(aps.values())) == pytest.approx(fam["table1"][label]["map"])
     assert "AP per test object" in report and "share of objects with AP < 0.2" in report
     assert summary["versions"]["torch"] and summary["peak_memory_mb"] > 0
+    # the verification probability: chosen on the val split, measured on the test split
+    from flowverify.verify.probability import Combiner
+
+    prob = summary["probability"]
+    assert {(r["chosen_on"], r["measured_on"]) for r in prob["rows"]} == {("eth80", "eth80")}
+    model = Combiner.from_json(json.loads((out / "probability.json").read_text()))
+    assert model.to_json() == prob["shipped"] and model.fitted_on["split"] == "eth80"
+    row = prob["rows"][0]
+    assert row["base_map"] == pytest.approx(fam["table1"]["Base detector"]["map"])
+    assert 0 <= row["map"] <= 1 and 0 <= row["ece"] <= 1 and row["accepted"]["accepted"] >= 0
+    assert "The verification probability: chosen on one val split" in report
     # The base row is the detector's own results file, evaluated independently.
     base = fam["table1"]["Base detector"]
     capsys.readouterr()
@@ -118,6 +129,11 @@ def test_config_rejects_unknown_settings(tmp_path):
     with pytest.raises(InputError, match="'shift'"):
         ExperimentConfig.from_file(str(path))
     assert ExperimentConfig(shift="realistic").shift == "realistic"
+    assert ExperimentConfig(shift="both").shifts() == (None, "realistic")
+    assert ExperimentConfig().shifts() == (None,)
+    path.write_text(json.dumps({"preset": "tiny", "combiner_features": ["FSame@image"]}))
+    with pytest.raises(InputError, match="after '@'"):
+        ExperimentConfig.from_file(str(path))
 
 
 def test_tiny_preset_is_the_light_one_and_small_the_default():
@@ -140,4 +156,6 @@ def test_a_shifted_run_generates_the_shifted_families_in_their_own_folder(tmp_pa
     config = ExperimentConfig.for_preset("tiny", shift="realistic")
     out = stages.ensure_bench("eth80", config, tmp_path, tmp_path)
     assert out.name == "eth80-tiny-realistic"
+    assert stages.family_label("eth80", "realistic") == "eth80-shifted"
+    assert stages.family_label("eth80", None) == "eth80"
     assert calls == [("eth80", "eth80-tiny-realistic", ("val", "test"), "realistic")]

@@ -116,7 +116,8 @@ class Client:
         """Detections of the enrolled objects, verified unless ``verify=False``, best first;
         each record also carries ``passed``, ``detector_score``, ``best_viewpoint``, ``scores``
         and ``failed_tests`` (see flowverify.serve.engine). The arguments (``object_ids``,
-        ``top_k``, ``verify``, ``viewpoints``, ``image_id``) are :meth:`detect_result`'s, which
+        ``top_k``, ``verify``, ``viewpoints``, ``min_probability``, ``image_id``) are
+        :meth:`detect_result`'s, which
         also gives the server's timings."""
         return self.detect_result(image, *args, **options).detections
 
@@ -125,7 +126,7 @@ class Client:
     ) -> Detections:
         """Verdicts on your own boxes (``{bbox [x, y, w, h], category_id, score}`` records, or
         Detections), in the order the service ranks them (passing first). The arguments
-        (``viewpoints``, ``image_id``) are :meth:`verify_result`'s, which also gives the
+        (``viewpoints``, ``min_probability``, ``image_id``) are :meth:`verify_result`'s, which also gives the
         server's timings."""
         return self.verify_result(image, detections, *args, **options).detections
 
@@ -137,10 +138,12 @@ class Client:
         verify: bool = True,
         viewpoints: int | None = None,
         image_id: int | str = 0,
+        min_probability: float | None = None,
     ) -> ServiceResult:
         """``/v1/detect``: the detections of :meth:`detect` and the server's timings;
         ``object_ids`` (default all enrolled), ``top_k`` (the server's default 10), ``verify``,
-        ``viewpoints`` (equally spaced, default all) and the ``image_id`` the records get."""
+        ``viewpoints`` (equally spaced, default all), the ``image_id`` the records get and
+        ``min_probability`` (the operating point; default the server's)."""
         params: dict = {"verify": str(bool(verify)).lower()}
         if object_ids is not None:
             params["object_ids"] = [int(i) for i in object_ids]
@@ -148,6 +151,8 @@ class Client:
             params["top_k"] = int(top_k)
         if viewpoints is not None:
             params["viewpoints"] = int(viewpoints)
+        if min_probability is not None:
+            params["min_probability"] = float(min_probability)
         data, ctype = _png(image)
         r = self._check(
             self.http.post(
@@ -162,9 +167,11 @@ class Client:
         detections: list[dict] | Detections,
         viewpoints: int | None = None,
         image_id: int | str = 0,
+        min_probability: float | None = None,
     ) -> ServiceResult:
         """``/v1/verify``: the detections of :meth:`verify` and the server's timings;
-        ``viewpoints`` (equally spaced, default all) and the ``image_id`` the records get."""
+        ``viewpoints`` (equally spaced, default all), the ``image_id`` the records get and
+        ``min_probability`` (the operating point; default the server's)."""
         import json
 
         if isinstance(detections, Detections):
@@ -179,7 +186,9 @@ class Client:
             for d in detections
         ]
         data, ctype = _png(image)
-        params = {"viewpoints": int(viewpoints)} if viewpoints else {}
+        params: dict = {"viewpoints": int(viewpoints)} if viewpoints else {}
+        if min_probability is not None:
+            params["min_probability"] = float(min_probability)
         r = self._check(
             self.http.post(
                 "/v1/verify",

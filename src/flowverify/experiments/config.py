@@ -13,14 +13,7 @@ from flowverify.verify.probability import feature_source
 PRESETS = ("tiny", "small", "full")
 SHIFTS = (None, "realistic", "both")
 # the shipped verification probability's features (verify/weights/probability.json)
-COMBINER_FEATURES = (
-    "FRival",
-    "FSame@object",
-    "FSame@scene",
-    "FColor@scene",
-    "detector@object",
-    "detector@scene",
-)
+COMBINER_FEATURES = ("FRival", "FSame@object", "FSame@scene", "detector@object")
 
 
 @dataclass(frozen=True)

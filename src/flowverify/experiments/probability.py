@@ -9,7 +9,7 @@ own on every shifted test split.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,8 +20,10 @@ from flowverify.rule import one_per_image
 from flowverify.verify.probability import Combiner, best_viewpoint_scores, features, fit
 
 HELD_OUT = "motion_blur"  # the kind of shift kept out of every choice
-TARGET_PRECISION = 0.95  # the operating point: the lowest whose accepted are this right on val
-OPERATING_POINTS = tuple(round(x, 2) for x in np.arange(0.05, 1.0, 0.05))
+# the operating point: a calibrated probability's own meaning, more likely right than wrong (a
+# precision target chosen on val, 95 %, is out of reach on the shifted eth80 val split, whose
+# best-ranked detections are 80-90 % right: it would accept nothing)
+OPERATING_POINT = 0.5
 
 
 @dataclass
@@ -83,26 +85,20 @@ def accepted_among(ev: Evidence, passed: np.ndarray, mask=None) -> Accepted:
 
 def choose(names, source: Evidence, l2: float = 1.0) -> Combiner:
     """The combiner of ``names`` fitted on ``source`` (a val split) without its held-out images,
-    at the lowest operating point whose accepted detections are :data:`TARGET_PRECISION` right
-    there (the highest point when none is)."""
+    at the operating point :data:`OPERATING_POINT`."""
     right, known = _labels(source.evaluator)
     use = known & ~source.held
-    x = source.x(names)
     fitted_on = {
         "split": source.label,
         "detections": int(use.sum()),
         "right": int((right & use).sum()),
         "held_out_shift": HELD_OUT,
+        "l2": l2,
     }
-    model = fit(names, x[use], right[use], l2=l2, fitted_on=fitted_on)
-    p = model.probability(x)
-    point = OPERATING_POINTS[-1]
-    for t in OPERATING_POINTS:
-        a = accepted_by(source, p, t, ~source.held)
-        if a.precision is not None and a.precision >= TARGET_PRECISION:
-            point = t
-            break
-    return replace(model, min_probability=float(point))
+    x = source.x(names)
+    return fit(
+        names, x[use], right[use], l2=l2, fitted_on=fitted_on, min_probability=OPERATING_POINT
+    )
 
 
 @dataclass(frozen=True)

@@ -164,14 +164,14 @@ def write_report(result: ExperimentResult, path: str | Path) -> Path:
 
 def probability_table(tr: ProbabilityTransfer) -> str:
     """The verification probability, chosen on one val split -> measured on each test split."""
-    from flowverify.experiments.probability import HELD_OUT, TARGET_PRECISION
+    from flowverify.experiments.probability import HELD_OUT, OPERATING_POINT
 
     out = [
         "## The verification probability: chosen on one val split, measured on every test split"
         "\n\n",
         "A logistic combiner of relative evidence (`flowverify.verify.probability`) is fitted on "
-        f"one val split without its `{HELD_OUT}` images, and its operating point is the lowest "
-        f"at which {TARGET_PRECISION:.0%} of the accepted detections are right there. *mAP*: "
+        f"one val split without its `{HELD_OUT}` images; a detection passes when its probability "
+        f"is above {OPERATING_POINT:g}. *mAP*: "
         "ranked by the probability; *rule mAP*: the shipped pass rule's re-ranking; *accepted: "
         "right / right: accepted* at the operating point, and the rule's; *ECE*: expected "
         f"calibration error. Rows marked `{HELD_OUT} only` are the images of the shift that no "

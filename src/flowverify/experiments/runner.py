@@ -314,8 +314,8 @@ def _probability(config: ExperimentConfig, tuning: dict, out: Path) -> Probabili
     made_by = (
         f"flowverify demo --preset {config.preset} --shift {config.shift or 'none'}: a logistic "
         f"combiner of {', '.join(names)} fitted on the {source} val split without its "
-        f"{probability.HELD_OUT} images, at the lowest operating point whose accepted detections "
-        f"are {probability.TARGET_PRECISION:.0%} right there (OUT/probability.json, copied here)"
+        f"{probability.HELD_OUT} images; operating point {probability.OPERATING_POINT:g} "
+        "(OUT/probability.json, copied here)"
     )
     shipped = replace(shipped, made_by=made_by)
     write_json_atomic(out / "probability.json", shipped.to_json(), indent=2)

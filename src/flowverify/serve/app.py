@@ -53,6 +53,15 @@ Viewpoints = Annotated[
     int | None,
     Query(ge=1, le=MAX_VIEWPOINTS, description="verify with this many equally spaced viewpoints"),
 ]
+MinProbability = Annotated[
+    float | None,
+    Query(
+        ge=0.0,
+        le=1.0,
+        description="the operating point: passed when the verification probability is above "
+        "it (default: the server's)",
+    ),
+]
 LATENCY_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 
 
@@ -532,12 +541,13 @@ def _detection_routes(settings, engine: Engine, worker: InferenceQueue, metrics:
         top_k: Annotated[int, Query(ge=1, le=settings.max_top_k)] = settings.default_top_k,
         verify: Annotated[bool, Query(description="false: the detector only")] = True,
         viewpoints: Viewpoints = None,
+        min_probability: MinProbability = None,
     ):
         t0 = time.perf_counter()
         worker.admit()
         data = await _image_body(request)
         (records, ms), queue_ms = await worker.run(
-            engine.detect, data, object_ids, top_k, verify, viewpoints
+            engine.detect, data, object_ids, top_k, verify, viewpoints, min_probability
         )
         return _respond(records, ms, queue_ms, t0)
 
@@ -547,13 +557,17 @@ def _detection_routes(settings, engine: Engine, worker: InferenceQueue, metrics:
         summary="Verify the caller's boxes (any detector's) in an image",
         **returns_detections,
     )
-    async def verify(request: Request, viewpoints: Viewpoints = None):
+    async def verify(
+        request: Request, viewpoints: Viewpoints = None, min_probability: MinProbability = None
+    ):
         t0 = time.perf_counter()
         worker.admit()
         form = await _form(request, 1, {"image", "detections"}, {"image", "detections"})
         image = await _one_image(form)
         detections = _strict_json(_text(form, "detections") or "", "detections")
-        (records, ms), queue_ms = await worker.run(engine.verify, image, detections, viewpoints)
+        (records, ms), queue_ms = await worker.run(
+            engine.verify, image, detections, viewpoints, min_probability
+        )
         return _respond(records, ms, queue_ms, t0)
 
     return router

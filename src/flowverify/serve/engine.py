@@ -42,6 +42,7 @@ from flowverify.verify.verifier import (
     EnrolledObject,
     Verdict,
     Verifier,
+    VerifyConfig,
     load_objects,
     viewpoint_subset,
 )
@@ -131,6 +132,7 @@ class Engine:
         top_k: int,
         verify: bool,
         viewpoints: int | None,
+        min_probability: float | None = None,
     ) -> tuple[list[dict], dict]:
         """Result records for an uploaded image and timings per stage (ms)."""
         t0 = time.perf_counter()
@@ -141,14 +143,19 @@ class Engine:
         dets = self.detector.detect(image, ids)
         dets = dets.select(np.arange(min(top_k, len(dets))))
         t2 = time.perf_counter()
-        verdicts = self._verifier(viewpoints).verify(image, dets) if verify else None
+        verifier = self._verifier(viewpoints, min_probability) if verify else None
+        verdicts = verifier.verify(image, dets) if verifier is not None else None
         t3 = time.perf_counter()
         ms = {"decode_ms": (t1 - t0) * 1e3, "detect_ms": (t2 - t1) * 1e3}
         ms["verify_ms"] = (t3 - t2) * 1e3
         return self._results(dets, verdicts, viewpoints), ms
 
     def verify(
-        self, data: bytes, detections: list, viewpoints: int | None
+        self,
+        data: bytes,
+        detections: list,
+        viewpoints: int | None,
+        min_probability: float | None = None,
     ) -> tuple[list[dict], dict]:
         """Verdicts on the caller's boxes (COCO results without ``image_id``) in an image."""
         t0 = time.perf_counter()
@@ -156,7 +163,7 @@ class Engine:
         self.sync()
         dets = self._check_boxes(detections, image.shape[:2])
         t1 = time.perf_counter()
-        verdicts = self._verifier(viewpoints).verify(image, dets)
+        verdicts = self._verifier(viewpoints, min_probability).verify(image, dets)
         t2 = time.perf_counter()
         ms = {"decode_ms": (t1 - t0) * 1e3, "verify_ms": (t2 - t1) * 1e3}
         return self._results(dets, verdicts, viewpoints), ms
@@ -344,16 +351,29 @@ class Engine:
                 )
         return dets
 
-    def _verifier(self, viewpoints: int | None) -> Verifier:
-        """The verifier over all viewpoints, or over ``viewpoints`` equally spaced ones (cached)."""
+    def _verifier(self, viewpoints: int | None, min_probability: float | None = None) -> Verifier:
+        """The verifier over all viewpoints, or over ``viewpoints`` equally spaced ones (cached),
+        at the operating point ``min_probability`` when given (a request's)."""
         if not viewpoints:
-            return self.verifier
-        if viewpoints not in self._subsets:  # the matcher and prepared templates are shared
-            self._subsets[viewpoints] = self.verifier.subset(viewpoints)
-            while len(self._subsets) > SUBSET_VERIFIERS:
-                self._subsets.popitem(last=False)
-        self._subsets.move_to_end(viewpoints)
-        return self._subsets[viewpoints]
+            verifier = self.verifier
+        else:
+            if viewpoints not in self._subsets:  # the matcher and prepared templates are shared
+                self._subsets[viewpoints] = self.verifier.subset(viewpoints)
+                while len(self._subsets) > SUBSET_VERIFIERS:
+                    self._subsets.popitem(last=False)
+            self._subsets.move_to_end(viewpoints)
+            verifier = self._subsets[viewpoints]
+        if min_probability is None:
+            return verifier
+        if verifier.combiner is None:
+            raise ApiError(
+                422,
+                "no_probability",
+                "min_probability needs a verification probability; this server decides by "
+                "the pass rule of thresholds (its --config has no combiner)",
+            )
+        point = VerifyConfig.from_dict({"min_probability": min_probability}, verifier.config)
+        return verifier.variant(point)
 
     def _results(
         self, dets: Detections, verdicts: list[Verdict] | None, viewpoints: int | None

@@ -28,6 +28,7 @@ from flowverify.verify.checks import all_checks
 from flowverify.verify.checks.spec import RIVALS
 from flowverify.verify.context import EnrolledView, StageTimes, VerificationContext
 from flowverify.verify.crop import CropError, check_box
+from flowverify.verify.probability import SHIPPED_NAME, Combiner, best_viewpoint_scores
 from flowverify.verify.registry import matcher_spec
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
@@ -183,8 +184,6 @@ class VerifyConfig:
     def combiner_model(self):
         """The :class:`flowverify.verify.probability.Combiner` of ``combiner`` (None: the pass
         rule), at the operating point ``min_probability`` when set."""
-        from flowverify.verify.probability import SHIPPED_NAME, Combiner
-
         if self.combiner is None:
             return None
         if self.combiner == SHIPPED_NAME:
@@ -375,13 +374,17 @@ class Verifier:
         threshold) or, with a combiner, its probability (:attr:`combiner`; no thresholds)."""
         self.config = config
         self.combiner = config.combiner_model()
+        missing = [t for t in self.combiner.checks if t not in self.tests] if self.combiner else []
+        if missing and config.combiner == SHIPPED_NAME and config.min_probability is None:
+            # the shipped probability is FlowVerify's (with a head): other matchers and
+            # weights keep the pass rule of thresholds
+            self.combiner = None
+        elif missing:
+            raise InputError(
+                f"the verification probability reads {missing}, which the {self.matcher} "
+                f"matcher with these weights does not score (it scores {list(self.tests)})"
+            )
         if self.combiner is not None:
-            missing = [t for t in self.combiner.checks if t not in self.tests]
-            if missing:
-                raise InputError(
-                    f"the combiner reads {missing}, which the {self.matcher} matcher with these "
-                    f"weights does not score (it scores {list(self.tests)})"
-                )
             self.thresholds = {}
         else:
             self.thresholds = {t: x for t in self.tests if (x := config.threshold(t)) is not None}
@@ -541,8 +544,6 @@ class Verifier:
         """Every detection's verdict by the combiner: its checks on every viewpoint, the
         probability from the image's detections together, passed above the operating point,
         one instance per image by probability (when ``one_per_image``)."""
-        from flowverify.verify.probability import best_viewpoint_scores
-
         cats, boxes, scores = detections.category_ids, detections.boxes_xywh, detections.scores
         verdicts = [
             self._verify_one(image, boxes[i].tolist(), int(cats[i]), float(simobj[i]), score)

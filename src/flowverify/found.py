@@ -22,7 +22,7 @@ from urllib.parse import quote
 import cv2
 
 from flowverify.io import read_image
-from flowverify.verify.show import ACCEPTED_RGB, REFUSED_RGB, draw_found
+from flowverify.verify.show import ACCEPTED_RGB, REFUSED_RGB, draw_found, evidence_label
 
 JPEG_QUALITY = 90
 FIND_FILES = ("results.json", "images.json", "config.json", "index.html", "pictures")
@@ -136,8 +136,7 @@ figcaption {{ margin-top: 0.3em; }}
 def _caption(image: dict, records: list[dict], names: dict) -> str:
     accepted = [r for r in records if r["passed"]]
     shown = ", ".join(
-        f"{html.escape(names.get(r['category_id'], str(r['category_id'])))} "
-        f"(detector {r['detector_score']:.2f})"
+        f"{html.escape(names.get(r['category_id'], str(r['category_id'])))} ({evidence_label(r)})"
         for r in accepted
     )
     found = f'<span class="accepted">found: {shown}</span>' if accepted else "nothing found"

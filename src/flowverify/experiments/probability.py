@@ -57,7 +57,7 @@ def evidence(label: str, evaluator: CocoEvaluator, tables: dict) -> Evidence:
     return Evidence(label, evaluator, best, held)
 
 
-def _labels(ev: CocoEvaluator) -> tuple[np.ndarray, np.ndarray]:
+def labels(ev: CocoEvaluator) -> tuple[np.ndarray, np.ndarray]:
     """``(right, known)``: matched to an object under the detector's ranking, and not ignored."""
     flags = ev.match()
     right = flags.tp & flags.evaluated
@@ -77,7 +77,7 @@ def accepted_among(ev: Evidence, passed: np.ndarray, mask=None) -> Accepted:
     """:class:`Accepted` of the verdicts ``passed`` among the detections of ``mask``."""
     if mask is None:
         return accepted(ev.evaluator, passed)
-    right = _labels(ev.evaluator)[0]
+    right = labels(ev.evaluator)[0]
     n, hits = int((passed & mask).sum()), int((passed & mask & right).sum())
     total = int((right & mask).sum())
     return Accepted(n, hits / n if n else None, hits / total if total else None)
@@ -86,7 +86,7 @@ def accepted_among(ev: Evidence, passed: np.ndarray, mask=None) -> Accepted:
 def choose(names, source: Evidence, l2: float = 1.0) -> Combiner:
     """The combiner of ``names`` fitted on ``source`` (a val split) without its held-out images,
     at the operating point :data:`OPERATING_POINT`."""
-    right, known = _labels(source.evaluator)
+    right, known = labels(source.evaluator)
     use = known & ~source.held
     fitted_on = {
         "split": source.label,
@@ -136,7 +136,7 @@ def measure(model: Combiner, target: Evidence, rule=None, held_only: bool = Fals
     scores [N])`` of the shipped pass rule on the same detections; ``held_only``: on the images
     with the held-out shift alone (accepted shares and calibration; no AP)."""
     p = model.probability(target.x(model.names))
-    right, known = _labels(target.evaluator)
+    right, known = labels(target.evaluator)
     mask = target.held if held_only else None
     use = known & (mask if mask is not None else True)
     ranked = None if held_only else target.evaluator.evaluate(p)

@@ -85,6 +85,7 @@ class Detection(BaseModel):
     viewpoints: list[int]
     scores: dict[str, list[float | None]]
     failed_tests: list[str]
+    probability: float | None = None  # the verification probability (null: the pass rule)
 
 
 class Timings(BaseModel):

@@ -15,7 +15,8 @@ image pixels::
               passing above failing), or the detector score when not verified,
      "detector_score": float, "passed": bool | None (None: not verified),
      "best_viewpoint": int | None (index into the object's templates), "viewpoints": [int],
-     "scores": {test: [one float per used viewpoint]}, "failed_tests": [str]}
+     "scores": {test: [one float per used viewpoint]}, "failed_tests": [str],
+     "probability": float | None (the verification probability; None: the pass rule)}
 """
 
 from __future__ import annotations
@@ -398,6 +399,7 @@ class Engine:
                 "viewpoints": idx,
                 "scores": {},
                 "failed_tests": [],
+                "probability": None,
             }
             if verdicts is not None:
                 v = verdicts[i]
@@ -406,6 +408,7 @@ class Engine:
                 rec["best_viewpoint"] = idx[v.best_viewpoint] if v.best_viewpoint >= 0 else None
                 rec["scores"] = {t: _finite(s) for t, s in v.scores.items()}
                 rec["failed_tests"] = list(v.reasons)
+                rec["probability"] = v.probability
             out.append(rec)
         out.sort(key=lambda rec: (-rec["score"], rec["id"]))
         return out

@@ -159,8 +159,9 @@ def verification_scores(dets: Detections, verdicts: list[Verdict]) -> np.ndarray
 
 def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
     """``verified.json``'s records: the detections re-ranked (``score``:
-    :func:`verification_scores`) with ``detector_score``, ``passed``, ``best_viewpoint`` and
-    ``failed_tests`` (the reasons of a failed verdict)."""
+    :func:`verification_scores`) with ``detector_score``, ``passed``, ``best_viewpoint``,
+    ``failed_tests`` (the reasons of a failed verdict) and ``probability`` (the verification
+    probability; null when the pass rule of thresholds decided)."""
     passed = np.array([v.passed for v in verdicts], dtype=bool)
     return dets.to_records(
         score=verification_scores(dets, verdicts),
@@ -168,6 +169,7 @@ def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
         passed=passed.tolist(),
         best_viewpoint=[v.best_viewpoint for v in verdicts],
         failed_tests=[v.reasons for v in verdicts],
+        probability=[v.probability for v in verdicts],
     )
 
 

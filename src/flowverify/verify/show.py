@@ -164,12 +164,21 @@ def _label(img: np.ndarray, text: str, corner: tuple, colour, scale: float) -> N
     )
 
 
+def evidence_label(record: dict) -> str:
+    """What an accepted detection is shown with: its probability (when the verification
+    probability decided) and the detector's score."""
+    p = record.get("probability")
+    detector = f"detector {record['detector_score']:.2f}"
+    return detector if p is None else f"p {p:.2f}, {detector}"
+
+
 def draw_found(
     image: np.ndarray, records: list[dict], names: dict, refused_shown: int
 ) -> np.ndarray:
     """RGB picture of one photo's verified detections (``verified.json`` records of that image;
     ``names``: ``{category_id: name}``), its longer side in :data:`PICTURE_SIDES`: the
-    accepted in a solid green box labelled ``ACCEPTED <object> (detector <score>)``, the
+    accepted in a solid green box labelled ``ACCEPTED <object> (p <probability>, detector
+    <score>)`` (:func:`evidence_label`), the
     ``refused_shown`` refused of highest detector score in a dashed red box labelled
     ``REFUSED <object>: <first reason>``."""
     longest = max(image.shape[:2])
@@ -186,9 +195,7 @@ def draw_found(
         name = names.get(r["category_id"], str(r["category_id"]))
         if r["passed"]:
             cv2.rectangle(img, p, q, ACCEPTED_RGB, 2 * thick, cv2.LINE_AA)
-            _label(
-                img, f"ACCEPTED {name} (detector {r['detector_score']:.2f})", p, ACCEPTED_RGB, font
-            )
+            _label(img, f"ACCEPTED {name} ({evidence_label(r)})", p, ACCEPTED_RGB, font)
         else:
             _dashed_rect(img, p, q, REFUSED_RGB, thick, 4 * thick)
             reason = r["failed_tests"][0] if r["failed_tests"] else "refused"

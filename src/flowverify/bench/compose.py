@@ -10,6 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
+
 WIDTH, HEIGHT = 960, 540
 
 
@@ -146,8 +148,6 @@ def scene_items(rng: np.random.Generator, catalogue: list, distractors: list) ->
 def write_split(out, split: str, n: int, make_scene, categories: list[dict], progress=None) -> dict:
     """Write ``n`` scenes of a split (``make_scene(k) -> (jpeg bytes, annotations)``) and its
     COCO ground truth; return the split's summary."""
-    from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic
-
     images, anns = [], []
     for k in range(n):
         jpg, scene_anns = make_scene(k)

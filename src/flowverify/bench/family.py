@@ -8,6 +8,7 @@ import os
 import re
 from pathlib import Path
 
+from flowverify.bench import eth80, shifts, synthetic
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 
@@ -27,8 +28,6 @@ def generate_family(
 ) -> dict:
     """Generate a family from the shared data folder (``eth80/``, ``bsds500/``, ``coco128/``);
     ``shift="realistic"``: its shifted variant (:mod:`flowverify.bench.shifts`)."""
-    from flowverify.bench import eth80, shifts, synthetic
-
     shifts.check(shift)
     data = Path(data)
     bsds = data / "bsds500" / "images"

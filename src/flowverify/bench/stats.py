@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from flowverify.bench.shifts import SHIFTS
+
 
 def shift_rates(root: str | Path, splits=("train", "val", "test")) -> dict[str, tuple[int, int]]:
     """``{shift: (units with it, units)}`` measured in a shifted benchmark's files (the splits
     that exist): scenes (with an annotation), annotations, or enrolled objects, by its unit."""
-    from flowverify.bench.shifts import SHIFTS
-
     root = Path(root)
     found = {s.name: [0, 0] for s in SHIFTS}
     for split in splits:
@@ -36,8 +36,6 @@ def shift_rates(root: str | Path, splits=("train", "val", "test")) -> dict[str, 
 
 
 def _shift_table(root: Path) -> list[str]:
-    from flowverify.bench.shifts import SHIFTS
-
     rates = shift_rates(root)
     lines = [
         "",

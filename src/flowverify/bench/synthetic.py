@@ -36,7 +36,15 @@ from flowverify.bench.compose import (
     visible_annotations,
     write_splits,
 )
-from flowverify.bench.render import View, box, cylinder, render, revolution, rotation
+from flowverify.bench.render import (
+    View,
+    box,
+    correspondences,
+    cylinder,
+    render,
+    revolution,
+    rotation,
+)
 from flowverify.bench.textures import TEX_H, TEX_W, family_spec, texture
 from flowverify.formats.atomic import write_json_atomic
 
@@ -363,8 +371,6 @@ class SyntheticPairs:
         return self.textures[o["id"]]
 
     def sample(self, index: int) -> dict:
-        from flowverify.bench.render import correspondences
-
         rng = np.random.default_rng([self.seed, 50 + list(SPLIT_FAMILIES).index(self.split), index])
         o = self.objects[int(rng.integers(len(self.objects)))]
         tex = self._texture(o)

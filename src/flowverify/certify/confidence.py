@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowverify.errors import InputError
+from flowverify.plotting import new_figure, save_png
 
 
 def features(scores: np.ndarray, passed: np.ndarray, tables: list[np.ndarray]) -> np.ndarray:
@@ -107,8 +108,6 @@ def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> dict:
 
 def plot_reliability(table: dict, path, title: str = "") -> None:
     """Reliability diagram (accuracy against confidence per bin) as a PNG, written atomically."""
-    from flowverify.plotting import new_figure, save_png
-
     fig, ax = new_figure((4.5, 4.5))
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect")
     conf = [r["confidence"] for r in table["bins"]]

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowverify.certify.bounds import PVALUES
-from flowverify.certify.rule import AcceptanceFamily
+from flowverify.certify.rule import AcceptanceFamily, image_positions
 from flowverify.errors import InputError
 from flowverify.rule import rerank_scores
 
@@ -68,8 +68,6 @@ def level_counts(
     ``tp``/``ignored`` must come from matching in re-ranked order (verified first), the order in
     which the levels accept; crowd-matched (ignored) detections take a slot but count neither way.
     """
-    from flowverify.certify.rule import image_positions
-
     k_total = family.num_levels
     index = {img: i for i, img in enumerate(image_ids)}
     rows = np.asarray([index[i] for i in det_image_ids], dtype=np.int64)

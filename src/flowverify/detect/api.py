@@ -23,6 +23,7 @@ from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
 from flowverify.io import as_rgb, load_checkpoint, resolve_weights
+from flowverify.match.onnx_export import export, read_manifest
 from flowverify.match.runtime import Graph, cached_export, resolve
 
 WEIGHTS = {"detector-s1": "detector_s1.pt"}
@@ -156,7 +157,6 @@ ENCODER_WEIGHTS = "efficientnet-lite0"  # the encoder graph's weights (ImageNet,
 
 def encoder_graph(encoder: Encoder, runtime: str) -> Graph:
     """The detector's encoder as an exported graph on ``runtime``, built on first use."""
-    from flowverify.match.onnx_export import export, read_manifest
 
     def build(folder):
         export(encoder, "detector", folder, ENCODER_WEIGHTS, None)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from flowverify.engine.local import LocalEngine
 from flowverify.errors import InputError
 
 ENGINES = ("local", "ray")
@@ -44,7 +45,6 @@ def make_engine(
         extra = [flag for flag, value in given.items() if value is not None]
         if extra:
             raise InputError(f"{', '.join(extra)} need --engine ray")
-        from flowverify.engine.local import LocalEngine
 
         return LocalEngine(jobs=jobs, progress=progress)
     if name != "ray":
@@ -53,7 +53,7 @@ def make_engine(
         import ray  # noqa: F401
     except ImportError:
         raise InputError(f"--engine ray needs Ray, which is not installed: {RAY_INSTALL}") from None
-    from flowverify.engine.ray_engine import RayEngine
+    from flowverify.engine.ray_engine import RayEngine  # lazy: Ray is an optional extra
 
     return RayEngine(
         address=address,

@@ -30,6 +30,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from flowverify.errors import InputError
+from flowverify.formats import load_templates
+from flowverify.formats.coco import Detections
+from flowverify.verify.batch import verify_detections
+from flowverify.verify.verifier import Verdict, Verifier, VerifyConfig, load_objects
+
 
 def enter(cwd: str) -> None:
     """Work in the driver's folder ``cwd`` where this node has it (the same node or a shared file
@@ -52,9 +58,6 @@ class VerifySpec:
 
     def build(self):
         """The :class:`~flowverify.verify.verifier.Verifier` the local ``verify`` builds."""
-        from flowverify.formats import load_templates
-        from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
-
         config = VerifyConfig.named(self.config)
         if self.weights:
             config = VerifyConfig.from_dict({"weights": self.weights}, config)
@@ -85,9 +88,8 @@ class DetectSpec:
         """The enrolled :class:`~flowverify.detect.api.Detector` the local ``detect`` builds."""
         import torch
 
+        # lazy: the detector (torch) loads only for detection jobs
         from flowverify.detect.api import Detector
-        from flowverify.formats import load_templates
-        from flowverify.verify.verifier import load_objects
 
         torch.set_num_threads(self.threads)
         objects = load_objects(
@@ -119,8 +121,6 @@ def encode_verdict(v) -> dict:
 
 
 def decode_verdict(d: dict):
-    from flowverify.verify.verifier import Verdict
-
     scores = {t: [_decode_float(x) for x in row] for t, row in d["s"].items()}
     return Verdict(scores, int(d["b"]), bool(d["p"]), list(d["r"]))
 
@@ -140,9 +140,6 @@ class VerifyRunner:
         self.verifier = verifier
 
     def run(self, shard: dict) -> dict:
-        from flowverify.formats.coco import Detections
-        from flowverify.verify.batch import verify_detections
-
         t0 = time.perf_counter()
         dets = Detections.from_records(shard["dets"], "<shard>")
         paths = {image_id: path for image_id, path, _ in shard["images"]}
@@ -164,6 +161,7 @@ class DetectRunner:
         self.detector, self.root = detector, root
 
     def run(self, shard: dict) -> dict:
+        # lazy: the detector (torch) loads only for detection jobs
         from flowverify.detect.batch import detect_images
 
         t0 = time.perf_counter()
@@ -179,8 +177,6 @@ class DetectRunner:
 def verify_shards(dets, paths: dict, shard_images: int) -> list[dict]:
     """The shards of ``verify``: consecutive runs of ``shard_images`` images in the order the
     local engine visits them (first appearance in the detections)."""
-    from flowverify.errors import InputError
-
     by_image = dets.by_image()
     missing = [img for img in by_image if img not in paths]
     if missing:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from flowverify.verify.batch import verify_detections
+
 
 class LocalEngine:
     """``verify``: a fork pool of ``jobs`` processes (one torch thread each), or this process
@@ -16,14 +18,13 @@ class LocalEngine:
         """Verdicts aligned with ``dets`` and the skipped images (see ``verify_detections``)."""
         import os
 
-        from flowverify.verify.batch import verify_detections
-
         verifier = spec.build() if verifier is None else verifier
         jobs = self.jobs or os.cpu_count() or 1
         return verify_detections(verifier, dets, paths, jobs=jobs, progress=self.progress)
 
     def detect(self, spec, images: list[dict], root, detector=None, output=None):
         """Records, skipped images and seconds per image (see ``detect_images``)."""
+        # lazy: the detector (torch) loads only for detection jobs
         from flowverify.detect.batch import detect_images
 
         detector = spec.build() if detector is None else detector

@@ -38,6 +38,7 @@ from flowverify.engine.jobs import (
     verify_shards,
 )
 from flowverify.engine.shards import ShardStore, default_work_dir, fingerprint
+from flowverify.errors import InputError
 from flowverify.progress import bar, is_quiet
 
 MAX_RESTARTS = 3  # per actor, by Ray
@@ -118,8 +119,6 @@ class RayEngine:
         depth: int = 2,
         on_shard=None,
     ):
-        from flowverify.errors import InputError
-
         if actors is not None and actors < 1:
             raise InputError(f"--actors must be >= 1, got {actors}")
         if shard_images is not None and shard_images < 1:
@@ -284,8 +283,6 @@ class RayEngine:
 
 def _check_reachable(address: str, timeout: float = 10.0) -> None:
     import socket
-
-    from flowverify.errors import InputError
 
     host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit():

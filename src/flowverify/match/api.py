@@ -34,8 +34,9 @@ from flowverify.match.flowmatchnet import (
     TemplateSide,
 )
 from flowverify.match.matches import Matches
+from flowverify.match.onnx_export import export
 from flowverify.match.runtime import cached_export, resolve
-from flowverify.match.stages import TorchStages
+from flowverify.match.stages import GraphHead, GraphStages, TorchStages
 from flowverify.memory import tune_allocator
 
 # The weights this package ships, by name (files beside this module, in weights/).
@@ -158,8 +159,6 @@ class FlowMatchNet:
         net = cls(module.for_inference(), threads, str(weights))
         runtime = resolve(runtime)
         if runtime != "torch":
-            from flowverify.match.onnx_export import export
-            from flowverify.match.stages import GraphStages
 
             def build(folder):
                 export(net, "flowmatchnet", folder, str(weights), path)
@@ -322,16 +321,16 @@ class FlowMatcher:
     the template's object."""
 
     def __init__(self, net: FlowMatchNet, refine_top_k: int | None = None):
+        # cycle: flowverify.match.head imports this module
         from flowverify.match.head import head_for
 
         self.net, self.refine_top_k = net, refine_top_k
         self.head = head_for(net.weights)
         if self.head is not None and net.runtime != "torch":
-            from flowverify.match.stages import GraphHead
-
             self.head = GraphHead(net.stages.graphs["head"])
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
+        # cycle: flowverify.match.head imports this module
         from flowverify.match.head import template_colours
 
         p = self.net.prepare_template(template, mask)
@@ -344,6 +343,7 @@ class FlowMatcher:
         """``head_only``: only the points the verification head reads, with ``head_inputs``
         and ``same`` (what FSame needs: the rivals' passes), see
         :meth:`FlowMatchNet.match_prepared`."""
+        # cycle: flowverify.match.head imports this module
         from flowverify.match.head import head_inputs
 
         matches = self.net.match_prepared(

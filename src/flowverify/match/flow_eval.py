@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from flowverify.formats.tables import markdown_table
+from flowverify.match.baselines import SiftMatcher
+
 BINS = ((0, 10), (10, 20), (20, 30), (30, 180))  # in-plane rotation (stage-1 pairs)
 AZIMUTH_BINS = ((0, 15), (15, 30), (30, 45), (45, 180))  # viewpoint change (synthetic pairs)
 AZIMUTH_TARGET = (0, 30)  # the issue's target range ("pairs within 30 degrees azimuth")
@@ -34,8 +37,6 @@ def evaluate_flow(
 ) -> dict:
     """Evaluate on ``pairs.sample(0..n-1)``, binned by ``abs(sample[key])``; returns
     ``{method: {bin: metrics}}`` (and "all"); ``extra`` ranges may span several bins."""
-    from flowverify.match.baselines import SiftMatcher
-
     sift = SiftMatcher()
     errs: dict = {
         m: {b: [] for b in [*bins, *extra, "all"]}
@@ -77,8 +78,6 @@ def evaluate_flow(
 
 def flow_eval_report(table: dict, title: str, what: str, pairs: int) -> str:
     """The tables ``flow-eval`` prints: PCK@5/3/1 and EPE by bin, per method."""
-    from flowverify.formats.tables import markdown_table
-
     methods = ("flowmatchnet", "sift_homography", "identity")
     names = list(table["flowmatchnet"])
     header = ["method"] + [f"{b} (n={table['identity'][b]['pairs']})" for b in names]

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from flowverify.errors import InputError
+from flowverify.formats.atomic import torch_save_atomic
 from flowverify.match.api import FEATURE_DIM
 
 COLOUR_DIM = 9  # Lab of the template, of the crop, their difference
@@ -53,8 +54,6 @@ class VerificationHead(nn.Module):
             return torch.sigmoid(self.net(torch.from_numpy(inputs))[..., 0]).numpy()
 
     def save(self, path: str | Path, flow_weights: str, meta: dict) -> None:
-        from flowverify.formats.atomic import torch_save_atomic
-
         torch_save_atomic(
             {
                 "model": self.state_dict(),

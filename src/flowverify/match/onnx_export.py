@@ -44,6 +44,7 @@ from torch import nn
 
 from flowverify.formats.atomic import write_json_atomic
 from flowverify.formats.outputs import staged_dir
+from flowverify.match.backbone import pretrained_path
 from flowverify.match.flowmatchnet import SIZE, CropSide, TemplateSide
 
 OPSET = 17
@@ -197,6 +198,7 @@ def _flowmatch_graphs(net, out: Path) -> dict:
         # first dimension is its own dynamic axis
         dynamic = {k: {0: "B"} for k in inputs}
         graphs[name] = _write_graph(out, name, wrapper, inputs, outputs, dynamic)
+    # cycle: match.head imports match.api, which imports this module
     from flowverify.match.head import head_for
 
     head = head_for(net.weights)
@@ -245,10 +247,9 @@ def _detector_graphs(encoder, out: Path) -> dict:
 def weight_files(model: str, weights_name: str, weights_path: str | None) -> dict[str, str]:
     """``{file name: sha256}`` of every PyTorch weights file the model's graphs come from (the
     detector's encoder is the ImageNet EfficientNet-Lite0 checkpoint alone)."""
-    from flowverify.match.backbone import pretrained_path
-
     files = [pretrained_path()]
     if model == "flowmatchnet":
+        # cycle: match.head imports match.api, which imports this module
         from flowverify.match.head import HEADS
 
         files.append(weights_path)

@@ -102,6 +102,7 @@ def cached_export(model: str, build, weights_name: str, weights_path: str | None
     """The folder of ``model``'s exported graphs for these weights, exported (``build(folder)``
     writes them) on first use. Concurrent first uses each export to a folder of their own and
     one wins the rename; the others' are removed."""
+    # lazy: onnx_export loads torch, and `flowverify --help` imports this module
     from flowverify.match import onnx_export
 
     hashes = onnx_export.weight_files(model, weights_name, weights_path)

@@ -35,6 +35,7 @@ MIN_CONTRAST = 2.0  # grey levels: template texture below this carries no eviden
 
 def feature_score(point_features: np.ndarray, stride: int = FEATURE_STRIDE) -> float:
     """FFeat from ``Matches.extras["point_features"]``."""
+    # lazy: match.api loads torch, which a SIFT-matched verifier never needs
     from flowverify.match.api import FEATURE_CHANNELS
 
     if len(point_features) == 0:

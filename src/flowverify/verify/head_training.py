@@ -19,11 +19,15 @@ import torch
 
 from flowverify.bench.family import look_alike_group
 from flowverify.bench.probes import make_probes
+from flowverify.evaluate.auroc import auroc
+from flowverify.formats.atomic import write_bytes_atomic
 from flowverify.formats.templates import load_templates
 from flowverify.geometry import iou_xywh
+from flowverify.io import read_image
 from flowverify.match.head import VerificationHead
 from flowverify.progress import bar
 from flowverify.verify.crop import CropError, square_crop
+from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
 STORED_POINTS = 128  # points per viewpoint kept in the cache (of Matches.point_features)
 
@@ -63,9 +67,6 @@ def collect(
 ) -> dict:
     """Head inputs of every probe and viewpoint: ``{"features": [P] arrays [V x n x D]
     float16, "labels" [P], "kinds" [P]}``."""
-    from flowverify.io import read_image
-    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
-
     bench = Path(bench)
     gt = json.loads((bench / split / "gt.json").read_text())
     if images:
@@ -170,8 +171,6 @@ def fit(
 def save_cache(path: str | Path, data: dict) -> None:
     import io
 
-    from flowverify.formats.atomic import write_bytes_atomic
-
     buf = io.BytesIO()
     np.savez_compressed(
         buf,
@@ -205,8 +204,6 @@ def train_head(
 ) -> dict:
     """Collect (cached per split in ``cache_dir``) and fit; save the head with its AUROC (true
     object against each wrong kind, best viewpoint) on the train and val probes; return those."""
-    from flowverify.evaluate.auroc import auroc
-
     data = []
     for split, items in (("train", benches), ("val", val_benches)):
         for bench in items:

@@ -17,11 +17,13 @@ import sys
 from pathlib import Path
 
 from flowverify.errors import InputError, entry_label
+from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections, ImageEntry
 from flowverify.formats.outputs import check_outputs
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import check_pixels
 from flowverify.verify.crop import MAX_BOX_FACTOR
+from flowverify.verify.verifier import Verifier, check_viewpoints, load_objects
 
 
 def scene_images(dets: Detections, index: dict[object, ImageEntry], coco_path: str) -> dict:
@@ -80,9 +82,6 @@ def covered_objects(dets: Detections, objects: list[TemplateObject], objects_pat
 def detect_templates(objects_path: str, viewpoints: int | None, source, **outputs) -> list:
     """The templates of ``objects_path`` for detection, checked with the images of ``source``
     (``outputs``: the keywords of :func:`check_outputs`) before any model is loaded."""
-    from flowverify.formats import load_templates
-    from flowverify.verify.verifier import check_viewpoints
-
     templates = [t for t in load_templates(objects_path) if not t.negative]
     if not templates:
         raise InputError(
@@ -109,9 +108,6 @@ def build_verifier(
     :class:`~flowverify.formats.photos.ImageSource`) and the verifier of the objects in
     ``objects_path``; the template files are checked (``outputs``: the keywords of
     :func:`check_outputs`) before they are read and the matcher is loaded."""
-    from flowverify.formats import load_templates
-    from flowverify.verify.verifier import Verifier, check_viewpoints, load_objects
-
     templates = load_templates(objects_path)
     check_viewpoints(templates, viewpoints, objects_path)
     unknown = covered_objects(dets, templates, objects_path)

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from flowverify.errors import InputError
+from flowverify.match.baselines import SiftMatcher, XFeatMatcher
 from flowverify.verify.checks import fed_checks
 from flowverify.verify.checks.spec import DENSE, HEAD, SPARSE
 
@@ -48,20 +49,17 @@ class MatcherSpec:
 
 
 def _flowmatchnet(config, weights):
+    # lazy: match.api loads torch, and `flowverify --help` imports this module
     from flowverify.match.api import FlowMatcher, FlowMatchNet
 
     return FlowMatcher(FlowMatchNet.from_pretrained(weights), config.refine_top_k)
 
 
 def _sift(config, weights):
-    from flowverify.match.baselines import SiftMatcher
-
     return SiftMatcher(seed=config.seed)
 
 
 def _xfeat(config, weights):
-    from flowverify.match.baselines import XFeatMatcher
-
     return XFeatMatcher()
 
 

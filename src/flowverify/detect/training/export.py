@@ -7,7 +7,9 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+from flowverify.detect.api import Detector
 from flowverify.detect.model import DetectorConfig, DetectorHead
+from flowverify.detect.training.rescore_fit import fit_rescorer
 from flowverify.formats.atomic import torch_save_atomic
 from flowverify.io import load_checkpoint
 
@@ -29,9 +31,6 @@ def export_detector(
     }
     rescore = None
     if caches:
-        from flowverify.detect.api import Detector
-        from flowverify.detect.training.rescore_fit import fit_rescorer
-
         head = DetectorHead(DetectorConfig())
         head.load_state_dict(model)
         rescorer, stats = fit_rescorer(Detector(head), caches, seed=cfg["seed"])

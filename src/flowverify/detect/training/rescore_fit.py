@@ -9,6 +9,7 @@ import numpy as np
 from flowverify.detect.api import Detector
 from flowverify.detect.rescore import Rescorer, fit, logit
 from flowverify.detect.training.cache import Cache
+from flowverify.evaluate.auroc import auroc
 from flowverify.geometry import iou_matrix_coco
 
 
@@ -49,8 +50,6 @@ def fit_rescorer(
     detector: Detector, caches: list[Cache], scenes_per_cache: int = 80, seed: int = 0
 ) -> tuple[Rescorer, dict]:
     """The fitted combiner and its training figures (boxes, positives, AUROC before/after)."""
-    from flowverify.evaluate.auroc import auroc
-
     rng = np.random.default_rng(seed)
     xs, ys = [], []
     for cache in caches:

@@ -10,12 +10,14 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from flowverify.bench.synthetic import SyntheticPairs
 from flowverify.errors import InputError
+from flowverify.match.flow_eval import AZIMUTH_BINS, AZIMUTH_TARGET, BINS
+from flowverify.match.training.mix import MixedPairs
+from flowverify.match.training.stage1_data import Stage1Pairs
 
 
 def stage1_pairs(data: str | os.PathLike, split: str, seed: int):
-    from flowverify.match.training.stage1_data import Stage1Pairs
-
     data = Path(data)
     return Stage1Pairs(str(data / "coco128"), str(data / "bsds500"), split, seed)
 
@@ -26,13 +28,10 @@ def training_pairs(
     """``(train, val)`` pair sources of a training stage."""
     if stage == 1:
         return stage1_pairs(data, "train", seed), stage1_pairs(data, "val", seed)
-    from flowverify.bench.synthetic import SyntheticPairs
 
     train = SyntheticPairs(Path(data), "train", seed, max_azimuth=max_azimuth)
     val = SyntheticPairs(Path(data), "val", seed)
     if mix_stage1 > 0:
-        from flowverify.match.training.mix import MixedPairs
-
         train = MixedPairs(train, stage1_pairs(data, "train", seed), mix_stage1, seed)
     return train, val
 
@@ -51,11 +50,7 @@ class EvalPairs:
 
 def eval_pairs(source: str, split: str, data: str | os.PathLike, seed: int) -> EvalPairs:
     """The synthetic benchmark's ``split`` objects, or the stage-1 validation pairs."""
-    from flowverify.match.flow_eval import AZIMUTH_BINS, AZIMUTH_TARGET, BINS
-
     if source == "synthetic":
-        from flowverify.bench.synthetic import SyntheticPairs
-
         return EvalPairs(
             SyntheticPairs(Path(data), split, seed=seed),
             "azimuth_diff",

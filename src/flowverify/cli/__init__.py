@@ -128,6 +128,7 @@ def _children_ignore_ctrl_c() -> None:
 def main(argv: list[str] | None = None) -> int:
     _children_ignore_ctrl_c()
     try:
+        # lazy: progress loads tqdm; `import flowverify.cli` stays light
         from flowverify.progress import set_quiet
 
         args = build_parser().parse_args(argv)

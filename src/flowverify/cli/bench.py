@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 
+from flowverify.bench.family import generate_family
+from flowverify.bench.stats import bench_stats
 from flowverify.cli.options import add_data_option, int_range, positive_int
 from flowverify.formats.outputs import check_outputs
+from flowverify.progress import SplitBars
 
 
 def cmd_bench_generate(args) -> int:
-    from flowverify.bench.family import generate_family
-    from flowverify.progress import SplitBars
-
     check_outputs(inputs=[args.data], work_dirs=[args.out])
     summary = generate_family(
         args.family,
@@ -29,8 +29,6 @@ def cmd_bench_generate(args) -> int:
 
 
 def cmd_bench_stats(args) -> int:
-    from flowverify.bench.stats import bench_stats
-
     print(bench_stats(args.dir), end="")
     return 0
 

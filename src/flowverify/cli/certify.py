@@ -17,7 +17,9 @@ from flowverify.cli.options import (
     score_specs,
 )
 from flowverify.errors import InputError
+from flowverify.formats import load_detections, load_ground_truth, load_scores, write_json_atomic
 from flowverify.formats.outputs import check_outputs
+from flowverify.rule import Criterion
 
 
 def check_cuts(cuts: tuple[float, ...], scores) -> tuple[float, ...]:
@@ -41,11 +43,10 @@ def check_cuts(cuts: tuple[float, ...], scores) -> tuple[float, ...]:
 
 
 def cmd_calibrate(args) -> int:
+    # lazy: flowverify.certify loads scipy, too heavy for `flowverify --help`
     from flowverify.certify.confidence import plot_reliability
     from flowverify.certify.rule import DEFAULT_CUTS, AcceptanceFamily
     from flowverify.certify.workflow import calibrate_files, prepare
-    from flowverify.formats import load_detections, load_ground_truth, write_json_atomic
-    from flowverify.rule import Criterion
 
     specs = score_specs(args.score, need_threshold=True)
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]
@@ -78,9 +79,9 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_apply(args) -> int:
+    # lazy: flowverify.certify loads scipy, too heavy for `flowverify --help`
     from flowverify.certify.thresholds_file import load_thresholds
     from flowverify.certify.workflow import apply_thresholds
-    from flowverify.formats import load_detections, load_scores, write_json_atomic
 
     check_outputs(inputs=[args.thresholds, args.dets, *(args.score or [])], files=[args.output])
     thresholds = load_thresholds(args.thresholds)

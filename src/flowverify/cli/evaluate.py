@@ -16,18 +16,20 @@ from flowverify.cli.options import (
     score_specs,
 )
 from flowverify.errors import InputError
+from flowverify.evaluate import CocoEvaluator
+from flowverify.evaluate.pr_plot import plot_pr_curves
+from flowverify.evaluate.search import Objective, ablation, ablation_table, accepted, grid_search
+from flowverify.formats import load_detections, load_ground_truth
+from flowverify.formats.atomic import json_bytes
 from flowverify.formats.outputs import check_outputs, write_files
 from flowverify.formats.tables import csv_text, markdown_table
+from flowverify.rule import Criterion
 
 MAX_SETTINGS = 1_000_000  # tune's grid (the product of the thresholds per score) is listed whole
 
 
 def cmd_evaluate(args) -> int:
     import numpy as np
-
-    from flowverify.evaluate import CocoEvaluator
-    from flowverify.evaluate.search import accepted
-    from flowverify.formats import load_detections, load_ground_truth
 
     check_outputs(inputs=[args.gt, *args.dets], files=[args.pr_plot])
     gt = load_ground_truth(args.gt)
@@ -44,8 +46,6 @@ def cmd_evaluate(args) -> int:
         else:
             verdicts.append(None)
     if args.pr_plot:
-        from flowverify.evaluate.pr_plot import plot_pr_curves
-
         plot_pr_curves([(Path(p).stem, r) for p, r, _ in results], args.pr_plot)
     if args.json:
         objs = [
@@ -69,10 +69,6 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from flowverify.evaluate import CocoEvaluator
-    from flowverify.evaluate.search import Objective, grid_search
-    from flowverify.formats.atomic import json_bytes
-
     objective = Objective.parse(args.objective)
     specs = score_specs(args.score, need_threshold=False, default_grid=args.grid)
     settings = math.prod(len(set(grid)) for _, grid in specs)
@@ -82,7 +78,6 @@ def cmd_tune(args) -> int:
         )
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]
     check_outputs(inputs=inputs, files=[args.csv, args.output])
-    from flowverify.formats import load_detections, load_ground_truth
 
     gt = load_ground_truth(args.gt)
     dets = load_detections(args.dets, gt)
@@ -99,11 +94,6 @@ def cmd_tune(args) -> int:
 
 
 def cmd_ablate(args) -> int:
-    from flowverify.evaluate import CocoEvaluator
-    from flowverify.evaluate.search import ablation, ablation_table
-    from flowverify.formats import load_detections, load_ground_truth
-    from flowverify.rule import Criterion
-
     specs = score_specs(args.score, need_threshold=True, infinite=True)
     inputs = [args.gt, args.dets, *(path for path, _ in specs)]
     check_outputs(inputs=inputs, files=[args.md, args.csv])

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 from flowverify.cli.options import add_data_option, int_range
+from flowverify.experiments.config import ExperimentConfig
+from flowverify.experiments.report import console_summary
+from flowverify.experiments.runner import run_experiment
 from flowverify.formats.outputs import check_outputs
 
 
 def cmd_demo(args) -> int:
-    from flowverify.experiments.config import ExperimentConfig
-    from flowverify.experiments.report import console_summary
-    from flowverify.experiments.runner import run_experiment
-
     check_outputs(work_dirs=[args.out])
     config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs, shift=args.shift)
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")
@@ -18,10 +17,6 @@ def cmd_demo(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from flowverify.experiments.config import ExperimentConfig
-    from flowverify.experiments.report import console_summary
-    from flowverify.experiments.runner import run_experiment
-
     check_outputs(inputs=[args.config], work_dirs=[args.out])
     config = ExperimentConfig.from_file(args.config)
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")

@@ -12,12 +12,16 @@ from flowverify.cli.options import (
     positive_int,
     unit_interval,
 )
+from flowverify.formats import write_json_atomic
 from flowverify.formats.outputs import check_outputs
+from flowverify.io import resolve_weights
+from flowverify.match.flow_eval import evaluate_flow, flow_eval_report
+from flowverify.match.training.pairs import eval_pairs, training_pairs
 
 
 def cmd_train_flow(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
     from flowverify.match.training.loop import TrainConfig, train
-    from flowverify.match.training.pairs import training_pairs
 
     config = TrainConfig(
         stage=args.stage,
@@ -42,6 +46,7 @@ def cmd_train_flow(args) -> int:
 
 
 def cmd_export_flow(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
     from flowverify.match.training.export import export_weights
 
     check_outputs(inputs=[args.checkpoint], files=[args.output])
@@ -50,8 +55,8 @@ def cmd_export_flow(args) -> int:
 
 
 def cmd_export_onnx(args) -> int:
+    # lazy: these load torch, too heavy for `flowverify --help`
     from flowverify.detect.features import Encoder
-    from flowverify.io import resolve_weights
     from flowverify.match.api import WEIGHTS, FlowMatchNet
     from flowverify.match.onnx_export import export
 
@@ -73,10 +78,8 @@ def cmd_export_onnx(args) -> int:
 
 
 def cmd_flow_eval(args) -> int:
-    from flowverify.formats import write_json_atomic
+    # lazy: match.api loads torch, too heavy for `flowverify --help`
     from flowverify.match.api import FlowMatchNet
-    from flowverify.match.flow_eval import evaluate_flow, flow_eval_report
-    from flowverify.match.training.pairs import eval_pairs
 
     check_outputs(files=[args.json])
     source = eval_pairs(args.source, args.split, args.data, args.seed)

@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 import math
 
+from flowverify.engine import make_engine
 from flowverify.errors import InputError
+from flowverify.evaluate import EvalConfig
+from flowverify.formats import load_scores
+from flowverify.formats.coco import index_images, read_images_file
+from flowverify.formats.photos import ImageSource, photo_source
+from flowverify.io import shared_data_dir
+from flowverify.match.runtime import DEFAULTS, ENV, RUNTIMES
 
 
 def int_range(lo: int, hi: int | None = None):
@@ -109,8 +116,6 @@ def add_eval_options(p: argparse.ArgumentParser) -> None:
 
 
 def eval_config(args):
-    from flowverify.evaluate import EvalConfig
-
     return EvalConfig(iou=args.iou, max_dets=args.max_dets, cat_ids=args.cat_ids)
 
 
@@ -147,8 +152,6 @@ def load_score_tables(
     dets, specs: list[str], need_threshold: bool, default_grid=None, infinite: bool = False
 ):
     """Score files with their threshold (rerank, ablate) or threshold grid (tune)."""
-    from flowverify.formats import load_scores
-
     tables, thresholds = [], []
     for path, values in score_specs(specs, need_threshold, default_grid, infinite):
         tables.append(load_scores(path, dets))
@@ -157,8 +160,6 @@ def load_score_tables(
 
 
 def default_data() -> str:
-    from flowverify.io import shared_data_dir
-
     return shared_data_dir()
 
 
@@ -185,8 +186,6 @@ def add_data_option(p, holds: str = "eth80/, bsds500/, coco128/") -> None:
 
 
 def add_runtime_option(p) -> None:
-    from flowverify.match.runtime import DEFAULTS, ENV, RUNTIMES
-
     defaults = ", ".join(f"{v} for {k}" for k, v in DEFAULTS.items())
     p.add_argument(
         "--runtime",
@@ -234,8 +233,6 @@ def add_engine_options(p, jobs_note: str = "") -> None:
 
 
 def engine_from_args(args, jobs: int | None = 1):
-    from flowverify.engine import make_engine
-
     return make_engine(
         args.engine,
         jobs=jobs,
@@ -279,9 +276,6 @@ def image_source(args):
     :func:`add_image_options`); ``--coco`` without
     ``--image-root`` takes the file's ``image_root`` when it records one (``find``'s
     ``images.json`` does)."""
-    from flowverify.formats.coco import index_images, read_images_file
-    from flowverify.formats.photos import ImageSource, photo_source
-
     if args.images:
         if args.image_root is not None:
             raise InputError("--image-root goes with --coco; --images names the photos themselves")

@@ -9,12 +9,15 @@ import tempfile
 
 from flowverify.cli.options import add_runtime_option
 from flowverify.errors import InputError
+from flowverify.formats.templates import load_templates
+from flowverify.serve import INSTALL_HINT
+from flowverify.serve.settings import SETTINGS_ENV, ServeSettings, api_keys_from_env
+from flowverify.verify.registry import MATCHERS
+from flowverify.verify.verifier import VerifyConfig
 
 
 def register(sub) -> None:
     """Register ``serve`` on the ``flowverify`` subcommands."""
-    from flowverify.verify.registry import MATCHERS
-
     p = sub.add_parser(
         "serve", help="the detector and verifier as an HTTP service (FastAPI + uvicorn)"
     )
@@ -57,10 +60,6 @@ def settings_from_args(args: argparse.Namespace):
     """The :class:`ServeSettings` of the parsed arguments; the objects list is checked now."""
     from dataclasses import asdict
 
-    from flowverify.formats.templates import load_templates
-    from flowverify.serve.settings import ServeSettings, api_keys_from_env
-    from flowverify.verify.verifier import VerifyConfig
-
     load_templates(args.objects)  # a bad list stops here, with exit status 2, not in a worker
     if args.workers < 1:
         raise InputError("--workers must be at least 1")
@@ -84,9 +83,6 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def cmd_serve(args) -> int:
-    from flowverify.serve import INSTALL_HINT
-    from flowverify.serve.settings import SETTINGS_ENV
-
     try:
         import uvicorn
     except ImportError:

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from flowverify.errors import InputError
+from flowverify.formats.atomic import torch_save_atomic
 from flowverify.io import load_checkpoint
 
 RESUMABLE_CHANGES = ("threads",)  # settings a resumed run may change (speed, not the model)
@@ -35,6 +36,33 @@ def resume(last: Path, model: torch.nn.Module, opt: torch.optim.Optimizer) -> tu
     model.load_state_dict(state["model"])
     opt.load_state_dict(state["optimizer"])
     return int(state["step"]), float(state["elapsed"])
+
+
+def save_checkpoint(
+    last: Path,
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    step: int,
+    elapsed: float,
+    config: dict,
+) -> None:
+    """Write ``last`` atomically: what :func:`resume` reads back, and the run's config."""
+    torch_save_atomic(
+        {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+            "config": config,
+        },
+        last,
+    )
+
+
+def log_line(log, record: dict) -> None:
+    """Append ``record`` to a run's open ``log.jsonl`` as one JSON line, flushed."""
+    log.write(json.dumps(record) + "\n")
+    log.flush()
 
 
 def cosine_lr(base: float, warmup: int, steps: int, step: int) -> float:

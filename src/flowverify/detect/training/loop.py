@@ -9,7 +9,6 @@ batches it would have seen. ``run_dir`` holds ``last.pt``, ``log.jsonl`` and ``c
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -21,9 +20,8 @@ import torch
 from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
-from flowverify.formats.atomic import torch_save_atomic
 from flowverify.progress import bar
-from flowverify.runs import claim_run, cosine_lr, resume
+from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
 
 
 @dataclass(frozen=True)
@@ -88,6 +86,51 @@ def sample(cache: Cache, rng: np.random.Generator, config: DetectTrainConfig) ->
     return out
 
 
+def _template_tensors(caches: list[Cache]) -> list[dict]:
+    """Per cache, ``{object id: (template features, template cells)}`` in float32."""
+    return [
+        {
+            oid: (
+                [f.float() for f in c.templates[oid]["feats"]],
+                [m.float() for m in c.templates[oid]["cells"]],
+            )
+            for oid in c.object_ids
+        }
+        for c in caches
+    ]
+
+
+def _batch_losses(
+    head: DetectorHead,
+    caches: list[Cache],
+    templates: list[dict],
+    config: DetectTrainConfig,
+    step: int,
+) -> tuple[dict, int]:
+    """The summed loss terms of step ``step``'s batch and its number of positive cells."""
+    rng = np.random.default_rng([config.seed, step])
+    totals: dict = {"focal": 0.0, "box": 0.0, "centredness": 0.0}
+    n_pos = 0
+    query_cache: dict = {}
+    for i in range(config.batch):
+        ci = (step * config.batch + i) % len(caches)
+        items = sample(caches[ci], rng, config)
+        if not items:
+            continue
+        unit, base = head.scene(items[0][0][None])
+        for _, q, _, _ in items:
+            if (ci, q) not in query_cache:
+                query_cache[(ci, q)] = head.query(*templates[ci][q])
+        raws = head(unit, base, [query_cache[(ci, q)] for _, q, _, _ in items])
+        for raw, (_, _, boxes, crowd) in zip(raws, items, strict=True):
+            t = targets(boxes, crowd, raw.shape[1], raw.shape[2])
+            parts = detection_loss(raw, t)
+            n_pos += parts.pop("positives")
+            for key, value in parts.items():
+                totals[key] = totals[key] + value
+    return totals, n_pos
+
+
 def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Cache]) -> dict:
     """Train (or resume) until ``config.steps``; return the last logged figures."""
     run = Path(run_dir)
@@ -100,16 +143,7 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=1e-4)
     last = run / "last.pt"
     step, elapsed = resume(last, head, opt)
-    templates = [
-        {
-            oid: (
-                [f.float() for f in c.templates[oid]["feats"]],
-                [m.float() for m in c.templates[oid]["cells"]],
-            )
-            for oid in c.object_ids
-        }
-        for c in caches
-    ]
+    templates = _template_tensors(caches)
     log = open(run / "log.jsonl", "a")
     figures: dict = {}
     sums: dict[str, float] = {}
@@ -117,28 +151,9 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
     steps = bar(total=config.steps, initial=step, desc="train-detector", unit="steps")
     while step < config.steps:
         t0 = time.perf_counter()
-        rng = np.random.default_rng([config.seed, step])
         for group in opt.param_groups:
             group["lr"] = _lr(config, step)
-        totals: dict = {"focal": 0.0, "box": 0.0, "centredness": 0.0}
-        n_pos = 0
-        query_cache: dict = {}
-        for i in range(config.batch):
-            ci = (step * config.batch + i) % len(caches)
-            items = sample(caches[ci], rng, config)
-            if not items:
-                continue
-            unit, base = head.scene(items[0][0][None])
-            for _, q, _, _ in items:
-                if (ci, q) not in query_cache:
-                    query_cache[(ci, q)] = head.query(*templates[ci][q])
-            raws = head(unit, base, [query_cache[(ci, q)] for _, q, _, _ in items])
-            for raw, (_, _, boxes, crowd) in zip(raws, items, strict=True):
-                t = targets(boxes, crowd, raw.shape[1], raw.shape[2])
-                parts = detection_loss(raw, t)
-                n_pos += parts.pop("positives")
-                for key, value in parts.items():
-                    totals[key] = totals[key] + value
+        totals, n_pos = _batch_losses(head, caches, templates, config, step)
         norm = max(n_pos, 1)
         loss = (totals["focal"] + totals["box"] + totals["centredness"]) / norm
         opt.zero_grad(set_to_none=True)
@@ -159,22 +174,12 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
                 "sec_per_step": (time.perf_counter() - t_last) / config.log_every,
                 "elapsed_s": elapsed,
             }
-            log.write(json.dumps(record) + "\n")
-            log.flush()
+            log_line(log, record)
             sums, t_last = {}, time.perf_counter()
             steps.set_postfix_str(f"focal {figures['focal']:.3f}", refresh=False)
         steps.update(1)
         if step % config.ckpt_every == 0 or step == config.steps:
-            torch_save_atomic(
-                {
-                    "model": head.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "step": step,
-                    "elapsed": elapsed,
-                    "config": saved,
-                },
-                last,
-            )
+            save_checkpoint(last, head, opt, step, elapsed, saved)
     steps.close()
     log.close()
     return figures

@@ -8,7 +8,6 @@ function of (seed, step), so an interrupted run continues with the batches it wo
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -18,12 +17,11 @@ import numpy as np
 import torch
 
 from flowverify.errors import InputError
-from flowverify.formats.atomic import torch_save_atomic
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import Context, FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.training.loss import flow_loss, pck
 from flowverify.progress import bar
-from flowverify.runs import claim_run, cosine_lr, resume
+from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
 
 FROZEN_BLOCKS = 5  # stem and blocks 0-4 (strides 2-8) keep their ImageNet weights
 
@@ -117,6 +115,36 @@ def _set_frozen_eval(model: FlowMatchNetModule) -> None:
             module.eval()
 
 
+def _trainable(model: FlowMatchNetModule) -> list[torch.nn.Parameter]:
+    """Freeze the ImageNet blocks (:data:`FROZEN_BLOCKS`); return the parameters left to train."""
+    for module in _frozen(model):
+        for p in module.parameters():
+            p.requires_grad = False
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def _val_batches(config: TrainConfig, val_pairs) -> list[dict]:
+    """The first ``config.val_pairs`` validation pairs, in batches of 8."""
+    return [
+        to_batch([val_pairs.sample(i) for i in range(j, min(j + 8, config.val_pairs))])
+        for j in range(0, config.val_pairs, 8)
+    ]
+
+
+def _train_step(model, opt, params, config: TrainConfig, step: int, train_pairs):
+    """One optimiser step on step ``step``'s batch; return its loss and loss figures."""
+    batch = to_batch([train_pairs.sample(step * config.batch + i) for i in range(config.batch)])
+    for group in opt.param_groups:
+        group["lr"] = _lr(config, step)
+    out = model(batch["template"], batch["mask"], batch["crop"])
+    loss, stats = flow_loss(out["levels"], batch["flow"], batch["valid"] * batch["mask"])
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 5.0)
+    opt.step()
+    return loss, stats
+
+
 def train(
     config: TrainConfig,
     run_dir: str | os.PathLike,
@@ -132,19 +160,13 @@ def train(
     torch.manual_seed(config.seed)
     claim_run(run, asdict(config))
     model = build_model(config)
-    for module in _frozen(model):
-        for p in module.parameters():
-            p.requires_grad = False
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = _trainable(model)
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=1e-4)
     last = run / "last.pt"
     step, elapsed = resume(last, model, opt)
     model.train()
     _set_frozen_eval(model)
-    val = [
-        to_batch([val_pairs.sample(i) for i in range(j, min(j + 8, config.val_pairs))])
-        for j in range(0, config.val_pairs, 8)
-    ]
+    val = _val_batches(config, val_pairs)
     log = open(run / "log.jsonl", "a")
     figures: dict = {}
     t_last = time.perf_counter()
@@ -152,50 +174,27 @@ def train(
     steps = bar(total=end, initial=min(step, end), desc="train-flow", unit="steps")
     while step < end:
         t0 = time.perf_counter()
-        batch = to_batch([train_pairs.sample(step * config.batch + i) for i in range(config.batch)])
-        for group in opt.param_groups:
-            group["lr"] = _lr(config, step)
-        out = model(batch["template"], batch["mask"], batch["crop"])
-        loss, stats = flow_loss(out["levels"], batch["flow"], batch["valid"] * batch["mask"])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 5.0)
-        opt.step()
+        loss, stats = _train_step(model, opt, params, config, step, train_pairs)
         step += 1
         elapsed += time.perf_counter() - t0
         if step % config.log_every == 0:
-            log.write(
-                json.dumps(
-                    {
-                        "step": step,
-                        "loss": float(loss.detach()),
-                        **stats,
-                        "lr": _lr(config, step - 1),
-                        "sec_per_step": (time.perf_counter() - t_last) / config.log_every,
-                        "elapsed_s": elapsed,
-                    }
-                )
-                + "\n"
-            )
-            log.flush()
+            record = {
+                "step": step,
+                "loss": float(loss.detach()),
+                **stats,
+                "lr": _lr(config, step - 1),
+                "sec_per_step": (time.perf_counter() - t_last) / config.log_every,
+                "elapsed_s": elapsed,
+            }
+            log_line(log, record)
             t_last = time.perf_counter()
             steps.set_postfix_str(f"loss {float(loss.detach()):.3f}", refresh=False)
         steps.update(1)
         if step % config.val_every == 0 or step == config.steps:
             figures = validate(model, val)
-            log.write(json.dumps({"step": step, "val": figures, "elapsed_s": elapsed}) + "\n")
-            log.flush()
+            log_line(log, {"step": step, "val": figures, "elapsed_s": elapsed})
         if step % config.ckpt_every == 0 or step == end:
-            torch_save_atomic(
-                {
-                    "model": model.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "step": step,
-                    "elapsed": elapsed,
-                    "config": asdict(config),
-                },
-                last,
-            )
+            save_checkpoint(last, model, opt, step, elapsed, asdict(config))
     steps.close()
     log.close()
     return figures or validate(model, val)

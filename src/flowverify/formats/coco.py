@@ -131,63 +131,11 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
     for key in ("images", "annotations"):
         if not isinstance(data.get(key), list):
             raise InputError(f"missing list '{key}'", path)
-    image_ids: list = []
-    seen: set = set()
-    image_kind = IdKind("image 'id'", path)
-    for i, img in enumerate(data["images"]):
-        entry = f"images {entry_label(i, img)}"
-        _require(img, ("id",), path, entry)
-        image_kind.check(img["id"], entry)
-        if img["id"] in seen:
-            raise InputError(f"duplicate image id {img['id']!r}", path, entry)
-        _check_image_fields(img, path, entry)
-        seen.add(img["id"])
-        image_ids.append(img["id"])
-    names: dict[int, str] = {}
-    categories = data.get("categories", []) or []
-    if not isinstance(categories, list):
-        raise InputError("'categories' must be a list", path)
-    for i, cat in enumerate(categories):
-        entry = f"categories {entry_label(i, cat)}"
-        _require(cat, ("id",), path, entry)
-        cid = int_value(cat["id"], "category 'id'", path, entry)
-        if cid in names:
-            raise InputError(f"duplicate category id {cid}", path, entry)
-        names[cid] = str(cat.get("name", cid))
-    anns = data["annotations"]
-    m = len(anns)
-    ann_ids = np.zeros(m, dtype=np.int64)
-    ann_cats = np.zeros(m, dtype=np.int64)
-    boxes = np.zeros((m, 4), dtype=np.float64)
-    areas = np.zeros(m, dtype=np.float64)
-    crowd = np.zeros(m, dtype=bool)
-    ann_images: list = []
-    seen_ann: set = set()
-    for i, ann in enumerate(anns):
-        entry = f"annotations {entry_label(i, ann)}"
-        _require(ann, ("id", "image_id", "category_id", "bbox"), path, entry)
-        if not _is_int(ann["id"]) or ann["id"] in seen_ann:
-            raise InputError(
-                f"annotation 'id' must be a unique int, got {ann['id']!r:.60}", path, entry
-            )
-        int_value(ann["id"], "annotation 'id'", path, entry)
-        seen_ann.add(ann["id"])
-        if (
-            not isinstance(ann["image_id"], int | str)
-            or isinstance(ann["image_id"], bool)
-            or ann["image_id"] not in seen
-        ):
-            raise InputError(f"unknown image_id {ann['image_id']!r:.60}", path, entry)
-        int_value(ann["category_id"], "'category_id'", path, entry)
-        boxes[i] = check_box_xywh(ann["bbox"], path, entry)
-        area = ann.get("area", boxes[i, 2] * boxes[i, 3])
-        if not _is_real(area) or not math.isfinite(area) or area < 0:
-            raise InputError(f"'area' must be a finite number >= 0, got {area!r:.60}", path, entry)
-        areas[i] = area
-        crowd[i] = _iscrowd(ann.get("iscrowd", 0), path, entry)
-        ann_ids[i] = ann["id"]
-        ann_cats[i] = ann["category_id"]
-        ann_images.append(ann["image_id"])
+    image_ids = _gt_image_ids(data["images"], path)
+    names = _gt_category_names(data, path)
+    ann_ids, ann_cats, boxes, areas, crowd, ann_images = _gt_annotations(
+        data["annotations"], set(image_ids), path
+    )
     return GroundTruth(
         path=path,
         dataset=data,
@@ -201,6 +149,84 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
         ann_area=areas,
         ann_iscrowd=crowd,
     )
+
+
+def _gt_image_ids(images: list, path: str) -> list:
+    """The ground truth's image ids, in file order (each entry checked)."""
+    image_ids: list = []
+    seen: set = set()
+    image_kind = IdKind("image 'id'", path)
+    for i, img in enumerate(images):
+        entry = f"images {entry_label(i, img)}"
+        _require(img, ("id",), path, entry)
+        image_kind.check(img["id"], entry)
+        if img["id"] in seen:
+            raise InputError(f"duplicate image id {img['id']!r}", path, entry)
+        _check_image_fields(img, path, entry)
+        seen.add(img["id"])
+        image_ids.append(img["id"])
+    return image_ids
+
+
+def _gt_category_names(data: dict, path: str) -> dict[int, str]:
+    """``{category id: name}`` of the optional ``categories`` list."""
+    names: dict[int, str] = {}
+    categories = data.get("categories", []) or []
+    if not isinstance(categories, list):
+        raise InputError("'categories' must be a list", path)
+    for i, cat in enumerate(categories):
+        entry = f"categories {entry_label(i, cat)}"
+        _require(cat, ("id",), path, entry)
+        cid = int_value(cat["id"], "category 'id'", path, entry)
+        if cid in names:
+            raise InputError(f"duplicate category id {cid}", path, entry)
+        names[cid] = str(cat.get("name", cid))
+    return names
+
+
+def _gt_annotations(anns: list, image_ids: set, path: str) -> tuple:
+    """``(ids, category ids, boxes xywh, areas, iscrowd, image ids)`` of the annotations, each
+    checked (``image_ids``: the images the file lists)."""
+    m = len(anns)
+    ann_ids = np.zeros(m, dtype=np.int64)
+    ann_cats = np.zeros(m, dtype=np.int64)
+    boxes = np.zeros((m, 4), dtype=np.float64)
+    areas = np.zeros(m, dtype=np.float64)
+    crowd = np.zeros(m, dtype=bool)
+    ann_images: list = []
+    seen_ann: set = set()
+    for i, ann in enumerate(anns):
+        entry = f"annotations {entry_label(i, ann)}"
+        _check_annotation_ids(ann, seen_ann, image_ids, path, entry)
+        seen_ann.add(ann["id"])
+        boxes[i] = check_box_xywh(ann["bbox"], path, entry)
+        area = ann.get("area", boxes[i, 2] * boxes[i, 3])
+        if not _is_real(area) or not math.isfinite(area) or area < 0:
+            raise InputError(f"'area' must be a finite number >= 0, got {area!r:.60}", path, entry)
+        areas[i] = area
+        crowd[i] = _iscrowd(ann.get("iscrowd", 0), path, entry)
+        ann_ids[i] = ann["id"]
+        ann_cats[i] = ann["category_id"]
+        ann_images.append(ann["image_id"])
+    return ann_ids, ann_cats, boxes, areas, crowd, ann_images
+
+
+def _check_annotation_ids(ann, seen_ann: set, image_ids: set, path: str, entry: str) -> None:
+    """An annotation's required fields, its unique ``id``, known ``image_id`` and int
+    ``category_id``."""
+    _require(ann, ("id", "image_id", "category_id", "bbox"), path, entry)
+    if not _is_int(ann["id"]) or ann["id"] in seen_ann:
+        raise InputError(
+            f"annotation 'id' must be a unique int, got {ann['id']!r:.60}", path, entry
+        )
+    int_value(ann["id"], "annotation 'id'", path, entry)
+    if (
+        not isinstance(ann["image_id"], int | str)
+        or isinstance(ann["image_id"], bool)
+        or ann["image_id"] not in image_ids
+    ):
+        raise InputError(f"unknown image_id {ann['image_id']!r:.60}", path, entry)
+    int_value(ann["category_id"], "'category_id'", path, entry)
 
 
 @dataclass

@@ -115,6 +115,19 @@ def _point_features(templates: list, fc: list, xy: list, heads: list) -> list[np
     return [torch.cat(p).t().numpy().astype(np.float32) for p in zip(*parts, strict=True)]
 
 
+def _sample_levels(maps: dict, grids: list) -> tuple[list, list]:
+    """Each viewpoint's flow and confidence at its template points ``grids[i]``, read from its
+    map in :meth:`FlowMatchNet._flow_maps` (each level's maps in one call)."""
+    v = len(grids)
+    xy, conf = [None] * v, [None] * v
+    for stride in {m[0] for m in maps.values()}:
+        group = [i for i in range(v) if maps[i][0] == stride]
+        both = torch.cat([torch.cat([maps[i][1], maps[i][2]], 1) for i in group])
+        for i, sampled in zip(group, _sample_maps(both, [grids[i] for i in group]), strict=True):
+            xy[i], conf[i] = sampled[:, :2], sampled[:, 2]
+    return xy, conf
+
+
 def _sample_maps(maps: torch.Tensor, grids: list[torch.Tensor]) -> list[torch.Tensor]:
     """``maps [G x C x h x w]`` sampled at each one's points (``grids``, ``[1 x 1 x N_g x 2]``)
     in one call (points padded to the longest); ``[N_g x C]`` each."""
@@ -242,32 +255,11 @@ class FlowMatchNet:
         with torch.inference_mode():
             fc, cs = self._crop_features(crop)
             ts = TemplateSide.cat([t.side for t in templates])
-            xy16, conf16, z = self.stages.coarse(ts, cs)
-            chosen = list(range(v))
-            if refine_top_k is not None and refine_top_k < v:
-                m16 = ts.m16
-                score = (torch.sigmoid(conf16) * m16).sum((1, 2, 3)) / m16.sum((1, 2, 3)).clamp_min(
-                    1e-6
-                )
-                chosen = sorted(torch.topk(score, max(0, refine_top_k)).indices.tolist())
-            maps = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
-            if chosen:
-                idx = torch.tensor(chosen)
-                fine = self.stages.refine(ts[idx], cs, xy16[idx], z[idx])
-                _, xy4, conf4 = fine[-1]
-                for j, i in enumerate(chosen):
-                    maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
+            maps = self._flow_maps(ts, cs, v, refine_top_k)
             # the template points read: all, or those that carry feature products
             grids = [t.head_grid if head_only else t.grid for t in templates]
             heads = [np.arange(len(t.sample)) if head_only else t.sample for t in templates]
-            xy, conf = [None] * v, [None] * v
-            for stride in {m[0] for m in maps.values()}:  # each level's maps in one call
-                group = [i for i in range(v) if maps[i][0] == stride]
-                both = torch.cat([torch.cat([maps[i][1], maps[i][2]], 1) for i in group])
-                for i, sampled in zip(
-                    group, _sample_maps(both, [grids[i] for i in group]), strict=True
-                ):
-                    xy[i], conf[i] = sampled[:, :2], sampled[:, 2]
+            xy, conf = _sample_levels(maps, grids)
             products = _point_features(templates, fc, xy, heads)
             result = []
             for i, t in enumerate(templates):
@@ -278,6 +270,27 @@ class FlowMatchNet:
                 template_xy = t.template_xy[t.sample] if head_only else t.template_xy
                 result.append(Matches(template_xy, crop_xy, prob, maps[i][0], extras))
         return result
+
+    def _flow_maps(self, ts: TemplateSide, cs: CropSide, v: int, refine_top_k: int | None) -> dict:
+        """``{viewpoint: (stride, flow map, confidence map)}`` of the ``v`` viewpoints: each one's
+        coarse level, refined to stride 4 for all or (``refine_top_k``) the k most confident over
+        the mask."""
+        xy16, conf16, z = self.stages.coarse(ts, cs)
+        chosen = list(range(v))
+        if refine_top_k is not None and refine_top_k < v:
+            m16 = ts.m16
+            score = (torch.sigmoid(conf16) * m16).sum((1, 2, 3)) / m16.sum((1, 2, 3)).clamp_min(
+                1e-6
+            )
+            chosen = sorted(torch.topk(score, max(0, refine_top_k)).indices.tolist())
+        maps = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
+        if chosen:
+            idx = torch.tensor(chosen)
+            fine = self.stages.refine(ts[idx], cs, xy16[idx], z[idx])
+            _, xy4, conf4 = fine[-1]
+            for j, i in enumerate(chosen):
+                maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
+        return maps
 
     def _crop_features(self, crop: np.ndarray) -> tuple[list[torch.Tensor], CropSide]:
         """Encoder features of a network-frame crop and the decoders' crop side; the last

@@ -88,8 +88,24 @@ def texture_score(
     r = np.clip(template_xy[:, 1].astype(int), 0, h - 1)
     sigma_pre = 0.5 * np.sqrt(1 / k**2 - 1) if k < 1 else 0.0  # the crop is coarser
     sigma = NCC_WINDOW * max(1.0, 1.0 / k)
-    # Only the points' bounding box and the blurs' reach around it matter (OpenCV's kernel
-    # radius is 4 sigma): the same values as on the whole template, on fewer pixels.
+    t, y0, x0 = _template_window(template, r, c, sigma, sigma_pre)
+    mask = np.zeros(t.shape, np.float32)
+    warped = np.zeros(t.shape, np.float32)
+    mask[r - y0, c - x0] = 1.0
+    levels = gray(crop) if crop_gray is None else crop_gray
+    warped[r - y0, c - x0] = _sample(levels[..., None], crop_xy)[:, 0]
+    return _windowed_ncc(t, warped, mask, sigma)
+
+
+def _template_window(
+    template: np.ndarray, r: np.ndarray, c: np.ndarray, sigma: float, sigma_pre: float
+) -> tuple[np.ndarray, int, int]:
+    """The template's gray levels around the points (rows ``r``, columns ``c``), blurred by
+    ``sigma_pre`` to the crop's resolution, and the window's top-left ``(y0, x0)``.
+
+    Only the points' bounding box and the blurs' reach around it matter (OpenCV's kernel
+    radius is 4 sigma): the same values as on the whole template, on fewer pixels."""
+    h, w = template.shape[:2]
     reach = int(np.ceil(4 * sigma)) + 2
     pre = int(np.ceil(4 * sigma_pre)) + 2 if sigma_pre else 0
 
@@ -104,12 +120,13 @@ def texture_score(
     t = gray(template[oy0:oy1, ox0:ox1])
     if sigma_pre:  # bring the template to the crop's resolution
         t = cv2.GaussianBlur(t, (0, 0), sigma_pre)
-    t = np.ascontiguousarray(t[y0 - oy0 : y1 - oy0, x0 - ox0 : x1 - ox0])
-    mask = np.zeros(t.shape, np.float32)
-    warped = np.zeros(t.shape, np.float32)
-    mask[r - y0, c - x0] = 1.0
-    levels = gray(crop) if crop_gray is None else crop_gray
-    warped[r - y0, c - x0] = _sample(levels[..., None], crop_xy)[:, 0]
+    return np.ascontiguousarray(t[y0 - oy0 : y1 - oy0, x0 - ox0 : x1 - ox0]), y0, x0
+
+
+def _windowed_ncc(t: np.ndarray, warped: np.ndarray, mask: np.ndarray, sigma: float) -> float:
+    """FTex from the template ``t`` and the crop warped onto it at the points ``mask``: the
+    Gaussian-windowed (``sigma``) normalised cross-correlation, weighted by the template's
+    local contrast, mapped to [0, 1]."""
 
     def blur(x):
         return cv2.GaussianBlur(x, (0, 0), sigma)

@@ -130,31 +130,12 @@ def enroll(
     list are written atomically, and a failure while writing removes the masks it created, so
     a refused enrolment leaves the folder as it was."""
     out = Path(out)
-    if not isinstance(name, str) or not NAME.match(name) or name.strip() != name:
-        raise InputError(
-            f"object name {name!r:.40} must be 1-100 letters, digits, spaces or _ . + - "
-            "(starting with a letter or digit)"
-        )
+    _check_name(name)
     if not images:
         raise InputError("enroll needs at least one image")
-    entries = []
-    if out.exists():
-        load_templates(out)  # the list must be a valid template list to be extended
-        entries = read_json(out)
+    others = _other_objects(out, name, replace)
     root = out.parent
-    others = [e for e in entries if e.get("category_name") != name]
-    if len(others) < len(entries) and not replace:
-        raise InputError(
-            f"an object named {name!r} is already enrolled: choose another name, or --replace",
-            str(out),
-        )
-    cid = (
-        category_id
-        if category_id is not None
-        else 1 + max([e["category_id"] for e in others] + [0])
-    )
-    if any(e["category_id"] == cid for e in others):
-        raise InputError(f"category id {cid} is taken by another object", str(out))
+    cid = _category_id(category_id, others, out)
     mask_paths = [root / "masks" / f"{name}_{i}.png" for i in range(len(images))]
     check_outputs(inputs=images, files=[out, *mask_paths])
     photos = [_photo(path) for path in images]  # every photo checked before any write
@@ -169,17 +150,61 @@ def enroll(
     }
     if negative:
         entry["negative"] = True
+    _write_enrolment(out, [*others, entry], [mask for _, mask, _ in photos], mask_paths)
+    return entry
+
+
+def _check_name(name) -> None:
+    if not isinstance(name, str) or not NAME.match(name) or name.strip() != name:
+        raise InputError(
+            f"object name {name!r:.40} must be 1-100 letters, digits, spaces or _ . + - "
+            "(starting with a letter or digit)"
+        )
+
+
+def _other_objects(out: Path, name: str, replace: bool) -> list[dict]:
+    """The entries of the list ``out`` (none when it does not exist yet) other than ``name``,
+    which may be enrolled already only to be replaced."""
+    entries = []
+    if out.exists():
+        load_templates(out)  # the list must be a valid template list to be extended
+        entries = read_json(out)
+    others = [e for e in entries if e.get("category_name") != name]
+    if len(others) < len(entries) and not replace:
+        raise InputError(
+            f"an object named {name!r} is already enrolled: choose another name, or --replace",
+            str(out),
+        )
+    return others
+
+
+def _category_id(category_id: int | None, others: list[dict], out: Path) -> int:
+    """The given category id, or the next free one; refused when another object has it."""
+    cid = (
+        category_id
+        if category_id is not None
+        else 1 + max([e["category_id"] for e in others] + [0])
+    )
+    if any(e["category_id"] == cid for e in others):
+        raise InputError(f"category id {cid} is taken by another object", str(out))
+    return cid
+
+
+def _write_enrolment(
+    out: Path, entries: list[dict], masks: list[np.ndarray], mask_paths: list[Path]
+) -> None:
+    """Write the masks, then the list, each atomically; a failure removes the masks this
+    enrolment created."""
     created = [m for m in mask_paths if not m.exists()]
     try:
-        for (_, mask, _), mask_path in zip(photos, mask_paths, strict=True):
+        for mask, mask_path in zip(masks, mask_paths, strict=True):
             _, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
             write_bytes_atomic(mask_path, buf.tobytes())
-        write_json_atomic(out, [*others, entry], indent=2)
+        write_json_atomic(out, entries, indent=2)
     except BaseException:
         for m in created:
             m.unlink(missing_ok=True)
         raise
-    return entry
 
 
 __all__ = ["enroll", "extract_mask"]

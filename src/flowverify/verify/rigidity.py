@@ -165,22 +165,7 @@ def rigidity(
         keep = stratified_subset(a, max_points) if subset is None else np.asarray(subset)
         a, b = a[keep], b[keep]
         if method == "plain":
-            if len(a) < 8:
-                return _fail(len(a), f"fewer than 8 correspondences ({len(a)})")
-            conf = np.zeros(len(a)) if confidence is None else np.asarray(confidence)[keep]
-            score, inl, ok = guided_ransac_batch(
-                a[None],
-                b[None],
-                np.ones((1, len(a)), bool),
-                conf[None].astype(np.float64),
-                threshold,
-                iterations,
-                seed,
-                pool=GUIDED_POOL if confidence is not None else 1.0,
-            )
-            if not ok[0]:
-                return _fail(len(a), _check(a, b) or "degenerate correspondences")
-            return RigidityResult(float(score[0]), "F", inl[0], True)
+            return _guided_plain(a, b, confidence, keep, threshold, iterations, seed)
     elif method == "plain":
         score, ok, inl = paper_ransac_batch([(a, b)], threshold, iterations, seed, max_points)
         if not ok[0]:
@@ -194,31 +179,70 @@ def rigidity(
     try:
         cv2.setRNGSeed(seed)
         if method == "magsac":
-            f, mask = cv2.findFundamentalMat(
-                a, b, cv2.USAC_MAGSAC, threshold, 0.999, iterations * 10
-            )
-            if f is None or mask is None:
-                return _fail(len(a), "MAGSAC found no fundamental matrix")
-            inl = mask.ravel().astype(bool)
-            return RigidityResult(float(inl.mean()), "F", inl, True)
+            return _magsac(a, b, threshold, iterations)
         if method == "gric":
-            f, inl_f = plain_ransac_f(a, b, threshold, iterations, seed)
-            h, mask_h = cv2.findHomography(
-                a, b, cv2.RANSAC, threshold, maxIters=iterations * 10, confidence=0.999
-            )
-            if h is None:
-                return RigidityResult(float(inl_f.mean()), "F", inl_f, True)
-            inl_h = mask_h.ravel().astype(bool)
-            proj = cv2.perspectiveTransform(a.reshape(-1, 1, 2), h).reshape(-1, 2)
-            res_h = ((proj - b) ** 2).sum(1)
-            res_f = sampson(f[None], np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))])[0] ** 2
-            sigma = threshold / 2.0
-            if _gric(res_h, sigma, d=2, k=8) <= _gric(res_f, sigma, d=3, k=7):
-                return RigidityResult(float(inl_h.mean()), "H", inl_h, True)
-            return RigidityResult(float(inl_f.mean()), "F", inl_f, True)
+            return _gric_rigidity(a, b, threshold, iterations, seed)
     except cv2.error as exc:
         return _fail(len(a), f"OpenCV failed: {str(exc).splitlines()[-1][:80]}")
     raise ValueError(f"unknown rigidity method {method!r}: use plain, magsac or gric")
+
+
+def _guided_plain(
+    a: np.ndarray,
+    b: np.ndarray,
+    confidence: np.ndarray | None,
+    keep: np.ndarray,
+    threshold: float,
+    iterations: int,
+    seed: int,
+) -> RigidityResult:
+    """``plain`` with ``sample="guided"`` on the subset ``a, b`` (``keep``: its indices into
+    ``confidence``)."""
+    if len(a) < 8:
+        return _fail(len(a), f"fewer than 8 correspondences ({len(a)})")
+    conf = np.zeros(len(a)) if confidence is None else np.asarray(confidence)[keep]
+    score, inl, ok = guided_ransac_batch(
+        a[None],
+        b[None],
+        np.ones((1, len(a)), bool),
+        conf[None].astype(np.float64),
+        threshold,
+        iterations,
+        seed,
+        pool=GUIDED_POOL if confidence is not None else 1.0,
+    )
+    if not ok[0]:
+        return _fail(len(a), _check(a, b) or "degenerate correspondences")
+    return RigidityResult(float(score[0]), "F", inl[0], True)
+
+
+def _magsac(a: np.ndarray, b: np.ndarray, threshold: float, iterations: int) -> RigidityResult:
+    """``magsac``: OpenCV's MAGSAC++ fundamental matrix (its RNG seeded by the caller)."""
+    f, mask = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, threshold, 0.999, iterations * 10)
+    if f is None or mask is None:
+        return _fail(len(a), "MAGSAC found no fundamental matrix")
+    inl = mask.ravel().astype(bool)
+    return RigidityResult(float(inl.mean()), "F", inl, True)
+
+
+def _gric_rigidity(
+    a: np.ndarray, b: np.ndarray, threshold: float, iterations: int, seed: int
+) -> RigidityResult:
+    """``gric``: the inlier ratio of the homography or of F, whichever GRIC prefers."""
+    f, inl_f = plain_ransac_f(a, b, threshold, iterations, seed)
+    h, mask_h = cv2.findHomography(
+        a, b, cv2.RANSAC, threshold, maxIters=iterations * 10, confidence=0.999
+    )
+    if h is None:
+        return RigidityResult(float(inl_f.mean()), "F", inl_f, True)
+    inl_h = mask_h.ravel().astype(bool)
+    proj = cv2.perspectiveTransform(a.reshape(-1, 1, 2), h).reshape(-1, 2)
+    res_h = ((proj - b) ** 2).sum(1)
+    res_f = sampson(f[None], np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))])[0] ** 2
+    sigma = threshold / 2.0
+    if _gric(res_h, sigma, d=2, k=8) <= _gric(res_f, sigma, d=3, k=7):
+        return RigidityResult(float(inl_h.mean()), "H", inl_h, True)
+    return RigidityResult(float(inl_f.mean()), "F", inl_f, True)
 
 
 METHODS = ("plain", "magsac", "gric")
@@ -336,29 +360,61 @@ def guided_ransac_batch(
     a, b, valid, n = a[sel], b[sel], valid[sel], n[sel]
     # viewpoint points ranked by confidence (stable: ties by index), invalid last
     rank = np.argsort(np.where(valid, -confidence[sel], np.inf), axis=1, kind="stable")
+    idx = _hypothesis_points(rank, n, pool, iterations, seed)
+    f = _hypotheses(a, b, valid, n, idx)
+    inl = _sampson_inliers(f, a, b, valid, threshold)
+    counts = inl.sum(-1)
+    best = np.argmax(counts, axis=1)
+    score[sel] = counts[np.arange(len(sel)), best] / n
+    inliers[sel] = inl[np.arange(len(sel)), best]
+    return score, inliers, ok
+
+
+def _hypothesis_points(
+    rank: np.ndarray, n: np.ndarray, pool: float, iterations: int, seed: int
+) -> np.ndarray:
+    """``[V x K x 8]`` point indices of the K hypotheses of each viewpoint: 8 of its ``pool``
+    share of most confident points (``rank``: its points by confidence), one seeded draw for
+    every viewpoint."""
+    v, m = rank.shape
     pool = np.minimum(n, np.maximum(8, np.ceil(pool * n))).astype(int)
     draw = np.random.default_rng(seed).random((iterations, m))
-    pick = np.empty((len(sel), iterations, 8), np.int64)
+    pick = np.empty((v, iterations, 8), np.int64)
     for size in np.unique(pool):  # viewpoints with one pool size share their draws
         keys = np.where(np.arange(m) < size, draw, np.inf)  # [K x M]
         pick[pool == size] = np.sort(np.argpartition(keys, 7, axis=-1)[..., :8], axis=-1)
-    idx = np.take_along_axis(rank[:, None, :], pick.reshape(len(sel), -1)[:, None, :], 2)
-    idx = idx.reshape(len(sel), iterations, 8)
+    idx = np.take_along_axis(rank[:, None, :], pick.reshape(v, -1)[:, None, :], 2)
+    return idx.reshape(v, iterations, 8)
+
+
+def _hypotheses(
+    a: np.ndarray, b: np.ndarray, valid: np.ndarray, n: np.ndarray, idx: np.ndarray
+) -> np.ndarray:
+    """The 8-point fundamental matrices ``[V x K x 3 x 3]`` of the points ``idx`` (Hartley
+    normalised per viewpoint, then denormalised)."""
+    v, iterations = idx.shape[:2]
     na, ta = _normalise_batch(a, valid, n)
     nb, tb = _normalise_batch(b, valid, n)
-    gather = np.arange(len(sel))[:, None, None]
+    gather = np.arange(v)[:, None, None]
     fn = eight_point_qr(
         na[gather, idx].reshape(-1, 8, 3), nb[gather, idx].reshape(-1, 8, 3)
-    ).reshape(len(sel), iterations, 3, 3)
-    f = tb.transpose(0, 2, 1)[:, None] @ fn @ ta[:, None]  # denormalise: Tb^T F Ta
-    k = iterations
-    ha = np.concatenate([a, np.ones((len(sel), m, 1))], -1).transpose(0, 2, 1)  # [V' x 3 x M]
-    hb = np.concatenate([b, np.ones((len(sel), m, 1))], -1).transpose(0, 2, 1)
+    ).reshape(v, iterations, 3, 3)
+    return tb.transpose(0, 2, 1)[:, None] @ fn @ ta[:, None]  # denormalise: Tb^T F Ta
+
+
+def _sampson_inliers(
+    f: np.ndarray, a: np.ndarray, b: np.ndarray, valid: np.ndarray, threshold: float
+) -> np.ndarray:
+    """``[V x K x M]``: whether each valid point's Sampson distance under each hypothesis ``f
+    [V x K x 3 x 3]`` is below ``threshold`` px."""
+    v, k, m = f.shape[0], f.shape[1], a.shape[1]
+    ha = np.concatenate([a, np.ones((v, m, 1))], -1).transpose(0, 2, 1)  # [V' x 3 x M]
+    hb = np.concatenate([b, np.ones((v, m, 1))], -1).transpose(0, 2, 1)
     # one matrix product per viewpoint for all K hypotheses: F a [V' x K x 3 x M] and the two
     # rows of F^T b the Sampson distance reads, [V' x K x 2 x M]
-    fa = (f.reshape(len(sel), 3 * k, 3) @ ha).reshape(len(sel), k, 3, m)
-    ftb = f.transpose(0, 1, 3, 2)[:, :, :2].reshape(len(sel), 2 * k, 3) @ hb
-    ftb = ftb.reshape(len(sel), k, 2, m)
+    fa = (f.reshape(v, 3 * k, 3) @ ha).reshape(v, k, 3, m)
+    ftb = f.transpose(0, 1, 3, 2)[:, :, :2].reshape(v, 2 * k, 3) @ hb
+    ftb = ftb.reshape(v, k, 2, m)
     # b^T F a, and its denominator, summed in place in the order of the whole-array expression
     # ((F a) . b with b's third coordinate 1): the same numbers, fewer temporary arrays
     num = fa[:, :, 0] * b[:, None, :, 0]
@@ -369,9 +425,4 @@ def guided_ransac_batch(
     den += fa[:, :, 1] ** 2
     den += ftb[:, :, 0] ** 2
     den += ftb[:, :, 1] ** 2
-    inl = (num < threshold**2 * np.maximum(den, 1e-12)) & valid[:, None]  # Sampson < threshold
-    counts = inl.sum(-1)
-    best = np.argmax(counts, axis=1)
-    score[sel] = counts[np.arange(len(sel)), best] / n
-    inliers[sel] = inl[np.arange(len(sel)), best]
-    return score, inliers, ok
+    return (num < threshold**2 * np.maximum(den, 1e-12)) & valid[:, None]  # Sampson < threshold

@@ -24,63 +24,46 @@ def draw_verdict(
     """RGB panel ``[H x 512 x 3]`` for a verdict made with ``keep_matches=True``."""
     canvas = np.full((PANEL + 24 + 18 * (len(thresholds) + 1), 2 * PANEL, 3), 255, np.uint8)
     if verdict.best_viewpoint >= 0 and verdict.crop is not None:
-        template = obj.images[verdict.best_viewpoint]
-        ts = PANEL / max(template.shape[:2])
-        cs = PANEL / max(verdict.crop.shape[:2])
-        t_img = cv2.resize(template, None, fx=ts, fy=ts)
-        c_img = cv2.resize(verdict.crop, None, fx=cs, fy=cs)
-        canvas[24 : 24 + t_img.shape[0], : t_img.shape[1]] = t_img
-        canvas[24 : 24 + c_img.shape[0], PANEL : PANEL + c_img.shape[1]] = c_img
-        if verdict.matches is not None and len(verdict.matches[0]):
-            a, b = verdict.matches
-            rng = np.random.default_rng(seed)
-            for k in rng.choice(len(a), min(20, len(a)), replace=False):
-                p = (int(a[k, 0] * ts), int(a[k, 1] * ts) + 24)
-                q = (int(b[k, 0] * cs) + PANEL, int(b[k, 1] * cs) + 24)
-                colour = tuple(int(c) for c in rng.integers(0, 200, 3))
-                cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
-                cv2.circle(canvas, q, 2, colour, -1)
+        _draw_pair(canvas, obj.images[verdict.best_viewpoint], verdict, seed)
     verdict_text = "PASS" if verdict.passed else "FAIL"
-    cv2.putText(
-        canvas,
-        f"{title}  {verdict_text}",
-        (4, 17),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.5,
-        (0, 140, 0) if verdict.passed else (200, 0, 0),
-        1,
-        cv2.LINE_AA,
-    )
+    colour = (0, 140, 0) if verdict.passed else (200, 0, 0)
+    _text(canvas, f"{title}  {verdict_text}", (4, 17), 0.5, colour)
     y = PANEL + 24 + 16
     for test, thr in thresholds.items():
         vals = verdict.scores.get(test, [])
         value = (
             vals[verdict.best_viewpoint] if vals and verdict.best_viewpoint >= 0 else float("nan")
         )
-        ok = value > thr
-        cv2.putText(
-            canvas,
-            f"{test}: {value:.3f} / {thr:g}",
-            (4, y),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.45,
-            (0, 120, 0) if ok else (200, 0, 0),
-            1,
-            cv2.LINE_AA,
-        )
+        colour = (0, 120, 0) if value > thr else (200, 0, 0)
+        _text(canvas, f"{test}: {value:.3f} / {thr:g}", (4, y), 0.45, colour)
         y += 18
     if verdict.reasons and not verdict.passed:
-        cv2.putText(
-            canvas,
-            "; ".join(verdict.reasons)[:80],
-            (4, y),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.38,
-            (90, 90, 90),
-            1,
-            cv2.LINE_AA,
-        )
+        _text(canvas, "; ".join(verdict.reasons)[:80], (4, y), 0.38, (90, 90, 90))
     return canvas
+
+
+def _draw_pair(canvas: np.ndarray, template: np.ndarray, verdict: Verdict, seed: int) -> None:
+    """The best viewpoint's template and the crop side by side below the title, with up to 20
+    of the correspondences (a seeded random choice, each in a random colour)."""
+    ts = PANEL / max(template.shape[:2])
+    cs = PANEL / max(verdict.crop.shape[:2])
+    t_img = cv2.resize(template, None, fx=ts, fy=ts)
+    c_img = cv2.resize(verdict.crop, None, fx=cs, fy=cs)
+    canvas[24 : 24 + t_img.shape[0], : t_img.shape[1]] = t_img
+    canvas[24 : 24 + c_img.shape[0], PANEL : PANEL + c_img.shape[1]] = c_img
+    if verdict.matches is not None and len(verdict.matches[0]):
+        a, b = verdict.matches
+        rng = np.random.default_rng(seed)
+        for k in rng.choice(len(a), min(20, len(a)), replace=False):
+            p = (int(a[k, 0] * ts), int(a[k, 1] * ts) + 24)
+            q = (int(b[k, 0] * cs) + PANEL, int(b[k, 1] * cs) + 24)
+            colour = tuple(int(c) for c in rng.integers(0, 200, 3))
+            cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
+            cv2.circle(canvas, q, 2, colour, -1)
+
+
+def _text(canvas: np.ndarray, text: str, origin: tuple, scale: float, colour: tuple) -> None:
+    cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def detection_rows(dets: Detections, ids: list[str]) -> list[int]:

@@ -33,8 +33,8 @@ from pathlib import Path
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections
+from flowverify.verify import verifier  # the module: a test may stand in for its names
 from flowverify.verify.batch import verify_detections
-from flowverify.verify.verifier import Verdict, Verifier, VerifyConfig, load_objects
 
 
 def enter(cwd: str) -> None:
@@ -58,12 +58,12 @@ class VerifySpec:
 
     def build(self):
         """The :class:`~flowverify.verify.verifier.Verifier` the local ``verify`` builds."""
-        config = VerifyConfig.named(self.config)
+        config = verifier.VerifyConfig.named(self.config)
         if self.weights:
-            config = VerifyConfig.from_dict({"weights": self.weights}, config)
+            config = verifier.VerifyConfig.from_dict({"weights": self.weights}, config)
         templates = load_templates(self.objects)
-        objects = load_objects(templates, Path(self.objects).parent, self.viewpoints)
-        return Verifier(
+        objects = verifier.load_objects(templates, Path(self.objects).parent, self.viewpoints)
+        return verifier.Verifier(
             objects, self.matcher, config, all_scores=self.all_scores, runtime=self.runtime
         )
 
@@ -92,7 +92,7 @@ class DetectSpec:
         from flowverify.detect.api import Detector
 
         torch.set_num_threads(self.threads)
-        objects = load_objects(
+        objects = verifier.load_objects(
             load_templates(self.objects), Path(self.objects).parent, self.viewpoints
         )
         detector = Detector.from_pretrained(self.weights, top_k=self.top_k, runtime=self.runtime)
@@ -122,7 +122,7 @@ def encode_verdict(v) -> dict:
 
 def decode_verdict(d: dict):
     scores = {t: [_decode_float(x) for x in row] for t, row in d["s"].items()}
-    return Verdict(scores, int(d["b"]), bool(d["p"]), list(d["r"]))
+    return verifier.Verdict(scores, int(d["b"]), bool(d["p"]), list(d["r"]))
 
 
 class VerifyRunner:

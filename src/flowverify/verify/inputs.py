@@ -22,8 +22,8 @@ from flowverify.formats.coco import Detections, ImageEntry
 from flowverify.formats.outputs import check_outputs
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import check_pixels
+from flowverify.verify import verifier  # the module: a test may stand in for its names
 from flowverify.verify.crop import MAX_BOX_FACTOR
-from flowverify.verify.verifier import Verifier, check_viewpoints, load_objects
 
 
 def scene_images(dets: Detections, index: dict[object, ImageEntry], coco_path: str) -> dict:
@@ -89,7 +89,7 @@ def detect_templates(objects_path: str, viewpoints: int | None, source, **output
             "enroll at least one object",
             objects_path,
         )
-    check_viewpoints(templates, viewpoints, objects_path)
+    verifier.check_viewpoints(templates, viewpoints, objects_path)
     check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
     return templates
 
@@ -109,7 +109,7 @@ def build_verifier(
     ``objects_path``; the template files are checked (``outputs``: the keywords of
     :func:`check_outputs`) before they are read and the matcher is loaded."""
     templates = load_templates(objects_path)
-    check_viewpoints(templates, viewpoints, objects_path)
+    verifier.check_viewpoints(templates, viewpoints, objects_path)
     unknown = covered_objects(dets, templates, objects_path)
     paths = scene_images(dets, source.index, source.label)
     root = Path(objects_path).parent
@@ -121,5 +121,5 @@ def build_verifier(
             "they fail verification (unknown object)",
             file=sys.stderr,
         )
-    objects = load_objects(templates, root, viewpoints)
-    return paths, Verifier(objects, matcher, config, **verifier_options)
+    objects = verifier.load_objects(templates, root, viewpoints)
+    return paths, verifier.Verifier(objects, matcher, config, **verifier_options)

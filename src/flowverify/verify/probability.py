@@ -28,10 +28,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from importlib import resources
 
 import numpy as np
 
 from flowverify.errors import InputError
+from flowverify.formats.atomic import read_json
 
 DETECTOR = "detector"
 SCENE, OBJECT = "scene", "object"
@@ -214,10 +216,6 @@ class Combiner:
     @classmethod
     def shipped(cls) -> Combiner:
         """The shipped combiner (``verify/weights/probability.json``, which says how it was made)."""
-        from importlib import resources
-
-        from flowverify.formats.atomic import read_json
-
         path = resources.files("flowverify.verify") / "weights" / SHIPPED
         return cls.from_json(read_json(str(path)), str(path))
 

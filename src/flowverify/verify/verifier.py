@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from flowverify.errors import InputError
+from flowverify.formats.atomic import read_json
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import TemplateObject, load_templates
 from flowverify.io import MIN_SIDE, read_image, read_mask
@@ -117,8 +118,9 @@ class VerifyConfig:
     def from_dict(
         cls, overrides: dict, base: VerifyConfig | None = None, path: str | None = None
     ) -> VerifyConfig:
-        """Settings over ``base`` (default: the paper's); thresholds are merged by test.
-        ``path``: the settings file, named in errors."""
+        """Settings over ``base`` (default: the paper's); thresholds are merged by test, and
+        settings that give ``thresholds`` but no ``combiner`` are a pass rule (the combiner
+        off). ``path``: the settings file, named in errors."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(overrides) - known)
         if unknown:
@@ -126,6 +128,7 @@ class VerifyConfig:
         base = base or cls()
         overrides = dict(overrides)
         if "thresholds" in overrides:
+            overrides.setdefault("combiner", None)
             if not isinstance(overrides["thresholds"], dict):
                 raise InputError(
                     "verify setting 'thresholds' must be an object {test: value}", path
@@ -189,8 +192,6 @@ class VerifyConfig:
         if self.combiner == SHIPPED_NAME:
             model = Combiner.shipped()
         else:
-            from flowverify.formats.atomic import read_json
-
             model = Combiner.from_json(read_json(self.combiner), self.combiner)
         return model.with_operating_point(self.min_probability)
 

@@ -21,8 +21,19 @@ from urllib.parse import quote
 
 import cv2
 
+from flowverify.engine import make_engine
+from flowverify.engine.jobs import DetectSpec, VerifySpec
+from flowverify.errors import InputError
+from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
+from flowverify.formats.coco import Detections
+from flowverify.formats.outputs import check_outputs, staged_dir
+from flowverify.formats.photos import photo_source
 from flowverify.io import read_image
+from flowverify.progress import bar
+from flowverify.verify.batch import verified_records, verify_settings
+from flowverify.verify.inputs import build_verifier, detect_templates
 from flowverify.verify.show import ACCEPTED_RGB, REFUSED_RGB, draw_found, evidence_label
+from flowverify.verify.verifier import VerifyConfig
 
 JPEG_QUALITY = 90
 FIND_FILES = ("results.json", "images.json", "config.json", "index.html", "pictures")
@@ -51,15 +62,6 @@ def find(
     photos), verify every detection (the shipped detector and verifier, their defaults; the
     operating point ``min_probability`` when given) and write the folder ``out`` as a whole (see
     the module docstring)."""
-    from flowverify.engine import make_engine
-    from flowverify.engine.jobs import DetectSpec, VerifySpec
-    from flowverify.formats.coco import Detections
-    from flowverify.formats.outputs import check_outputs
-    from flowverify.formats.photos import photo_source
-    from flowverify.verify.batch import verified_records, verify_settings
-    from flowverify.verify.inputs import build_verifier, detect_templates
-    from flowverify.verify.verifier import VerifyConfig
-
     outputs = {"dirs": [out], "dir_contents": FIND_FILES}
     check_outputs(inputs=[objects, *photos], **outputs)
     source = photo_source(photos)
@@ -168,11 +170,6 @@ def write_found(
     per photo (``photo_paths``: ``{image_id: path}``) but the ``skipped`` (``{image_id:
     reason}``), and ``index.html``; gives the photos that could not be drawn
     ``[(image_id, reason)]`` (read by detect, unreadable now)."""
-    from flowverify.errors import InputError
-    from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
-    from flowverify.formats.outputs import staged_dir
-    from flowverify.progress import bar
-
     by_image, images = found.by_image(), images_file["images"]
     unreadable, missing = [], dict(skipped)
     with staged_dir(out) as stage:

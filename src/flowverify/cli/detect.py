@@ -17,15 +17,14 @@ from flowverify.cli.options import (
     positive_int,
     report_skipped,
 )
+from flowverify.engine.jobs import DetectSpec
 from flowverify.errors import InputError
+from flowverify.formats import write_json_atomic
 from flowverify.formats.outputs import check_outputs
+from flowverify.verify.inputs import detect_templates
 
 
 def cmd_detect(args) -> int:
-    from flowverify.engine.jobs import DetectSpec
-    from flowverify.formats import write_json_atomic
-    from flowverify.verify.inputs import detect_templates
-
     weights = args.weights if Path(args.weights).exists() else None
     check_outputs(inputs=[args.objects, *image_inputs(args), weights], files=[args.output])
     engine = engine_from_args(args)
@@ -53,6 +52,7 @@ def cmd_detect(args) -> int:
 
 
 def cmd_train_detector(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
     from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.loop import DetectTrainConfig, train
 
@@ -67,6 +67,7 @@ def cmd_train_detector(args) -> int:
 
 
 def cmd_export_detector(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
     from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.export import export_detector
 

@@ -8,11 +8,10 @@ from flowverify.cli.options import (
     int_range,
     report_skipped,
 )
+from flowverify.found import find
 
 
 def cmd_find(args) -> int:
-    from flowverify.found import find
-
     run = find(
         args.objects,
         args.photos,

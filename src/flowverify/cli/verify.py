@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from flowverify.cli.options import (
     add_engine_options,
     add_image_options,
@@ -22,18 +24,24 @@ from flowverify.cli.options import (
     score_specs,
     unit_interval,
 )
+from flowverify.engine.jobs import VerifySpec
 from flowverify.errors import InputError
+from flowverify.formats import load_detections, write_json_atomic, write_scores
 from flowverify.formats.outputs import check_outputs
+from flowverify.rule import Criterion, rerank
+from flowverify.verify import simobj  # the module: a test may stand in for its names
+from flowverify.verify.batch import unverified_note, verify_settings, write_outputs
+from flowverify.verify.checks import all_checks
+from flowverify.verify.enroll import enroll
+from flowverify.verify.inputs import build_verifier
+from flowverify.verify.registry import MATCHERS
+from flowverify.verify.show import detection_rows, write_sheet
+from flowverify.verify.verifier import VerifyConfig
 
 MAX_SCORE_VALUES = 50_000_000  # N x V values a score file may hold (400 MB as float64)
 
 
 def cmd_simobj(args) -> int:
-    import numpy as np
-
-    from flowverify.formats import load_detections, write_scores
-    from flowverify.verify import SimObjConfig, simobj_scores
-
     check_outputs(inputs=[args.dets], files=[args.output])
     dets = load_detections(args.dets)
     if len(dets) * args.viewpoints > MAX_SCORE_VALUES:
@@ -41,16 +49,13 @@ def cmd_simobj(args) -> int:
             f"--viewpoints {args.viewpoints} x {len(dets)} detections is more than "
             f"{MAX_SCORE_VALUES} values: repeat fewer (V = 1 broadcasts against any V)"
         )
-    values = simobj_scores(dets, SimObjConfig(iou=args.iou, isolated=args.isolated))
+    values = simobj.simobj_scores(dets, simobj.SimObjConfig(iou=args.iou, isolated=args.isolated))
     write_scores(args.output, dets, np.repeat(values[:, None], args.viewpoints, axis=1))
     print(f"wrote SimObj for {len(dets)} detections to {args.output}")
     return 0
 
 
 def cmd_rerank(args) -> int:
-    from flowverify.formats import load_detections, write_json_atomic
-    from flowverify.rule import Criterion, rerank
-
     specs = score_specs(args.score, need_threshold=True, infinite=True)
     check_outputs(inputs=[args.dets, *(path for path, _ in specs)], files=[args.output])
     dets = load_detections(args.dets)
@@ -64,8 +69,6 @@ def cmd_rerank(args) -> int:
 
 def _result_names() -> set[str]:
     """What ``verify --out-dir`` writes (and so may replace): verdicts, config, score files."""
-    from flowverify.verify.checks import all_checks
-
     return {"verified.json", "config.json", *(f"{t}.json" for t in all_checks())}
 
 
@@ -73,9 +76,6 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     """The detections, image paths and verifier of ``verify`` and ``show``: every input and
     output is checked (``outputs``: the keywords of :func:`check_outputs`) before the template
     images are read and the matcher is loaded."""
-    from flowverify.formats import load_detections
-    from flowverify.verify.verifier import VerifyConfig
-
     config = VerifyConfig.resolve(args.config, args.weights, args.min_probability)
     named = [args.config if args.config not in (None, "default", "paper") else None]
     named.append(args.weights if args.weights and Path(args.weights).exists() else None)
@@ -83,11 +83,7 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     dets = load_detections(args.dets)
     source = image_source(args)
     if getattr(args, "ids", None) is not None:  # show: the chosen detections exist
-        from flowverify.verify.show import detection_rows
-
         detection_rows(dets, args.ids)
-    from flowverify.verify.inputs import build_verifier
-
     paths, verifier = build_verifier(
         dets,
         source,
@@ -104,9 +100,6 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
 
 
 def cmd_verify(args) -> int:
-    from flowverify.engine.jobs import VerifySpec
-    from flowverify.verify.batch import unverified_note, verify_settings, write_outputs
-
     engine = engine_from_args(args, jobs=args.jobs)
     dets, paths, verifier = _verify_inputs(
         args,
@@ -137,8 +130,6 @@ def cmd_verify(args) -> int:
 
 
 def cmd_enroll(args) -> int:
-    from flowverify.verify.enroll import enroll
-
     entry = enroll(args.out, args.name, args.images, args.category_id, args.replace, args.negative)
     kind = "the negative (distractor) " if args.negative else ""
     print(
@@ -149,8 +140,6 @@ def cmd_enroll(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from flowverify.verify.show import write_sheet
-
     outputs = {"files": [args.output]}
     dets, paths, verifier = _verify_inputs(
         args, keep_matches=True, all_scores=True, outputs=outputs
@@ -160,9 +149,9 @@ def cmd_show(args) -> int:
 
 
 def cmd_train_head(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
     import torch
 
-    from flowverify.formats.atomic import write_json_atomic
     from flowverify.verify.head_training import train_head
 
     check_outputs(
@@ -191,8 +180,6 @@ def cmd_train_head(args) -> int:
 
 
 def _add_verify_inputs(p) -> None:
-    from flowverify.verify.registry import MATCHERS
-
     add_image_options(p, "the detections are on")
     p.add_argument("--dets", required=True, help="COCO results JSON")
     p.add_argument(

@@ -7,8 +7,10 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from flowverify.bench.family import FAMILIES
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
+from flowverify.formats.schema import bool_value, int_value, real_value, str_value
 from flowverify.verify.checks import all_checks
 from flowverify.verify.probability import feature_source
+from flowverify.verify.registry import verifier_tests
 
 PRESETS = ("tiny", "small", "full")
 SHIFTS = (None, "realistic", "both")
@@ -59,8 +61,6 @@ class ExperimentConfig:
     def validate(self, path: str | None = None) -> None:
         """Refuse settings of the wrong type or out of range, naming ``path`` (the settings
         file) when given."""
-        from flowverify.formats.schema import bool_value, int_value, real_value, str_value
-
         if not isinstance(self.preset, str) or self.preset not in PRESETS:
             raise InputError(f"unknown preset {self.preset!r:.40}: {PRESETS}", path)
         families = self.families if isinstance(self.families, tuple) else ()
@@ -114,8 +114,6 @@ class ExperimentConfig:
 
     def plus_grids(self) -> dict:
         """FlowVerify+'s grids: every FlowVerify test, the paper's and those beyond it."""
-        from flowverify.verify.registry import verifier_tests
-
         return {t: self.grids[t] for t in verifier_tests("flowmatchnet") if t in self.grids}
 
     @classmethod

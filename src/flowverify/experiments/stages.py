@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from flowverify.bench import family as bench_family  # the module: a test may stand in for its names
 from flowverify.errors import InputError
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.formats import (
@@ -18,6 +19,11 @@ from flowverify.formats import (
 )
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.scores import ScoreTable, load_scores
+from flowverify.progress import SplitBars
+from flowverify.verify import batch, verifier  # the modules: a test may stand in for their names
+from flowverify.verify.checks import SCORE_REVISION
+from flowverify.verify.registry import matcher_spec, verifier_tests
+from flowverify.verify.verifier import VerifyConfig
 
 
 @dataclass
@@ -50,9 +56,6 @@ def family_label(family: str, shift: str | None) -> str:
 
 def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
     """The family's benchmark (val and test splits) under ``root``, generated when missing."""
-    from flowverify.bench.family import generate_family
-    from flowverify.progress import SplitBars
-
     out = root / f"{family}-{config.preset}{'-' + config.shift if config.shift else ''}"
     summary = out / "summary.json"
     want = {"family": family, "preset": config.preset, "seed": config.seed, "shift": config.shift}
@@ -61,7 +64,7 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
             return out
 
     progress = SplitBars(f"benchmark {family}")
-    generate_family(
+    bench_family.generate_family(
         family, data, out, config.preset, config.seed, progress, ("val", "test"), shift=config.shift
     )
     return out
@@ -74,6 +77,7 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
     stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
     gt_path = bench / split / "gt.json"
     if not _fresh(stamp_path, stamp):
+        # lazy: the detector loads torch, too heavy for `flowverify --help`
         import torch
 
         from flowverify.detect.api import Detector
@@ -105,9 +109,8 @@ def verify_split(
     out: Path,
 ) -> Verified:
     """Verify every detection with one matcher (score files reused when fresh)."""
+    # lazy: match.head loads torch, too heavy for `flowverify --help`
     from flowverify.match.head import head_for
-    from flowverify.verify.checks import SCORE_REVISION
-    from flowverify.verify.registry import verifier_tests
 
     weights = _weights(config, family, matcher)
     has_head = weights is not None and head_for(weights) is not None
@@ -123,27 +126,20 @@ def verify_split(
     }
     stamp_path = out / "verify_timing.json"
     if not _fresh(stamp_path, stamp):
-        from flowverify.verify.batch import (
-            image_paths_from_coco,
-            unverified_note,
-            verify_detections,
-            write_outputs,
-        )
-
         verifier = make_verifier(config, family, matcher, objects)
-        paths = image_paths_from_coco(
+        paths = batch.image_paths_from_coco(
             {"images": read_json(bench / split / "gt.json")["images"]}, bench
         )
         print(f"verify {family} {split} with {matcher}: {len(dets)} detections")
         t0 = time.perf_counter()
-        verdicts, skipped = verify_detections(verifier, dets, paths, jobs=config.jobs)
+        verdicts, skipped = batch.verify_detections(verifier, dets, paths, jobs=config.jobs)
         wall = time.perf_counter() - t0
         if skipped:
             raise RuntimeError(f"verification skipped images: {skipped[:3]}")
-        none_verified, note = unverified_note(verdicts)
+        none_verified, note = batch.unverified_note(verdicts)
         if none_verified:  # its scores would be tuned and reported as if they were measured
             raise InputError(f"{family} {split}, {matcher}: {note}", str(bench / split))
-        write_outputs(out, dets, verdicts, tests, {"matcher": matcher, **stamp})
+        batch.write_outputs(out, dets, verdicts, tests, {"matcher": matcher, **stamp})
         images = len(set(dets.image_ids))
         write_json_atomic(
             stamp_path, {"stamp": stamp, "seconds_per_image": wall / max(images, 1), "wall": wall}
@@ -154,24 +150,18 @@ def verify_split(
 
 def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:
     """The run's weights for a matcher with learned weights (``flow_weights`` per family)."""
-    from flowverify.verify.registry import matcher_spec
-
     return config.flow_weights.get(family) if matcher_spec(matcher).default_weights else None
 
 
 def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
-    from flowverify.verify.verifier import Verifier, VerifyConfig
-
     vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)  # scores only
     weights = _weights(config, family, matcher)
     kwargs.setdefault("all_scores", True)  # score mode: tuning needs every score
-    return Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
+    return verifier.Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
 
 
 def load_split_objects(bench: Path, split: str, viewpoints: int | None = None) -> dict:
-    from flowverify.verify.verifier import load_objects
-
-    return load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
+    return verifier.load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
 
 
 def subset_table(table: ScoreTable, idx: list[int]) -> ScoreTable:

@@ -88,6 +88,7 @@ class Engine:
     # -- loading and the store ------------------------------------------------------------
     def load(self) -> None:
         """Load the detector and verifier weights and encode every object's templates once."""
+        # lazy: the detector loads torch, only a worker's start needs it
         import torch
 
         from flowverify.detect.api import Detector

@@ -9,12 +9,11 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import asdict, dataclass, field, fields
-from typing import TYPE_CHECKING
 
 from flowverify.errors import InputError
-
-if TYPE_CHECKING:
-    from flowverify.verify.verifier import VerifyConfig
+from flowverify.match.runtime import check as check_runtime
+from flowverify.verify.registry import matcher_spec
+from flowverify.verify.verifier import VerifyConfig
 
 SETTINGS_ENV = "FLOWVERIFY_SERVE_SETTINGS"
 API_KEY_ENV = "FLOWVERIFY_API_KEY"  # one key, or several separated by commas
@@ -48,20 +47,14 @@ class ServeSettings:
                 raise InputError(f"serve setting {name} must be a positive integer")
         if self.default_top_k > self.max_top_k:
             raise InputError("serve setting default_top_k exceeds max_top_k")
-        from flowverify.verify.registry import matcher_spec
-
         matcher_spec(self.matcher)  # an unknown matcher raises InputError
         if self.runtime is not None:
-            from flowverify.match.runtime import check
-
-            check(self.runtime)
+            check_runtime(self.runtime)
         if any(not k for k in self.api_keys):
             raise InputError("an API key is empty")
 
     def verify(self) -> VerifyConfig:
         """The verifier's configuration: ``verify_config`` as given, or the shipped default."""
-        from flowverify.verify.verifier import VerifyConfig
-
         if not self.verify_config:
             return VerifyConfig.shipped()
         return VerifyConfig.from_dict(self.verify_config)

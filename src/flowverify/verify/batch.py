@@ -11,10 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
+from flowverify import formats  # the package: a test may stand in for its names
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
+from flowverify.formats.outputs import staged_dir
 from flowverify.io import read_image
 from flowverify.progress import bar
+from flowverify.rule import rerank_scores
 from flowverify.verify.verifier import Verdict, Verifier
 
 _STATE: dict = {}
@@ -134,15 +137,12 @@ def write_outputs(
     The folder is written as a whole (:func:`flowverify.formats.outputs.staged_dir`): after a
     re-run it holds this run's files only (no score file of an earlier run's matcher), and an
     interrupted write leaves the previous folder as it was."""
-    from flowverify.formats import write_json_atomic, write_scores
-    from flowverify.formats.outputs import staged_dir
-
     records = verified_records(dets, verdicts)
     with staged_dir(out_dir) as out:
         for test in tests:
-            write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
-        write_json_atomic(out / "verified.json", records)
-        write_json_atomic(out / "config.json", settings, indent=2)
+            formats.write_scores(out / f"{test}.json", dets, score_matrix(verdicts, test))
+        formats.write_json_atomic(out / "verified.json", records)
+        formats.write_json_atomic(out / "config.json", settings, indent=2)
     return sum(r["passed"] for r in records)
 
 
@@ -150,8 +150,6 @@ def verification_scores(dets: Detections, verdicts: list[Verdict]) -> np.ndarray
     """``[N]`` what the detections rank by after verification: each one's probability of being
     right when a combiner gave one (every verdict has it), else the passed above the failed
     (:func:`~flowverify.rule.rerank_scores`)."""
-    from flowverify.rule import rerank_scores
-
     if verdicts and all(v.probability is not None for v in verdicts):
         return np.array([v.probability for v in verdicts], dtype=np.float64)
     return rerank_scores(dets.scores, np.array([v.passed for v in verdicts], dtype=bool))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from flowverify.experiments.probability import HELD_OUT, OPERATING_POINT
 from flowverify.experiments.results import (
     LOW_AP,
     ExperimentResult,
@@ -164,8 +165,6 @@ def write_report(result: ExperimentResult, path: str | Path) -> Path:
 
 def probability_table(tr: ProbabilityTransfer) -> str:
     """The verification probability, chosen on one val split -> measured on each test split."""
-    from flowverify.experiments.probability import HELD_OUT, OPERATING_POINT
-
     out = [
         "## The verification probability: chosen on one val split, measured on every test split"
         "\n\n",

@@ -16,10 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+from flowverify import __version__
 from flowverify.bench.family import look_alike_groups
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rates
+from flowverify.evaluate.auroc import auroc
 from flowverify.evaluate.fp_kinds import fp_kinds
 from flowverify.evaluate.pr_plot import plot_pr_curves
 from flowverify.evaluate.search import (
@@ -48,10 +50,13 @@ from flowverify.experiments.results import (
     ViewpointRow,
 )
 from flowverify.formats.atomic import write_json_atomic
-from flowverify.rule import Criterion
+from flowverify.io import read_image
+from flowverify.rule import Criterion, rerank_scores
+from flowverify.verify.batch import image_paths_from_coco
 from flowverify.verify.checks import paper_checks
 from flowverify.verify.registry import MATCHERS
-from flowverify.verify.verifier import viewpoint_subset
+from flowverify.verify.show import write_sheet
+from flowverify.verify.verifier import VerifyConfig, viewpoint_subset
 
 VERIFIERS = ("sift", "xfeat", "flowmatchnet")  # the report's order
 
@@ -235,8 +240,6 @@ def _per_object(curves: list, names: dict[int, str]) -> dict[str, dict[str, floa
 def _test_auroc(test: stages.Split, flags, kinds: list) -> dict[str, dict[str, float]]:
     """Per test (best viewpoint): AUROC of the detector's true positives against each kind of
     its false positives on the test split, for every verifier's tests."""
-    from flowverify.evaluate.auroc import auroc
-
     tp = flags.tp & flags.evaluated
     out = {}
     for label, verified in test.verified.items():
@@ -325,9 +328,6 @@ def _probability(config: ExperimentConfig, tuning: dict, out: Path) -> Probabili
 def _shipped_rule(evaluator: CocoEvaluator, tables: dict):
     """``(passed, re-ranked scores)`` of the shipped pass rule (thresholds, one per image) on a
     split's score tables, for comparison with the probability."""
-    from flowverify.rule import rerank_scores
-    from flowverify.verify.verifier import VerifyConfig
-
     config = VerifyConfig.shipped()
     thresholds = {t: x for t in tables if (x := config.threshold(t)) is not None}
     passed = rule_passes(evaluator, _criteria(tables, thresholds), config.one_per_image)
@@ -358,8 +358,6 @@ def _viewpoint_tradeoff(config, verifier, bench, test, ev_test, thresholds) -> l
     FlowVerify's own rule (the paper's tests, thresholds tuned on val) in verdict mode, what
     ``verify --config`` with that rule costs; score mode would also time FlowVerify+'s tests
     and FRival's rival passes."""
-    from flowverify.verify.verifier import VerifyConfig
-
     rule = thresholds["FlowVerify"]
     # the paper's tests (a test outside the rule: None)
     in_paper = paper_checks()
@@ -389,8 +387,6 @@ def _timing_jobs(verifier, bench, test, sample) -> list:
     """The timing sample's ``(image, one detection)`` pairs, read once, with every viewpoint's
     templates of their objects (and FRival's rivals, when ``verifier``'s rule has FRival)
     prepared, outside the timing."""
-    from flowverify.io import read_image
-
     dets = test.dets
     paths = {img["id"]: bench / img["file_name"] for img in test.gt.dataset["images"]}
     jobs = [(read_image(paths[dets.image_ids[i]]), dets.select([i])) for i in sample]
@@ -414,9 +410,6 @@ def _qualitative(
     config, verifier, family, bench, test, flags, passed, figures: Path
 ) -> dict[str, Panel]:
     """Panels of the paper's Figures 4-8 (FlowVerify's view of each detection)."""
-    from flowverify.verify.batch import image_paths_from_coco
-    from flowverify.verify.show import write_sheet
-
     dets = test.dets
     tp = flags.tp & flags.evaluated
     fp = flags.evaluated & ~flags.tp & ~flags.ignored
@@ -445,12 +438,10 @@ def _qualitative(
 
 def _versions() -> dict:
     import cv2
-    import torch
-
-    import flowverify
+    import torch  # lazy: this module is loaded by `flowverify --help`
 
     return {
-        "flowverify": flowverify.__version__,
+        "flowverify": __version__,
         "python": platform.python_version(),
         "torch": torch.__version__,
         "numpy": np.__version__,

@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import os
 from dataclasses import dataclass, field, fields, replace
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,10 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.formats.coco import Detections
+from flowverify.formats.schema import int_value, real_value, str_value
 from flowverify.formats.templates import TemplateObject, load_templates
 from flowverify.io import MIN_SIDE, read_image, read_mask
+from flowverify.match.runtime import chosen
 from flowverify.rule import Check, OnePerImage, best_first, decide
 from flowverify.verify.checks import all_checks
 from flowverify.verify.checks.spec import RIVALS
@@ -31,6 +34,8 @@ from flowverify.verify.context import EnrolledView, StageTimes, VerificationCont
 from flowverify.verify.crop import CropError, check_box
 from flowverify.verify.probability import SHIPPED_NAME, Combiner, best_viewpoint_scores
 from flowverify.verify.registry import matcher_spec
+from flowverify.verify.rigidity import METHODS, SAMPLES
+from flowverify.verify.rivals import choose_rivals, descriptors
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
 
 SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
@@ -79,9 +84,6 @@ class VerifyConfig:
         ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1,
         ``one_per_image`` a boolean, ``negative_rivals`` 0..16, ``combiner`` null or a name,
         ``min_probability`` null or in [0, 1]."""
-        from flowverify.formats.schema import int_value, real_value, str_value
-        from flowverify.verify.rigidity import METHODS, SAMPLES
-
         if not isinstance(self.thresholds, dict):
             raise InputError("verify setting 'thresholds' must be an object {test: value}", path)
         known = all_checks()
@@ -144,10 +146,6 @@ class VerifyConfig:
     def shipped(cls) -> VerifyConfig:
         """The default configuration: weights and thresholds tuned on the benchmark's val splits
         (``verify/weights/default_config.json``, which names the command that made it)."""
-        from importlib import resources
-
-        from flowverify.formats.atomic import read_json
-
         path = resources.files("flowverify.verify") / "weights" / SHIPPED_CONFIG
         return cls.from_dict(read_json(str(path))["config"])
 
@@ -155,8 +153,6 @@ class VerifyConfig:
     def named(cls, name: str | None) -> VerifyConfig:
         """``None`` or "default": :meth:`shipped`; "paper": the paper's rule; otherwise a JSON file
         of settings over the shipped ones."""
-        from flowverify.formats.atomic import read_json
-
         if name in (None, "default"):
             return cls.shipped()
         if name == "paper":
@@ -339,8 +335,6 @@ class Verifier:
         self.times = StageTimes()  # seconds and calls per stage, summed over verify calls
         if spec.default_weights is not None:
             weights = weights or config.weights or spec.default_weights
-        from flowverify.match.runtime import chosen
-
         with chosen(runtime):
             self.backend = spec.make(config, weights)
         # the checks that need a verification head are scored only where the weights have one
@@ -448,8 +442,6 @@ class Verifier:
         """``{object: its rivals}``, the enrolled objects most like it (:mod:`rivals`), for
         every positive object; negatives are among the candidates (``config.negative_rivals``
         says how many places they take) and have no rivals of their own."""
-        from flowverify.verify.rivals import choose_rivals, descriptors
-
         # chosen again when the enrolled objects change (serve) or a variant counts negatives
         # otherwise
         enrolled = frozenset((c, o.negative) for c, o in self.objects.items())

@@ -3,8 +3,10 @@
     python benchmarks/rule_report.py [--out demo] [--rule default] [--rule paper] [--rule FILE]
         [--families eth80 synthetic] [--splits val test]
 
-For each rule (``default``: the shipped thresholds; ``paper``: the paper's; a file: a verify
-config over the shipped one, as ``flowverify verify --config FILE`` reads it) and each family
+For each rule (``default``: the shipped settings, whose verification probability decides;
+``paper``: the paper's; a file: a verify config over the shipped one, as ``flowverify verify
+--config FILE`` reads it, e.g. ``{"combiner": null}`` for the shipped pass rule of thresholds)
+and each family (``eth80``, ``synthetic``, ``eth80-shifted``, ``synthetic-shifted``)
 and split whose stages exist under ``--out`` (the demo's or ``flowverify experiment``'s), from
 FlowVerify's score files: mAP and max precision after re-ranking, the detections that pass, the
 share of them that are right and the share of the right ones that pass
@@ -24,6 +26,7 @@ from pathlib import Path
 
 from flowverify.evaluate.search import accepted, evaluate_criteria
 from flowverify.experiments.config import ExperimentConfig
+from flowverify.experiments.probability import accepted_by, evidence
 from flowverify.rule import Criterion, rerank_scores
 from flowverify.verify.verifier import VerifyConfig
 from tune_transfer_val import _problem
@@ -44,12 +47,19 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for name in args.rule or ["default"]:
         rule = VerifyConfig.named(name)
+        model = rule.combiner_model()
         for (family, split), p in problems.items():
-            thr = {t: v for t in p.tables if (v := rule.threshold(t)) is not None}
-            criteria = [Criterion(p.tables[t], v) for t, v in thr.items()]
-            one = rule.one_per_image  # the rule's one instance per image, as verify applies it
-            r = evaluate_criteria(p.evaluator, criteria, one)
-            a = accepted(p.evaluator, criteria, one)
+            if model is not None:  # the verification probability decides, as verify does
+                ev = evidence(family, p.evaluator, p.tables)
+                prob = model.probability(ev.x(model.names))
+                r = p.evaluator.evaluate(prob)
+                a = accepted_by(ev, prob, model.min_probability)
+            else:
+                thr = {t: v for t in p.tables if (v := rule.threshold(t)) is not None}
+                criteria = [Criterion(p.tables[t], v) for t, v in thr.items()]
+                one = rule.one_per_image  # one instance per image, as verify applies it
+                r = evaluate_criteria(p.evaluator, criteria, one)
+                a = accepted(p.evaluator, criteria, one)
             right = "-" if a.precision is None else f"{a.precision:.3f}"
             print(
                 f"| {name} | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from flowverify.evaluate import CocoEvaluator
@@ -23,10 +24,13 @@ from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.runner import _criteria, _out_of_box
 
 
-def _problem(config: ExperimentConfig, out: Path, family: str, split: str) -> Problem:
-    bench = out / "bench" / f"{family}-{config.preset}"
+def _problem(config: ExperimentConfig, out: Path, label: str, split: str) -> Problem:
+    """A family's split (``label``: ``eth80``, ``eth80-shifted``, ...) from the demo's stages."""
+    family, shift = stages.parse_label(label)
+    config = replace(config, shift=shift)
+    bench = stages.bench_dir(family, config, out / "bench")
     objects = stages.load_split_objects(bench, split)
-    folder = out / family / split
+    folder = out / label / split
     d = stages.detect_split(config, bench, split, folder, objects)
     v = stages.verify_split(
         config, family, split, "flowmatchnet", objects, d.dets, bench, folder / "flowmatchnet"

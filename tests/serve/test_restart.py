@@ -46,6 +46,17 @@ def test_objects_survive_restart_and_kill_9_and_a_full_queue_says_503(world, tmp
         before = client.detect(image, object_ids=ids, **ask).records
         assert {r["category_id"] for r in before} <= set(ids) and len(before) == 1
         assert all(len(r["scores"]["FColor"]) == 1 for r in before)  # FlowVerify's tests ran
+        # the verification probability decides (the shipped default): the score is it, and a
+        # request's operating point moves what passes, not the probability
+        (rec,) = before
+        assert rec["score"] == rec["probability"] and 0 <= rec["probability"] <= 1
+        assert rec["passed"] == (rec["probability"] > 0.5)
+        for point in (0.0, 1.0):
+            (other_point,) = client.detect(
+                image, object_ids=ids, min_probability=point, **ask
+            ).records
+            assert other_point["probability"] == rec["probability"]
+            assert other_point["passed"] == (rec["probability"] > point)
 
         def one(_):
             with Client(server.url) as c:

@@ -159,6 +159,10 @@ def test_verify_gives_the_python_apis_verdicts_on_callers_boxes(client, local, w
     assert [r["passed"] for r in remote] == [v.passed for v in mine] == [True, False, False]
     assert [r["scores"] for r in remote] == [_wire(v.scores) for v in mine]
     assert remote[1]["failed_tests"]  # says which test failed
+    assert all(r["probability"] is None for r in remote)  # SIFTVerify: the pass rule
+    with pytest.raises(ServiceError) as err:  # no probability to set an operating point on
+        client.verify(image, BOXES, min_probability=0.5)
+    assert err.value.status == 422 and err.value.code == "no_probability"
     one_view = client.verify(image, BOXES[:1], viewpoints=1).records[0]
     assert one_view["viewpoints"] == [0] and len(one_view["scores"]["SMatches"]) == 1
     # the server's subset verifier, Verifier.subset, gives what one loaded on one view gives

@@ -29,7 +29,9 @@ def test_relative_features_compare_a_detection_with_its_image():
     best = {"FSame": np.array([0.3, 0.1, 0.2, 0.9])}
     images, cats = ["a", "a", "a", "b"], [1, 1, 2, 1]
     det = np.array([0.5, 0.4, 0.6, 0.7])
-    x = features(["FSame", "FSame@scene", "FSame@object", "detector@object"], best, det, images, cats)
+    x = features(
+        ["FSame", "FSame@scene", "FSame@object", "detector@object"], best, det, images, cats
+    )
     np.testing.assert_allclose(x[:, 0], best["FSame"])
     # the scene: minus the median of the image's other detections
     np.testing.assert_allclose(x[:3, 1], [0.3 - 0.15, 0.1 - 0.25, 0.2 - 0.2])

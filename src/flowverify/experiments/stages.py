@@ -54,9 +54,20 @@ def family_label(family: str, shift: str | None) -> str:
     return family if shift is None else f"{family}-shifted"
 
 
+def parse_label(label: str) -> tuple[str, str | None]:
+    """``(family, shift)`` of a :func:`family_label`."""
+    family, shifted, _ = label.partition("-shifted")
+    return family, "realistic" if shifted else None
+
+
+def bench_dir(family: str, config: ExperimentConfig, root: Path) -> Path:
+    """Where :func:`ensure_bench` keeps the family's benchmark under ``root``."""
+    return root / f"{family}-{config.preset}{'-' + config.shift if config.shift else ''}"
+
+
 def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
     """The family's benchmark (val and test splits) under ``root``, generated when missing."""
-    out = root / f"{family}-{config.preset}{'-' + config.shift if config.shift else ''}"
+    out = bench_dir(family, config, root)
     summary = out / "summary.json"
     want = {"family": family, "preset": config.preset, "seed": config.seed, "shift": config.shift}
     if summary.exists() and all(read_json(summary).get(k) == v for k, v in want.items()):

@@ -220,7 +220,7 @@ def probability_table(tr: ProbabilityTransfer) -> str:
 def transfer_table(tr: Transfer) -> str:
     out = [
         "## Thresholds that transfer: FlowVerify+ tuned on one family's val split (or on all "
-        "together: the shipped default), tested on each family's test split\n\n"
+        "together: the pass rule of OUT/default_config.json), tested on each family's test split\n\n"
     ]
     for source, thr in tr.thresholds.items():
         rule = ", ".join(f"{k} > {v:g}" for k, v in thr.items() if v is not None)

@@ -72,7 +72,7 @@ def low_ap_share(aps: dict[str, float]) -> float:
 @dataclass(frozen=True)
 class TransferRow:
     """FlowVerify+ thresholds tuned on one family's val split ("all": every family's together,
-    the shipped default) and tested on one family's test split."""
+    the pass rule of OUT/default_config.json) and tested on one family's test split."""
 
     tuned_on: str
     tested_on: str

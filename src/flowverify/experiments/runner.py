@@ -54,6 +54,7 @@ from flowverify.io import read_image
 from flowverify.rule import Criterion, rerank_scores
 from flowverify.verify.batch import image_paths_from_coco
 from flowverify.verify.checks import paper_checks
+from flowverify.verify.probability import SHIPPED_NAME
 from flowverify.verify.registry import MATCHERS
 from flowverify.verify.show import write_sheet
 from flowverify.verify.verifier import VerifyConfig, viewpoint_subset
@@ -283,7 +284,9 @@ def _transfer(config: ExperimentConfig, tuning: dict, out: Path) -> Transfer:
                 )
             )
     write_json_atomic(
-        out / "default_config.json", _shipped(config, tuned["all"]["thresholds"]), indent=2
+        out / "default_config.json",
+        _shipped(config, tuned["all"]["thresholds"], list(problems)),
+        indent=2,
     )
     return Transfer({k: v["thresholds"] for k, v in tuned.items()}, rows)
 
@@ -334,8 +337,9 @@ def _shipped_rule(evaluator: CocoEvaluator, tables: dict):
     return passed, rerank_scores(evaluator.dets.scores, passed)
 
 
-def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
-    """The verify settings file shipped as the default (``verify/weights/default_config.json``)."""
+def _shipped(config: ExperimentConfig, thresholds: dict, tuned_on) -> dict:
+    """The verify settings file shipped as the default (``verify/weights/default_config.json``):
+    the verification probability, and the pass rule's thresholds tuned on ``tuned_on``."""
     weights = sorted(set(config.flow_weights.values()))
     return {
         "config": {
@@ -343,11 +347,13 @@ def _shipped(config: ExperimentConfig, thresholds: dict) -> dict:
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
             "one_per_image": PLUS_UNIQUE,
+            "combiner": SHIPPED_NAME,
         },
         "made_by": (
-            f"flowverify demo --preset {config.preset}: FlowVerify+ thresholds tuned on the val "
-            f"splits of {' and '.join(config.families)} together (objective mAP, coordinate "
-            "search; OUT/default_config.json, copied here)"
+            f"flowverify demo --preset {config.preset}: the verification probability "
+            "(OUT/probability.json) decides; the pass rule's FlowVerify+ thresholds tuned on the "
+            f"val splits of every family together ({', '.join(tuned_on)}; objective mAP, "
+            "coordinate search; OUT/default_config.json)"
         ),
     }
 

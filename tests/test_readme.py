@@ -123,12 +123,14 @@ def test_the_quickstart_python_block_finds_the_object(inputs, tmp_path):
     _, truth = inputs
     code = readme_blocks()[1][2]
     out = _run(inputs, tmp_path, [sys.executable, "-c", code]).stdout
-    # one line per detection: "scenes/kitchen.jpg mug [x, y, w, h] True []"
-    lines = re.findall(r"^scenes/(\S+) mug \[([^\]]+)\] (True|False) ", out, re.M)
-    assert {name for name, _, _ in lines} == {"kitchen.jpg", "desk.jpg"}
+    # one line per detection: "scenes/kitchen.jpg mug [x, y, w, h] 0.83 True []"
+    found = re.findall(r"^scenes/(\S+) mug \[([^\]]+)\] ([0-9.e-]+) (True|False) ", out, re.M)
+    assert {name for name, *_ in found} == {"kitchen.jpg", "desk.jpg"}
+    assert all(0 <= float(p) <= 1 for *_, p, _ in found)
+    assert all(float(p) > 0.5 for *_, p, ok in found if ok == "True")  # the operating point
     for name, box in truth.items():
         passed = [
-            [float(v) for v in b.split(",")] for n, b, ok in lines if n == name and ok == "True"
+            [float(v) for v in b.split(",")] for n, b, _, ok in found if n == name and ok == "True"
         ]
         assert any(_iou(b, box) >= 0.5 for b in passed), f"the object is not found in {name}"
 

@@ -12,6 +12,7 @@ No ``from __future__ import annotations`` here: FastAPI reads the routes' annota
 """
 
 import asyncio
+import functools
 import hmac
 import json
 import logging
@@ -507,21 +508,25 @@ def _add_error_handlers(app: FastAPI, settings: ServeSettings) -> None:
         return _json(500, {"error": "internal", "message": f"{type(exc).__name__} (logged)"}, {})
 
 
+def _detections_body(
+    settings, metrics: Metrics, records: list[dict], ms: dict, queue_ms: float, t0: float
+) -> dict:
+    """A detections response, its stages and verdicts counted in ``metrics``."""
+    for stage in ("decode", "detect", "verify"):
+        if f"{stage}_ms" in ms:
+            metrics.stage.labels(stage).observe(ms[f"{stage}_ms"] / 1e3)
+    for r in records:
+        if r["passed"] is not None:
+            metrics.verified.labels(str(r["passed"]).lower()).inc()
+    total = (time.perf_counter() - t0) * 1e3
+    timings = {**ms, "queue_ms": queue_ms, "total_ms": total}
+    return {"detections": records, "matcher": settings.matcher, "timings": timings}
+
+
 def _detection_routes(settings, engine: Engine, worker: InferenceQueue, metrics: Metrics, secured):
     """``/v1/detect`` and ``/v1/verify``."""
     router = APIRouter()
-
-    def _respond(records: list[dict], ms: dict, queue_ms: float, t0: float) -> dict:
-        for stage in ("decode", "detect", "verify"):
-            if f"{stage}_ms" in ms:
-                metrics.stage.labels(stage).observe(ms[f"{stage}_ms"] / 1e3)
-        for r in records:
-            if r["passed"] is not None:
-                metrics.verified.labels(str(r["passed"]).lower()).inc()
-        total = (time.perf_counter() - t0) * 1e3
-        timings = {**ms, "queue_ms": queue_ms, "total_ms": total}
-        return {"detections": records, "matcher": settings.matcher, "timings": timings}
-
+    _respond = functools.partial(_detections_body, settings, metrics)
     returns_detections = {
         "response_model": DetectionsResponse,
         "responses": ERRORS,
@@ -574,13 +579,35 @@ def _detection_routes(settings, engine: Engine, worker: InferenceQueue, metrics:
     return router
 
 
+def _object_info(row: dict) -> dict:
+    """An object's catalogue row with the URLs of its templates."""
+    urls = [f"/v1/objects/{row['id']}/templates/{i}" for i in range(row["views"])]
+    return {**row, "templates": urls}
+
+
+def _enrol_fields(form) -> tuple[bool, int | None]:
+    """An enrolment form's ``negative`` (true / false) and ``category_id`` (1 .. 2^31 - 1, or
+    None: the next free one)."""
+    negative = _text(form, "negative") or "false"
+    if negative not in ("true", "false"):
+        raise ApiError(
+            422, "invalid_parameter", f"negative must be true or false, got {negative[:20]!r}"
+        )
+    cid_text = _text(form, "category_id")
+    try:
+        cid = None if cid_text is None else int(cid_text)
+    except ValueError:
+        raise ApiError(
+            422, "invalid_parameter", f"category_id must be an integer, got {cid_text[:20]!r}"
+        ) from None
+    if cid is not None and not 0 < cid < 2**31:
+        raise ApiError(422, "invalid_parameter", "category_id must be in 1 .. 2^31 - 1")
+    return negative == "true", cid
+
+
 def _object_routes(settings, engine: Engine, worker: InferenceQueue, secured):
     """``/v1/objects``: enrol, list, get, a template's PNG, delete."""
     router = APIRouter()
-
-    def _info(row: dict) -> dict:
-        urls = [f"/v1/objects/{row['id']}/templates/{i}" for i in range(row["views"])]
-        return {**row, "templates": urls}
 
     @router.post(
         "/v1/objects",
@@ -596,30 +623,15 @@ def _object_routes(settings, engine: Engine, worker: InferenceQueue, secured):
         fields = {"name", "photos", "masks", "category_id", "negative"}
         form = await _form(request, 2 * settings.max_photos, fields, {"name", "photos"})
         name = _text(form, "name") or ""
-        negative = _text(form, "negative") or "false"
-        if negative not in ("true", "false"):
-            raise ApiError(
-                422, "invalid_parameter", f"negative must be true or false, got {negative[:20]!r}"
-            )
-        cid_text = _text(form, "category_id")
-        try:
-            cid = None if cid_text is None else int(cid_text)
-        except ValueError:
-            raise ApiError(
-                422, "invalid_parameter", f"category_id must be an integer, got {cid_text[:20]!r}"
-            ) from None
-        if cid is not None and not 0 < cid < 2**31:
-            raise ApiError(422, "invalid_parameter", "category_id must be in 1 .. 2^31 - 1")
+        negative, cid = _enrol_fields(form)
         photos, masks = await _file(form, "photos"), await _file(form, "masks")
-        entry, _ = await worker.run(
-            engine.enroll, name, photos, masks or None, cid, negative == "true"
-        )
+        entry, _ = await worker.run(engine.enroll, name, photos, masks or None, cid, negative)
         row = next(r for r in engine.catalog() if r["id"] == entry["category_id"])
-        return _info(row)
+        return _object_info(row)
 
     @router.get("/v1/objects", response_model=ObjectList, responses=ERRORS, dependencies=secured)
     def list_objects():
-        return {"objects": [_info(r) for r in engine.catalog()]}
+        return {"objects": [_object_info(r) for r in engine.catalog()]}
 
     @router.get(
         "/v1/objects/{object_id}", response_model=ObjectInfo, responses=ERRORS, dependencies=secured
@@ -628,7 +640,7 @@ def _object_routes(settings, engine: Engine, worker: InferenceQueue, secured):
         row = next((r for r in engine.catalog() if r["id"] == object_id), None)
         if row is None:
             raise ApiError(404, "unknown_object", f"no object with id {object_id}")
-        return _info(row)
+        return _object_info(row)
 
     @router.get(
         "/v1/objects/{object_id}/templates/{view}",

@@ -115,7 +115,7 @@ class Client:
     def detect(self, image: ImageLike, *args, **options) -> Detections:
         """Detections of the enrolled objects, verified unless ``verify=False``, best first;
         each record also carries ``passed``, ``detector_score``, ``best_viewpoint``, ``scores``
-        and ``failed_tests`` (see flowverify.serve.engine). The arguments (``object_ids``,
+        and ``failed_tests`` (see flowverify.serve.handler). The arguments (``object_ids``,
         ``top_k``, ``verify``, ``viewpoints``, ``min_probability``, ``image_id``) are
         :meth:`detect_result`'s, which
         also gives the server's timings."""

@@ -1,6 +1,6 @@
 """The HTTP routes of ``flowverify serve`` (FastAPI), with their limits, errors and metrics.
 
-One worker = one process = one :class:`~flowverify.serve.engine.Engine` used by one inference
+One worker = one process = one :class:`~flowverify.serve.handler.RequestHandler` used by one inference
 thread. A request is admitted only while fewer than ``queue_size`` requests are running or
 waiting on that thread; beyond that it gets ``503`` with ``Retry-After`` (the queue's expected
 wait), so latency stays bounded under overload. Bodies are counted as they arrive (``413`` past
@@ -41,8 +41,8 @@ from starlette.requests import ClientDisconnect
 
 from flowverify.errors import InputError
 from flowverify.serve.docs import add_docs
-from flowverify.serve.engine import Engine
 from flowverify.serve.errors import ApiError
+from flowverify.serve.handler import RequestHandler
 from flowverify.serve.images import encode_png
 from flowverify.serve.settings import ServeSettings
 
@@ -73,7 +73,7 @@ class ErrorBody(BaseModel):
 
 
 class Detection(BaseModel):
-    """One detection: COCO ``bbox [x, y, w, h]`` in image pixels; see flowverify.serve.engine."""
+    """One detection: COCO ``bbox [x, y, w, h]`` in image pixels; see flowverify.serve.handler."""
 
     id: int
     category_id: int
@@ -278,7 +278,7 @@ def _json(status: int, body: dict, headers: dict) -> JSONResponse:
 class InferenceQueue:
     """The inference thread and its bounded queue."""
 
-    def __init__(self, engine: Engine, settings: ServeSettings, metrics: Metrics):
+    def __init__(self, engine: RequestHandler, settings: ServeSettings, metrics: Metrics):
         self.engine, self.settings, self.metrics = engine, settings, metrics
         self.executor = ThreadPoolExecutor(1, thread_name_prefix="flowverify-inference")
         self.pending = 0
@@ -404,12 +404,12 @@ def app_from_env() -> FastAPI:
     return create_app(ServeSettings.from_env())
 
 
-def create_app(settings: ServeSettings, engine: Engine | None = None) -> FastAPI:
+def create_app(settings: ServeSettings, engine: RequestHandler | None = None) -> FastAPI:
     """The application of one worker; models load in the background (``/readyz`` says when):
     the error handlers (:func:`_add_error_handlers`) and three routers, detections
     (:func:`_detection_routes`), objects (:func:`_object_routes`) and health
     (:func:`_health_routes`), the first two behind the API key (:func:`_authorisation`)."""
-    engine = engine or Engine(settings)
+    engine = engine or RequestHandler(settings)
     metrics = Metrics()
     worker = InferenceQueue(engine, settings, metrics)
 
@@ -523,7 +523,9 @@ def _detections_body(
     return {"detections": records, "matcher": settings.matcher, "timings": timings}
 
 
-def _detection_routes(settings, engine: Engine, worker: InferenceQueue, metrics: Metrics, secured):
+def _detection_routes(
+    settings, engine: RequestHandler, worker: InferenceQueue, metrics: Metrics, secured
+):
     """``/v1/detect`` and ``/v1/verify``."""
     router = APIRouter()
     _respond = functools.partial(_detections_body, settings, metrics)
@@ -605,7 +607,7 @@ def _enrol_fields(form) -> tuple[bool, int | None]:
     return negative == "true", cid
 
 
-def _object_routes(settings, engine: Engine, worker: InferenceQueue, secured):
+def _object_routes(settings, engine: RequestHandler, worker: InferenceQueue, secured):
     """``/v1/objects``: enrol, list, get, a template's PNG, delete."""
     router = APIRouter()
 
@@ -666,7 +668,7 @@ def _object_routes(settings, engine: Engine, worker: InferenceQueue, secured):
     return router
 
 
-def _health_routes(settings, engine: Engine, worker: InferenceQueue, metrics: Metrics):
+def _health_routes(settings, engine: RequestHandler, worker: InferenceQueue, metrics: Metrics):
     """``/healthz``, ``/readyz`` and ``/metrics`` (no API key)."""
     router = APIRouter()
 

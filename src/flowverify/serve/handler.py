@@ -3,7 +3,7 @@
 Every method that touches models or the enrolled objects runs on the worker's single inference
 thread (:mod:`flowverify.serve.app` queues requests onto it), so none of them locks. Objects come
 from the ``--objects`` list (read-only) and from the store (:mod:`flowverify.serve.store`);
-:meth:`Engine.sync` picks up enrolments and deletions made by any worker, by comparing the
+:meth:`RequestHandler.sync` picks up enrolments and deletions made by any worker, by comparing the
 store index's stamp before each request.
 
 Result records (``/v1/detect`` and ``/v1/verify``), COCO conventions, boxes ``[x, y, w, h]`` in
@@ -68,7 +68,7 @@ def _finite(values) -> list:
     return [float(v) if math.isfinite(v) else None for v in values]
 
 
-class Engine:
+class RequestHandler:
     """Models and objects of one worker; construct cheaply, then :meth:`load` (seconds)."""
 
     def __init__(self, settings: ServeSettings):

@@ -6,7 +6,8 @@ At enrolment the only wrong crops to hand are the other enrolled objects' templa
 every object of the split this scores its templates' FSame on each other object's template photos
 (the box of its mask), then normalises the detector's detections of that object on the split by
 those negatives (``(FSame - mean) / sd`` and ``FSame - mean``) and prints the AUROC of right
-against wrong detections before and after, with the seconds spent per object. ``DEMO`` is a
+against wrong detections before and after, what the z-scored FSame adds to the verification
+probability's mAP (2-fold by image), and the seconds spent per object. ``DEMO`` is a
 ``flowverify demo --shift both`` (or ``experiment``) folder: its benchmark and its FlowVerify
 score files of the split are read, nothing is written.
 """
@@ -23,10 +24,11 @@ import numpy as np
 
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.auroc import auroc
+from flowverify.experiments.config import COMBINER_FEATURES
 from flowverify.experiments.probability import evidence, labels
 from flowverify.formats.coco import Detections, load_detections, load_ground_truth
 from flowverify.formats.scores import load_scores
-from flowverify.verify.probability import Combiner
+from flowverify.verify.probability import Combiner, fit
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 
 
@@ -58,6 +60,24 @@ def negatives(objects: dict, weights: str) -> tuple[dict[int, list[float]], floa
     return found, seconds
 
 
+def _combiner_gain(ev, z: np.ndarray, right: np.ndarray, known: np.ndarray) -> tuple:
+    """mAP of the shipped features' combiner, and with ``z`` as one more feature, each fitted on
+    one half of the images and applied to the other (2-fold)."""
+    names = list(COMBINER_FEATURES)
+    base = ev.x(names)
+    order = {image: k for k, image in enumerate(sorted(set(ev.dets.image_ids), key=str))}
+    fold = np.array([order[i] % 2 for i in ev.dets.image_ids])
+    out = []
+    for x in (base, np.c_[base, z]):
+        p = np.zeros(len(z))
+        for k in (0, 1):
+            train = (fold != k) & known
+            model = fit([f"x{j}" for j in range(x.shape[1])], x[train], right[train])
+            p[fold == k] = model.probability(x[fold == k])
+        out.append(ev.evaluator.evaluate(p).map)
+    return tuple(out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--experiment", type=Path, required=True, help="a demo's folder")
@@ -87,6 +107,12 @@ def main() -> None:
         w = same[mine & wrong].mean() if (mine & wrong).any() else float("nan")
         r = same[mine & right].mean() if (mine & right).any() else float("nan")
         print(f"| {obj.name} | {mu:.3f} / {sd:.3f} | {w:.3f} | {r:.3f} |")
+    gain = _combiner_gain(ev, z, right, known)
+    print(
+        f"\nIn the verification probability ({', '.join(COMBINER_FEATURES)}; 2-fold by image, "
+        f"even and odd images in sorted order): mAP {gain[0]:.3f}, with the z-scored FSame "
+        f"added {gain[1]:.3f}"
+    )
     print(
         f"\nFSame AUROC on {args.family} {args.split}, right against wrong: as scored "
         f"{auroc(same[right], same[wrong]):.3f}, minus the negatives' mean "

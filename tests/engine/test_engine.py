@@ -43,8 +43,29 @@ def test_ray_options_are_refused_with_the_local_engine(options, message):
 def _verdict(i: int) -> Verdict:
     nan = float("nan")
     return Verdict(
-        {"SimObj": [0.1 * i, nan], "FColor": [1 / 3, 2.0**-40]}, i % 2, i % 3 == 0, [f"r{i}"]
+        {"SimObj": [0.1 * i, nan], "FColor": [1 / 3, 2.0**-40]},
+        i % 2,
+        i % 3 == 0,
+        [f"r{i}"],
+        probability=None if i % 2 else 1 / (3 + i),  # a probability to the last bit, or none
     )
+
+
+def test_a_verdict_crosses_the_shard_files_whole():
+    import json
+
+    from flowverify.engine.jobs import decode_verdict
+
+    for i in range(4):
+        v = _verdict(i)
+        back = decode_verdict(json.loads(json.dumps(encode_verdict(v))))
+        assert (back.passed, back.best_viewpoint, back.reasons) == (
+            v.passed,
+            v.best_viewpoint,
+            v.reasons,
+        )
+        assert back.probability == v.probability
+        assert json.dumps(back.scores) == json.dumps(v.scores)
 
 
 def test_shards_cover_each_image_once_and_the_merge_restores_the_input_order():

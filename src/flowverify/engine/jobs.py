@@ -116,12 +116,16 @@ def encode_verdict(v) -> dict:
         "b": v.best_viewpoint,
         "p": bool(v.passed),
         "r": list(v.reasons),
+        "q": v.probability,  # (a float to the last bit in JSON, or None)
     }
 
 
 def decode_verdict(d: dict):
     scores = {t: [_decode_float(x) for x in row] for t, row in d["s"].items()}
-    return verifier.Verdict(scores, int(d["b"]), bool(d["p"]), list(d["r"]))
+    probability = None if d.get("q") is None else float(d["q"])
+    return verifier.Verdict(
+        scores, int(d["b"]), bool(d["p"]), list(d["r"]), probability=probability
+    )
 
 
 class VerifyRunner:

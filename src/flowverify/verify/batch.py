@@ -89,7 +89,8 @@ def verify_detections(
     for image_id, indices, image_verdicts, reason in outputs:
         if image_verdicts is None:
             skipped.append((image_id, reason))
-            image_verdicts = [Verdict({}, -1, False, [reason]) for _ in indices]
+            unseen = 0.0 if verifier.combiner is not None else None  # (its probability)
+            image_verdicts = [Verdict({}, -1, False, [reason], probability=unseen) for _ in indices]
         for i, v in zip(indices, image_verdicts, strict=True):
             verdicts[i] = v
     return verdicts, skipped
@@ -148,10 +149,10 @@ def write_outputs(
 
 def verification_scores(dets: Detections, verdicts: list[Verdict]) -> np.ndarray:
     """``[N]`` what the detections rank by after verification: each one's probability of being
-    right when a combiner gave one (every verdict has it), else the passed above the failed
-    (:func:`~flowverify.rule.rerank_scores`)."""
-    if verdicts and all(v.probability is not None for v in verdicts):
-        return np.array([v.probability for v in verdicts], dtype=np.float64)
+    right when a combiner decided (a detection it never saw, on an unreadable image, gets 0),
+    else the passed above the failed (:func:`~flowverify.rule.rerank_scores`)."""
+    if any(v.probability is not None for v in verdicts):
+        return np.array([v.probability or 0.0 for v in verdicts], dtype=np.float64)
     return rerank_scores(dets.scores, np.array([v.passed for v in verdicts], dtype=bool))
 
 

@@ -1,10 +1,11 @@
 """Each shift on its own: the detector's AP and the shipped rule's accepted-right share per shift.
 
     python benchmarks/shift_detect.py --bench DIR [DIR ...] [--split test] [--top-k 10]
-        [--images N] [--no-verify]
+        [--images N] [--no-verify] [--weights W] [--rotations 0 90 180 270] [--scales 1 0.5]
 
 DIR from ``flowverify bench generate [--shift realistic]``. The detector (``--weights``, top k per
-image) runs on the split's scenes; the shipped verifier (verdict mode) on its detections. For a
+image; ``--rotations`` / ``--scales``: its settings, :mod:`flowverify.detect.api`) runs on the
+split's scenes; the shipped verifier (verdict mode) on its detections. For a
 shift kind K (``shifts`` of each ground-truth box, ``bench/shifts.py``): the ground-truth boxes
 without K become crowd (a detection of them is neither right nor wrong), so "AP" is the mAP over
 the objects that have a box with K, and "right" the detections matched to a box with K; the
@@ -32,13 +33,27 @@ from flowverify.verify.verifier import load_objects
 PER_OBJECT = [s.name for s in SHIFTS if s.unit == "object" and s.name != "unseen_view"]
 
 
-def _detect(bench: Path, split: str, images: list, top_k: int, weights: str, out: Path) -> Path:
-    path = out / f"detections_{weights}_top{top_k}_{len(images)}.json"
+def _settings(args) -> dict:
+    """The detector's settings from the command line (None: its defaults)."""
+    out = {}
+    if args.rotations is not None:
+        out["rotations"] = tuple(args.rotations)
+    if args.scales is not None:
+        out["scales"] = tuple(args.scales)
+    return out
+
+
+def _detect(bench: Path, split: str, images: list, args, out: Path) -> Path:
+    settings = _settings(args)
+    tag = "".join(
+        f"_{k}{'-'.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in settings.items()
+    )
+    path = out / f"detections_{args.weights}{tag}_top{args.top_k}_{len(images)}.json"
     if not path.exists():
         from flowverify.detect.api import Detector
         from flowverify.detect.batch import detect_images
 
-        detector = Detector.from_pretrained(weights, top_k=top_k)
+        detector = Detector.from_pretrained(args.weights, top_k=args.top_k, **settings)
         detector.enroll(load_objects(load_templates(bench / f"objects_{split}.json"), bench))
         records, skipped, sec = detect_images(detector, images, bench)
         print(f"  detector: {sec * 1000:.0f} ms per image, {len(skipped)} skipped")
@@ -78,12 +93,12 @@ def report(bench: Path, args) -> None:
     out = bench / split / "shift_detect"
     out.mkdir(exist_ok=True)
     write_json_atomic(out / "gt.json", gt_json)
-    dets_path = _detect(bench, split, images, args.top_k, args.weights, out)
+    dets_path = _detect(bench, split, images, args, out)
     gt = load_ground_truth(out / "gt.json")
     dets = load_detections(dets_path, gt)
     passed = None
     if not args.no_verify:
-        name = f"passed_top{args.top_k}_{len(images)}.json"
+        name = f"passed_{dets_path.stem}.json"
         passed = _passed(bench, split, dets, images, out / name, args.jobs)
     whole = CocoEvaluator(gt, dets).evaluate()
     aps = {gt.category_names.get(c, str(c)): row["ap"] for c, row in whole.per_class.items()}
@@ -133,6 +148,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--no-verify", action="store_true")
+    parser.add_argument(
+        "--rotations", type=int, nargs="+", help="the detector's template rotations"
+    )
+    parser.add_argument("--scales", type=float, nargs="+", help="the detector's scene scales")
+    parser.add_argument(
+        "--calibration", choices=["none", "scene"], help="the detector's calibration"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     for bench in args.bench:

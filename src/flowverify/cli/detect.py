@@ -59,7 +59,12 @@ def cmd_train_detector(args) -> int:
     check_outputs(inputs=list(args.bench), work_dirs=[args.out])
     caches = run_caches(args.out, args.bench)
     config = DetectTrainConfig(
-        steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        init=args.init,
     )
     figures = train(config, args.out, caches)
     print(json.dumps({"run": args.out, "last": figures}))
@@ -118,6 +123,9 @@ def register(sub) -> None:
     p.add_argument("--lr", type=float_range(0.0, 10.0, lo_open=True), default=1e-3)
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
     p.add_argument("--threads", type=int_range(1, 256), default=2)
+    p.add_argument(
+        "--init", help="fine-tune from these detector weights (a shipped name or a file)"
+    )
     p.set_defaults(func=cmd_train_detector)
 
     p = sub.add_parser("export-detector", help="write a training checkpoint as shipped weights")

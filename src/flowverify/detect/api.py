@@ -6,6 +6,15 @@ each object's template features once; ``det.detect(image_rgb)`` returns :class:`
 enrolled object, after
 per-object NMS at IoU 0.5 and a top-k per image. Images of any size are resized so that their
 longer side is 960 px (the training scenes' size) and the boxes mapped back.
+
+Two settings, at enrolment and detection time (no retraining), are off by default because on the
+shifted eth80 val split they did not raise mAP (``benchmarks/shift_detect.py``; the model card):
+
+* ``rotations``: every template is also enrolled turned by these angles (multiples of 90
+  degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
+* ``scales``: the scene is also searched at these fractions of its 960-px size, so that an object
+  larger than the largest template (192 px) is seen at a template's size too; boxes of one
+  object are merged over the scales by NMS.
 """
 
 from __future__ import annotations
@@ -18,7 +27,13 @@ from torch.nn import functional as F
 
 from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
 from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
-from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
+from flowverify.detect.rescore import (
+    RawQuery,
+    Rescorer,
+    box_features,
+    integral_image,
+    raw_query,
+)
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
@@ -44,10 +59,19 @@ class Detector:
         score_floor: float = 0.01,
         per_object: int = 50,
         runtime: str | None = None,
+        rotations: tuple[int, ...] = (0,),
+        scales: tuple[float, ...] = (1.0,),
     ):
         """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
         :func:`flowverify.match.runtime.resolve`, ONNX Runtime where the ``runtime`` extra is
-        installed; the heads run in PyTorch)."""
+        installed; the heads run in PyTorch). ``rotations`` (degrees), ``scales`` (fractions of
+        the 960-px scene): see the module's docstring."""
+        if not rotations or any(r % 90 for r in rotations):
+            raise InputError(f"rotations must be multiples of 90 degrees, got {rotations}")
+        if not scales or any(not 0.1 <= s <= 1 for s in scales):
+            raise InputError(f"scales must lie in 0.1..1, got {scales}")
+        self.rotations = tuple(sorted({int(r) % 360 for r in rotations}))
+        self.scales = tuple(float(s) for s in scales)
         self.head = head.eval()
         self.rescorer = rescorer
         self.encoder = Encoder()
@@ -83,7 +107,8 @@ class Detector:
                 continue
             if not obj.images:
                 raise InputError(f"object {cat} has no templates")
-            self.enroll_features(int(cat), *self.encoder.templates(obj.images, obj.masks))
+            images, masks = rotated(obj.images, obj.masks, self.rotations)
+            self.enroll_features(int(cat), *self.encoder.templates(images, masks))
 
     @torch.no_grad()
     def enroll_features(self, cat: int, feats: list, cells: list) -> None:
@@ -104,11 +129,16 @@ class Detector:
         h, w = rgb.shape[:2]
         if min(h, w) < MIN_SIDE:
             raise InputError(f"image is {w} x {h} px; at least {MIN_SIDE} px on each side needed")
-        scaled, s = resize_scene(rgb, SCENE_LONG_SIDE)
+        found: dict[int, list] = {}
+        for fraction in self.scales:
+            scaled, s = resize_scene(rgb, round(SCENE_LONG_SIDE * fraction))
+            for cat, boxes, head_score, feats in self.candidates(self.encoder(scaled), ids):
+                score = self.rescorer(head_score, feats) if self.rescorer else head_score
+                found.setdefault(cat, []).append((boxes / s, score))
         records = []
-        for cat, boxes, head_score, feats in self.candidates(self.encoder(scaled), ids):
-            score = self.rescorer(head_score, feats) if self.rescorer else head_score
-            b = (boxes / s).clip([0, 0, 0, 0], [w, h, w, h])
+        for cat, parts in found.items():
+            b, score = self._merged(parts)
+            b = b.clip([0, 0, 0, 0], [w, h, w, h])
             records += [
                 {
                     "bbox": [float(x0), float(y0), float(x1 - x0), float(y1 - y0)],
@@ -121,6 +151,16 @@ class Detector:
             ]
         records.sort(key=lambda r: -r["score"])
         return Detections.from_records(records[: self.top_k], "<detector>")
+
+    def _merged(self, parts: list) -> tuple[np.ndarray, np.ndarray]:
+        """One object's boxes (original image pixels) and scores over the scene scales, merged
+        by NMS."""
+        if len(parts) == 1:
+            return parts[0]
+        boxes = np.concatenate([b for b, _ in parts])
+        score = np.concatenate([v for _, v in parts])
+        keep = nms(boxes, score, self.nms_iou)[: self.per_object]
+        return boxes[keep], score[keep]
 
     def _check_ids(self, object_ids) -> list[int]:
         ids = self.enrolled if object_ids is None else [int(i) for i in object_ids]
@@ -150,6 +190,17 @@ class Detector:
                     continue
                 feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
                 yield cat, bx[keep], sc[keep], feats
+
+
+def rotated(images: list, masks: list, rotations: tuple[int, ...]) -> tuple[list, list]:
+    """Every template view turned by each angle of ``rotations`` (multiples of 90 degrees,
+    counter-clockwise; 0 keeps the view as it is), views first within each angle."""
+    out_images, out_masks = [], []
+    for r in rotations:
+        k = (r // 90) % 4
+        out_images += [np.ascontiguousarray(np.rot90(im, k)) for im in images]
+        out_masks += [np.ascontiguousarray(np.rot90(m, k)) for m in masks]
+    return out_images, out_masks
 
 
 ENCODER_WEIGHTS = "efficientnet-lite0"  # the encoder graph's weights (ImageNet, frozen)

@@ -17,9 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowverify.detect.api import WEIGHTS
 from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
+from flowverify.errors import InputError
+from flowverify.io import load_checkpoint, resolve_weights
 from flowverify.progress import bar
 from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
 
@@ -38,6 +41,7 @@ class DetectTrainConfig:
     threads: int = 2
     ckpt_every: int = 100
     log_every: int = 20
+    init: str | None = None  # start from these detector weights (a name or a file), not at random
 
 
 def _lr(config: DetectTrainConfig, step: int) -> float:
@@ -131,6 +135,15 @@ def _batch_losses(
     return totals, n_pos
 
 
+def initial_weights(weights: str) -> dict:
+    """The head's state from shipped detector weights (a name of ``WEIGHTS``) or a file written
+    by ``export-detector``, to fine-tune from."""
+    state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
+    if DetectorConfig(**state["config"]) != DetectorConfig():
+        raise InputError(f"detector weights {weights!r:.60} have another architecture")
+    return state["model"]
+
+
 def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Cache]) -> dict:
     """Train (or resume) until ``config.steps``; return the last logged figures."""
     run = Path(run_dir)
@@ -143,6 +156,8 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=1e-4)
     last = run / "last.pt"
     step, elapsed = resume(last, head, opt)
+    if step == 0 and config.init is not None:
+        head.load_state_dict(initial_weights(config.init))
     templates = _template_tensors(caches)
     log = open(run / "log.jsonl", "a")
     figures: dict = {}

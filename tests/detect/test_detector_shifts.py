@@ -1,0 +1,91 @@
+"""The detector under the shifts of real scenes: an object turned on its side, a large object.
+
+Each scene is a real photo (BSDS500) with one enrolled object's view pasted on it: turned by 90
+degrees, or 320 px tall (60 % of the image's height, past the largest template's 192 px).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from flowverify.detect.api import Detector, rotated
+from flowverify.errors import InputError
+from flowverify.formats import load_templates
+from flowverify.geometry import iou_xywh
+from flowverify.io import read_image
+from flowverify.verify.verifier import load_objects
+
+from conftest import shared_data_dir
+
+
+@pytest.fixture(scope="module")
+def objects(tiny_eth80):
+    return load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80)
+
+
+def _scene(obj, quarter_turns: int, side: int, seed: int) -> tuple[np.ndarray, list[float]]:
+    """A BSDS500 photo at 960 x 540 with ``obj``'s second view pasted, turned and ``side`` px
+    long; returns it and the pasted box (x, y, w, h)."""
+    photos = sorted((shared_data_dir() / "bsds500" / "images" / "test").glob("*.jpg"))
+    if not photos:
+        pytest.skip("bsds500 not found")
+    scene = cv2.resize(read_image(photos[seed % len(photos)]), (960, 540))
+    ys, xs = np.nonzero(obj.masks[1])
+    cut = np.s_[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
+    im = np.ascontiguousarray(np.rot90(obj.images[1][cut], quarter_turns))
+    mask = np.ascontiguousarray(np.rot90(obj.masks[1][cut], quarter_turns)).astype(np.uint8)
+    s = side / max(mask.shape)
+    im = cv2.resize(im, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    mask = cv2.resize(mask, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST) > 0
+    h, w = mask.shape
+    rng = np.random.default_rng(seed)
+    x, y = int(rng.integers(0, 960 - w)), int(rng.integers(0, 540 - h))
+    scene[y : y + h, x : x + w][mask] = im[mask]
+    return scene, [x, y, w, h]
+
+
+def _rank(detector: Detector, cat: int, scene: np.ndarray, box: list[float]) -> int | None:
+    """The rank in the image of the first detection of ``cat`` at the pasted box (IoU >= 0.5),
+    or None."""
+    records = detector.detect(scene).records
+    right = (d["category_id"] == cat and iou_xywh(d["bbox"], box) >= 0.5 for d in records)
+    return next((i for i, r in enumerate(right) if r), None)
+
+
+def test_templates_are_turned_exactly():
+    image = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    mask = np.array([[1, 0, 0], [1, 1, 0]], bool)
+    images, masks = rotated([image], [mask], (0, 90, 180, 270))
+    assert len(images) == len(masks) == 4
+    for k in range(4):
+        assert np.array_equal(images[k], np.rot90(image, k))
+        assert np.array_equal(masks[k], np.rot90(mask, k))
+    with pytest.raises(InputError, match="multiples of 90"):
+        Detector.from_pretrained(rotations=(45,))
+    with pytest.raises(InputError, match="scales"):
+        Detector.from_pretrained(scales=(2.0,))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["car12", "car14"])
+def test_an_object_on_its_side_is_found_with_turned_templates(objects, name):
+    cat = next(c for c, o in objects.items() if o.name == name)
+    scene, box = _scene(objects[cat], 1, 160, cat)
+    detector = Detector.from_pretrained(rotations=(0, 90, 180, 270))
+    detector.enroll(objects)
+    assert _rank(detector, cat, scene, box) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scales", [(1.0,), (1.0, 0.5)])
+def test_a_large_object_is_found(objects, scales):
+    detector = Detector.from_pretrained(scales=scales)
+    detector.enroll(objects)
+    names = ["car14", "cow9", "cup10", "horse9", "pear9"]
+    cats = [c for c, o in objects.items() if o.name in names]
+    ranks = [_rank(detector, c, *_scene(objects[c], 0, 320, c)) for c in cats]
+    assert len(cats) == len(names)
+    # Each object is found among the image's 3 best detections (16 objects enrolled).
+    assert all(r is not None and r < 3 for r in ranks), ranks

@@ -48,7 +48,7 @@ def _detect(bench: Path, split: str, images: list, args, out: Path) -> Path:
     tag = "".join(
         f"_{k}{'-'.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in settings.items()
     )
-    path = out / f"detections_{args.weights}{tag}_top{args.top_k}_{len(images)}.json"
+    path = out / f"detections_{Path(args.weights).stem}{tag}_top{args.top_k}_{len(images)}.json"
     if not path.exists():
         from flowverify.detect.api import Detector
         from flowverify.detect.batch import detect_images

@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.family import look_alike_groups
 from flowverify.detect.api import Detector
 from flowverify.detect.batch import detect_images
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.fp_kinds import count_kinds, fp_kinds
 from flowverify.formats import load_detections, load_ground_truth, load_templates
 from flowverify.formats.atomic import read_json, write_json_atomic
+from flowverify.scenes.family import look_alike_groups
 from flowverify.verify.verifier import load_objects
 
 

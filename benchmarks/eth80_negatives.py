@@ -19,7 +19,7 @@ import tempfile
 from collections import Counter
 from pathlib import Path
 
-import flowverify.bench.eth80 as eth80
+import flowverify.scenes.eth80 as eth80
 from flowverify.cli import main
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json, write_json_atomic

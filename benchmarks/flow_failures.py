@@ -22,12 +22,12 @@ import cv2
 import numpy as np
 import torch
 
-from flowverify.bench.synthetic import SyntheticPairs
 from flowverify.io import shared_data_dir
 from flowverify.match.api import FlowMatchNet
 from flowverify.match.backbone import normalise
 from flowverify.match.flow_eval import AZIMUTH_TARGET
 from flowverify.match.training.loss import pool_targets
+from flowverify.scenes.synthetic import SyntheticPairs
 
 TEXTURE = (("flat", 0, 4), ("weak", 4, 12), ("textured", 12, 1e9))
 OUTLINE = (("< 8 px", 0, 8), ("8-24 px", 8, 24), ("> 24 px", 24, 1e9))

@@ -6,7 +6,7 @@
 DIR from ``flowverify bench generate [--shift realistic]``. The detector (``--weights``, top k per
 image; ``--rotations`` / ``--scales``: its settings, :mod:`flowverify.detect.api`) runs on the
 split's scenes; the shipped verifier (verdict mode) on its detections. For a
-shift kind K (``shifts`` of each ground-truth box, ``bench/shifts.py``): the ground-truth boxes
+shift kind K (``shifts`` of each ground-truth box, ``scenes/shifts.py``): the ground-truth boxes
 without K become crowd (a detection of them is neither right nor wrong), so "AP" is the mAP over
 the objects that have a box with K, and "right" the detections matched to a box with K; the
 accepted-right share is how many of those the shipped rule passes. Rows "all" (every box) and
@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.shifts import SHIFTS
 from flowverify.evaluate import CocoEvaluator
 from flowverify.experiments.results import LOW_AP, low_ap_share
 from flowverify.formats import load_detections, load_ground_truth, load_templates
 from flowverify.formats.atomic import read_json, write_json_atomic
+from flowverify.scenes.shifts import SHIFTS
 from flowverify.verify.verifier import load_objects
 
 PER_OBJECT = [s.name for s in SHIFTS if s.unit == "object" and s.name != "unseen_view"]

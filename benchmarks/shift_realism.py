@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.family import look_alike_group
-from flowverify.bench.shifts import SHIFTS
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
+from flowverify.scenes.family import look_alike_group
+from flowverify.scenes.shifts import SHIFTS
 from flowverify.verify.appearance import fsame
 from flowverify.verify.crop import square_crop
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects

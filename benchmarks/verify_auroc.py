@@ -2,7 +2,7 @@
 
     python benchmarks/verify_auroc.py --bench BENCH_DIR [--split val] [--viewpoints 8]
 
-BENCH_DIR comes from ``flowverify bench generate --family eth80``. Probes (``bench/probes.py``):
+BENCH_DIR comes from ``flowverify bench generate --family eth80``. Probes (``scenes/probes.py``):
 every visible object's box labelled with the true object, a look-alike (another instance of the
 same category) and an object of another category, plus background boxes. AUROC of each test's
 best-viewpoint score (max over viewpoints) for "true" against each wrong kind.
@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.probes import KINDS, make_probes
 from flowverify.evaluate.auroc import auroc
 from flowverify.formats.coco import Detections
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
+from flowverify.scenes.probes import KINDS, make_probes
 from flowverify.verify.checks import ViewInputs, check
 from flowverify.verify.rigidity import METHODS
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects

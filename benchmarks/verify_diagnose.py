@@ -3,7 +3,7 @@
     python benchmarks/verify_diagnose.py --bench demo/bench/eth80-small --split val \
         [--weights flowmatchnet-s1] [--images 40] [--json OUT.json]
 
-Probes (``bench/probes.py``): each ground-truth box labelled with its object ("true"), a
+Probes (``scenes/probes.py``): each ground-truth box labelled with its object ("true"), a
 look-alike, an object of another category, and background boxes. For each probe and template
 viewpoint the paper's tests, the appearance tests (``verify/appearance.py``), FlowMatchNet's mean
 confidence and FRigid at other tolerances are computed on the same correspondences; a test's
@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.probes import KINDS, make_probes
 from flowverify.evaluate.auroc import auroc
 from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
+from flowverify.scenes.probes import KINDS, make_probes
 from flowverify.verify.appearance import feature_score, texture_score
 from flowverify.verify.checks import ViewInputs, all_checks
 from flowverify.verify.crop import CropError, square_crop

@@ -144,8 +144,8 @@ def test_tiny_preset_is_the_light_one_and_small_the_default():
 
 
 def test_a_shifted_run_generates_the_shifted_families_in_their_own_folder(tmp_path, monkeypatch):
-    from flowverify.bench import family
     from flowverify.experiments import stages
+    from flowverify.scenes import family
 
     calls = []
 

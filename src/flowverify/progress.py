@@ -74,7 +74,7 @@ def bar(
 
 
 class SplitBars:
-    """The ``progress(split, k, n)`` callback of :func:`flowverify.bench.family.generate_family`:
+    """The ``progress(split, k, n)`` callback of :func:`flowverify.scenes.family.generate_family`:
     one bar per split, ``desc`` before the split's name."""
 
     def __init__(self, desc: str):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from flowverify.bench.compose import scene_items
 from flowverify.detect.model import STRIDE, DetectorHead, decode
 from flowverify.detect.training.targets import detection_loss, giou_loss, targets
 from flowverify.geometry import nms
+from flowverify.scenes.compose import scene_items
 
 
 def _iou(a, b):

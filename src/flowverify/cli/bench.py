@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 
-from flowverify.bench.family import generate_family
-from flowverify.bench.stats import bench_stats
 from flowverify.cli.options import add_data_option, int_range, positive_int
 from flowverify.formats.outputs import check_outputs
 from flowverify.progress import SplitBars
+from flowverify.scenes.family import generate_family
+from flowverify.scenes.stats import bench_stats
 
 
 def cmd_bench_generate(args) -> int:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from dataclasses import MISSING, asdict, dataclass, field, fields
 
-from flowverify.bench.family import FAMILIES
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import bool_value, int_value, real_value, str_value
+from flowverify.scenes.family import FAMILIES
 from flowverify.verify.checks import all_checks
 from flowverify.verify.probability import feature_source
 from flowverify.verify.registry import verifier_tests
@@ -29,7 +29,7 @@ class ExperimentConfig:
     ``tune`` on val (objective mAP); each check declares its own (:mod:`flowverify.verify.checks`)
     and a settings file's grids replace those of the tests it names. FlowVerify+ searches them by
     coordinate ascent. ``shift``: None, the families as they are; ``"realistic"``, their
-    shifted variants (:mod:`flowverify.bench.shifts`); ``"both"``, both (the demo's: the
+    shifted variants (:mod:`flowverify.scenes.shifts`); ``"both"``, both (the demo's: the
     transfer tables then measure every choice on shifted and unshifted test splits).
     ``combiner_features``: the verification probability's features
     (:mod:`flowverify.verify.probability`), fitted on the val split of ``combiner_source``

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from flowverify import __version__
-from flowverify.bench.family import look_alike_groups
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rates
@@ -52,6 +51,7 @@ from flowverify.experiments.results import (
 from flowverify.formats.atomic import write_json_atomic
 from flowverify.io import read_image
 from flowverify.rule import Criterion, rerank_scores
+from flowverify.scenes.family import look_alike_groups
 from flowverify.verify.batch import image_paths_from_coco
 from flowverify.verify.checks import paper_checks
 from flowverify.verify.probability import SHIPPED_NAME

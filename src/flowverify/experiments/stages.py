@@ -7,7 +7,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from flowverify.bench import family as bench_family  # the module: a test may stand in for its names
 from flowverify.errors import InputError
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.formats import (
@@ -20,6 +19,7 @@ from flowverify.formats import (
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.scores import ScoreTable, load_scores
 from flowverify.progress import SplitBars
+from flowverify.scenes import family as bench_family  # the module: a test may replace its names
 from flowverify.verify import batch, verifier  # the modules: a test may stand in for their names
 from flowverify.verify.checks import SCORE_REVISION
 from flowverify.verify.registry import matcher_spec, verifier_tests

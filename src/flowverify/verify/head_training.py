@@ -1,6 +1,6 @@
 """Training the FSame head (:mod:`flowverify.verify.head`) with negative pairs.
 
-Probes of a benchmark split with known labels (:func:`flowverify.bench.probes.make_probes`: the
+Probes of a benchmark split with known labels (:func:`flowverify.scenes.probes.make_probes`: the
 true object, a look-alike, another object, background) plus shifted / partial boxes of the true
 object (IoU 0.2-0.45 with its box: a detection the evaluation counts as false). Each probe is
 matched against every template viewpoint of its label's object; the point features of all
@@ -17,8 +17,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.family import look_alike_group
-from flowverify.bench.probes import make_probes
 from flowverify.evaluate.auroc import auroc
 from flowverify.formats.atomic import write_bytes_atomic
 from flowverify.formats.templates import load_templates
@@ -26,6 +24,8 @@ from flowverify.geometry import iou_xywh
 from flowverify.io import read_image
 from flowverify.match.head import VerificationHead
 from flowverify.progress import bar
+from flowverify.scenes.family import look_alike_group
+from flowverify.scenes.probes import make_probes
 from flowverify.verify.crop import CropError, square_crop
 from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
 

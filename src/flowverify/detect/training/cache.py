@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.bench.family import look_alike_group
 from flowverify.detect.features import Encoder, resize_scene
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.io import read_image
+from flowverify.scenes.family import look_alike_group
 
 SHARD = 100
 

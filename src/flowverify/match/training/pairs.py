@@ -10,11 +10,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from flowverify.bench.synthetic import SyntheticPairs
 from flowverify.errors import InputError
 from flowverify.match.flow_eval import AZIMUTH_BINS, AZIMUTH_TARGET, BINS
 from flowverify.match.training.mix import MixedPairs
 from flowverify.match.training.stage1_data import Stage1Pairs
+from flowverify.scenes.synthetic import SyntheticPairs
 
 
 def stage1_pairs(data: str | os.PathLike, split: str, seed: int):

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from flowverify.bench.eth80 import CATEGORIES, SPLITS, TEMPLATE_VIEWS
-from flowverify.bench.probes import make_probes
+from flowverify.scenes.eth80 import CATEGORIES, SPLITS, TEMPLATE_VIEWS
+from flowverify.scenes.probes import make_probes
 
 from conftest import generate_twice
 

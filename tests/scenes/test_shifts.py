@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from flowverify.bench import shifts
-from flowverify.bench.eth80 import COVERED, UNSEEN, _angle
-from flowverify.bench.stats import bench_stats, shift_rates
 from flowverify.errors import InputError
+from flowverify.scenes import shifts
+from flowverify.scenes.eth80 import COVERED, UNSEEN, _angle
+from flowverify.scenes.stats import bench_stats, shift_rates
 
 from conftest import shared_data_dir
 

@@ -7,7 +7,7 @@ family (12 / 4 / 4 families = 36 / 12 / 12 objects), so look-alikes compete with
 test objects never appear in training. Templates: 15 views equally spaced in azimuth at 20
 degrees elevation, 256 px on white, with masks. Scenes: as the eth80 family, with each object
 rendered at a random azimuth, elevation (5-45 degrees), roll and light direction.
-Shifted (``shift="realistic"``, :mod:`flowverify.bench.shifts`): five templates 5 degrees apart
+Shifted (``shift="realistic"``, :mod:`flowverify.scenes.shifts`): five templates 5 degrees apart
 about one azimuth (``NARROW``), rendered on an enrolment photo and cut by its mask; scenes show the
 object within 40 degrees of that azimuth, or, as the separate ``unseen_view`` case, 120-240
 degrees from it, with the shifts' rates and ranges.
@@ -23,8 +23,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowverify.bench import shifts
-from flowverify.bench.compose import (
+from flowverify.formats.atomic import write_json_atomic
+from flowverify.scenes import shifts
+from flowverify.scenes.compose import (
     HEIGHT,
     WIDTH,
     background,
@@ -36,7 +37,7 @@ from flowverify.bench.compose import (
     visible_annotations,
     write_splits,
 )
-from flowverify.bench.render import (
+from flowverify.scenes.render import (
     View,
     box,
     correspondences,
@@ -45,8 +46,7 @@ from flowverify.bench.render import (
     revolution,
     rotation,
 )
-from flowverify.bench.textures import TEX_H, TEX_W, family_spec, texture
-from flowverify.formats.atomic import write_json_atomic
+from flowverify.scenes.textures import TEX_H, TEX_W, family_spec, texture
 
 PRESETS = {"tiny": 8, "small": 100, "full": 2000}
 SPLIT_FAMILIES = {"train": 12, "val": 4, "test": 4}
@@ -287,7 +287,7 @@ def generate(
     shift: str | None = None,
 ) -> dict:
     """Write the family; return a summary. Same seed, same bytes. ``shift="realistic"``: the
-    shifted variant (:mod:`flowverify.bench.shifts`)."""
+    shifted variant (:mod:`flowverify.scenes.shifts`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: {sorted(PRESETS)}")
     data, out = Path(data), Path(out)

@@ -12,7 +12,7 @@ have little texture: the hard real case.
   occluding each other, with photometric changes, blur, noise and JPEG. Ground truth in COCO:
   the visible box, the visible fraction, the view; objects less than 30 % visible are marked
   ``iscrowd`` (matching them is neither right nor wrong).
-* Shifted (``shift="realistic"``, :mod:`flowverify.bench.shifts`): each object is enrolled from
+* Shifted (``shift="realistic"``, :mod:`flowverify.scenes.shifts`): each object is enrolled from
   one real side view and four near copies of it (:func:`enrolment`); its scenes show the views
   within 36 degrees of that view (``COVERED``), or, as the separate ``unseen_view`` case, one
   more than 60 degrees from it (``UNSEEN``), with the shifts' rates and ranges.
@@ -28,8 +28,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from flowverify.bench import shifts
-from flowverify.bench.compose import (
+from flowverify.errors import InputError
+from flowverify.formats.atomic import write_json_atomic
+from flowverify.scenes import shifts
+from flowverify.scenes.compose import (
     HEIGHT,
     WIDTH,
     background,
@@ -41,8 +43,6 @@ from flowverify.bench.compose import (
     visible_annotations,
     write_splits,
 )
-from flowverify.errors import InputError
-from flowverify.formats.atomic import write_json_atomic
 
 CATEGORIES = ("apple", "car", "cow", "cup", "dog", "horse", "pear", "tomato")
 TEMPLATE_VIEWS = tuple(f"090-{a:03d}" for a in (0, 45, 90, 135, 180, 225, 270, 315))
@@ -276,7 +276,7 @@ def generate(
     shift: str | None = None,
 ) -> dict:
     """Write the benchmark; return a summary. Same seed, same bytes. ``shift="realistic"``:
-    the shifted variant (:mod:`flowverify.bench.shifts`)."""
+    the shifted variant (:mod:`flowverify.scenes.shifts`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: {sorted(PRESETS)}")
     out = Path(out)

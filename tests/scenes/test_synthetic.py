@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from flowverify.bench.synthetic import MEMBERS, SPLIT_FAMILIES, TEMPLATE_AZIMUTHS
+from flowverify.scenes.synthetic import MEMBERS, SPLIT_FAMILIES, TEMPLATE_AZIMUTHS
 
 from conftest import generate_twice, shared_data_dir
 
@@ -56,7 +56,7 @@ def test_catalogue_and_splits(bench):
 
 
 def test_training_pairs_have_exact_flow():
-    from flowverify.bench.synthetic import SyntheticPairs
+    from flowverify.scenes.synthetic import SyntheticPairs
 
     data = shared_data_dir()
     if not (data / "bsds500").exists():

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from flowverify.bench.render import (
+from flowverify.scenes.render import (
     View,
     box,
     correspondences,

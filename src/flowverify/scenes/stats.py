@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowverify.bench.shifts import SHIFTS
+from flowverify.scenes.shifts import SHIFTS
 
 
 def shift_rates(root: str | Path, splits=("train", "val", "test")) -> dict[str, tuple[int, int]]:
@@ -39,7 +39,7 @@ def _shift_table(root: Path) -> list[str]:
     rates = shift_rates(root)
     lines = [
         "",
-        "Shifts (`bench/shifts.py`; unit: scene, pasted object, or enrolled object):",
+        "Shifts (`scenes/shifts.py`; unit: scene, pasted object, or enrolled object):",
         "",
         "| shift | group | unit | stated rate | measured | range |",
         "|---|---|---|---|---|---|",

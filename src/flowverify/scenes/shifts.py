@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from flowverify.bench.compose import HEIGHT, WIDTH, background, encode_jpeg, gradient, paste
 from flowverify.errors import InputError
+from flowverify.scenes.compose import HEIGHT, WIDTH, background, encode_jpeg, gradient, paste
 
 NAME = "realistic"
 VIEWS = 5  # templates per object

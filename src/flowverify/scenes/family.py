@@ -8,9 +8,9 @@ import os
 import re
 from pathlib import Path
 
-from flowverify.bench import eth80, shifts, synthetic
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
+from flowverify.scenes import eth80, shifts, synthetic
 
 FAMILIES = ("synthetic", "eth80")
 
@@ -27,7 +27,7 @@ def generate_family(
     shift: str | None = None,
 ) -> dict:
     """Generate a family from the shared data folder (``eth80/``, ``bsds500/``, ``coco128/``);
-    ``shift="realistic"``: its shifted variant (:mod:`flowverify.bench.shifts`)."""
+    ``shift="realistic"``: its shifted variant (:mod:`flowverify.scenes.shifts`)."""
     shifts.check(shift)
     data = Path(data)
     bsds = data / "bsds500" / "images"

@@ -6,6 +6,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 import flowverify
 
 ROOT = Path(flowverify.__file__).parent
@@ -66,3 +68,24 @@ def test_the_cycle_finder_finds_a_cycle():
 def test_the_pass_rule_is_the_bottom_layer():
     below = {"errors", "formats", "geometry", "io"}
     assert import_graph()["rule"] <= below
+
+
+def test_every_shipped_data_file_is_in_the_package_data():
+    """A file under a package's ``weights/`` (weights, configs, model cards) reaches a wheel only
+    through ``[tool.setuptools.package-data]``; an editable install finds it either way."""
+    import fnmatch
+    import tomllib
+
+    pyproject = ROOT.parents[1] / "pyproject.toml"
+    if not pyproject.exists():
+        pytest.skip("not a source checkout")
+    data = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["package-data"]
+    shipped = [p for p in ROOT.rglob("weights/*") if p.is_file() and p.suffix != ".pyc"]
+    assert shipped
+    missing = []
+    for path in shipped:
+        package = ".".join(("flowverify", *path.parent.parent.relative_to(ROOT).parts))
+        rel = path.relative_to(path.parent.parent).as_posix()
+        if not any(fnmatch.fnmatch(rel, pat) for pat in data.get(package, [])):
+            missing.append(str(path.relative_to(ROOT)))
+    assert not missing, f"not in pyproject's package-data: {missing}"

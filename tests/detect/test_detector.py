@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from flowverify.cli import main
-from flowverify.detect.api import Detector
+from flowverify.detect.api import WEIGHTS, Detector
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.io import read_image
@@ -114,3 +114,24 @@ def test_empty_object_list_exits_2(tiny_eth80, tmp_path, capsys):
     assert main([*args, "--image-root", str(tiny_eth80), "-o", str(tmp_path / "d.json")]) == 2
     assert "empty" in capsys.readouterr().err
     assert not (tmp_path / "d.json").exists()
+
+
+@pytest.mark.parametrize("weights", sorted(WEIGHTS))
+def test_every_shipped_detector_finds_the_objects_of_a_scene(tiny_eth80, weights):
+    from flowverify.geometry import iou_xywh
+
+    det = Detector.from_pretrained(weights, top_k=10)
+    det.enroll(load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80))
+    gt = json.loads((tiny_eth80 / "test" / "gt.json").read_text())
+    image = gt["images"][0]
+    boxes = [a for a in gt["annotations"] if a["image_id"] == image["id"] and not a["iscrowd"]]
+    found = det.detect(read_image(tiny_eth80 / image["file_name"])).records
+    right = [
+        any(
+            d["category_id"] == a["category_id"] and iou_xywh(d["bbox"], a["bbox"]) >= 0.5
+            for d in found
+        )
+        for a in boxes
+    ]
+    # Among its 10 best, most of the scene's objects at their boxes (one untrained would find ~0).
+    assert boxes and sum(right) >= len(boxes) / 2, (weights, right)

@@ -41,7 +41,7 @@ from flowverify.io import as_rgb, load_checkpoint, resolve_weights
 from flowverify.match.onnx_export import export, read_manifest
 from flowverify.match.runtime import Graph, cached_export, resolve
 
-WEIGHTS = {"detector-s1": "detector_s1.pt"}
+WEIGHTS = {"detector-s1": "detector_s1.pt", "detector-s2": "detector_s2.pt"}
 DEFAULT_WEIGHTS = "detector-s1"
 MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
 

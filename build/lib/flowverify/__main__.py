@@ -1,0 +1,5 @@
+import sys
+
+from flowverify.cli import main
+
+sys.exit(main())

@@ -1,0 +1,63 @@
+"""The built-in benchmark: ``bench generate``, ``bench stats``."""
+
+from __future__ import annotations
+
+import json
+
+from flowverify.cli.options import add_data_option, int_range, positive_int
+from flowverify.formats.outputs import check_outputs
+from flowverify.progress import SplitBars
+from flowverify.scenes.family import generate_family
+from flowverify.scenes.stats import bench_stats
+
+
+def cmd_bench_generate(args) -> int:
+    check_outputs(inputs=[args.data], work_dirs=[args.out])
+    summary = generate_family(
+        args.family,
+        args.data,
+        args.out,
+        args.preset,
+        args.seed,
+        SplitBars("generate"),
+        args.splits,
+        args.scenes,
+        args.shift,
+    )
+    print(json.dumps(summary["splits"]))
+    return 0
+
+
+def cmd_bench_stats(args) -> int:
+    print(bench_stats(args.dir), end="")
+    return 0
+
+
+def register(sub) -> None:
+
+    bench = sub.add_parser("bench", help="the built-in benchmark").add_subparsers(
+        dest="bench_command", required=True
+    )
+    p = bench.add_parser("generate", help="generate a benchmark family")
+    p.add_argument("--family", choices=("eth80", "synthetic"), default="eth80")
+    p.add_argument("--preset", choices=("tiny", "small", "full"), default="tiny")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    add_data_option(p)
+    p.add_argument(
+        "--splits",
+        nargs="+",
+        choices=("train", "val", "test"),
+        help="only these splits (scene k is the same as in a full run)",
+    )
+    p.add_argument("--scenes", type=positive_int, help="scenes per split (overrides the preset's)")
+    p.add_argument(
+        "--shift",
+        choices=("realistic",),
+        help="the shifted variant: scenes that differ from the enrolment photos as real ones do "
+        "(photometric, geometric, poorer enrolment; rates in `bench stats`)",
+    )
+    p.set_defaults(func=cmd_bench_generate)
+    p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_bench_stats)

@@ -1,0 +1,141 @@
+"""The base detector: ``detect``, ``train-detector``, ``export-detector``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from flowverify.cli.options import (
+    add_engine_options,
+    add_image_options,
+    add_runtime_option,
+    engine_from_args,
+    float_range,
+    image_inputs,
+    image_source,
+    int_range,
+    positive_int,
+    report_skipped,
+)
+from flowverify.engine.jobs import DetectSpec
+from flowverify.errors import InputError
+from flowverify.formats import write_json_atomic
+from flowverify.formats.outputs import check_outputs
+from flowverify.verify.inputs import detect_templates
+
+
+def cmd_detect(args) -> int:
+    weights = args.weights if Path(args.weights).exists() else None
+    check_outputs(inputs=[args.objects, *image_inputs(args), weights], files=[args.output])
+    engine = engine_from_args(args)
+    source = image_source(args)
+    templates = detect_templates(args.objects, args.viewpoints, source, files=[args.output])
+    spec = DetectSpec(
+        args.objects,
+        args.weights,
+        args.top_k,
+        args.viewpoints,
+        args.threads,
+        source.root,
+        args.runtime,
+    )
+    records, skipped, sec = engine.detect(spec, source.images, source.root, output=args.output)
+    write_json_atomic(args.output, records)
+    engine.finish()
+    print(
+        f"{len(records)} detections of {len(templates)} objects in "
+        f"{len(source.images) - len(skipped)} images ({sec * 1000:.0f} ms per image); "
+        f"wrote {args.output}"
+    )
+    report_skipped(skipped)
+    return 1 if skipped else 0
+
+
+def cmd_train_detector(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
+    from flowverify.detect.training.cache import run_caches
+    from flowverify.detect.training.loop import DetectTrainConfig, train
+
+    check_outputs(inputs=list(args.bench), work_dirs=[args.out])
+    caches = run_caches(args.out, args.bench)
+    config = DetectTrainConfig(
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        init=args.init,
+    )
+    figures = train(config, args.out, caches)
+    print(json.dumps({"run": args.out, "last": figures}))
+    return 0
+
+
+def cmd_export_detector(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
+    from flowverify.detect.training.cache import run_caches
+    from flowverify.detect.training.export import export_detector
+
+    check_outputs(inputs=[args.checkpoint], files=[args.output])
+    caches = run_caches(Path(args.checkpoint).parent) if args.rescore else []
+    if args.rescore and not caches:
+        raise InputError("no feature caches beside the checkpoint", args.checkpoint)
+    path, meta = export_detector(args.checkpoint, args.output, caches)
+    print(f"wrote {path}: {json.dumps(meta)}")
+    return 0
+
+
+def register(sub) -> None:
+
+    p = sub.add_parser("detect", help="one-shot detection of enrolled objects; COCO results")
+    p.add_argument("--objects", required=True, help="template list (OBJECTS.json)")
+    add_image_options(p, "to detect in")
+    p.add_argument("-o", "--output", required=True, help="COCO results JSON to write")
+    p.add_argument(
+        "--top-k", type=int_range(1, 10_000), default=100, help="detections kept per image"
+    )
+    p.add_argument(
+        "--viewpoints",
+        type=positive_int,
+        default=None,
+        help="use this many viewpoints (1 .. what every object has)",
+    )
+    p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
+    p.add_argument(
+        "--threads", type=int_range(1, 256), default=2, help="torch threads (per actor with Ray)"
+    )
+    add_runtime_option(p)
+    add_engine_options(p)
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser(
+        "train-detector", help="train the one-shot detector's heads on benchmark training scenes"
+    )
+    p.add_argument(
+        "--bench",
+        nargs="+",
+        required=True,
+        help="benchmark folders (bench generate --splits train); their train split is used",
+    )
+    p.add_argument("--out", required=True, help="run folder (feature cache, checkpoints, log)")
+    p.add_argument("--steps", type=positive_int, default=3000)
+    p.add_argument("--batch", type=int_range(1, 4096), default=8)
+    p.add_argument("--lr", type=float_range(0.0, 10.0, lo_open=True), default=1e-3)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
+    p.add_argument(
+        "--init", help="fine-tune from these detector weights (a shipped name or a file)"
+    )
+    p.set_defaults(func=cmd_train_detector)
+
+    p = sub.add_parser("export-detector", help="write a training checkpoint as shipped weights")
+    p.add_argument("checkpoint", help="run folder's last.pt")
+    p.add_argument(
+        "-o", "--output", required=True, help="e.g. src/flowverify/detect/weights/detector_s1.pt"
+    )
+    p.add_argument(
+        "--rescore",
+        action="store_true",
+        help="fit the box re-scoring on the run's cached training scenes (RUN/cache)",
+    )
+    p.set_defaults(func=cmd_export_detector)

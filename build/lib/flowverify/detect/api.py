@@ -1,0 +1,216 @@
+"""The public face of the one-shot detector.
+
+``det = Detector.from_pretrained()`` loads the shipped head weights (the encoder is the
+ImageNet EfficientNet-Lite0 from its PyPI package; no network); ``det.enroll(objects)`` caches
+each object's template features once; ``det.detect(image_rgb)`` returns :class:`flowverify.formats.coco.Detections` of every
+enrolled object, after
+per-object NMS at IoU 0.5 and a top-k per image. Images of any size are resized so that their
+longer side is 960 px (the training scenes' size) and the boxes mapped back.
+
+Two settings, at enrolment and detection time (no retraining), are off by default because on the
+shifted eth80 val split they did not raise mAP (``benchmarks/shift_detect.py``; the model card):
+
+* ``rotations``: every template is also enrolled turned by these angles (multiples of 90
+  degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
+* ``scales``: the scene is also searched at these fractions of its 960-px size, so that an object
+  larger than the largest template (192 px) is seen at a template's size too; boxes of one
+  object are merged over the scales by NMS.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
+from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
+from flowverify.detect.rescore import (
+    RawQuery,
+    Rescorer,
+    box_features,
+    integral_image,
+    raw_query,
+)
+from flowverify.errors import InputError
+from flowverify.formats.coco import Detections
+from flowverify.geometry import nms
+from flowverify.io import as_rgb, load_checkpoint, resolve_weights
+from flowverify.match.onnx_export import export, read_manifest
+from flowverify.match.runtime import Graph, cached_export, resolve
+
+WEIGHTS = {"detector-s1": "detector_s1.pt"}
+DEFAULT_WEIGHTS = "detector-s1"
+MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
+
+
+class Detector:
+    """TDID-style one-shot detector over enrolled objects (see :mod:`flowverify.detect.model`),
+    with the box re-scoring of :mod:`flowverify.detect.rescore` when the weights carry one."""
+
+    def __init__(
+        self,
+        head: DetectorHead,
+        rescorer: Rescorer | None = None,
+        nms_iou: float = 0.5,
+        top_k: int = 100,
+        score_floor: float = 0.01,
+        per_object: int = 50,
+        runtime: str | None = None,
+        rotations: tuple[int, ...] = (0,),
+        scales: tuple[float, ...] = (1.0,),
+    ):
+        """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
+        :func:`flowverify.match.runtime.resolve`, ONNX Runtime where the ``runtime`` extra is
+        installed; the heads run in PyTorch). ``rotations`` (degrees), ``scales`` (fractions of
+        the 960-px scene): see the module's docstring."""
+        if not rotations or any(r % 90 for r in rotations):
+            raise InputError(f"rotations must be multiples of 90 degrees, got {rotations}")
+        if not scales or any(not 0.1 <= s <= 1 for s in scales):
+            raise InputError(f"scales must lie in 0.1..1, got {scales}")
+        self.rotations = tuple(sorted({int(r) % 360 for r in rotations}))
+        self.scales = tuple(float(s) for s in scales)
+        self.head = head.eval()
+        self.rescorer = rescorer
+        self.encoder = Encoder()
+        self.runtime = resolve(runtime, "detector")
+        if self.runtime != "torch":
+            self.encoder.graph = encoder_graph(self.encoder, self.runtime)
+        self.nms_iou, self.top_k = nms_iou, top_k
+        self.score_floor, self.per_object = score_floor, per_object
+        self._queries: dict[int, QueryFeatures] = {}
+        self._raw: dict[int, RawQuery] = {}
+
+    @classmethod
+    def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
+        """Load shipped weights by name (``WEIGHTS``) or a file written by ``export-detector``;
+        ``kwargs``: :class:`Detector`'s settings (``runtime`` among them)."""
+        state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
+        head = DetectorHead(DetectorConfig(**state["config"]))
+        head.load_state_dict(state["model"])
+        rescorer = Rescorer.from_json(state["rescore"]) if state.get("rescore") else None
+        return cls(head, rescorer, **kwargs)
+
+    @property
+    def enrolled(self) -> list[int]:
+        return sorted(self._queries)
+
+    @torch.no_grad()
+    def enroll(self, objects: dict) -> None:
+        """Cache the template features of ``{category_id: EnrolledObject}`` (from
+        :func:`flowverify.verify.verifier.load_objects`); objects with one view work too. A
+        negative object (a distractor, ``EnrolledObject.negative``) is not searched for."""
+        for cat, obj in objects.items():
+            if obj.negative:
+                continue
+            if not obj.images:
+                raise InputError(f"object {cat} has no templates")
+            images, masks = rotated(obj.images, obj.masks, self.rotations)
+            self.enroll_features(int(cat), *self.encoder.templates(images, masks))
+
+    @torch.no_grad()
+    def enroll_features(self, cat: int, feats: list, cells: list) -> None:
+        """Enroll from template features and cell masks per scale (``Encoder.templates``)."""
+        feats = [f.float() for f in feats]
+        cells = [c.float() for c in cells]
+        self._queries[cat] = self.head.query(feats, cells)
+        self._raw[cat] = raw_query(feats, cells)
+
+    @torch.no_grad()
+    def detect(
+        self, image: np.ndarray, object_ids: list[int] | None = None, image_id: int | str = 0
+    ) -> Detections:
+        """Detections of the enrolled objects (or ``object_ids``) in one image, best first
+        (ids ``0..N-1``, ``image_id`` as given)."""
+        ids = self._check_ids(object_ids)
+        rgb, _ = as_rgb(image, "image")
+        h, w = rgb.shape[:2]
+        if min(h, w) < MIN_SIDE:
+            raise InputError(f"image is {w} x {h} px; at least {MIN_SIDE} px on each side needed")
+        found: dict[int, list] = {}
+        for fraction in self.scales:
+            scaled, s = resize_scene(rgb, round(SCENE_LONG_SIDE * fraction))
+            for cat, boxes, head_score, feats in self.candidates(self.encoder(scaled), ids):
+                score = self.rescorer(head_score, feats) if self.rescorer else head_score
+                found.setdefault(cat, []).append((boxes / s, score))
+        records = []
+        for cat, parts in found.items():
+            b, score = self._merged(parts)
+            b = b.clip([0, 0, 0, 0], [w, h, w, h])
+            records += [
+                {
+                    "bbox": [float(x0), float(y0), float(x1 - x0), float(y1 - y0)],
+                    "category_id": cat,
+                    "score": float(v),
+                    "image_id": image_id,
+                }
+                for (x0, y0, x1, y1), v in zip(b, score, strict=True)
+                if x1 - x0 >= 1 and y1 - y0 >= 1
+            ]
+        records.sort(key=lambda r: -r["score"])
+        return Detections.from_records(records[: self.top_k], "<detector>")
+
+    def _merged(self, parts: list) -> tuple[np.ndarray, np.ndarray]:
+        """One object's boxes (original image pixels) and scores over the scene scales, merged
+        by NMS."""
+        if len(parts) == 1:
+            return parts[0]
+        boxes = np.concatenate([b for b, _ in parts])
+        score = np.concatenate([v for _, v in parts])
+        keep = nms(boxes, score, self.nms_iou)[: self.per_object]
+        return boxes[keep], score[keep]
+
+    def _check_ids(self, object_ids) -> list[int]:
+        ids = self.enrolled if object_ids is None else [int(i) for i in object_ids]
+        if not ids:
+            raise InputError("no objects enrolled: enroll at least one object before detecting")
+        unknown = [i for i in ids if i not in self._queries]
+        if unknown:
+            raise InputError(f"object ids not enrolled: {unknown[:5]}")
+        return ids
+
+    @torch.no_grad()
+    def candidates(self, feat: torch.Tensor, ids: list[int]):
+        """Per object: NMS-kept boxes ``[n x 4]`` (pixels of the encoded image), head scores
+        ``[n]`` and re-scoring features ``[n x 3]``, from encoder features ``[1 x C x H x W]``."""
+        unit, base = self.head.scene(feat)
+        raw_unit = F.normalize(feat[0].float(), dim=0)
+        integral = integral_image(feat[0].float())
+        for start in range(0, len(ids), 16):
+            chunk = ids[start : start + 16]
+            score, boxes = decode(self.head(unit, base, [self._queries[i] for i in chunk]))
+            for cat, sc, bx in zip(chunk, score, boxes, strict=True):
+                sc, bx = sc.flatten().numpy(), bx.reshape(-1, 4).numpy()
+                order = np.argsort(-sc, kind="stable")[: self.per_object * 4]
+                order = order[sc[order] >= self.score_floor]
+                keep = order[nms(bx[order], sc[order], self.nms_iou)[: self.per_object]]
+                if not len(keep):
+                    continue
+                feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
+                yield cat, bx[keep], sc[keep], feats
+
+
+def rotated(images: list, masks: list, rotations: tuple[int, ...]) -> tuple[list, list]:
+    """Every template view turned by each angle of ``rotations`` (multiples of 90 degrees,
+    counter-clockwise; 0 keeps the view as it is), views first within each angle."""
+    out_images, out_masks = [], []
+    for r in rotations:
+        k = (r // 90) % 4
+        out_images += [np.ascontiguousarray(np.rot90(im, k)) for im in images]
+        out_masks += [np.ascontiguousarray(np.rot90(m, k)) for m in masks]
+    return out_images, out_masks
+
+
+ENCODER_WEIGHTS = "efficientnet-lite0"  # the encoder graph's weights (ImageNet, frozen)
+
+
+def encoder_graph(encoder: Encoder, runtime: str) -> Graph:
+    """The detector's encoder as an exported graph on ``runtime``, built on first use."""
+
+    def build(folder):
+        export(encoder, "detector", folder, ENCODER_WEIGHTS, None)
+
+    folder = cached_export("detector", build, ENCODER_WEIGHTS, None)
+    return Graph(folder / read_manifest(folder)["graphs"]["encoder"]["file"], runtime)

@@ -1,0 +1,84 @@
+"""The detector's frozen encoder: scene and template features (shared by training and use)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from flowverify.detect.model import STRIDE, TEMPLATE_SCALES
+from flowverify.match.backbone import EfficientNetLite0, normalise
+from flowverify.match.flowmatchnet import LAST_S16
+from flowverify.memory import tune_allocator
+
+SCENE_LONG_SIDE = 960  # the training scenes' size; other images are resized to it
+
+
+class Encoder:
+    """EfficientNet-Lite0 (ImageNet weights, frozen) to stride 16, in PyTorch or (``graph``, a
+    :class:`flowverify.match.runtime.Graph` of :mod:`flowverify.match.onnx_export`'s detector
+    encoder) on ONNX Runtime or OpenVINO."""
+
+    def __init__(self, graph=None):
+        tune_allocator()  # (flowverify.memory: page faults cost a quarter of a scene's time)
+        # frozen: batch norms folded into the convolutions (the same features, a quarter faster)
+        self.net = EfficientNetLite0.pretrained(num_blocks=LAST_S16 + 1, head=False)
+        self.net.fold_batchnorm()
+        self.graph = graph
+
+    @torch.no_grad()
+    def __call__(self, rgb: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """``[H x W x 3]`` uint8 (or ``[B x 3 x H x W]``) -> features ``[B x 112 x H/16 x W/16]``."""
+        if isinstance(rgb, np.ndarray):
+            rgb = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
+        if self.graph is not None:
+            return self.graph(normalise(rgb))[0]
+        return self.net.features(normalise(rgb))[-1]
+
+    def templates(
+        self, images: list[np.ndarray], masks: list[np.ndarray]
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Template features and cell masks per scale (``TEMPLATE_SCALES``): each view is cut to
+        its mask's bounding square, resized, and masked to white outside the object."""
+        feats, cells = [], []
+        squares = [_square(i, m) for i, m in zip(images, masks, strict=True)]
+        for size in TEMPLATE_SCALES:
+            batch = []
+            mask_batch = []
+            for img, mask in squares:
+                im = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+                mk = cv2.resize(mask.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA)
+                im = np.where(mk[..., None] > 0.5, im, 255).astype(np.uint8)
+                batch.append(torch.from_numpy(im).permute(2, 0, 1))
+                mask_batch.append(torch.from_numpy(mk))
+            feats.append(self(torch.stack(batch)))
+            cells.append(F.avg_pool2d(torch.stack(mask_batch)[:, None], STRIDE)[:, 0])
+        return feats, cells
+
+
+def _square(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest square around the mask (padded with white / background)."""
+    ys, xs = np.nonzero(mask)
+    cx, cy = (xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2
+    side = max(xs.max() + 1 - xs.min(), ys.max() + 1 - ys.min(), 16) * 1.05
+    x0, y0 = round(float(cx - side / 2)), round(float(cy - side / 2))
+    s = round(float(side))
+    h, w = mask.shape
+    pad = max(0, -x0, -y0, x0 + s - w, y0 + s - h)
+    img = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(255, 255, 255))
+    msk = np.pad(mask, pad)
+    return img[y0 + pad : y0 + pad + s, x0 + pad : x0 + pad + s], msk[
+        y0 + pad : y0 + pad + s, x0 + pad : x0 + pad + s
+    ]
+
+
+def resize_scene(rgb: np.ndarray, long_side: int = SCENE_LONG_SIDE) -> tuple[np.ndarray, float]:
+    """The image resized so its longer side is ``long_side``; returns it and the scale."""
+    h, w = rgb.shape[:2]
+    s = long_side / max(h, w)
+    if abs(s - 1) < 1e-6:
+        return rgb, 1.0
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    return cv2.resize(rgb, size, interpolation=interp), s

@@ -1,0 +1,42 @@
+"""Turn a detector training checkpoint into shipped weights: the heads, their config and the
+fitted box re-scoring."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+from flowverify.detect.api import Detector
+from flowverify.detect.model import DetectorConfig, DetectorHead
+from flowverify.detect.training.rescore_fit import fit_rescorer
+from flowverify.formats.atomic import torch_save_atomic
+from flowverify.io import load_checkpoint
+
+
+def export_detector(
+    checkpoint: str | os.PathLike, out: str | os.PathLike, caches: list | None = None
+) -> tuple[Path, dict]:
+    """Write ``{"model", "config", "rescore", "meta"}`` (float32) atomically; with training
+    ``caches``, fit the re-scoring on them first. Returns the path and the meta."""
+    state = load_checkpoint(checkpoint)
+    cfg = state["config"]
+    model = {k: v.float() for k, v in state["model"].items()}
+    meta = {
+        "steps": int(state["step"]),
+        "train_seconds": float(state["elapsed"]),
+        "batch": cfg["batch"],
+        "queries": cfg["queries"],
+        "seed": cfg["seed"],
+    }
+    rescore = None
+    if caches:
+        head = DetectorHead(DetectorConfig())
+        head.load_state_dict(model)
+        rescorer, stats = fit_rescorer(Detector(head), caches, seed=cfg["seed"])
+        rescore = rescorer.to_json()
+        meta["rescore_fit"] = stats
+    path = torch_save_atomic(
+        {"model": model, "config": asdict(DetectorConfig()), "rescore": rescore, "meta": meta}, out
+    )
+    return path, meta

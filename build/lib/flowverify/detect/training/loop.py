@@ -1,0 +1,200 @@
+"""Resumable, seeded, logged training of the detector heads over cached features.
+
+Each step draws ``batch`` training scenes (families in turn), a random window of ``crop``
+cells from each, and ``queries`` query objects per scene: up to half present in the window,
+the rest absent, half of those look-alikes of a present object (same family or category)
+when there is one. The batch is a pure function of (seed, step), so a resumed run sees the
+batches it would have seen. ``run_dir`` holds ``last.pt``, ``log.jsonl`` and ``config.json``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowverify.detect.api import WEIGHTS
+from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
+from flowverify.detect.training.cache import Cache
+from flowverify.detect.training.targets import detection_loss, targets
+from flowverify.errors import InputError
+from flowverify.io import load_checkpoint, resolve_weights
+from flowverify.progress import bar
+from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
+
+
+@dataclass(frozen=True)
+class DetectTrainConfig:
+    """Everything that determines a training run."""
+
+    steps: int = 3000
+    batch: int = 8
+    queries: int = 4
+    crop: tuple[int, int] = (24, 40)  # cells (rows, columns): 384 x 640 px
+    lr: float = 1e-3
+    warmup: int = 100
+    seed: int = 0
+    threads: int = 2
+    ckpt_every: int = 100
+    log_every: int = 20
+    init: str | None = None  # start from these detector weights (a name or a file), not at random
+
+
+def _lr(config: DetectTrainConfig, step: int) -> float:
+    return cosine_lr(config.lr, config.warmup, config.steps, step)
+
+
+def sample(cache: Cache, rng: np.random.Generator, config: DetectTrainConfig) -> list[tuple]:
+    """One scene window and its queries: ``[(feat, query_id, boxes, crowd)]``."""
+    k = int(rng.integers(len(cache.boxes)))
+    feat = cache.feats[k]
+    _, h, w = feat.shape
+    ch, cw = min(config.crop[0], h), min(config.crop[1], w)
+    y0, x0 = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
+    window = torch.from_numpy(feat[:, y0 : y0 + ch, x0 : x0 + cw].astype(np.float32))
+    boxes = cache.boxes[k].copy()
+    boxes[:, [1, 3]] -= x0 * STRIDE
+    boxes[:, [2, 4]] -= y0 * STRIDE
+    present = set(boxes[:, 0].astype(int).tolist())
+    mx, my = (boxes[:, 1] + boxes[:, 3]) / 2, (boxes[:, 2] + boxes[:, 4]) / 2
+    in_window = (mx > 0) & (mx < cw * STRIDE) & (my > 0) & (my < ch * STRIDE) & (boxes[:, 5] == 0)
+    candidates = sorted(set(boxes[in_window, 0].astype(int).tolist()))
+    n_pos = min(len(candidates), config.queries // 2)
+    queries = [int(q) for q in rng.permutation(candidates)[:n_pos]]
+    absent = [o for o in cache.object_ids if o not in present]
+    while len(queries) < config.queries and absent:
+        look_alikes = []
+        if present and rng.random() < 0.5:
+            anchor = sorted(present)[int(rng.integers(len(present)))]
+            group = cache.templates[anchor]["group"]
+            look_alikes = [o for o in cache.groups[group] if o in absent and o not in queries]
+        pool = look_alikes or [o for o in absent if o not in queries]
+        if not pool:
+            break
+        queries.append(int(pool[int(rng.integers(len(pool)))]))
+    out = []
+    for q in queries:
+        mine = boxes[boxes[:, 0] == q]
+        out.append(
+            (
+                window,
+                q,
+                torch.from_numpy(mine[mine[:, 5] == 0, 1:5]),
+                torch.from_numpy(mine[mine[:, 5] == 1, 1:5]),
+            )
+        )
+    return out
+
+
+def _template_tensors(caches: list[Cache]) -> list[dict]:
+    """Per cache, ``{object id: (template features, template cells)}`` in float32."""
+    return [
+        {
+            oid: (
+                [f.float() for f in c.templates[oid]["feats"]],
+                [m.float() for m in c.templates[oid]["cells"]],
+            )
+            for oid in c.object_ids
+        }
+        for c in caches
+    ]
+
+
+def _batch_losses(
+    head: DetectorHead,
+    caches: list[Cache],
+    templates: list[dict],
+    config: DetectTrainConfig,
+    step: int,
+) -> tuple[dict, int]:
+    """The summed loss terms of step ``step``'s batch and its number of positive cells."""
+    rng = np.random.default_rng([config.seed, step])
+    totals: dict = {"focal": 0.0, "box": 0.0, "centredness": 0.0}
+    n_pos = 0
+    query_cache: dict = {}
+    for i in range(config.batch):
+        ci = (step * config.batch + i) % len(caches)
+        items = sample(caches[ci], rng, config)
+        if not items:
+            continue
+        unit, base = head.scene(items[0][0][None])
+        for _, q, _, _ in items:
+            if (ci, q) not in query_cache:
+                query_cache[(ci, q)] = head.query(*templates[ci][q])
+        raws = head(unit, base, [query_cache[(ci, q)] for _, q, _, _ in items])
+        for raw, (_, _, boxes, crowd) in zip(raws, items, strict=True):
+            t = targets(boxes, crowd, raw.shape[1], raw.shape[2])
+            parts = detection_loss(raw, t)
+            n_pos += parts.pop("positives")
+            for key, value in parts.items():
+                totals[key] = totals[key] + value
+    return totals, n_pos
+
+
+def initial_weights(weights: str) -> dict:
+    """The head's state from shipped detector weights (a name of ``WEIGHTS``) or a file written
+    by ``export-detector``, to fine-tune from."""
+    state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
+    if DetectorConfig(**state["config"]) != DetectorConfig():
+        raise InputError(f"detector weights {weights!r:.60} have another architecture")
+    return state["model"]
+
+
+def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Cache]) -> dict:
+    """Train (or resume) until ``config.steps``; return the last logged figures."""
+    run = Path(run_dir)
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    saved = asdict(config)
+    saved["crop"] = list(saved["crop"])
+    claim_run(run, saved)
+    head = DetectorHead(DetectorConfig())
+    opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=1e-4)
+    last = run / "last.pt"
+    step, elapsed = resume(last, head, opt)
+    if step == 0 and config.init is not None:
+        head.load_state_dict(initial_weights(config.init))
+    templates = _template_tensors(caches)
+    log = open(run / "log.jsonl", "a")
+    figures: dict = {}
+    sums: dict[str, float] = {}
+    t_last = time.perf_counter()
+    steps = bar(total=config.steps, initial=step, desc="train-detector", unit="steps")
+    while step < config.steps:
+        t0 = time.perf_counter()
+        for group in opt.param_groups:
+            group["lr"] = _lr(config, step)
+        totals, n_pos = _batch_losses(head, caches, templates, config, step)
+        norm = max(n_pos, 1)
+        loss = (totals["focal"] + totals["box"] + totals["centredness"]) / norm
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(head.parameters(), 5.0)
+        opt.step()
+        step += 1
+        elapsed += time.perf_counter() - t0
+        for key, value in totals.items():
+            sums[key] = sums.get(key, 0.0) + float(value.detach()) / norm
+        sums["positives"] = sums.get("positives", 0.0) + n_pos
+        if step % config.log_every == 0:
+            figures = {k: v / config.log_every for k, v in sums.items()}
+            record = {
+                "step": step,
+                **figures,
+                "lr": _lr(config, step - 1),
+                "sec_per_step": (time.perf_counter() - t_last) / config.log_every,
+                "elapsed_s": elapsed,
+            }
+            log_line(log, record)
+            sums, t_last = {}, time.perf_counter()
+            steps.set_postfix_str(f"focal {figures['focal']:.3f}", refresh=False)
+        steps.update(1)
+        if step % config.ckpt_every == 0 or step == config.steps:
+            save_checkpoint(last, head, opt, step, elapsed, saved)
+    steps.close()
+    log.close()
+    return figures

@@ -1,0 +1,182 @@
+"""The expensive stages of an experiment, each written to disk and reused when its settings
+have not changed (so an interrupted run resumes): benchmark, detection, verification."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from flowverify.errors import InputError
+from flowverify.experiments.config import ExperimentConfig
+from flowverify.formats import (
+    Detections,
+    GroundTruth,
+    load_detections,
+    load_ground_truth,
+    load_templates,
+)
+from flowverify.formats.atomic import read_json, write_json_atomic
+from flowverify.formats.scores import ScoreTable, load_scores
+from flowverify.progress import SplitBars
+from flowverify.scenes import family as bench_family  # the module: a test may replace its names
+from flowverify.verify import batch, verifier  # the modules: a test may stand in for their names
+from flowverify.verify.checks import SCORE_REVISION
+from flowverify.verify.registry import matcher_spec, verifier_tests
+from flowverify.verify.verifier import VerifyConfig
+
+
+@dataclass
+class Verified:
+    """One verifier's score tables on a split (by test name, aligned with the detections)."""
+
+    tables: dict[str, ScoreTable]
+    seconds: float  # per image
+
+
+@dataclass
+class Split:
+    """A split's detections and what each verifier made of them (``verified`` by label)."""
+
+    dets: Detections
+    gt: GroundTruth
+    seconds: float  # detection, per image
+    objects: dict = field(default_factory=dict)
+    verified: dict[str, Verified] = field(default_factory=dict)
+
+
+def _fresh(stamp_path: Path, stamp: dict) -> bool:
+    return stamp_path.exists() and read_json(stamp_path).get("stamp") == stamp
+
+
+def family_label(family: str, shift: str | None) -> str:
+    """A family variant's name in the report and its folder: ``eth80``, ``eth80-shifted``."""
+    return family if shift is None else f"{family}-shifted"
+
+
+def parse_label(label: str) -> tuple[str, str | None]:
+    """``(family, shift)`` of a :func:`family_label`."""
+    family, shifted, _ = label.partition("-shifted")
+    return family, "realistic" if shifted else None
+
+
+def bench_dir(family: str, config: ExperimentConfig, root: Path) -> Path:
+    """Where :func:`ensure_bench` keeps the family's benchmark under ``root``."""
+    return root / f"{family}-{config.preset}{'-' + config.shift if config.shift else ''}"
+
+
+def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) -> Path:
+    """The family's benchmark (val and test splits) under ``root``, generated when missing."""
+    out = bench_dir(family, config, root)
+    summary = out / "summary.json"
+    want = {"family": family, "preset": config.preset, "seed": config.seed, "shift": config.shift}
+    if summary.exists() and all(read_json(summary).get(k) == v for k, v in want.items()):
+        if all((out / s / "gt.json").exists() for s in ("val", "test")):
+            return out
+
+    progress = SplitBars(f"benchmark {family}")
+    bench_family.generate_family(
+        family, data, out, config.preset, config.seed, progress, ("val", "test"), shift=config.shift
+    )
+    return out
+
+
+def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, objects) -> Split:
+    """Run the detector on a split (top_k per image)."""
+    dets_path = out / "detections.json"
+    stamp_path = out / "detect_timing.json"
+    stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
+    gt_path = bench / split / "gt.json"
+    if not _fresh(stamp_path, stamp):
+        # lazy: the detector loads torch, too heavy for `flowverify --help`
+        import torch
+
+        from flowverify.detect.api import Detector
+        from flowverify.detect.batch import detect_images
+
+        torch.set_num_threads(config.jobs)
+        detector = Detector.from_pretrained(config.detector_weights, top_k=config.top_k)
+        detector.enroll(objects)
+        images = read_json(gt_path)["images"]
+        print(f"detect {bench.name} {split}: {len(images)} images, {len(objects)} objects")
+        records, skipped, sec = detect_images(detector, images, bench)
+        if skipped:
+            raise RuntimeError(f"detection skipped images: {skipped[:3]}")
+        write_json_atomic(dets_path, records)
+        write_json_atomic(stamp_path, {"stamp": stamp, "seconds_per_image": sec})
+    gt = load_ground_truth(gt_path)
+    seconds = read_json(stamp_path)["seconds_per_image"]
+    return Split(load_detections(dets_path, gt), gt, seconds, objects)
+
+
+def verify_split(
+    config: ExperimentConfig,
+    family: str,
+    split: str,
+    matcher: str,
+    objects,
+    dets,
+    bench: Path,
+    out: Path,
+) -> Verified:
+    """Verify every detection with one matcher (score files reused when fresh)."""
+    # lazy: match.head loads torch, too heavy for `flowverify --help`
+    from flowverify.match.head import head_for
+
+    weights = _weights(config, family, matcher)
+    has_head = weights is not None and head_for(weights) is not None
+    tests = verifier_tests(matcher, has_head)
+    stamp = {
+        "tests": list(tests),
+        "matcher": matcher,
+        "weights": weights,
+        "refine_top_k": config.refine_top_k,
+        "detections": len(dets),
+        "top_k": config.top_k,
+        "revision": SCORE_REVISION,
+    }
+    stamp_path = out / "verify_timing.json"
+    if not _fresh(stamp_path, stamp):
+        verifier = make_verifier(config, family, matcher, objects)
+        paths = batch.image_paths_from_coco(
+            {"images": read_json(bench / split / "gt.json")["images"]}, bench
+        )
+        print(f"verify {family} {split} with {matcher}: {len(dets)} detections")
+        t0 = time.perf_counter()
+        verdicts, skipped = batch.verify_detections(verifier, dets, paths, jobs=config.jobs)
+        wall = time.perf_counter() - t0
+        if skipped:
+            raise RuntimeError(f"verification skipped images: {skipped[:3]}")
+        none_verified, note = batch.unverified_note(verdicts)
+        if none_verified:  # its scores would be tuned and reported as if they were measured
+            raise InputError(f"{family} {split}, {matcher}: {note}", str(bench / split))
+        batch.write_outputs(out, dets, verdicts, tests, {"matcher": matcher, **stamp})
+        images = len(set(dets.image_ids))
+        write_json_atomic(
+            stamp_path, {"stamp": stamp, "seconds_per_image": wall / max(images, 1), "wall": wall}
+        )
+    tables = {t: load_scores(out / f"{t}.json", dets, t) for t in tests}
+    return Verified(tables, read_json(stamp_path)["seconds_per_image"])
+
+
+def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:
+    """The run's weights for a matcher with learned weights (``flow_weights`` per family)."""
+    return config.flow_weights.get(family) if matcher_spec(matcher).default_weights else None
+
+
+def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
+    vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)  # scores only
+    weights = _weights(config, family, matcher)
+    kwargs.setdefault("all_scores", True)  # score mode: tuning needs every score
+    return verifier.Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
+
+
+def load_split_objects(bench: Path, split: str, viewpoints: int | None = None) -> dict:
+    return verifier.load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
+
+
+def subset_table(table: ScoreTable, idx: list[int]) -> ScoreTable:
+    """The table restricted to viewpoint columns ``idx`` (one-column tables broadcast)."""
+    if table.num_viewpoints == 1:
+        return table
+    return ScoreTable(table.name, table.path, table.values[:, idx])

@@ -1,0 +1,1 @@
+"""Correspondences between templates and detection crops: FlowMatchNet (learned) and SIFT."""

@@ -1,0 +1,59 @@
+"""What every matcher gives the verifier: :class:`Matches`, and the :class:`Matcher` protocol.
+
+A matcher is prepared once per template viewpoint (features cached at enrollment) and then
+matches one detection crop against all viewpoints of an object in one call (so a network can
+batch them into one forward pass). Register a new matcher in :mod:`flowverify.verify.registry`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Correspondences of one template viewpoint with one crop.
+
+    ``template_xy [N x 2] float32``: template pixels (pixel centres at +0.5);
+    ``crop_xy [N x 2] float32``: their positions in the crop (crop pixels, may fall outside it);
+    ``confidence [N] float32`` or None: the matcher's belief in each pair where it has one
+    (FlowMatchNet: probability of being within 3 px at 256-px crop resolution);
+    ``stride``: the network level a dense flow comes from (None for sparse matchers);
+    ``extras``: further per-point arrays ``{name: [N x ...]}`` a matcher offers its tests
+    (e.g. a feature similarity per point).
+    """
+
+    template_xy: np.ndarray
+    crop_xy: np.ndarray
+    confidence: np.ndarray | None = None
+    stride: int | None = None
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.template_xy)
+
+
+@runtime_checkable
+class Matcher(Protocol):
+    """Template viewpoints in, :class:`Matches` per viewpoint out: what every matcher of
+    :data:`flowverify.verify.registry.MATCHERS` is (tests check each against this protocol).
+
+    ``head``: the verification head its matches carry per-point probabilities of
+    (``extras["same"]``), or None."""
+
+    head: Any
+
+    def prepare(self, template: np.ndarray, mask: np.ndarray) -> Any:
+        """Cache what the matcher needs of one template viewpoint (RGB ``uint8``, bool mask)."""
+        ...
+
+    def match(
+        self, prepared: Sequence[Any], crop: np.ndarray, head_only: bool = False
+    ) -> list[Matches]:
+        """One crop (RGB ``uint8``) against prepared viewpoints: one :class:`Matches` each.
+        ``head_only``: only what the verification head reads (a matcher without one ignores it)."""
+        ...

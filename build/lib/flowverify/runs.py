@@ -1,0 +1,71 @@
+"""What every resumable training run shares: its folder's config check, resuming, the schedule."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from flowverify.errors import InputError
+from flowverify.formats.atomic import torch_save_atomic
+from flowverify.io import load_checkpoint
+
+RESUMABLE_CHANGES = ("threads",)  # settings a resumed run may change (speed, not the model)
+
+
+def claim_run(run: Path, config: dict) -> None:
+    """Create ``run`` and record ``config``; refuse a folder that holds another config."""
+    run.mkdir(parents=True, exist_ok=True)
+    path = run / "config.json"
+
+    def key(c: dict) -> dict:
+        return {k: v for k, v in c.items() if k not in RESUMABLE_CHANGES}
+
+    if path.exists() and key(json.loads(path.read_text())) != key(config):
+        raise InputError(f"{path} holds another configuration; use a new run folder")
+    path.write_text(json.dumps(config, indent=2))
+
+
+def resume(last: Path, model: torch.nn.Module, opt: torch.optim.Optimizer) -> tuple[int, float]:
+    """Load ``last`` into model and optimiser when it exists; return (step, elapsed seconds)."""
+    if not last.exists():
+        return 0, 0.0
+    state = load_checkpoint(last)
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    return int(state["step"]), float(state["elapsed"])
+
+
+def save_checkpoint(
+    last: Path,
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    step: int,
+    elapsed: float,
+    config: dict,
+) -> None:
+    """Write ``last`` atomically: what :func:`resume` reads back, and the run's config."""
+    torch_save_atomic(
+        {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "elapsed": elapsed,
+            "config": config,
+        },
+        last,
+    )
+
+
+def log_line(log, record: dict) -> None:
+    """Append ``record`` to a run's open ``log.jsonl`` as one JSON line, flushed."""
+    log.write(json.dumps(record) + "\n")
+    log.flush()
+
+
+def cosine_lr(base: float, warmup: int, steps: int, step: int) -> float:
+    """Linear warm-up, then cosine decay to 0 at ``steps``."""
+    warm = min(1.0, (step + 1) / warmup)
+    return base * warm * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))

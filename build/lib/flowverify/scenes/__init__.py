@@ -1,0 +1,1 @@
+"""The built-in benchmark: instance-detection worlds with one-shot object splits."""

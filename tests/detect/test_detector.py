@@ -116,6 +116,7 @@ def test_empty_object_list_exits_2(tiny_eth80, tmp_path, capsys):
     assert not (tmp_path / "d.json").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weights", sorted(WEIGHTS))
 def test_every_shipped_detector_finds_the_objects_of_a_scene(tiny_eth80, weights):
     from flowverify.geometry import iou_xywh

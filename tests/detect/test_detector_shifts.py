@@ -25,6 +25,14 @@ def objects(tiny_eth80):
     return load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80)
 
 
+@pytest.fixture(scope="module")
+def turned(objects):
+    """The shipped detector with every template also enrolled turned by 90, 180 and 270 degrees."""
+    detector = Detector.from_pretrained(rotations=(0, 90, 180, 270))
+    detector.enroll(objects)
+    return detector
+
+
 def _scene(obj, quarter_turns: int, side: int, seed: int) -> tuple[np.ndarray, list[float]]:
     """A BSDS500 photo at 960 x 540 with ``obj``'s second view pasted, turned and ``side`` px
     long; returns it and the pasted box (x, y, w, h)."""
@@ -70,12 +78,10 @@ def test_templates_are_turned_exactly():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["car12", "car14"])
-def test_an_object_on_its_side_is_found_with_turned_templates(objects, name):
+def test_an_object_on_its_side_is_found_with_turned_templates(objects, turned, name):
     cat = next(c for c, o in objects.items() if o.name == name)
     scene, box = _scene(objects[cat], 1, 160, cat)
-    detector = Detector.from_pretrained(rotations=(0, 90, 180, 270))
-    detector.enroll(objects)
-    assert _rank(detector, cat, scene, box) == 0
+    assert _rank(turned, cat, scene, box) == 0
 
 
 @pytest.mark.slow

@@ -1,5 +1,0 @@
-import sys
-
-from flowverify.cli import main
-
-sys.exit(main())

@@ -1,1 +1,0 @@
-"""Correspondences between templates and detection crops: FlowMatchNet (learned) and SIFT."""

@@ -1,1 +1,0 @@
-"""The built-in benchmark: instance-detection worlds with one-shot object splits."""

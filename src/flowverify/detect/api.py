@@ -27,13 +27,7 @@ from torch.nn import functional as F
 
 from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
 from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
-from flowverify.detect.rescore import (
-    RawQuery,
-    Rescorer,
-    box_features,
-    integral_image,
-    raw_query,
-)
+from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
@@ -87,7 +81,7 @@ class Detector:
     def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
         """Load shipped weights by name (``WEIGHTS``) or a file written by ``export-detector``;
         ``kwargs``: :class:`Detector`'s settings (``runtime`` among them)."""
-        state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
+        state = weights_state(weights)
         head = DetectorHead(DetectorConfig(**state["config"]))
         head.load_state_dict(state["model"])
         rescorer = Rescorer.from_json(state["rescore"]) if state.get("rescore") else None
@@ -190,6 +184,12 @@ class Detector:
                     continue
                 feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
                 yield cat, bx[keep], sc[keep], feats
+
+
+def weights_state(weights: str | Path) -> dict:
+    """The saved state of detector weights, by name (``WEIGHTS``) or a file written by
+    ``export-detector``: ``config``, ``model`` (the heads), ``rescore``."""
+    return load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
 
 
 def rotated(images: list, masks: list, rotations: tuple[int, ...]) -> tuple[list, list]:

@@ -17,12 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowverify.detect.api import WEIGHTS
+from flowverify.detect.api import weights_state
 from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
 from flowverify.errors import InputError
-from flowverify.io import load_checkpoint, resolve_weights
 from flowverify.progress import bar
 from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
 
@@ -138,7 +137,7 @@ def _batch_losses(
 def initial_weights(weights: str) -> dict:
     """The head's state from shipped detector weights (a name of ``WEIGHTS``) or a file written
     by ``export-detector``, to fine-tune from."""
-    state = load_checkpoint(resolve_weights(weights, "flowverify.detect", WEIGHTS, "detector"))
+    state = weights_state(weights)
     if DetectorConfig(**state["config"]) != DetectorConfig():
         raise InputError(f"detector weights {weights!r:.60} have another architecture")
     return state["model"]

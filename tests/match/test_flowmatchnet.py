@@ -265,3 +265,19 @@ def test_head_only_matches_are_the_full_matches_at_the_head_points():
         assert np.array_equal(a.confidence[s], b.confidence)
         for key in ("point_features", "head_inputs", "same"):
             assert np.array_equal(a.extras[key], b.extras[key])
+
+
+def test_head_only_passes_refine_their_own_number_of_viewpoints():
+    # rival_refine_top_k: the rivals' (head-only) passes refine k viewpoints, 0 none; the
+    # detection's own pass keeps refine_top_k
+    from flowverify.match.api import FlowMatcher
+
+    img, mask, crop, _ = _pair()
+    img2, mask2, _, _ = _pair(angle=-20, seed=1)
+    net = FlowMatchNet.from_pretrained("flowmatchnet-s2c", threads=2)
+    same, coarse = FlowMatcher(net, 1), FlowMatcher(net, 1, head_refine_top_k=0)
+    prepared = [same.prepare(img, mask > 0), same.prepare(img2, mask2 > 0)]
+    assert sorted(m.stride for m in same.match(prepared, crop, head_only=True)) == [4, 16]
+    assert [m.stride for m in coarse.match(prepared, crop, head_only=True)] == [16, 16]
+    own = [m.stride for m in coarse.match(prepared, crop)]
+    assert own == [m.stride for m in same.match(prepared, crop)] and sorted(own) == [4, 16]

@@ -328,16 +328,23 @@ class FlowTemplate:
 
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
-    :meth:`FlowMatchNet.match_prepared`). Every :class:`Matches` carries ``extras``
+    :meth:`FlowMatchNet.match_prepared`; ``head_refine_top_k``: the same for ``head_only``
+    passes, None: ``refine_top_k``). Every :class:`Matches` carries ``extras``
     ``point_features``, ``sample``, ``head_inputs`` and, when the weights have a verification
     head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on
     the template's object."""
 
-    def __init__(self, net: FlowMatchNet, refine_top_k: int | None = None):
+    def __init__(
+        self,
+        net: FlowMatchNet,
+        refine_top_k: int | None = None,
+        head_refine_top_k: int | None = None,
+    ):
         # cycle: flowverify.match.head imports this module
         from flowverify.match.head import head_for
 
         self.net, self.refine_top_k = net, refine_top_k
+        self.head_refine_top_k = refine_top_k if head_refine_top_k is None else head_refine_top_k
         self.head = head_for(net.weights)
         if self.head is not None and net.runtime != "torch":
             self.head = GraphHead(net.stages.graphs["head"])
@@ -359,8 +366,9 @@ class FlowMatcher:
         # cycle: flowverify.match.head imports this module
         from flowverify.match.head import head_inputs
 
+        k = self.head_refine_top_k if head_only else self.refine_top_k
         matches = self.net.match_prepared(
-            [p.net for p in prepared], crop, refine_top_k=self.refine_top_k, head_only=head_only
+            [p.net for p in prepared], crop, refine_top_k=k, head_only=head_only
         )
         rgb, _ = as_rgb(crop, "crop")
         for p, m in zip(prepared, matches, strict=True):

@@ -43,6 +43,7 @@ class GraphStages:
     """The stages as exported graphs in ``folder`` (with its ``manifest.json``) on ``runtime``."""
 
     def __init__(self, folder, runtime: str):
+        self.folder = folder
         manifest = read_manifest(folder)
         self.graphs = {
             name: Graph(f"{folder}/{g['file']}", runtime) for name, g in manifest["graphs"].items()

@@ -52,7 +52,9 @@ def _flowmatchnet(config, weights):
     # lazy: match.api loads torch, and `flowverify --help` imports this module
     from flowverify.match.api import FlowMatcher, FlowMatchNet
 
-    return FlowMatcher(FlowMatchNet.from_pretrained(weights), config.refine_top_k)
+    return FlowMatcher(
+        FlowMatchNet.from_pretrained(weights), config.refine_top_k, config.rival_refine_top_k
+    )
 
 
 def _sift(config, weights):

@@ -58,6 +58,9 @@ class VerifyConfig:
     # "guided" (256 stratified points, 32 confidence-guided draws, batched over viewpoints)
     rigidity_sample: str = "paper"
     refine_top_k: int | None = None
+    # the rivals' passes (FRival's FSame of each rival viewpoint): how many of a rival's
+    # viewpoints are refined; None: ``refine_top_k``; 0: none (their coarse level)
+    rival_refine_top_k: int | None = None
     weights: str | None = None  # FlowMatchNet weights (name or file); None: the matcher's default
     seed: int = 0
     # of one object's passing detections in one image, only the detector's best stays passing
@@ -81,7 +84,8 @@ class VerifyConfig:
         """Refuse settings of the wrong type or out of range (one line naming ``path``, the
         settings file, when given): thresholds are null or numbers in [0, 1] (every score is),
         ``simobj_iou`` in (0, 1], ``rigidity_threshold_px`` in (0, 256] (crop pixels),
-        ``refine_top_k`` null or 1..1024, ``weights`` null or a name, ``seed`` 0..2**32-1,
+        ``refine_top_k`` null or 1..1024, ``rival_refine_top_k`` null or 0..1024, ``weights``
+        null or a name, ``seed`` 0..2**32-1,
         ``one_per_image`` a boolean, ``negative_rivals`` 0..16, ``combiner`` null or a name,
         ``min_probability`` null or in [0, 1]."""
         if not isinstance(self.thresholds, dict):
@@ -105,6 +109,8 @@ class VerifyConfig:
         real_value(self.rigidity_threshold_px, "'rigidity_threshold_px'", path, lo=1e-6, hi=256)
         if self.refine_top_k is not None:
             int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
+        if self.rival_refine_top_k is not None:
+            int_value(self.rival_refine_top_k, "'rival_refine_top_k'", path, lo=0, hi=1024)
         if self.weights is not None:
             str_value(self.weights, "'weights'", path)
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)

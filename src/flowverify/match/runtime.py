@@ -26,12 +26,12 @@ import numpy as np
 from flowverify.errors import InputError
 
 RUNTIMES = ("torch", "onnx", "openvino")
-# Chosen by measurement on the shared 2-core machine, every runtime interleaved in one process
-# (benchmarks/bench_detect.py --runtimes onnx openvino): the detector's encoder on ONNX Runtime
-# took 0.69x torch's CPU time with the same 1,000 detections on the eth80 test split
-# (OpenVINO 0.70x); FlowVerify on the exported graphs, with the same 1,000 verdicts, took
-# 0.90-1.07x (ONNX Runtime) and 0.90-1.17x (OpenVINO) across runs, no steady gain: torch.
-DEFAULTS = {"detector": "onnx", "flowmatchnet": "torch"}
+# Chosen by measurement, every runtime interleaved in one process on this 2-core machine at one
+# thread: the detector's encoder on ONNX Runtime took 0.69x torch's CPU time with the same
+# 1,000 detections on the eth80 test split (OpenVINO 0.70x); FlowMatchNet's encoders (the crop
+# and template graphs) 0.46-0.48x on ONNX Runtime (OpenVINO 0.61-0.69x), its decoders
+# 0.9-1.0x on either, with the same verdicts (docs/benchmarks.md, "Runtimes").
+DEFAULTS = {"detector": "onnx", "flowmatchnet": "onnx"}
 ENV = "FLOWVERIFY_RUNTIME"
 PACKAGES = {"onnx": "onnxruntime", "openvino": "openvino"}  # runtime -> the module it needs
 INSTALL = "pip install -c constraints.txt -e '.[runtime]'"

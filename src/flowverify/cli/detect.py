@@ -17,6 +17,7 @@ from flowverify.cli.options import (
     positive_int,
     report_skipped,
 )
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.engine.jobs import DetectSpec
 from flowverify.errors import InputError
 from flowverify.formats import write_json_atomic
@@ -100,7 +101,7 @@ def register(sub) -> None:
         default=None,
         help="use this many viewpoints (1 .. what every object has)",
     )
-    p.add_argument("--weights", default="detector-s1", help="shipped weights name or a file")
+    p.add_argument("--weights", default=DEFAULT_WEIGHTS, help="shipped weights name or a file")
     p.add_argument(
         "--threads", type=int_range(1, 256), default=2, help="torch threads (per actor with Ray)"
     )

@@ -8,6 +8,7 @@ import os
 import tempfile
 
 from flowverify.cli.options import add_min_probability_option, add_runtime_option
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.errors import InputError
 from flowverify.formats.templates import load_templates
 from flowverify.serve import INSTALL_HINT
@@ -34,7 +35,7 @@ def register(sub) -> None:
         "or a JSON file of settings over the shipped ones",
     )
     p.add_argument("--verify-weights", help="FlowMatchNet weights: a shipped name or a file")
-    p.add_argument("--weights", default="detector-s1", help="detector weights name or file")
+    p.add_argument("--weights", default=DEFAULT_WEIGHTS, help="detector weights name or file")
     add_min_probability_option(p)
     add_runtime_option(p)
     p.add_argument(

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
 from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
 from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
@@ -36,7 +37,6 @@ from flowverify.match.onnx_export import export, read_manifest
 from flowverify.match.runtime import Graph, cached_export, resolve
 
 WEIGHTS = {"detector-s1": "detector_s1.pt", "detector-s2": "detector_s2.pt"}
-DEFAULT_WEIGHTS = "detector-s1"
 MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
 
 

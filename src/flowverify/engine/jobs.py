@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections
@@ -76,7 +77,7 @@ class DetectSpec:
     as the local engine's ``--threads``, so that the scores are the same floats)."""
 
     objects: str
-    weights: str = "detector-s1"
+    weights: str = DEFAULT_WEIGHTS
     top_k: int = 100
     viewpoints: int | None = None
     threads: int = 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import MISSING, asdict, dataclass, field, fields
 
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import bool_value, int_value, real_value, str_value
@@ -41,11 +42,12 @@ class ExperimentConfig:
     families: tuple[str, ...] = FAMILIES
     seed: int = 0
     top_k: int = 10
-    detector_weights: str = "detector-s1"
+    detector_weights: str = DEFAULT_WEIGHTS
     flow_weights: dict = field(
         default_factory=lambda: {"synthetic": "flowmatchnet-s2c", "eth80": "flowmatchnet-s2c"}
     )
     refine_top_k: int = 3
+    rival_refine_top_k: int | None = 0
     viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
     timing_detections: int = 24
     jobs: int = 2
@@ -88,6 +90,8 @@ class ExperimentConfig:
             str_value(weights, f"'flow_weights.{family}'", path)
         if self.refine_top_k is not None:
             int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
+        if self.rival_refine_top_k is not None:
+            int_value(self.rival_refine_top_k, "'rival_refine_top_k'", path, lo=0, hi=1024)
         if not isinstance(self.viewpoints, tuple) or not self.viewpoints:
             raise InputError("'viewpoints' must be a non-empty list of counts", path)
         for v in self.viewpoints:

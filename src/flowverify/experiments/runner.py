@@ -346,6 +346,7 @@ def _shipped(config: ExperimentConfig, thresholds: dict, tuned_on) -> dict:
             "thresholds": thresholds,
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
+            "rival_refine_top_k": config.rival_refine_top_k,
             "one_per_image": PLUS_UNIQUE,
             "combiner": SHIPPED_NAME,
         },

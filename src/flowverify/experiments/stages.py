@@ -131,6 +131,7 @@ def verify_split(
         "matcher": matcher,
         "weights": weights,
         "refine_top_k": config.refine_top_k,
+        "rival_refine_top_k": config.rival_refine_top_k,
         "detections": len(dets),
         "top_k": config.top_k,
         "revision": SCORE_REVISION,
@@ -165,7 +166,11 @@ def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:
 
 
 def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
-    vconfig = VerifyConfig(refine_top_k=config.refine_top_k, seed=config.seed)  # scores only
+    vconfig = VerifyConfig(  # scores only
+        refine_top_k=config.refine_top_k,
+        rival_refine_top_k=config.rival_refine_top_k,
+        seed=config.seed,
+    )
     weights = _weights(config, family, matcher)
     kwargs.setdefault("all_scores", True)  # score mode: tuning needs every score
     return verifier.Verifier(objects, matcher, vconfig, weights=weights, **kwargs)

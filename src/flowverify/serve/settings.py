@@ -10,6 +10,7 @@ import json
 import os
 from dataclasses import asdict, dataclass, field, fields
 
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.errors import InputError
 from flowverify.match.runtime import check as check_runtime
 from flowverify.verify.registry import matcher_spec
@@ -28,7 +29,7 @@ class ServeSettings:
     matcher: str = "flowmatchnet"  # a name of flowverify.verify.registry.MATCHERS
     # every VerifyConfig field (asdict of VerifyConfig.named(--config)); {}: VerifyConfig.shipped()
     verify_config: dict = field(default_factory=dict)
-    weights: str = "detector-s1"  # detector weights (name or file)
+    weights: str = DEFAULT_WEIGHTS  # detector weights (name or file)
     threads: int | None = None  # torch threads per worker; None: torch's default
     queue_size: int = 16  # requests admitted per worker (running + waiting); more get 503
     max_body_bytes: int = 20 * 1024 * 1024

@@ -47,7 +47,7 @@ class ExperimentConfig:
         default_factory=lambda: {"synthetic": "flowmatchnet-s2c", "eth80": "flowmatchnet-s2c"}
     )
     refine_top_k: int = 3
-    rival_refine_top_k: int | None = 0
+    rival_refine_top_k: int | None = None
     viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
     timing_detections: int = 24
     jobs: int = 2

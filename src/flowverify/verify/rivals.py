@@ -11,7 +11,8 @@ than those of its **rivals**, the enrolled objects that look most like it?
   two objects' similarity is the largest cosine over pairs of their viewpoints; an object's
   rivals are the ``RIVALS`` others most similar to it (:func:`choose_rivals`).
 * On a crop, the rivals' templates are matched too (one more network pass per rival, only
-  when FRival is scored), and ``R`` is the largest FSame over the rivals' viewpoints.
+  when FRival is scored; ``VerifyConfig.rival_refine_top_k`` of each rival's viewpoints refined,
+  by default as many as the object's), and ``R`` is the largest FSame over the rivals' viewpoints.
 * FRival of a viewpoint = clip(0.5 + (FSame of the viewpoint - R) / 2, 0, 1): above 0.5 when
   the viewpoint explains the crop better than every rival viewpoint does. An object without a
   rival scores its FSame against R = 0.

@@ -6,7 +6,8 @@
 Pairs are stage-1 validation pairs (real photos). Reports the median over ``--runs`` after three
 warm-up runs, and the process's peak resident memory. With ``--runtimes``, FlowMatchNet runs on
 each (:mod:`flowverify.match.runtime`), the runtimes interleaved call by call in one process,
-with their times as ratios to torch's in the same runs and the largest flow difference.
+with their times as ratios to torch's in the same runs and the largest flow difference, and
+each network stage's time on each runtime.
 
 Also: is one batched pass over the ``--crops`` detections of an image faster than a pass per
 detection? The network's stages (crop encoder, coarse level over 15 viewpoints, refinement of
@@ -65,6 +66,7 @@ def _runtimes(args, samples, crop, run_sift) -> None:
     for r, n in nets.items():
         funcs[f"{r}, all"] = _fresh(lambda n=n, r=r: n.match_prepared(prepared[r], crop), nets)
         funcs[f"{r}, top 3"] = _fresh(lambda n=n, r=r: n.match_prepared(prepared[r], crop, 3), nets)
+    _stage_times(nets, prepared, crop, args.runs)
     ms = _interleaved_ms(funcs, args.runs, time.process_time)
     ref = nets["torch"].match_prepared(prepared["torch"], crop)
     print(
@@ -87,6 +89,44 @@ def _runtimes(args, samples, crop, run_sift) -> None:
             f"| {r} | {a:.1f} | {a / ms['torch, all']:.2f} | {b:.1f} | "
             f"{b / ms['torch, top 3']:.2f} | {b / ms['SIFT']:.2f} | {diff:.2g} |"
         )
+
+
+def _stage_times(nets: dict, prepared: dict, crop, runs: int) -> None:
+    """ms per call of each network stage on each runtime, interleaved: the crop encoder (with
+    the decoders' crop side), the template encoder (enrolment), the coarse decoder over the 15
+    viewpoints and the refinement decoder over the 3 most confident."""
+    import numpy as np
+
+    from flowverify.match.backbone import normalise
+    from flowverify.match.flowmatchnet import TemplateSide
+
+    square = np.ascontiguousarray(cv2.resize(crop, (SIZE, SIZE), interpolation=cv2.INTER_AREA))
+    image = normalise(torch.from_numpy(square).permute(2, 0, 1)[None])
+    mask = torch.ones(1, 1, SIZE, SIZE)
+    top = torch.arange(3)
+    funcs = {}
+    with torch.inference_mode():
+        for r, n in nets.items():
+            st = n.stages
+            _, cs = st.crop(image)
+            ts = TemplateSide.cat([t.side for t in prepared[r]])
+            xy16, _, z = st.coarse(ts, cs)
+            funcs[("crop encoder", r)] = lambda st=st: st.crop(image)
+            funcs[("template encoder", r)] = lambda st=st: st.template(image, mask)
+            funcs[("coarse, 15 viewpoints", r)] = lambda st=st, ts=ts, cs=cs: st.coarse(ts, cs)
+            funcs[("refinement, 3 viewpoints", r)] = lambda st=st, ts=ts, cs=cs, xy=xy16, z=z: (
+                st.refine(ts[top], cs, xy[top], z[top])
+            )
+        ms = _interleaved_ms(funcs, runs, time.process_time)
+    names = list(nets)
+    header = ["stage, ms (CPU time)", *names, *(f"{r} / torch" for r in names[1:])]
+    print()
+    print("| " + " | ".join(header) + " |")
+    print("|---|" + "---|" * (2 * len(names) - 1))
+    for stage in dict.fromkeys(k[0] for k in funcs):
+        row = [ms[(stage, r)] for r in names]
+        ratios = [f"{v / row[0]:.2f}" for v in row[1:]]
+        print(f"| {stage} | " + " | ".join([*(f"{v:.1f}" for v in row), *ratios]) + " |")
 
 
 def _fresh(func, nets):

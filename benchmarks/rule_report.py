@@ -1,13 +1,14 @@
 """What a pass rule gives on the demo's detections: mAP, max precision, and what it accepts.
 
     python benchmarks/rule_report.py [--out demo] [--rule default] [--rule paper] [--rule FILE]
-        [--families eth80 synthetic] [--splits val test]
+        [--families eth80 synthetic] [--splits val test] [--config CFG]
 
 For each rule (``default``: the shipped settings, whose verification probability decides;
 ``paper``: the paper's; a file: a verify config over the shipped one, as ``flowverify verify
 --config FILE`` reads it, e.g. ``{"combiner": null}`` for the shipped pass rule of thresholds)
 and each family (``eth80``, ``synthetic``, ``eth80-shifted``, ``synthetic-shifted``)
-and split whose stages exist under ``--out`` (the demo's or ``flowverify experiment``'s), from
+and split whose stages exist under ``--out`` (the demo's, or ``flowverify experiment --config
+CFG``'s with ``--config CFG``), from
 FlowVerify's score files: mAP and max precision after re-ranking, the detections that pass, the
 share of them that are right and the share of the right ones that pass
 (:func:`flowverify.evaluate.search.accepted`); a rule with ``one_per_image`` (the shipped one)
@@ -38,8 +39,14 @@ def main() -> None:
     parser.add_argument("--rule", action="append", help="default, paper or a verify config file")
     parser.add_argument("--families", nargs="*", default=["eth80", "synthetic"])
     parser.add_argument("--splits", nargs="*", default=["val", "test"])
+    parser.add_argument(
+        "--config", help="the experiment's settings file, when --out was not made by the demo"
+    )
     args = parser.parse_args()
-    config = ExperimentConfig.for_preset("small")
+    if args.config:
+        config = ExperimentConfig.from_file(args.config)
+    else:
+        config = ExperimentConfig.for_preset("small")
     problems = {
         (f, s): _problem(config, args.out, f, s) for f in args.families for s in args.splits
     }

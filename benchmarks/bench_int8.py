@@ -35,14 +35,15 @@ import torch
 
 from flowverify.evaluate.auroc import auroc
 from flowverify.evaluate.coco_eval import CocoEvaluator
+from flowverify.experiments.stages import load_split_objects
 from flowverify.formats.coco import Detections, load_detections, load_ground_truth
-from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
 from flowverify.match import stages
 from flowverify.match.onnx_export import read_manifest
 from flowverify.match.runtime import Graph
+from flowverify.verify.batch import image_paths_from_coco
 from flowverify.verify.probability import best_viewpoint_scores
-from flowverify.verify.verifier import Verifier, load_objects
+from flowverify.verify.verifier import Verifier
 
 GRAPHS = ("crop", "coarse", "refine")
 
@@ -83,10 +84,9 @@ class Recorder:
 
 
 def _split(bench: Path, split: str):
-    gt_path = bench / split / "gt.json"
-    files = {im["id"]: bench / im["file_name"] for im in json.loads(gt_path.read_text())["images"]}
-    objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
-    return load_ground_truth(gt_path), files, objects
+    """A split's ground truth, its images' paths and its objects."""
+    gt = load_ground_truth(bench / split / "gt.json")
+    return gt, image_paths_from_coco(gt.dataset, bench), load_split_objects(bench, split)
 
 
 def calibrate(args) -> dict:

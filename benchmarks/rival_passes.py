@@ -32,23 +32,23 @@ import torch
 
 from flowverify.evaluate.coco_eval import CocoEvaluator
 from flowverify.evaluate.search import accepted
+from flowverify.experiments.stages import load_split_objects
 from flowverify.formats.coco import load_detections, load_ground_truth
-from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.batch import image_paths_from_coco
+from flowverify.verify.verifier import Verifier, VerifyConfig
 
 
 def run(args) -> dict:
     torch.set_num_threads(args.threads)
     bench = args.bench
-    gt_path = bench / args.split / "gt.json"
-    gt = load_ground_truth(gt_path)
+    gt = load_ground_truth(bench / args.split / "gt.json")
     dets = load_detections(args.dets, gt)
-    files = {im["id"]: bench / im["file_name"] for im in json.loads(gt_path.read_text())["images"]}
+    files = image_paths_from_coco(gt.dataset, bench)
     groups = list(dets.by_image().items())[: args.images]
     keep = np.array([i for _, idx in groups for i in idx], dtype=int)
     dets = dets.select(keep)
-    objects = load_objects(load_templates(bench / f"objects_{args.split}.json"), bench)
+    objects = load_split_objects(bench, args.split)
     shipped = VerifyConfig.shipped()
     verifiers = {}
     for k in args.refine:

@@ -27,10 +27,10 @@ from flowverify.errors import InputError
 
 RUNTIMES = ("torch", "onnx", "openvino")
 # Chosen by measurement, every runtime interleaved in one process on this 2-core machine at one
-# thread: the detector's encoder on ONNX Runtime took 0.69x torch's CPU time with the same
-# 1,000 detections on the eth80 test split (OpenVINO 0.70x); FlowMatchNet's encoders (the crop
-# and template graphs) 0.46-0.48x on ONNX Runtime (OpenVINO 0.61-0.69x), its decoders
-# 0.9-1.0x on either, with the same verdicts (docs/benchmarks.md, "Runtimes").
+# thread (docs/benchmarks.md, "Runtimes"): the detector on ONNX Runtime took 0.84x torch's
+# time with the same detections (OpenVINO 0.87x); FlowMatchNet's encoders 0.51x (OpenVINO
+# 0.62-0.65x), its decoders 1.00-1.01x (0.96-0.99x), the verifier 0.90x (0.93x), the same
+# verdicts (benchmarks/bench_flowmatch.py, bench_detect.py, bench_verify.py --runtimes).
 DEFAULTS = {"detector": "onnx", "flowmatchnet": "onnx"}
 ENV = "FLOWVERIFY_RUNTIME"
 PACKAGES = {"onnx": "onnxruntime", "openvino": "openvino"}  # runtime -> the module it needs

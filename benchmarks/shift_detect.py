@@ -2,10 +2,12 @@
 
     python benchmarks/shift_detect.py --bench DIR [DIR ...] [--split test] [--top-k 10]
         [--images N] [--no-verify] [--weights W] [--rotations 0 90 180 270] [--scales 1 0.5]
+        [--calibrate-scores]
 
 DIR from ``flowverify bench generate [--shift realistic]``. The detector (``--weights``, top k per
 image; ``--rotations`` / ``--scales``: its settings, :mod:`flowverify.detect.api`) runs on the
-split's scenes; the shipped verifier (verdict mode) on its detections. For a
+split's scenes (``--calibrate-scores``: its scores calibrated per object over them,
+:mod:`flowverify.detect.calibration`); the shipped verifier (verdict mode) on its detections. For a
 shift kind K (``shifts`` of each ground-truth box, ``scenes/shifts.py``): the ground-truth boxes
 without K become crowd (a detection of them is neither right nor wrong), so "AP" is the mAP over
 the objects that have a box with K, and "right" the detections matched to a box with K; the
@@ -48,15 +50,20 @@ def _detect(bench: Path, split: str, images: list, args, out: Path) -> Path:
     tag = "".join(
         f"_{k}{'-'.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in settings.items()
     )
+    tag += "_calibrated" if args.calibrate_scores else ""
     path = out / f"detections_{Path(args.weights).stem}{tag}_top{args.top_k}_{len(images)}.json"
     if not path.exists():
         from flowverify.detect.api import Detector
         from flowverify.detect.batch import detect_images
+        from flowverify.detect.calibration import calibrated_batch, detector_cut
 
-        detector = Detector.from_pretrained(args.weights, top_k=args.top_k, **settings)
+        cut = detector_cut(args.top_k, args.calibrate_scores)
+        detector = Detector.from_pretrained(args.weights, **cut, **settings)
         detector.enroll(load_objects(load_templates(bench / f"objects_{split}.json"), bench))
         records, skipped, sec = detect_images(detector, images, bench)
         print(f"  detector: {sec * 1000:.0f} ms per image, {len(skipped)} skipped")
+        if args.calibrate_scores:
+            records = calibrated_batch(records, images, skipped, args.top_k)
         write_json_atomic(path, records)
     return path
 
@@ -153,7 +160,9 @@ def main() -> None:
     )
     parser.add_argument("--scales", type=float, nargs="+", help="the detector's scene scales")
     parser.add_argument(
-        "--calibration", choices=["none", "scene"], help="the detector's calibration"
+        "--calibrate-scores",
+        action="store_true",
+        help="scores calibrated per object over the split's scenes (flowverify.detect.calibration)",
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

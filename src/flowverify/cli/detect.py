@@ -18,6 +18,7 @@ from flowverify.cli.options import (
     report_skipped,
 )
 from flowverify.detect import DEFAULT_WEIGHTS
+from flowverify.detect.calibration import MIN_IMAGES
 from flowverify.engine.jobs import DetectSpec
 from flowverify.errors import InputError
 from flowverify.formats import write_json_atomic
@@ -31,6 +32,10 @@ def cmd_detect(args) -> int:
     engine = engine_from_args(args)
     source = image_source(args)
     templates = detect_templates(args.objects, args.viewpoints, source, files=[args.output])
+    if args.calibrate_scores and len(source.images) < MIN_IMAGES:
+        raise InputError(
+            f"--calibrate-scores needs {MIN_IMAGES} images at least, got {len(source.images)}"
+        )
     spec = DetectSpec(
         args.objects,
         args.weights,
@@ -39,8 +44,10 @@ def cmd_detect(args) -> int:
         args.threads,
         source.root,
         args.runtime,
+        args.calibrate_scores,
     )
     records, skipped, sec = engine.detect(spec, source.images, source.root, output=args.output)
+    records = spec.finish(records, source.images, skipped)
     write_json_atomic(args.output, records)
     engine.finish()
     print(
@@ -102,6 +109,13 @@ def register(sub) -> None:
         help="use this many viewpoints (1 .. what every object has)",
     )
     p.add_argument("--weights", default=DEFAULT_WEIGHTS, help="shipped weights name or a file")
+    p.add_argument(
+        "--calibrate-scores",
+        action="store_true",
+        help="scores calibrated per object over these images (8 at least, each object absent "
+        "from most), so that one object scoring high everywhere does not fill every image's "
+        "top k; a box scores 0.5 where it is as good as its object's best box in a median image",
+    )
     p.add_argument(
         "--threads", type=int_range(1, 256), default=2, help="torch threads (per actor with Ray)"
     )

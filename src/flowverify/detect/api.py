@@ -13,8 +13,10 @@ shifted eth80 val split they did not raise mAP (``benchmarks/shift_detect.py``; 
 * ``rotations``: every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
 * ``scales``: the scene is also searched at these fractions of its 960-px size, so that an object
-  larger than the largest template (192 px) is seen at a template's size too; boxes of one
-  object are merged over the scales by NMS.
+  larger than the largest template (192 px) is seen at a template's size too. A smaller pass
+  adds only boxes at least 192 px long in the 960-px scene (what the full-size pass cannot
+  match; on the shifted eth80 val split, its smaller boxes lowered mAP to 0.199 from 0.209);
+  boxes of one object are merged over the scales by NMS.
 """
 
 from __future__ import annotations
@@ -25,9 +27,15 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from flowverify.detect import DEFAULT_WEIGHTS
+from flowverify.detect import DEFAULT_WEIGHTS, PER_OBJECT
 from flowverify.detect.features import SCENE_LONG_SIDE, Encoder, resize_scene
-from flowverify.detect.model import DetectorConfig, DetectorHead, QueryFeatures, decode
+from flowverify.detect.model import (
+    TEMPLATE_SCALES,
+    DetectorConfig,
+    DetectorHead,
+    QueryFeatures,
+    decode,
+)
 from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
@@ -49,16 +57,17 @@ class Detector:
         head: DetectorHead,
         rescorer: Rescorer | None = None,
         nms_iou: float = 0.5,
-        top_k: int = 100,
+        top_k: int | None = 100,
         score_floor: float = 0.01,
-        per_object: int = 50,
+        per_object: int = PER_OBJECT,
         runtime: str | None = None,
         rotations: tuple[int, ...] = (0,),
         scales: tuple[float, ...] = (1.0,),
     ):
         """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
         :func:`flowverify.match.runtime.resolve`, ONNX Runtime where the ``runtime`` extra is
-        installed; the heads run in PyTorch). ``rotations`` (degrees), ``scales`` (fractions of
+        installed; the heads run in PyTorch). ``top_k``: detections kept per image (None: no
+        cut; ``per_object`` per object still). ``rotations`` (degrees), ``scales`` (fractions of
         the 960-px scene): see the module's docstring."""
         if not rotations or any(r % 90 for r in rotations):
             raise InputError(f"rotations must be multiples of 90 degrees, got {rotations}")
@@ -128,6 +137,9 @@ class Detector:
             scaled, s = resize_scene(rgb, round(SCENE_LONG_SIDE * fraction))
             for cat, boxes, head_score, feats in self.candidates(self.encoder(scaled), ids):
                 score = self.rescorer(head_score, feats) if self.rescorer else head_score
+                if fraction < 1:  # this pass is for what the full-size pass cannot match
+                    large = _long_side(boxes) / fraction >= TEMPLATE_SCALES[0]
+                    boxes, score = boxes[large], score[large]
                 found.setdefault(cat, []).append((boxes / s, score))
         records = []
         for cat, parts in found.items():
@@ -177,13 +189,17 @@ class Detector:
             score, boxes = decode(self.head(unit, base, [self._queries[i] for i in chunk]))
             for cat, sc, bx in zip(chunk, score, boxes, strict=True):
                 sc, bx = sc.flatten().numpy(), bx.reshape(-1, 4).numpy()
-                order = np.argsort(-sc, kind="stable")[: self.per_object * 4]
+                order = np.argsort(-sc, kind="stable")[: 4 * PER_OBJECT]  # any per_object
                 order = order[sc[order] >= self.score_floor]
                 keep = order[nms(bx[order], sc[order], self.nms_iou)[: self.per_object]]
                 if not len(keep):
                     continue
                 feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
                 yield cat, bx[keep], sc[keep], feats
+
+
+def _long_side(boxes: np.ndarray) -> np.ndarray:
+    return np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
 
 
 def weights_state(weights: str | Path) -> dict:

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from flowverify.detect.calibration import logit
 from flowverify.detect.model import STRIDE, template_cells
 
 FEATURES = ("head_logit", "part", "view", "roi")
@@ -38,12 +39,6 @@ class RawQuery:
 def raw_query(feats: list[torch.Tensor], cells: list[torch.Tensor]) -> RawQuery:
     """An object's :class:`RawQuery` from its template features and cell masks per scale."""
     return RawQuery(*template_cells([f.float() for f in feats], [m.float() for m in cells]))
-
-
-def logit(p: np.ndarray) -> np.ndarray:
-    """The head's score as a logit (the re-scoring's first feature)."""
-    p = np.clip(p, 1e-6, 1 - 1e-6)
-    return np.log(p / (1 - p))
 
 
 def integral_image(x: torch.Tensor) -> np.ndarray:

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flowverify.detect import DEFAULT_WEIGHTS
+from flowverify.detect.calibration import calibrated_batch, detector_cut
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections
@@ -74,7 +75,10 @@ class VerifySpec:
 @dataclass(frozen=True)
 class DetectSpec:
     """How to build the detector of ``detect``; ``threads``: torch threads per worker (the same
-    as the local engine's ``--threads``, so that the scores are the same floats)."""
+    as the local engine's ``--threads``, so that the scores are the same floats);
+    ``calibrate_scores``: scores calibrated per object over the whole batch
+    (:mod:`flowverify.detect.calibration`): the workers keep every object's own top k per image
+    and :meth:`finish` cuts each image to its top k once every image is detected."""
 
     objects: str
     weights: str = DEFAULT_WEIGHTS
@@ -83,6 +87,7 @@ class DetectSpec:
     threads: int = 2
     root: str = "."
     runtime: str | None = None  # flowverify.match.runtime (None: its default)
+    calibrate_scores: bool = False
 
     def build(self):
         """The enrolled :class:`~flowverify.detect.api.Detector` the local ``detect`` builds."""
@@ -95,9 +100,20 @@ class DetectSpec:
         objects = verifier.load_objects(
             load_templates(self.objects), Path(self.objects).parent, self.viewpoints
         )
-        detector = Detector.from_pretrained(self.weights, top_k=self.top_k, runtime=self.runtime)
+        cut = detector_cut(self.top_k, self.calibrate_scores)
+        detector = Detector.from_pretrained(self.weights, runtime=self.runtime, **cut)
         detector.enroll(objects)
         return detector
+
+    def finish(self, records: list[dict], images: list[dict], skipped: list) -> list[dict]:
+        """The engine's ``detect`` records as the command writes them: calibrated and cut to the
+        top k per image over the ``images`` detected in (those not ``skipped``) when
+        ``calibrate_scores``; as they are otherwise."""
+        return (
+            calibrated_batch(records, images, skipped, self.top_k)
+            if self.calibrate_scores
+            else records
+        )
 
     def build_runner(self) -> DetectRunner:
         return DetectRunner(self.build(), self.root)

@@ -84,7 +84,7 @@ def report(bench: Path, args) -> None:
     records = _uncut(bench, args.split, args)
     print(f"\n{bench.name} {args.split}, {Path(args.weights).stem}, top {args.top_k} per image")
     print(
-        "| scores | mAP | max precision | top object's share | objects with AP < 0.2 |\n"
+        "| scores | mAP | max precision | share of the top k (*) | objects with AP < 0.2 |\n"
         "|---|---|---|---|---|"
     )
     cats = sorted({r["category_id"] for r in records})
@@ -105,6 +105,7 @@ def report(bench: Path, args) -> None:
         rows[name] = tuple(np.mean(per_object, 0))
     for name, (m, p, share, low, n) in rows.items():
         print(f"| {name} | {m:.3f} | {p:.3f} | {share:.3f} | {low:.1f} of {n:.0f} |")
+    print("(*) the most frequent object's; in the +logits rows, the raised object's")
 
 
 def main() -> None:

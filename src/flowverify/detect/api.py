@@ -7,8 +7,10 @@ enrolled object, after
 per-object NMS at IoU 0.5 and a top-k per image. Images of any size are resized so that their
 longer side is 960 px (the training scenes' size) and the boxes mapped back.
 
-Two settings, at enrolment and detection time (no retraining), are off by default because on the
-shifted eth80 val split they did not raise mAP (``benchmarks/shift_detect.py``; the model card):
+Two settings, at enrolment and detection time (no retraining), are off by default: on the
+shifted eth80 val split turned templates lowered mAP, and the half-size pass raised it (0.198 ->
+0.209) but lowered the boxes without a per-object shift and costs a second pass; the demo's
+figures are measured without either (``benchmarks/shift_detect.py``; the model card):
 
 * ``rotations``: every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;

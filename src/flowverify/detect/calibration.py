@@ -96,9 +96,11 @@ def calibrated_top_k(
     calibration. The records should hold every object's own top k per image (a detector that
     keeps ``top_k`` per object and cuts no image), or the cut may miss a box it would keep."""
     calibration = fit(records, image_ids)
+    raw = np.array([r["score"] for r in records], np.float64)
+    centres = np.array([calibration.centres[int(r["category_id"])] for r in records])
+    scores = 1 / (1 + np.exp(centres - logit(raw)))  # every record at once, as __call__ does
     by_image: dict = {i: [] for i in dict.fromkeys(image_ids)}
-    for r in records:
-        score = float(calibration(int(r["category_id"]), np.array([r["score"]]))[0])
+    for r, score in zip(records, scores.tolist(), strict=True):
         by_image[r["image_id"]].append({**r, "score": score})
     out = []
     for kept in by_image.values():

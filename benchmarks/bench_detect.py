@@ -4,7 +4,7 @@ runs the shipped rule in verdict mode (what ``flowverify verify`` does with no f
 paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
-        [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino]
+        [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino] [--scales 1 0.5]
 
 The benchmark folder comes from ``flowverify bench generate --family synthetic --preset small``
 (or ``flowverify demo``, which writes ``demo/bench/synthetic-small``). Reports medians over the
@@ -111,6 +111,40 @@ def _runtimes(args, objects, images, bench) -> None:
     )
 
 
+def _scales(args, objects, images, bench) -> None:
+    """The shipped detector against ``Detector(scales=args.scales)``, interleaved image by image."""
+    detectors = {
+        "one scale": Detector.from_pretrained(top_k=args.top_k),
+        f"scales {tuple(args.scales)}": Detector.from_pretrained(
+            top_k=args.top_k, scales=tuple(args.scales)
+        ),
+    }
+    for d in detectors.values():
+        d.enroll(objects)
+    names = list(detectors)
+    times: dict[tuple, list[float]] = {}
+    for k, img in enumerate(images):
+        rgb = read_image(bench / img["file_name"])
+        for name in names if k % 2 == 0 else names[::-1]:
+            _, wall, cpu = _timed(detectors[name].detect, rgb)
+            if k > 0:  # the first image warms up
+                times.setdefault((name, "wall"), []).append(wall)
+                times.setdefault((name, "cpu"), []).append(cpu)
+    print(
+        f"{len(objects)} enrolled objects, {len(images) - 1} images of {images[0]['width']} x "
+        f"{images[0]['height']}, {args.threads} threads, top {args.top_k}; medians per image"
+    )
+    print("| detector | wall | x one scale | CPU | x one scale |")
+    print("|---|---|---|---|---|")
+    base = {c: _median_ms(times[(names[0], c)]) for c in ("wall", "cpu")}
+    for name in names:
+        ms = {c: _median_ms(times[(name, c)]) for c in ("wall", "cpu")}
+        print(
+            f"| {name} | {ms['wall']:.0f} ms | {ms['wall'] / base['wall']:.2f} | "
+            f"{ms['cpu']:.0f} ms | {ms['cpu'] / base['cpu']:.2f} |"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bench", required=True, help="a generated benchmark folder")
@@ -122,6 +156,9 @@ def main() -> None:
     add_comparison_option(
         parser, "compare the detector and FlowVerify on these runtimes (torch always)", default=None
     )
+    parser.add_argument(
+        "--scales", type=float, nargs="+", help="time Detector(scales=...) against one scale"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     bench = Path(args.bench)
@@ -130,6 +167,9 @@ def main() -> None:
     images = read_json(bench / args.split / "gt.json")["images"][: args.images + 1]
     if args.runtimes:
         _runtimes(args, objects, images, bench)
+        return
+    if args.scales:
+        _scales(args, objects, images, bench)
         return
     detector = Detector.from_pretrained(top_k=args.top_k)
     t0 = time.perf_counter()

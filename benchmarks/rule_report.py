@@ -14,6 +14,9 @@ share of them that are right and the share of the right ones that pass
 (:func:`flowverify.evaluate.search.accepted`); a rule with ``one_per_image`` (the shipped one)
 keeps one instance per image, as ``flowverify verify`` does.
 
+For the probability, *ECE* is its expected calibration error on the split, and a row ``SPLIT
+(motion_blur only)`` gives what it accepts on the images of the shift held out of its fit.
+
 The last rows, ``ceiling``, are what a perfect verifier would give on the same detections:
 every right one (a true positive of the evaluator's matching under the detector's ranking)
 passes, every other fails. No rule can exceed its mAP; below 1 it is the detector's recall
@@ -27,7 +30,13 @@ from pathlib import Path
 
 from flowverify.evaluate.search import accepted, evaluate_criteria
 from flowverify.experiments.config import ExperimentConfig
-from flowverify.experiments.probability import accepted_by, evidence
+from flowverify.experiments.probability import (
+    HELD_OUT,
+    accepted_by,
+    calibration_error,
+    evidence,
+    labels,
+)
 from flowverify.rule import Criterion, rerank_scores
 from flowverify.verify.verifier import VerifyConfig
 from tune_transfer_val import _problem
@@ -50,8 +59,8 @@ def main() -> None:
     problems = {
         (f, s): _problem(config, args.out, f, s) for f in args.families for s in args.splits
     }
-    print("| rule | split | mAP | max precision | accepted | right | right accepted |")
-    print("|---|---|---|---|---|---|---|")
+    print("| rule | split | mAP | max precision | accepted | right | right accepted | ECE |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in args.rule or ["default"]:
         rule = VerifyConfig.named(name)
         model = rule.combiner_model()
@@ -61,24 +70,37 @@ def main() -> None:
                 prob = model.probability(ev.x(model.names))
                 r = p.evaluator.evaluate(prob)
                 a = accepted_by(ev, prob, model.min_probability)
+                right, known = labels(p.evaluator)
+                ece = f"{calibration_error(prob[known], right[known]):.3f}"
+                if ev.held.any():
+                    held = accepted_by(ev, prob, model.min_probability, ev.held)
+                    print(
+                        f"| {name} | {family} {split} ({HELD_OUT} only) | - | - | {held.accepted} "
+                        f"| {_share(held.precision)} | {_share(held.recall)} | "
+                        f"{calibration_error(prob[known & ev.held], right[known & ev.held]):.3f} |"
+                    )
             else:
                 thr = {t: v for t in p.tables if (v := rule.threshold(t)) is not None}
                 criteria = [Criterion(p.tables[t], v) for t, v in thr.items()]
                 one = rule.one_per_image  # one instance per image, as verify applies it
                 r = evaluate_criteria(p.evaluator, criteria, one)
                 a = accepted(p.evaluator, criteria, one)
-            right = "-" if a.precision is None else f"{a.precision:.3f}"
+                ece = "-"
             print(
                 f"| {name} | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "
-                f"{a.accepted} | {right} | {a.recall:.3f} |"
+                f"{a.accepted} | {_share(a.precision)} | {_share(a.recall)} | {ece} |"
             )
     for (family, split), p in problems.items():
         right = p.evaluator.match().tp
         r = p.evaluator.evaluate(rerank_scores(p.evaluator.dets.scores, right))
         print(
             f"| ceiling | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "
-            f"{int(right.sum())} | 1.000 | 1.000 |"
+            f"{int(right.sum())} | 1.000 | 1.000 | - |"
         )
+
+
+def _share(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
 
 
 if __name__ == "__main__":

@@ -261,10 +261,12 @@ def test_head_only_matches_are_the_full_matches_at_the_head_points():
         s = p.net.sample
         assert len(b) == len(s) < len(a) and a.stride == b.stride
         assert np.array_equal(a.template_xy[s], b.template_xy)
-        assert np.array_equal(a.crop_xy[s], b.crop_xy)
-        assert np.array_equal(a.confidence[s], b.confidence)
+        # the same arithmetic on other shapes: some CPUs' kernels round the last bit differently
+        close = dict(rtol=1e-6, atol=1e-7)
+        assert np.allclose(a.crop_xy[s], b.crop_xy, **close)
+        assert np.allclose(a.confidence[s], b.confidence, **close)
         for key in ("point_features", "head_inputs", "same"):
-            assert np.array_equal(a.extras[key], b.extras[key])
+            assert np.allclose(a.extras[key], b.extras[key], **close)
 
 
 def test_head_only_passes_refine_their_own_number_of_viewpoints():

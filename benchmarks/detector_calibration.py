@@ -4,11 +4,14 @@ with AP < 0.2; and the same with one object made "hot" (its logits raised by ``-
 object that scores high in every image), averaged over the objects made hot in turn.
 
     python benchmarks/detector_calibration.py --bench DIR [DIR ...] [--split val] [--top-k 10]
-        [--weights detector-s1] [--hot 3] [--threads 1]
+        [--weights detector-s1] [--hot 3] [--threads 1] [--verify] [--jobs 2]
 
 DIR from ``flowverify bench generate``. The detector keeps every object's own top k per image
 (``detector_cut(k, True)``), written once to DIR/SPLIT/detector_calibration/ and reused; the raw
 rows cut each image to its k best raw scores, the calibrated rows use ``calibrated_top_k``.
+With ``--verify``, the shipped verifier (its default, verdict mode) also verifies the raw and the
+calibrated top k, and both with the split's first object raised by ``--hot``; its results
+(``verified.json``'s records) are written there too and reused.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import torch
 
 from flowverify.detect.calibration import calibrated_top_k, detector_cut, logit
 from flowverify.evaluate import CocoEvaluator
+from flowverify.evaluate.search import accepted
 from flowverify.experiments.results import LOW_AP
 from flowverify.experiments.stages import load_split_objects
 from flowverify.formats import load_ground_truth
@@ -77,6 +81,57 @@ def _raised(records: list[dict], cat: int, delta: float) -> list[dict]:
     return out
 
 
+def _verified(bench: Path, split: str, gt, cut: list[dict], name: str, args) -> tuple:
+    """The shipped verifier's results on the top k ``cut``: mAP and max precision re-ranked,
+    and the accepted detections, the share of them right and of the right ones accepted."""
+    from flowverify.verify.batch import image_paths_from_coco, verified_records, verify_detections
+    from flowverify.verify.verifier import Verifier
+
+    tag = f"{Path(args.weights).stem}_top{args.top_k}_hot{args.hot:g}"
+    path = bench / split / "detector_calibration" / f"verified_{name}_{tag}.json"
+    if not path.exists():
+        dets = Detections.from_records(cut, name)
+        images = {"images": read_json(bench / split / "gt.json")["images"]}
+        verifier = Verifier(load_split_objects(bench, split))
+        verdicts, skipped = verify_detections(
+            verifier, dets, image_paths_from_coco(images, bench), jobs=args.jobs
+        )
+        if skipped:
+            raise SystemExit(f"unverified scenes: {skipped[:3]}")
+        write_json_atomic(path, verified_records(dets, verdicts))
+    verified = read_json(path)
+    ev = CocoEvaluator(gt, Detections.from_records(verified, name))
+    got = ev.evaluate()
+    a = accepted(ev, np.array([r["passed"] for r in verified]))
+    return got.map, got.max_precision, a.accepted, a.precision, a.recall
+
+
+def _verified_table(bench: Path, gt, records: list[dict], images: list, args) -> None:
+    hot = min(r["category_id"] for r in records)
+    raised = _raised(records, hot, args.hot)
+    cuts = {
+        "raw": _raw_top_k(records, args.top_k),
+        "calibrated": calibrated_top_k(records, images, args.top_k)[0],
+        f"object {hot} +{args.hot:g} logits, raw": _raw_top_k(raised, args.top_k),
+        f"object {hot} +{args.hot:g} logits, calibrated": calibrated_top_k(
+            raised, images, args.top_k
+        )[0],
+    }
+    print(
+        f"\nverified (the shipped default):\n| scores | detections: mAP / max precision | object "
+        f"{hot}'s share of the top k | verified: mAP / max precision | accepted | right among "
+        "accepted | right ones accepted |\n|---|---|---|---|---|---|---|"
+    )
+    for i, (name, cut) in enumerate(cuts.items()):
+        dm, dp, share, *_ = _figures(gt, cut, hot=hot)
+        m, p, n, right, recall = _verified(bench, args.split, gt, cut, f"cut{i}", args)
+        right = "-" if right is None else f"{right:.3f}"
+        print(
+            f"| {name} | {dm:.3f} / {dp:.3f} | {share:.3f} | {m:.3f} / {p:.3f} | {n} | {right} "
+            f"| {recall:.3f} |"
+        )
+
+
 def report(bench: Path, args) -> None:
     gt_path = bench / args.split / "gt.json"
     gt = load_ground_truth(gt_path)
@@ -106,6 +161,8 @@ def report(bench: Path, args) -> None:
     for name, (m, p, share, low, n) in rows.items():
         print(f"| {name} | {m:.3f} | {p:.3f} | {share:.3f} | {low:.1f} of {n:.0f} |")
     print("(*) the most frequent object's; in the +logits rows, the raised object's")
+    if args.verify:
+        _verified_table(bench, gt, records, images, args)
 
 
 def main() -> None:
@@ -116,6 +173,8 @@ def main() -> None:
     parser.add_argument("--weights", default="detector-s1")
     parser.add_argument("--hot", type=float, default=3.0, help="logits added to the hot object")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--verify", action="store_true", help="verify the top k too")
+    parser.add_argument("--jobs", type=int, default=2, help="verifying processes")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     for bench in args.bench:

@@ -57,18 +57,24 @@ def find(
     jobs: int = 2,
     refused_shown: int = 3,
     min_probability: float | None = None,
+    calibrate_scores: bool = False,
 ) -> FindRun:
     """Detect the objects of the template list ``objects`` in ``photos`` (photos and folders of
     photos), verify every detection (the shipped detector and verifier, their defaults; the
-    operating point ``min_probability`` when given) and write the folder ``out`` as a whole (see
-    the module docstring)."""
+    operating point ``min_probability`` when given; ``calibrate_scores``: the detector's scores
+    calibrated per object over the photos, :mod:`flowverify.detect.calibration`) and write the
+    folder ``out`` as a whole (see the module docstring)."""
     outputs = {"dirs": [out], "dir_contents": FIND_FILES}
     check_outputs(inputs=[objects, *photos], **outputs)
     source = photo_source(photos)
     templates = detect_templates(objects, None, source, **outputs)
+    detect_spec = DetectSpec(
+        str(objects), top_k=top_k, root=source.root, calibrate_scores=calibrate_scores
+    )
+    detect_spec.check_batch(source.images)
     engine = make_engine("local", jobs=jobs)
-    detect_spec = DetectSpec(str(objects), top_k=top_k, root=source.root)
     records, skipped, _ = engine.detect(detect_spec, source.images, source.root)
+    records = detect_spec.finish(records, source.images, skipped)
     dets = Detections.from_records(records, "<detections>")
     config = VerifyConfig.resolve(None, min_probability=min_probability)
     paths, verifier = build_verifier(dets, source, str(objects), config, outputs=outputs)

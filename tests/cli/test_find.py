@@ -152,3 +152,30 @@ def test_find_refuses_an_output_folder_it_would_clobber(found, tmp_path, capsys)
     assert "holds files this command does not write" in capsys.readouterr().err
     assert main(["find", "--objects", objects, str(photos), "--out", str(world)]) == 2
     assert "lies in this output folder" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_find_calibrates_the_scores_as_detect_does(found, tmp_path, capsys):
+    world, photos, _, _ = found
+    objects = str(world / "objects.json")
+    few = ["find", "--objects", objects, str(photos), "--calibrate-scores"]
+    assert main([*few, "--out", str(tmp_path / "few")]) == 2  # 2 photos: refused, nothing written
+    assert "8 images at least" in capsys.readouterr().err
+    assert not (tmp_path / "few").exists()
+    many = tmp_path / "photos"
+    many.mkdir()
+    for i in range(8):
+        shutil.copy(photos / "scene.png", many / f"scene_{i}.png")
+    out, dets = tmp_path / "out", tmp_path / "dets.json"
+    args = ["--objects", objects, "--calibrate-scores"]
+    assert main(["-q", "find", *args, str(many), "--out", str(out), "--top-k", "5"]) == 0
+    assert (
+        main(["-q", "detect", *args, "--images", str(many), "-o", str(dets), "--top-k", "5"]) == 0
+    )
+    results, records = read_json(out / "results.json"), read_json(dets)
+    assert len(records) == 8 * 5
+    key = ("id", "image_id", "category_id", "bbox", "score")
+    assert [[d[k] for k in key] for d in records] == [
+        [r["id"], r["image_id"], r["category_id"], r["bbox"], r["detector_score"]] for r in results
+    ]
+    assert read_json(out / "config.json")["detect"]["calibrate_scores"] is True

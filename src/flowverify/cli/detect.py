@@ -18,7 +18,6 @@ from flowverify.cli.options import (
     report_skipped,
 )
 from flowverify.detect import DEFAULT_WEIGHTS
-from flowverify.detect.calibration import MIN_IMAGES
 from flowverify.engine.jobs import DetectSpec
 from flowverify.errors import InputError
 from flowverify.formats import write_json_atomic
@@ -32,10 +31,6 @@ def cmd_detect(args) -> int:
     engine = engine_from_args(args)
     source = image_source(args)
     templates = detect_templates(args.objects, args.viewpoints, source, files=[args.output])
-    if args.calibrate_scores and len(source.images) < MIN_IMAGES:
-        raise InputError(
-            f"--calibrate-scores needs {MIN_IMAGES} images at least, got {len(source.images)}"
-        )
     spec = DetectSpec(
         args.objects,
         args.weights,
@@ -46,6 +41,7 @@ def cmd_detect(args) -> int:
         args.runtime,
         args.calibrate_scores,
     )
+    spec.check_batch(source.images)
     records, skipped, sec = engine.detect(spec, source.images, source.root, output=args.output)
     records = spec.finish(records, source.images, skipped)
     write_json_atomic(args.output, records)

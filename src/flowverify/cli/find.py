@@ -20,6 +20,7 @@ def cmd_find(args) -> int:
         args.jobs,
         args.refused_shown,
         args.min_probability,
+        args.calibrate_scores,
     )
     n_found = sum(r["passed"] for r in run.results)
     print(
@@ -58,6 +59,13 @@ def register(sub) -> None:
         default=3,
         help="refused detections drawn per photo, highest detector score first (default 3; "
         "results.json has them all)",
+    )
+    p.add_argument(
+        "--calibrate-scores",
+        action="store_true",
+        help="the detector's scores calibrated per object over these photos (8 at least), so "
+        "that an object that scores high in every photo does not fill every photo's top k "
+        "(detect --calibrate-scores)",
     )
     add_min_probability_option(p)
     add_jobs_option(p, 2)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flowverify.detect import DEFAULT_WEIGHTS
-from flowverify.detect.calibration import calibrated_batch, detector_cut
+from flowverify.detect.calibration import MIN_IMAGES, calibrated_batch, detector_cut
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections
@@ -104,6 +104,14 @@ class DetectSpec:
         detector = Detector.from_pretrained(self.weights, runtime=self.runtime, **cut)
         detector.enroll(objects)
         return detector
+
+    def check_batch(self, images: list) -> None:
+        """InputError, before any detection, when the scores are to be calibrated over fewer
+        than :data:`~flowverify.detect.calibration.MIN_IMAGES` images."""
+        if self.calibrate_scores and len(images) < MIN_IMAGES:
+            raise InputError(
+                f"--calibrate-scores needs {MIN_IMAGES} images at least, got {len(images)}"
+            )
 
     def finish(self, records: list[dict], images: list[dict], skipped: list) -> list[dict]:
         """The engine's ``detect`` records as the command writes them: calibrated and cut to the

@@ -106,12 +106,12 @@ def _verified(bench: Path, split: str, gt, cut: list[dict], name: str, args) -> 
     return got.map, got.max_precision, a.accepted, a.precision, a.recall
 
 
-def _verified_table(bench: Path, gt, records: list[dict], images: list, args) -> None:
+def _verified_table(bench: Path, gt, records: list[dict], images: list, cuts: dict, args) -> None:
+    """The verified ``cuts`` (raw, calibrated), and both with the first object raised."""
     hot = min(r["category_id"] for r in records)
     raised = _raised(records, hot, args.hot)
     cuts = {
-        "raw": _raw_top_k(records, args.top_k),
-        "calibrated": calibrated_top_k(records, images, args.top_k)[0],
+        **cuts,
         f"object {hot} +{args.hot:g} logits, raw": _raw_top_k(raised, args.top_k),
         f"object {hot} +{args.hot:g} logits, calibrated": calibrated_top_k(
             raised, images, args.top_k
@@ -143,10 +143,11 @@ def report(bench: Path, args) -> None:
         "|---|---|---|---|---|"
     )
     cats = sorted({r["category_id"] for r in records})
-    rows = {
-        "raw": _figures(gt, _raw_top_k(records, args.top_k)),
-        "calibrated": _figures(gt, calibrated_top_k(records, images, args.top_k)[0]),
+    cuts = {
+        "raw": _raw_top_k(records, args.top_k),
+        "calibrated": calibrated_top_k(records, images, args.top_k)[0],
     }
+    rows = {name: _figures(gt, cut) for name, cut in cuts.items()}
     for hot_calibrated in (False, True):
         per_object = []
         for cat in cats:
@@ -162,7 +163,7 @@ def report(bench: Path, args) -> None:
         print(f"| {name} | {m:.3f} | {p:.3f} | {share:.3f} | {low:.1f} of {n:.0f} |")
     print("(*) the most frequent object's; in the +logits rows, the raised object's")
     if args.verify:
-        _verified_table(bench, gt, records, images, args)
+        _verified_table(bench, gt, records, images, cuts, args)
 
 
 def main() -> None:

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from flowverify.detect.api import Detector
+from flowverify.detect.batch import detect_images
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.search import accepted
 from flowverify.formats import load_ground_truth, load_templates
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.coco import Detections
-from flowverify.io import read_image
 from flowverify.verify.batch import image_paths_from_coco, verified_records, verify_detections
 from flowverify.verify.verifier import Verifier, load_objects
 
@@ -32,12 +32,9 @@ from flowverify.verify.verifier import Verifier, load_objects
 def _verified(path: Path, detector, objects: dict, cats, images, bench, jobs) -> list[dict]:
     """The verified top k of ``cats`` (``objects`` enrolled in the verifier), written once."""
     if not path.exists():
-        records = []
-        for img in images:
-            found = detector.detect(
-                read_image(bench / img["file_name"]), object_ids=cats, image_id=img["id"]
-            )
-            records += found.to_records(id=range(len(records) + 1, len(records) + len(found) + 1))
+        records, skipped, _ = detect_images(detector, images, bench, False, cats)
+        if skipped:
+            raise SystemExit(f"unreadable scenes: {skipped[:3]}")
         dets = Detections.from_records(records, path.name)
         paths = image_paths_from_coco({"images": images}, bench)
         verdicts, skipped = verify_detections(Verifier(objects), dets, paths, jobs, False)
@@ -49,7 +46,12 @@ def _verified(path: Path, detector, objects: dict, cats, images, bench, jobs) ->
 
 def _figures(gt_json: dict, cats: set, verified: list[dict], path: Path) -> tuple:
     """mAP, accepted, right among accepted (None: none accepted), right ones accepted, and the
-    number right, on the ground truth of ``cats``."""
+    number right, on the ground truth of ``cats`` (mAP and right ones accepted None where these
+    scenes hold none of them: every accepted detection is then wrong)."""
+    passed = np.array([r["passed"] for r in verified], dtype=bool)
+    if not any(a["category_id"] in cats for a in gt_json["annotations"]):
+        n = int(passed.sum())
+        return None, n, 0.0 if n else None, None, 0
     sub = {
         **gt_json,
         "categories": [c for c in gt_json["categories"] if c["id"] in cats],
@@ -57,15 +59,15 @@ def _figures(gt_json: dict, cats: set, verified: list[dict], path: Path) -> tupl
     }
     write_json_atomic(path, sub)
     ev = CocoEvaluator(load_ground_truth(path), Detections.from_records(verified, path.name))
-    a = accepted(ev, np.array([r["passed"] for r in verified], dtype=bool))
+    a = accepted(ev, passed)
     right = round((a.precision or 0) * a.accepted)
     return ev.evaluate().map, a.accepted, a.precision, a.recall, right
 
 
 def _row(name: str, figures: tuple) -> str:
     m, n, precision, recall, _ = figures
-    share = "-" if precision is None else f"{precision:.3f}"
-    return f"| {name} | {m:.3f} | {n} | {share} | {recall:.3f} |"
+    cells = ["-" if v is None else f"{v:.3f}" for v in (m, precision, recall)]
+    return f"| {name} | {cells[0]} | {n} | {cells[1]} | {cells[2]} |"
 
 
 def main() -> None:

@@ -30,13 +30,7 @@ from pathlib import Path
 
 from flowverify.evaluate.search import accepted, evaluate_criteria
 from flowverify.experiments.config import ExperimentConfig
-from flowverify.experiments.probability import (
-    HELD_OUT,
-    accepted_by,
-    calibration_error,
-    evidence,
-    labels,
-)
+from flowverify.experiments.probability import HELD_OUT, evidence, measure
 from flowverify.rule import Criterion, rerank_scores
 from flowverify.verify.verifier import VerifyConfig
 from tune_transfer_val import _problem
@@ -67,17 +61,14 @@ def main() -> None:
         for (family, split), p in problems.items():
             if model is not None:  # the verification probability decides, as verify does
                 ev = evidence(family, p.evaluator, p.tables)
-                prob = model.probability(ev.x(model.names))
-                r = p.evaluator.evaluate(prob)
-                a = accepted_by(ev, prob, model.min_probability)
-                right, known = labels(p.evaluator)
-                ece = f"{calibration_error(prob[known], right[known]):.3f}"
+                row = measure(model, ev)
+                r, a, ece = row, row.accepted, f"{row.ece:.3f}"
                 if ev.held.any():
-                    held = accepted_by(ev, prob, model.min_probability, ev.held)
+                    held = measure(model, ev, held_only=True)
                     print(
-                        f"| {name} | {family} {split} ({HELD_OUT} only) | - | - | {held.accepted} "
-                        f"| {_share(held.precision)} | {_share(held.recall)} | "
-                        f"{calibration_error(prob[known & ev.held], right[known & ev.held]):.3f} |"
+                        f"| {name} | {family} {split} ({HELD_OUT} only) | - | - | "
+                        f"{held.accepted.accepted} | {_share(held.accepted.precision)} | "
+                        f"{_share(held.accepted.recall)} | {held.ece:.3f} |"
                     )
             else:
                 thr = {t: v for t in p.tables if (v := rule.threshold(t)) is not None}

@@ -13,15 +13,21 @@ from flowverify.progress import bar
 
 
 def detect_images(
-    detector: Detector, images: list[dict], root: str | Path, progress: bool = True
+    detector: Detector,
+    images: list[dict],
+    root: str | Path,
+    progress: bool = True,
+    object_ids: list[int] | None = None,
 ) -> tuple[list[dict], list[tuple], float]:
-    """COCO result records (with ``image_id`` and a unique ``id``), the skipped images
-    ``[(image_id, reason)]`` and the mean seconds per detected image."""
+    """COCO result records (with ``image_id`` and a unique ``id``) of the enrolled objects (or
+    ``object_ids``), the skipped images ``[(image_id, reason)]`` and the mean seconds per
+    detected image."""
     records, skipped = [], []
     t0, done = time.perf_counter(), 0
     for img in bar(images, desc="detect", unit="images", enabled=progress):
         try:
-            dets = detector.detect(read_image(Path(root) / img["file_name"]), image_id=img["id"])
+            rgb = read_image(Path(root) / img["file_name"])
+            dets = detector.detect(rgb, object_ids, image_id=img["id"])
         except InputError as exc:
             skipped.append((img["id"], str(exc)))
             continue

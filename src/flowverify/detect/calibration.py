@@ -64,15 +64,20 @@ class ScoreCalibration:
         return {"images": self.images, "centres": {str(c): v for c, v in self.centres.items()}}
 
 
+def require_batch(images: int) -> None:
+    """InputError unless a batch of ``images`` images can be calibrated (:data:`MIN_IMAGES`)."""
+    if images < MIN_IMAGES:
+        raise InputError(
+            f"calibrating the detector's scores (--calibrate-scores) needs {MIN_IMAGES} images "
+            f"at least, got {images}"
+        )
+
+
 def fit(records: list[dict], image_ids: list) -> ScoreCalibration:
     """The calibration of COCO result ``records`` over the images ``image_ids`` (every image
     detected in, with boxes or not; at least :data:`MIN_IMAGES`)."""
     images = list(dict.fromkeys(image_ids))
-    if len(images) < MIN_IMAGES:
-        raise InputError(
-            f"calibrating the detector's scores needs {MIN_IMAGES} images at least, "
-            f"got {len(images)}"
-        )
+    require_batch(len(images))
     known = set(images)
     best: dict[int, dict] = {}
     for r in records:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flowverify.detect import DEFAULT_WEIGHTS
-from flowverify.detect.calibration import MIN_IMAGES, calibrated_batch, detector_cut
+from flowverify.detect.calibration import calibrated_batch, detector_cut, require_batch
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections
@@ -106,12 +106,10 @@ class DetectSpec:
         return detector
 
     def check_batch(self, images: list) -> None:
-        """InputError, before any detection, when the scores are to be calibrated over fewer
-        than :data:`~flowverify.detect.calibration.MIN_IMAGES` images."""
-        if self.calibrate_scores and len(images) < MIN_IMAGES:
-            raise InputError(
-                f"--calibrate-scores needs {MIN_IMAGES} images at least, got {len(images)}"
-            )
+        """InputError, before any detection, when the scores are to be calibrated over too few
+        ``images`` (:func:`~flowverify.detect.calibration.require_batch`)."""
+        if self.calibrate_scores:
+            require_batch(len(images))
 
     def finish(self, records: list[dict], images: list[dict], skipped: list) -> list[dict]:
         """The engine's ``detect`` records as the command writes them: calibrated and cut to the

@@ -29,7 +29,9 @@ from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
 from flowverify.io import read_image
 from flowverify.match.runtime import add_comparison_option, compared
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.config import VerifyConfig
+from flowverify.verify.objects import load_objects
+from flowverify.verify.verifier import Verifier
 
 
 def _median_ms(values: list[float]) -> float:

@@ -38,7 +38,8 @@ from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
 from flowverify.io import read_image
-from flowverify.verify.verifier import Verifier, load_objects
+from flowverify.verify.objects import load_objects
+from flowverify.verify.verifier import Verifier
 
 
 def _free_port() -> int:

@@ -11,7 +11,7 @@ milliseconds per detection:
 
 * ``score, paper`` / ``score, guided``: score mode (``Verifier(all_scores=True)``, every test
   of every viewpoint, what tune and ablate need), FRigid with the paper's RANSAC
-  (``rigidity_sample="paper"``: 600 random points, 200 uniform 8-point draws, one viewpoint at a
+  (``checks.FRigid.sample = "paper"``: 600 random points, 200 uniform 8-point draws, one viewpoint at a
   time) or the guided one (``"guided"``: 256 stratified points, 32 confidence-guided draws,
   batched over viewpoints);
 * ``verdict, paper`` / ``verdict, guided``: verdict mode (the default), which stops once the
@@ -55,9 +55,10 @@ def worker(args) -> dict:
     from flowverify.formats.templates import load_templates
     from flowverify.io import read_image
     from flowverify.verify.checks import all_checks
+    from flowverify.verify.config import VerifyConfig
     from flowverify.verify.context import StageTimes
-    from flowverify.verify.probability import SHIPPED_NAME
-    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+    from flowverify.verify.objects import load_objects
+    from flowverify.verify.verifier import Verifier
 
     torch.set_num_threads(args.worker)
     bench = args.bench
@@ -88,15 +89,15 @@ def worker(args) -> dict:
     enrol = time.perf_counter() - t0  # FlowVerify's enrolment
     verifiers = {
         f"{mode}, {sample}": flow.variant(
-            VerifyConfig.from_dict({"rigidity_sample": sample}, cfg), mode == "score"
+            VerifyConfig.from_dict({"checks": {"FRigid": {"sample": sample}}}, cfg), mode == "score"
         )
         for mode in ("score", "verdict")
         for sample in ("paper", "guided")
     }
     # the two decisions, in verdict mode: the pass rule of thresholds and the probability
-    decisions = {"rule": None, "probability": SHIPPED_NAME}
-    for name, combiner in decisions.items():
-        paper = {"rigidity_sample": "paper", "combiner": combiner}
+    decisions = {"rule": "paper", "probability": "relative-2026"}
+    for name, decision in decisions.items():
+        paper = {"checks": {"FRigid": {"sample": "paper"}}, "decision": decision}
         verifiers[f"verdict, {name}"] = flow.variant(VerifyConfig.from_dict(paper, cfg), False)
     verifiers["SIFTVerify"] = Verifier(objects, "sift")
     verifiers["SIFTVerify"].prepare(objects)
@@ -104,7 +105,7 @@ def worker(args) -> dict:
         other = Verifier(objects, "flowmatchnet", cfg, weights=args.weights, runtime=runtime)
         other.prepare(objects)
         for mode in ("score", "verdict"):
-            paper = VerifyConfig.from_dict({"rigidity_sample": "paper"}, cfg)
+            paper = VerifyConfig.from_dict({"checks": {"FRigid": {"sample": "paper"}}}, cfg)
             verifiers[f"{mode}, paper, {runtime}"] = other.variant(paper, mode == "score")
     variants = tuple(verifiers)
     runs: dict = {k: [] for k in variants}

@@ -24,7 +24,7 @@ from flowverify.evaluate.fp_kinds import count_kinds, fp_kinds
 from flowverify.formats import load_detections, load_ground_truth, load_templates
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.scenes.family import look_alike_groups
-from flowverify.verify.verifier import load_objects
+from flowverify.verify.objects import load_objects
 
 
 def main() -> None:

@@ -28,8 +28,10 @@ from flowverify.experiments.config import COMBINER_FEATURES
 from flowverify.experiments.probability import evidence, labels
 from flowverify.formats.coco import Detections, load_detections, load_ground_truth
 from flowverify.formats.scores import load_scores
+from flowverify.verify.config import VerifyConfig
+from flowverify.verify.objects import load_objects
 from flowverify.verify.probability import Combiner, fit
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.verifier import Verifier
 
 
 def negatives(objects: dict, weights: str) -> tuple[dict[int, list[float]], float]:
@@ -38,7 +40,11 @@ def negatives(objects: dict, weights: str) -> tuple[dict[int, list[float]], floa
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "fsame.json"
         path.write_text(json.dumps(only_fsame.to_json()))
-        config = VerifyConfig.from_dict({"combiner": str(path), "one_per_image": False})
+        decision = {
+            "decision": "relative-2026",
+            "decisions": {"relative-2026": {"combiner": str(path)}},
+        }
+        config = VerifyConfig.from_dict({**decision, "one_per_image": False})
         verifier = Verifier(objects, "flowmatchnet", config, weights=weights)
         verifier.prepare(objects)
         found: dict[int, list[float]] = {c: [] for c in objects}

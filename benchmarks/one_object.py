@@ -26,7 +26,8 @@ from flowverify.formats import load_ground_truth, load_templates
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.coco import Detections
 from flowverify.verify.batch import image_paths_from_coco, verified_records, verify_detections
-from flowverify.verify.verifier import Verifier, load_objects
+from flowverify.verify.objects import load_objects
+from flowverify.verify.verifier import Verifier
 
 
 def _verified(path: Path, detector, objects: dict, cats, images, bench, jobs) -> list[dict]:

@@ -36,7 +36,8 @@ from flowverify.experiments.stages import load_split_objects
 from flowverify.formats.coco import load_detections, load_ground_truth
 from flowverify.io import read_image
 from flowverify.verify.batch import image_paths_from_coco
-from flowverify.verify.verifier import Verifier, VerifyConfig
+from flowverify.verify.config import VerifyConfig
+from flowverify.verify.verifier import Verifier
 
 
 def run(args) -> dict:

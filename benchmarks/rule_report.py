@@ -4,8 +4,8 @@
         [--families eth80 synthetic] [--splits val test] [--config CFG]
 
 For each rule (``default``: the shipped settings, whose verification probability decides;
-``paper``: the paper's; a file: a verify config over the shipped one, as ``flowverify verify
---config FILE`` reads it, e.g. ``{"combiner": null}`` for the shipped pass rule of thresholds)
+``paper``: the paper's; ``pass-rule``: the shipped pass rule of thresholds; a file: a verify
+config over the shipped one, as ``flowverify verify --config FILE`` reads it)
 and each family (``eth80``, ``synthetic``, ``eth80-shifted``, ``synthetic-shifted``)
 and split whose stages exist under ``--out`` (the demo's, or ``flowverify experiment --config
 CFG``'s with ``--config CFG``), from
@@ -32,7 +32,9 @@ from flowverify.evaluate.search import accepted, evaluate_criteria
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.probability import HELD_OUT, evidence, measure
 from flowverify.rule import Criterion, rerank_scores
-from flowverify.verify.verifier import VerifyConfig
+from flowverify.verify.checks import all_checks
+from flowverify.verify.config import VerifyConfig
+from flowverify.verify.decisions import decision_class
 from tune_transfer_val import _problem
 
 
@@ -57,7 +59,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name in args.rule or ["default"]:
         rule = VerifyConfig.named(name)
-        model = rule.combiner_model()
+        decision = decision_class(rule.decision)
+        # a decision that gives a probability is measured by it; the pass rule by its thresholds
+        model = decision(rule, tuple(all_checks())).combiner if decision.gives_probability else None
         for (family, split), p in problems.items():
             if model is not None:  # the verification probability decides, as verify does
                 ev = evidence(family, p.evaluator, p.tables)

@@ -30,7 +30,7 @@ from flowverify.experiments.results import LOW_AP, low_ap_share
 from flowverify.formats import load_detections, load_ground_truth, load_templates
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.scenes.shifts import SHIFTS
-from flowverify.verify.verifier import load_objects
+from flowverify.verify.objects import load_objects
 
 PER_OBJECT = [s.name for s in SHIFTS if s.unit == "object" and s.name != "unseen_view"]
 

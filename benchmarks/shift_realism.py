@@ -32,8 +32,10 @@ from flowverify.io import read_image
 from flowverify.scenes.family import look_alike_group
 from flowverify.scenes.shifts import SHIFTS
 from flowverify.verify.appearance import fsame
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.crop import square_crop
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.objects import load_objects
+from flowverify.verify.verifier import Verifier
 
 
 def _scores(verifier: Verifier, cat: int, crop: np.ndarray, box, skip: int | None = None):

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +24,10 @@ from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
 from flowverify.scenes.probes import KINDS, make_probes
 from flowverify.verify.checks import ViewInputs, check
+from flowverify.verify.config import VerifyConfig
+from flowverify.verify.objects import load_objects
 from flowverify.verify.rigidity import METHODS
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.verifier import Verifier
 
 
 def run(
@@ -46,11 +47,12 @@ def run(
     verifier = Verifier(objects, matcher, config, weights=weights, all_scores=True)
     calls: list = []
     if guided:
-        match, other = verifier.backend.match, replace(config, rigidity_sample="guided")
+        guided_conf = VerifyConfig.from_dict({"checks": {"FRigid": {"sample": "guided"}}}, config)
+        match, other = verifier.backend.match, guided_conf.check_settings("FRigid")
 
         def match_and_guided(prepared, crop):
             ms = match(prepared, crop)
-            views = [ViewInputs(None, crop, None, other, m) for m in ms]
+            views = [ViewInputs(None, crop, None, other, config.seed, m) for m in ms]
             rig = check("FRigid").many(views)
             calls.append([s for s, _ in rig])
             return ms
@@ -97,7 +99,7 @@ def main() -> None:
     parser.add_argument(
         "--guided",
         action="store_true",
-        help="plain FRigid: also the guided RANSAC (rigidity_sample=guided), same network pass",
+        help="plain FRigid: also the guided RANSAC (checks.FRigid.sample guided), same network pass",
     )
     parser.add_argument(
         "--weights", default="flowmatchnet-s1", help="FlowMatchNet weights (name or file)"
@@ -128,7 +130,7 @@ def main() -> None:
         (
             f"flowmatchnet, FRigid {m}",
             "flowmatchnet",
-            VerifyConfig(rigidity_method=m, refine_top_k=args.refine_top_k),
+            VerifyConfig(checks={"FRigid": {"method": m}}, refine_top_k=args.refine_top_k),
             args.weights,
         )
         for m in args.rigidity

@@ -27,9 +27,11 @@ from flowverify.io import read_image
 from flowverify.scenes.probes import KINDS, make_probes
 from flowverify.verify.appearance import feature_score, texture_score
 from flowverify.verify.checks import ViewInputs, all_checks
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.crop import CropError, square_crop
+from flowverify.verify.objects import load_objects
 from flowverify.verify.rigidity import rigidity
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.verifier import Verifier
 
 PAPER = VerifyConfig()
 
@@ -52,10 +54,10 @@ def viewpoint_scores(obj, i, crop, frame, m) -> dict[str, float]:
     )
     s["FConf"] = float(m.confidence.mean())
     for stride in (4, 8, 16):
-        s[f"FFeat/{stride}"] = feature_score(m.extras["point_features"], stride)
+        s[f"FFeat/{stride}"] = feature_score(m.head.features, stride)
     s["FTex"] = texture_score(obj.images[i], crop, m.template_xy, m.crop_xy)
-    if "same" in m.extras:
-        s["FSame"] = float(m.extras["same"].mean())
+    if m.head is not None and m.head.same is not None:
+        s["FSame"] = float(m.head.same.mean())
     return s
 
 

@@ -61,7 +61,7 @@ def test_report_has_every_table_and_figure(run, capsys):
     assert len(fam["ablation"]["FlowVerify+"]) == 2 + len(plus)
     assert "FlowVerify/FSame" in fam["auroc"] and "SIFTVerify/SMatches" in fam["auroc"]
     # the jointly tuned rule is written in the shipped file's format and loads
-    from flowverify.verify.verifier import VerifyConfig
+    from flowverify.verify.config import VerifyConfig
 
     shipped = json.loads((out / "default_config.json").read_text())
     config = VerifyConfig.from_dict(shipped["config"])

@@ -226,16 +226,18 @@ def test_ground_truth_fields(ev, capsys, edit, message):
 
 
 def test_verify_config_with_a_bad_value_is_refused_before_any_work(world, capsys, monkeypatch):
-    from flowverify.verify import verifier
+    from flowverify.verify import objects
 
     def no_models(*a, **k):  # the refusal must come before templates or models are loaded
         raise AssertionError("loaded objects before refusing the config")
 
-    monkeypatch.setattr(verifier, "load_objects", no_models)
+    monkeypatch.setattr(objects, "load_objects", no_models)
     for config, message in [
         ({"thresholds": {"FColor": "high"}}, "threshold of FColor"),
         ({"color": "high"}, "unknown verify settings"),
-        ({"rigidity_method": "ransac9"}, "unknown rigidity_method"),
+        ({"checks": {"FRigid": {"method": "ransac9"}}}, "unknown FRigid method"),
+        # (SIFT's shipped decision is the pass rule: a probability's setting conflicts)
+        ({"decisions": {"relative-2026": {"min_probability": 0.3}}}, "is given but 'decision'"),
         ({"thresholds": {"FColor": 2}}, "threshold of FColor"),
         ({"refine_top_k": 0}, "'refine_top_k'"),
         ({"rival_refine_top_k": -1}, "'rival_refine_top_k'"),
@@ -756,15 +758,50 @@ def test_verify_where_every_box_is_too_small_for_the_network(world, capsys):
     _boxes(world, [10, 8, 4, 5], [50, 30, 5, 4], [80, 10, 3, 3])
     rc, err, verified = _verify(world, capsys, "flowmatchnet")
     assert rc == 1
-    assert "none of the 3 detections could be verified (e.g. crop is" in err
-    assert all("at least 8 x 8" in r["failed_tests"][0] for r in verified)
+    assert (
+        "none of the 3 detections could be verified (e.g. box [10.0, 8.0, 4.0, 5.0] is 4 x 5" in err
+    )
+    assert all("at least 8 on its longer side" in r["failed_tests"][0] for r in verified)
 
 
-def test_verify_where_some_cannot_be_verified_warns(world, capsys):
+@pytest.mark.parametrize(
+    ("bad", "category", "reason"),
+    [
+        ([500, 8, 40, 40], 1, "box [500"),  # outside the image
+        ([40.0, 20.0, 30.0, 40.0], 77, "unknown object id 77"),  # an object nobody enrolled
+        ([60.0, 30.0, 4.0, 3.0], 1, "box [60.0, 30.0, 4.0, 3.0] is 4 x 3 pixels"),  # a few pixels
+    ],
+)
+def test_verify_finishes_the_good_boxes_and_exits_non_zero_on_a_bad_one(
+    world, capsys, bad, category, reason
+):
+    _boxes(world, [10.0, 8.0, 40.0, 40.0], bad, [40.0, 20.0, 30.0, 40.0])
+    dets = json.loads((world / "dets.json").read_text())
+    dets[1]["category_id"] = category
+    (world / "dets.json").write_text(json.dumps(dets))
+    rc, err, verified = _verify(world, capsys)
+    assert rc == 1  # the good ones written, the bad one reported
+    assert f"error: 1 of 3 detections could not be verified (e.g. {reason}" in err
+    assert sum(r["best_viewpoint"] >= 0 for r in verified) == 2
+    bad_row = next(r for r in verified if r["id"] == dets[1]["id"])
+    assert reason in bad_row["failed_tests"][0] and not bad_row["passed"]
+
+
+def test_show_draws_the_good_boxes_and_reports_one_outside_its_image(world, capsys):
     _boxes(world, [10.0, 8.0, 40.0, 40.0], [500, 8, 40, 40], [40.0, 20.0, 30.0, 40.0])
-    rc, err, _ = _verify(world, capsys)
-    assert rc == 0
-    assert "warning: 1 of 3 detections could not be verified (e.g. box [500" in err
+    ids = [str(d["id"]) for d in json.loads((world / "dets.json").read_text())]
+    argv = verify_args(world)[:-4]  # without --jobs and --out-dir
+    argv[0] = "show"
+    sheet = world / "sheet.png"
+    assert main([*argv, "--ids", ",".join(ids[:2]), "-o", str(sheet)]) == 1
+    err = capsys.readouterr().err
+    assert f"error: detection {ids[1]}: box [500" in err and "outside the 96 x 64 image" in err
+    assert sheet.exists()  # the good one is drawn
+    sheet.unlink()
+    assert_refused(
+        main, [*argv, "--ids", ids[1], "-o", str(sheet)], capsys, world, "nothing to draw"
+    )
+    assert not sheet.exists()
 
 
 def test_verify_where_every_verified_detection_fails_is_a_result(world, capsys):
@@ -783,7 +820,7 @@ def test_the_experiment_refuses_a_split_none_of_whose_detections_could_be_verifi
     from flowverify.experiments.config import ExperimentConfig
     from flowverify.formats import Detections
     from flowverify.verify import batch
-    from flowverify.verify.verifier import Verdict
+    from flowverify.verify.verdict import Verdict
 
     (tmp_path / "val").mkdir()
     (tmp_path / "val" / "gt.json").write_text(json.dumps({"images": [], "annotations": []}))

@@ -1,5 +1,6 @@
-"""The package's layering: no import cycle between its packages (a module-level or an in-function
-import counts alike), and the pass rule in the bottom layer."""
+"""The package's layering: no import cycle between its packages nor between its files (a
+module-level or an in-function import counts alike), no module over :data:`MAX_LINES` lines, and
+the pass rule in the bottom layer."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 import flowverify
 
 ROOT = Path(flowverify.__file__).parent
+MAX_LINES = 500
 
 
 def _unit(path: Path) -> str:
@@ -63,6 +65,45 @@ def test_the_cycle_finder_finds_a_cycle():
         ("a", "c"),
         ("b", "c"),
     ]
+
+
+def _module(path: Path) -> str:
+    rel = path.relative_to(ROOT.parent).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def file_graph() -> dict[str, set[str]]:
+    """``{module: the package's modules it imports}``, every import counted (``from a import b``
+    is module ``a.b`` when that is a module, else ``a``)."""
+    files = {_module(p): p for p in ROOT.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for me, path in files.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found = [f"{node.module}.{a.name}" for a in node.names]
+                names = [n if n in files else node.module for n in found]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            graph.setdefault(me, set()).update(n for n in names if n in files and n != me)
+    return graph
+
+
+def test_no_import_cycle_between_files():
+    graph = file_graph()
+    assert "flowverify.verify.verifier" in graph  # (the graph is read)
+    assert _cycles(graph) == []
+
+
+def test_no_module_is_over_the_line_limit():
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in ROOT.rglob("*.py")
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES
+    }
+    assert not long, f"modules over {MAX_LINES} lines (split them): {long}"
 
 
 def test_the_pass_rule_is_the_bottom_layer():

@@ -15,10 +15,10 @@ __version__ = "0.1.0"
 # public name -> the module that defines it
 _LAZY = {
     "enroll": "flowverify.verify.enroll",
-    "load_objects": "flowverify.verify.verifier",
+    "load_objects": "flowverify.verify.objects",
     "Verifier": "flowverify.verify.verifier",
-    "VerifyConfig": "flowverify.verify.verifier",
-    "Verdict": "flowverify.verify.verifier",
+    "VerifyConfig": "flowverify.verify.config",
+    "Verdict": "flowverify.verify.verdict",
     "Detector": "flowverify.detect.api",
     "FlowMatchNet": "flowverify.match.api",
     "Detections": "flowverify.formats.coco",

@@ -28,12 +28,14 @@ from flowverify.formats.atomic import write_bytes_atomic, write_json_atomic, wri
 from flowverify.formats.coco import Detections
 from flowverify.formats.outputs import check_outputs, staged_dir
 from flowverify.formats.photos import photo_source
+from flowverify.formats.templates import load_templates
 from flowverify.io import read_image
 from flowverify.progress import bar
 from flowverify.verify.batch import verified_records, verify_settings
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.inputs import build_verifier, detect_templates
+from flowverify.verify.objects import load_objects
 from flowverify.verify.show import ACCEPTED_RGB, REFUSED_RGB, draw_found, evidence_label
-from flowverify.verify.verifier import VerifyConfig
 
 JPEG_QUALITY = 90
 FIND_FILES = ("results.json", "images.json", "config.json", "index.html", "pictures")
@@ -67,17 +69,22 @@ def find(
     outputs = {"dirs": [out], "dir_contents": FIND_FILES}
     check_outputs(inputs=[objects, *photos], **outputs)
     source = photo_source(photos)
-    templates = detect_templates(objects, None, source, **outputs)
+    listed = load_templates(objects)  # read once: the detector and the verifier share them
+    templates = detect_templates(objects, None, source, listed, **outputs)
     detect_spec = DetectSpec(
         str(objects), top_k=top_k, root=source.root, calibrate_scores=calibrate_scores
     )
     detect_spec.check_batch(source.images)
     engine = make_engine("local", jobs=jobs)
-    records, skipped, _ = engine.detect(detect_spec, source.images, source.root)
+    enrolled = load_objects(listed, Path(objects).parent)
+    detector = detect_spec.build(enrolled)
+    records, skipped, _ = engine.detect(detect_spec, source.images, source.root, detector)
     records = detect_spec.finish(records, source.images, skipped)
     dets = Detections.from_records(records, "<detections>")
     config = VerifyConfig.resolve(None, min_probability=min_probability)
-    paths, verifier = build_verifier(dets, source, str(objects), config, outputs=outputs)
+    paths, verifier = build_verifier(
+        dets, source, str(objects), config, outputs=outputs, templates=listed, objects=enrolled
+    )
     spec = VerifySpec(str(objects), min_probability=min_probability)
     verdicts, unverified = engine.verify(spec, dets, paths, verifier)
     found = FoundPage(

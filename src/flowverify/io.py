@@ -185,7 +185,13 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 
 
 def shared_data_dir() -> str:
-    """The shared data folder (``eth80/``, ``bsds500/``, ``coco128/``, ``wrgbd-published/``):
-    ``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the checkout."""
-    checkout = Path(__file__).resolve().parents[2]
-    return os.environ.get("FLOWVERIFY_SHARED_DATA", str(checkout.parent / "shared" / "data"))
+    """The shared data folder (``eth80/``, ``bsds500/``, ``coco128/``, ``lmo/``, ...):
+    ``$FLOWVERIFY_SHARED_DATA``, else ``../shared/data`` beside the source checkout this module
+    lies in (``src/flowverify/io.py``), else ``shared/data`` under the working directory's
+    parent (an installed wheel has no checkout: run from a clone's folder, or set the variable)."""
+    if "FLOWVERIFY_SHARED_DATA" in os.environ:
+        return os.environ["FLOWVERIFY_SHARED_DATA"]
+    here = Path(__file__).resolve()
+    if here.parent.parent.name == "src" and (here.parents[2] / "pyproject.toml").exists():
+        return str(here.parents[3] / "shared" / "data")  # a source checkout
+    return str(Path.cwd().resolve().parent / "shared" / "data")

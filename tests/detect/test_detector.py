@@ -14,7 +14,7 @@ from flowverify.detect.api import WEIGHTS, Detector
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.io import read_image
-from flowverify.verify.verifier import load_objects
+from flowverify.verify.objects import load_objects
 
 
 @pytest.fixture(scope="module")

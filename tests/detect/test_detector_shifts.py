@@ -15,7 +15,7 @@ from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.geometry import iou_xywh
 from flowverify.io import read_image
-from flowverify.verify.verifier import load_objects
+from flowverify.verify.objects import load_objects
 
 from conftest import shared_data_dir
 

@@ -12,7 +12,7 @@ from flowverify.engine.jobs import encode_verdict, merge_verify, verify_shards
 from flowverify.engine.shards import ShardStore, default_work_dir, fingerprint
 from flowverify.errors import InputError
 from flowverify.formats import Detections
-from flowverify.verify.verifier import Verdict
+from flowverify.verify.verdict import Verdict
 
 from cocogen import random_world
 

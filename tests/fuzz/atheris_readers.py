@@ -26,7 +26,7 @@ with atheris.instrument_imports(include=["flowverify"]):
     )
     from flowverify.formats.coco import load_image_index
     from flowverify.io import read_image
-    from flowverify.verify.verifier import VerifyConfig
+    from flowverify.verify.config import VerifyConfig
 
 SCRATCH = os.environ.get("FLOWVERIFY_ATHERIS_SCRATCH") or tempfile.mkdtemp(prefix="fv-atheris-")
 DETS = Detections.from_records(

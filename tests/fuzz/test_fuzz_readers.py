@@ -163,7 +163,7 @@ def test_coco_images_reader(valid, data):
 @FUZZ
 @given(st.data())
 def test_verify_config_reader(valid, data):
-    from flowverify.verify.verifier import VerifyConfig
+    from flowverify.verify.config import VerifyConfig
 
     blob = malformed_json(data, valid[0]["config"])
     config = _outcome("read verify config", lambda: VerifyConfig.named(str(_case(blob))))

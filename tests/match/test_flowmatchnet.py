@@ -86,7 +86,7 @@ def test_batched_equals_single_and_non_square_crop(net):
     for a, b in zip(single, batch, strict=True):
         assert np.allclose(a.crop_xy, b.crop_xy, atol=1e-3)
         assert np.allclose(a.confidence, b.confidence, atol=1e-4)
-        assert np.allclose(a.extras["point_features"], b.extras["point_features"], atol=1e-4)
+        assert np.allclose(a.head.features, b.head.features, atol=1e-4)
     assert (
         single[0].crop_xy[:, 0].max() < 260 and single[0].crop_xy[:, 1].max() < 200
     )  # crop pixels
@@ -265,8 +265,8 @@ def test_head_only_matches_are_the_full_matches_at_the_head_points():
         close = dict(rtol=1e-6, atol=1e-7)
         assert np.allclose(a.crop_xy[s], b.crop_xy, **close)
         assert np.allclose(a.confidence[s], b.confidence, **close)
-        for key in ("point_features", "head_inputs", "same"):
-            assert np.allclose(a.extras[key], b.extras[key], **close)
+        for key in ("features", "inputs", "same"):
+            assert np.allclose(getattr(a.head, key), getattr(b.head, key), **close)
 
 
 def test_head_only_passes_refine_their_own_number_of_viewpoints():

@@ -18,8 +18,10 @@ from flowverify.formats import Detections  # noqa: E402
 from flowverify.formats.templates import load_templates  # noqa: E402
 from flowverify.match import runtime  # noqa: E402
 from flowverify.match.api import FlowMatchNet  # noqa: E402
+from flowverify.verify.config import VerifyConfig  # noqa: E402
+from flowverify.verify.objects import load_objects  # noqa: E402
 from flowverify.verify.rigidity import GUIDED_POINTS, MAX_POINTS  # noqa: E402
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects  # noqa: E402
+from flowverify.verify.verifier import Verifier  # noqa: E402
 
 from worlds import verify_world  # noqa: E402
 
@@ -94,7 +96,7 @@ def test_flow_on_the_runtime_agrees_with_torch(cache, name):
         assert a.stride == b.stride
         assert np.abs(a.crop_xy - b.crop_xy).max() < 0.01  # px
         assert np.abs(a.confidence - b.confidence).max() < 1e-4
-        assert np.abs(a.extras["point_features"] - b.extras["point_features"]).max() < 1e-4
+        assert np.abs(a.head.features - b.head.features).max() < 1e-4
 
 
 @pytest.mark.parametrize("name", ["onnx", "openvino"])
@@ -108,7 +110,9 @@ def test_scores_and_verdicts_on_the_runtime_agree_with_torch(scene_and_verifiers
         for c, t in verifier("torch").prepared([1, 2]).items()
     }
     for sample, drawn in (("paper", MAX_POINTS), ("guided", GUIDED_POINTS)):
-        config = VerifyConfig.from_dict({"rigidity_sample": sample}, VerifyConfig.shipped())
+        config = VerifyConfig.from_dict(
+            {"checks": {"FRigid": {"sample": sample}}}, VerifyConfig.shipped()
+        )
         ref = verifier("torch").variant(config).verify(scene, dets)
         got = verifier(name).variant(config).verify(scene, dets)
         for cat, a, b in zip(dets.category_ids, ref, got, strict=True):

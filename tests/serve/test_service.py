@@ -43,7 +43,8 @@ def local(world):
     """The Python API on the same objects: the detector and SIFTVerify."""
     from flowverify.detect.api import Detector
     from flowverify.formats import load_templates
-    from flowverify.verify.verifier import Verifier, load_objects
+    from flowverify.verify.objects import load_objects
+    from flowverify.verify.verifier import Verifier
 
     objects = load_objects(load_templates(world / "objects.json"), world)
     detector = Detector.from_pretrained()
@@ -150,7 +151,8 @@ def test_detect_returns_what_the_python_api_returns(client, local, world):
 def test_verify_gives_the_python_apis_verdicts_on_callers_boxes(client, local, world):
     from flowverify.formats import load_templates
     from flowverify.io import read_image
-    from flowverify.verify.verifier import Verifier, load_objects
+    from flowverify.verify.objects import load_objects
+    from flowverify.verify.verifier import Verifier
 
     image = read_image(world / "scene_0.png")
     dets = Detections.from_records([dict(b, image_id=0) for b in BOXES])

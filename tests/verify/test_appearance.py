@@ -7,8 +7,13 @@ import pytest
 skimage_data = pytest.importorskip("skimage.data")
 pytest.importorskip("torch")
 
-from flowverify.match.api import FEATURE_CHANNELS, FlowMatcher, FlowMatchNet  # noqa: E402
-from flowverify.match.head import HEAD_DIM, HEADS, VerificationHead, head_for  # noqa: E402
+from flowverify.match.api import FlowMatcher, FlowMatchNet  # noqa: E402
+from flowverify.match.head import HEADS, VerificationHead, head_for  # noqa: E402
+from flowverify.match.layout import (  # noqa: E402
+    FEATURE_CHANNELS,
+    FEATURE_DIM,
+    HEAD_DIM,
+)
 from flowverify.verify.appearance import feature_score, texture_score  # noqa: E402
 from flowverify.verify.head_training import best_viewpoint_scores, fit, shifted_box  # noqa: E402
 
@@ -50,19 +55,19 @@ def test_feature_and_head_scores_prefer_the_right_object():
     prepared = [matcher.prepare(template, mask)]
     (m_right,) = matcher.match(prepared, right)
     (m_wrong,) = matcher.match(prepared, wrong)
-    n = len(m_right.extras["sample"])
-    assert m_right.extras["point_features"].shape == (n, 177) and 200 <= n <= 256
+    n = len(m_right.head.sample)
+    assert m_right.head.features.shape == (n, FEATURE_DIM) and 200 <= n <= 256
     for stride in FEATURE_CHANNELS:
-        assert feature_score(m_right.extras["point_features"], stride) > feature_score(
-            m_wrong.extras["point_features"], stride
+        assert feature_score(m_right.head.features, stride) > feature_score(
+            m_wrong.head.features, stride
         )
-    x = m_right.extras["head_inputs"]
+    x = m_right.head.inputs
     assert x.shape == (n, HEAD_DIM) and np.isfinite(x).all()
     lab_t, lab_c = x[:, 177:180], x[:, 180:183]
     assert np.allclose(x[:, 183:], lab_t - lab_c)
     # the same colours on both sides where the flow is right: small differences
     assert np.median(np.abs(lab_t - lab_c)) < 0.1
-    assert m_right.extras["same"].mean() > m_wrong.extras["same"].mean()
+    assert m_right.head.same.mean() > m_wrong.head.same.mean()
 
 
 def test_head_fit_learns_a_separable_rule_with_multiple_instances():
@@ -110,7 +115,8 @@ def test_shifted_box_counts_as_wrong():
 def test_shipped_default_and_paper_configs(tmp_path):
     from flowverify.errors import InputError
     from flowverify.verify.checks import all_checks
-    from flowverify.verify.verifier import Verifier, VerifyConfig
+    from flowverify.verify.config import VerifyConfig
+    from flowverify.verify.verifier import Verifier
 
     paper = VerifyConfig.named("paper")
     assert paper == VerifyConfig()
@@ -124,14 +130,21 @@ def test_shipped_default_and_paper_configs(tmp_path):
     shipped = VerifyConfig.named(None)
     assert shipped == VerifyConfig.named("default") == VerifyConfig.shipped()
     assert shipped.weights == "flowmatchnet-s2c"
-    assert set(shipped.thresholds) <= set(all_checks())
+    assert shipped.decision == "relative-2026" and not shipped.thresholds
+    rule = VerifyConfig.named("pass-rule")
+    assert rule == VerifyConfig.shipped_pass_rule() and rule.decision == "paper"
+    assert set(rule.thresholds) <= set(all_checks()) and rule.one_per_image
+    # the matchers without a verification head get the shipped pass rule
+    assert VerifyConfig.shipped("sift") == rule == VerifyConfig.named(None, "xfeat")
     # a user's file overrides the shipped settings, test by test
     f = tmp_path / "mine.json"
-    f.write_text('{"thresholds": {"FColor": 0.7}}')
+    f.write_text('{"decision": "paper", "thresholds": {"FColor": 0.7}}')
     mine = VerifyConfig.named(str(f))
-    assert mine.threshold("FColor") == 0.7
-    others = {t for t in shipped.thresholds if t != "FColor"}
-    assert all(mine.threshold(t) == shipped.threshold(t) for t in others)
+    assert mine.threshold("FColor") == 0.7 and mine.weights == shipped.weights
+    # thresholds over a decision that does not read them: an error naming both
+    f.write_text('{"thresholds": {"FColor": 0.7}}')
+    with pytest.raises(InputError, match="'thresholds' are given but 'decision' is"):
+        VerifyConfig.named(str(f))
     f.write_text('{"thresholds": {"FColour": 0.7}}')
     with pytest.raises(InputError, match="unknown tests"):
         VerifyConfig.named(str(f))
@@ -161,7 +174,6 @@ def test_texture_score_does_not_depend_on_where_the_object_lies_in_the_template(
 def test_texture_batch_and_spread_equal_the_plain_computation():
     from flowverify.verify.appearance import _spread
     from flowverify.verify.checks import ViewInputs, check
-    from flowverify.verify.verifier import VerifyConfig
 
     rng = np.random.default_rng(4)
     xy = rng.normal(50, [20, 7], (3000, 2))
@@ -177,7 +189,7 @@ def test_texture_batch_and_spread_equal_the_plain_computation():
             self.template_xy, self.crop_xy = t, c
 
     flows = [grid * 0.7, grid * 0.9 - 5, (grid + rng.normal(0, 3, grid.shape)).astype(np.float32)]
-    views = [ViewInputs(img, crop, None, VerifyConfig(), M(grid, f)) for f in flows]
+    views = [ViewInputs(img, crop, None, matches=M(grid, f)) for f in flows]
     got = check("FTex").many(views)
     assert got == [texture_score(img, crop, grid, f) for f in flows]
     assert len(set(got)) == 3

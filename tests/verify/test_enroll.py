@@ -65,9 +65,31 @@ def test_enroll_cli_alpha_maskfile_and_extracted(tmp_path, capsys):
     assert "cannot read image" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("suffix", ["_mask.png", "-mask.png"])  # ours, and the benchmark's
+def test_enroll_reads_a_mask_file_of_either_naming(tmp_path, capsys, suffix):
+    img, truth = _photo()
+    cv2.imwrite(str(tmp_path / "v.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    given = np.zeros_like(truth)
+    given[10:40, 12:50] = True  # not what extraction would cut: the file's own mask is used
+    cv2.imwrite(str(tmp_path / f"v{suffix}"), given.astype(np.uint8) * 255)
+    out = tmp_path / "objects.json"
+    assert main(["enroll", "--out", str(out), "mug", str(tmp_path / "v.png")]) == 0
+    assert "1 view;" in capsys.readouterr().out
+    entry = json.loads(out.read_text())[0]
+    assert entry["mask_sources"] == ["mask file"]
+    kept = cv2.imread(str(out.parent / entry["mask_files"][0]), cv2.IMREAD_GRAYSCALE) > 127
+    assert np.array_equal(kept, given)
+    other = "-mask.png" if suffix == "_mask.png" else "_mask.png"
+    cv2.imwrite(str(tmp_path / f"v{other}"), given.astype(np.uint8) * 255)
+    assert (
+        main(["enroll", "--out", str(tmp_path / "two.json"), "mug", str(tmp_path / "v.png")]) == 2
+    )
+    assert "two mask files" in capsys.readouterr().err
+
+
 def test_load_objects_reads_an_enrolled_list_by_its_path(tmp_path):
     from flowverify.verify.enroll import enroll
-    from flowverify.verify.verifier import load_objects
+    from flowverify.verify.objects import load_objects
 
     img, _ = _photo()
     cv2.imwrite(str(tmp_path / "p.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
@@ -84,7 +106,7 @@ def test_load_objects_reads_an_enrolled_list_by_its_path(tmp_path):
 
 
 def test_enroll_negative_round_trips_to_the_enrolled_objects(tmp_path, capsys):
-    from flowverify.verify.verifier import load_objects
+    from flowverify.verify.objects import load_objects
 
     img, _ = _photo()
     cv2.imwrite(str(tmp_path / "p.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))

@@ -40,12 +40,12 @@ def conf(inputs):
 
 FKEYS = VerificationCheck(
     name="FKeys", score=keys, needs=frozenset({"sparse"}), cost=3,
-    summary="a share of the template's keypoints is matched", grid=(0.0, 0.05),
+    grid=(0.0, 0.05),
     prepare=keypoints,
 )
 FCONF = VerificationCheck(
     name="FConf", score=conf, needs=frozenset(), cost=0,
-    summary="the detector is confident", grid=(0.0, 0.3),
+    grid=(0.0, 0.3),
 )
 '''
 
@@ -112,7 +112,9 @@ def test_verify_with_two_processes_scores_and_applies_the_plugin(
 ):
     from flowverify.formats import load_scores, load_templates
     from flowverify.io import read_image
-    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+    from flowverify.verify.config import VerifyConfig
+    from flowverify.verify.objects import load_objects
+    from flowverify.verify.verifier import Verifier
 
     images = [{"id": k, "file_name": f"scene_{k}.png", "width": 400, "height": 300} for k in (0, 1)]
     (tmp_path / "images.json").write_text(json.dumps({"images": images}))
@@ -132,7 +134,7 @@ def test_verify_with_two_processes_scores_and_applies_the_plugin(
     keys = load_scores(out / "FKeys.json", detections, "FKeys").values
     # the same verdicts and plugin scores as this process's verifier with the plugin
     objects = load_objects(load_templates(world / "objects.json"), world)
-    config = VerifyConfig.from_dict(json.loads(rule.read_text()), VerifyConfig.shipped())
+    config = VerifyConfig.from_dict(json.loads(rule.read_text()), VerifyConfig.shipped("sift"))
     verifier = Verifier(objects, "sift", config, all_scores=True)
     expected = []
     for k in (0, 1):
@@ -154,7 +156,9 @@ def test_the_service_scores_the_plugin(plugin, registered, world, tmp_path):
     from flowverify.client import Client
     from flowverify.formats import load_templates
     from flowverify.io import read_image
-    from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+    from flowverify.verify.config import VerifyConfig
+    from flowverify.verify.objects import load_objects
+    from flowverify.verify.verifier import Verifier
 
     rule = _rule(tmp_path)
     args = [
@@ -166,7 +170,7 @@ def test_the_service_scores_the_plugin(plugin, registered, world, tmp_path):
         with Client(server.url, api_key=API_KEY) as client:
             remote = sorted(client.verify(image, BOXES).records, key=lambda r: r["id"])
     objects = load_objects(load_templates(world / "objects.json"), world)
-    config = VerifyConfig.from_dict(json.loads(rule.read_text()), VerifyConfig.shipped())
+    config = VerifyConfig.from_dict(json.loads(rule.read_text()), VerifyConfig.shipped("sift"))
     boxes = Detections.from_records([dict(b, image_id=0) for b in BOXES])
     mine = Verifier(objects, "sift", config).verify(image, boxes)
     assert [r["passed"] for r in remote] == [v.passed for v in mine]

@@ -108,10 +108,10 @@ def test_the_shipped_combiner_reads_checks_that_flowverify_scores():
 
 
 def test_min_probability_needs_a_combiner():
-    from flowverify.verify.verifier import VerifyConfig
+    from flowverify.verify.config import VerifyConfig
 
-    with pytest.raises(InputError, match="needs a verification probability"):
+    with pytest.raises(InputError, match="needs a decision that gives a probability"):
         VerifyConfig.resolve("paper", min_probability=0.5)
     config = VerifyConfig.resolve(None, min_probability=0.25)
-    assert config.combiner is not None
-    assert config.combiner_model().min_probability == 0.25
+    assert config.decision == "relative-2026"
+    assert config.decision_settings()["min_probability"] == 0.25

@@ -5,8 +5,8 @@ import pytest
 
 from flowverify.errors import InputError
 from flowverify.verify.checks import ViewInputs, all_checks, check, paper_checks
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.registry import MATCHERS, matcher_spec, verifier_tests
-from flowverify.verify.verifier import VerifyConfig
 
 
 def test_every_matcher_feeds_registered_tests_with_a_score_function():
@@ -37,8 +37,33 @@ def test_paper_defaults_and_overrides_by_test_name():
     [
         ({"thresholds": {"FColour": 0.6}}, "unknown tests"),  # a misspelt test
         ({"color": 0.6}, "unknown verify settings"),  # not a setting
-        ({"rigidity_method": "lmeds"}, "unknown rigidity_method"),
-        ({"rigidity_sample": "random"}, "unknown rigidity_sample"),
+        ({"checks": {"FRigid": {"method": "lmeds"}}}, "unknown FRigid method"),
+        ({"checks": {"FRigid": {"sample": "random"}}}, "unknown FRigid sample"),
+        (
+            {"checks": {"FRigid": {"samples": "paper"}}},
+            r"unknown settings \['samples'\] of check FRigid",
+        ),
+        ({"checks": {"SimObj": {"iou": 1.5}}}, "SimObj 'iou'"),
+        ({"checks": {"FColour": {}}}, "unknown tests"),
+        ({"decision": "vote"}, "unknown decision 'vote'"),
+        (
+            {"decisions": {"relative-2026": {"min_probability": 2.0}}, "decision": "relative-2026"},
+            "min_probability",
+        ),
+        (
+            {"decisions": {"relative-2026": {"floor": 0.1}}, "decision": "relative-2026"},
+            "unknown settings",
+        ),
+        # a conflict names both settings
+        (
+            {"decision": "relative-2026", "thresholds": {"FColor": 0.6}},
+            "'thresholds' are given but 'decision'",
+        ),
+        (
+            {"decisions": {"relative-2026": {"min_probability": 0.3}}},
+            "'decisions.relative-2026' is given but 'decision' is 'paper'",
+        ),
+        ({"combiner": None, "decision": "relative-2026"}, "'combiner' asks for decision 'paper'"),
     ],
 )
 def test_bad_settings_are_refused(settings, message):
@@ -56,7 +81,7 @@ def test_frigid_uses_the_configured_ransac():
 
     from flowverify.match.matches import Matches
 
-    assert VerifyConfig().rigidity_sample == "paper"  # the paper's RANSAC unless asked
+    assert VerifyConfig().check_settings("FRigid")["sample"] == "paper"  # the paper's RANSAC
     rng = np.random.default_rng(0)
     a = rng.uniform(10, 240, (2000, 2)).astype(np.float32)
     b = (a * 0.8 + 20).astype(np.float32)  # an affine motion: rigid
@@ -66,8 +91,8 @@ def test_frigid_uses_the_configured_ransac():
     m = Matches(a, b, conf)
     out = {}
     for sample in ("paper", "guided"):
-        config = VerifyConfig(rigidity_sample=sample)
-        view = ViewInputs(None, crop, (0, 0, 256, 256), config, m)
+        conf = VerifyConfig(checks={"FRigid": {"sample": sample}}).check_settings("FRigid")
+        view = ViewInputs(None, crop, (0, 0, 256, 256), conf, matches=m)
         score, _ = check("FRigid").score(view)
         assert abs(score - 0.7) < 0.05
         out[sample] = score

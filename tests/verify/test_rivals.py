@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from flowverify.match.matches import Matches
+from flowverify.match.matches import HeadPoints, Matches
 from flowverify.verify.checks import ViewInputs, check
 from flowverify.verify.rivals import choose_rivals, rival_score
 
@@ -28,12 +28,12 @@ def test_rival_score_is_the_margin_over_the_best_rival():
     assert rival_score(0.8, 0.8) == 0.5
     assert rival_score(0.9, 0.3) == pytest.approx(0.8)
     assert rival_score(0.2, 0.9) == pytest.approx(0.15)
-    m = Matches(np.zeros((3, 2)), np.zeros((3, 2)), None, 4, {"same": np.array([0.6, 0.8, 1.0])})
-    rival = Matches(np.zeros((2, 2)), np.zeros((2, 2)), None, 4, {"same": np.array([0.3, 0.5])})
-    view = ViewInputs(None, None, None, None, m, rivals=lambda: [[rival]])
+    m = Matches(np.zeros((3, 2)), np.zeros((3, 2)), None, 4, _head(np.array([0.6, 0.8, 1.0])))
+    rival = Matches(np.zeros((2, 2)), np.zeros((2, 2)), None, 4, _head(np.array([0.3, 0.5])))
+    view = ViewInputs(None, None, None, matches=m, rivals=lambda: [[rival]])
     assert check("FRival").score(view) == pytest.approx(0.7)  # R = 0.4, own FSame 0.8
     assert check("FRival").many([view, view]) == [pytest.approx(0.7)] * 2
-    alone = ViewInputs(None, None, None, None, m, rivals=lambda: [])  # no rival: R = 0
+    alone = ViewInputs(None, None, None, matches=m, rivals=lambda: [])  # no rival: R = 0
     assert check("FRival").score(alone) == pytest.approx(0.9)
 
 
@@ -42,6 +42,11 @@ def _photo(name, size=160):
     img = getattr(skimage_data, name)()
     img = img if img.ndim == 3 else np.repeat(img[..., None], 3, 2)
     return cv2.resize(img[..., :3], (size, size), interpolation=cv2.INTER_AREA)
+
+
+def _head(same: np.ndarray) -> HeadPoints:
+    """Head points carrying only the head's per-point probabilities (what FSame reads)."""
+    return HeadPoints(np.arange(len(same)), np.zeros((len(same), 0)), same=same)
 
 
 def _look_alikes():
@@ -56,12 +61,14 @@ def _look_alikes():
 def test_the_verifier_scores_frival_against_the_enrolled_look_alike():
     pytest.importorskip("torch")
     from flowverify.formats.coco import Detections
-    from flowverify.verify.verifier import EnrolledObject, Verifier, VerifyConfig
+    from flowverify.verify.config import VerifyConfig
+    from flowverify.verify.objects import EnrolledObject
+    from flowverify.verify.verifier import Verifier
 
     mask, astronaut, tinted, coffee, chelsea = _look_alikes()
     photos = {1: astronaut, 2: tinted, 3: coffee, 4: chelsea}
     objects = {c: EnrolledObject(c, f"o{c}", [p], [mask]) for c, p in photos.items()}
-    rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped())
+    rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped_pass_rule())
     scores = Verifier(objects, "flowmatchnet", rule, all_scores=True)
     verdicts = Verifier(objects, "flowmatchnet", rule)
     rivals = scores.rivals()
@@ -92,7 +99,9 @@ def test_the_verifier_scores_frival_against_the_enrolled_look_alike():
 def test_a_negative_joins_the_rivals_and_refuses_its_look_alike():
     pytest.importorskip("torch")
     from flowverify.formats.coco import Detections
-    from flowverify.verify.verifier import EnrolledObject, Verifier, VerifyConfig
+    from flowverify.verify.config import VerifyConfig
+    from flowverify.verify.objects import EnrolledObject
+    from flowverify.verify.verifier import Verifier
 
     mask, astronaut, tinted, coffee, chelsea = _look_alikes()
     positives = {
@@ -100,7 +109,7 @@ def test_a_negative_joins_the_rivals_and_refuses_its_look_alike():
         for c, p in {1: astronaut, 3: coffee, 4: chelsea}.items()
     }
     gallery = {**positives, 2: EnrolledObject(2, "tinted", [tinted], [mask], negative=True)}
-    rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped())
+    rule = VerifyConfig.from_dict({"thresholds": {"FRival": 0.5}}, VerifyConfig.shipped_pass_rule())
     scene = np.full((400, 600, 3), 90, np.uint8)
     scene[40:200, 300:460] = tinted
     records = [

@@ -12,7 +12,9 @@ pytest.importorskip("torch")
 from flowverify.cli import main  # noqa: E402
 from flowverify.formats import Detections, load_detections, load_scores  # noqa: E402
 from flowverify.formats.templates import load_templates  # noqa: E402
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects  # noqa: E402
+from flowverify.verify.config import VerifyConfig  # noqa: E402
+from flowverify.verify.objects import load_objects  # noqa: E402
+from flowverify.verify.verifier import Verifier  # noqa: E402
 
 from worlds import verify_world  # noqa: E402
 
@@ -53,7 +55,10 @@ def test_flow_verify_runs_and_explains(world):
     objects = load_objects(load_templates(root / "objects.json"), root)
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
     v = Verifier(
-        objects, "flowmatchnet", VerifyConfig(rigidity_method="gric"), all_scores=True
+        objects,
+        "flowmatchnet",
+        VerifyConfig(checks={"FRigid": {"method": "gric"}}),
+        all_scores=True,
     ).verify(scene, Detections.from_records(dets[:5]))
     assert all(len(v[i].scores["FRigid"]) == 3 for i in range(3))
     assert not v[3].passed and not v[4].passed
@@ -156,14 +161,18 @@ def _random_configs(tests, seed: int, n: int) -> list:
     """Random rules over every FlowVerify test: each threshold near where it decides, or left
     out, FRigid paper or guided (the shipped and the paper's rule first)."""
     rng = np.random.default_rng(seed)
-    configs = [VerifyConfig.shipped(), VerifyConfig(), VerifyConfig(rigidity_sample="guided")]
+    configs = [
+        VerifyConfig.shipped(),
+        VerifyConfig(),
+        VerifyConfig(checks={"FRigid": {"sample": "guided"}}),
+    ]
     for _ in range(n):
         thresholds = {
             t: None if rng.random() < 0.3 else float(np.round(rng.uniform(0.0, 0.8), 2))
             for t in tests
         }
         sample = str(rng.choice(["paper", "guided"]))
-        configs.append(VerifyConfig(thresholds=thresholds, rigidity_sample=sample))
+        configs.append(VerifyConfig(thresholds=thresholds, checks={"FRigid": {"sample": sample}}))
     return configs
 
 
@@ -306,9 +315,12 @@ def test_the_probability_decides_ranks_and_says_why(world, tmp_path):
     model = Combiner(("FSame", "FSame@object"), (3.0, 1.0), 0.0, (0.5, 0.0), (0.2, 0.2), 0.5)
     path = tmp_path / "combiner.json"
     path.write_text(json.dumps(model.to_json()))
-    config = VerifyConfig.from_dict({"combiner": str(path), "one_per_image": True})
+    config = VerifyConfig.from_dict(
+        {"decision": "relative-2026", "decisions": {"relative-2026": {"combiner": str(path)}}}
+        | {"one_per_image": True}
+    )
     verifier = Verifier(objects, "flowmatchnet", config, weights="flowmatchnet-s2c")
-    assert verifier.thresholds == {} and verifier.combiner == model
+    assert verifier.thresholds == {} and verifier.decision.combiner == model
     verdicts = verifier.verify(scene, boxes)
     p = [v.probability for v in verdicts]
     same = np.array([max(v.scores["FSame"]) if v.scores["FSame"] else np.nan for v in verdicts])
@@ -328,7 +340,7 @@ def test_the_probability_decides_ranks_and_says_why(world, tmp_path):
     assert [r["score"] for r in records] == p
     assert [r["detector_score"] for r in records] == boxes.scores.tolist()
     # a lower operating point accepts more, one per object in the image
-    low_point = VerifyConfig.from_dict({"min_probability": 0.0}, config)
+    low_point = config.at_operating_point(0.0)
     loose = verifier.variant(low_point).verify(scene, boxes)
     kept = [v.passed for v in loose]
     assert sum(kept) >= sum(v.passed for v in verdicts)

@@ -28,6 +28,24 @@ def cmd_bench_generate(args) -> int:
     return 0
 
 
+def cmd_bench_import_bop(args) -> int:
+    from flowverify.scenes.bop import import_bop, parse_frames
+
+    check_outputs(inputs=[args.scene, args.models], work_dirs=[args.out])
+    summary = import_bop(
+        args.scene,
+        args.models,
+        args.out,
+        test_from=args.test_from,
+        enrol=args.enrol,
+        enrol_visib=args.enrol_visib,
+        min_visib=args.min_visib,
+        named=parse_frames(args.enrol_frames),
+    )
+    print(json.dumps(summary["splits"]))
+    return 0
+
+
 def cmd_bench_stats(args) -> int:
     print(bench_stats(args.dir), end="")
     return 0
@@ -58,6 +76,38 @@ def register(sub) -> None:
         "(photometric, geometric, poorer enrolment; rates in `bench stats`)",
     )
     p.set_defaults(func=cmd_bench_generate)
+    p = bench.add_parser(
+        "import-bop", help="a BOP test scene as a benchmark (COCO ground truth, templates)"
+    )
+    p.add_argument(
+        "scene", help="a BOP scene folder (rgb/, scene_gt.json, scene_gt_info.json, ...)"
+    )
+    p.add_argument("--models", required=True, help="the BOP models folder (obj_NNNNNN.ply)")
+    p.add_argument("--out", required=True)
+    p.add_argument(
+        "--test-from",
+        type=int_range(0, 2**31 - 1),
+        help="images with this id and above are the test split, the others val (default: all test)",
+    )
+    p.add_argument(
+        "--enrol", type=positive_int, default=4, help="enrolment frames per object (default 4)"
+    )
+    p.add_argument(
+        "--enrol-frames", help="the enrolment frames by object, e.g. '1:3,27;5:8' (others: picked)"
+    )
+    p.add_argument(
+        "--enrol-visib",
+        type=float,
+        default=0.9,
+        help="the least visible fraction of an enrolment instance (default 0.9)",
+    )
+    p.add_argument(
+        "--min-visib",
+        type=float,
+        default=0.1,
+        help="instances less visible than this are ignored, iscrowd (default 0.1)",
+    )
+    p.set_defaults(func=cmd_bench_import_bop)
     p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
     p.add_argument("dir")
     p.set_defaults(func=cmd_bench_stats)

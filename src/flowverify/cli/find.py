@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from flowverify.cli.options import (
     add_jobs_option,
     add_min_probability_option,
@@ -25,7 +27,7 @@ def cmd_find(args) -> int:
     n_found = sum(r["passed"] for r in run.results)
     print(
         f"{n_found} found in {run.photos} photos ({len(run.results) - n_found} candidates "
-        f"refused); open {args.out}/index.html"
+        f"refused); open {Path(args.out) / 'index.html'}"
     )
     report_skipped(run.skipped)
     return 1 if run.skipped else 0

@@ -13,8 +13,8 @@ from flowverify.errors import InputError
 from flowverify.formats.templates import load_templates
 from flowverify.serve import INSTALL_HINT
 from flowverify.serve.settings import SETTINGS_ENV, ServeSettings, api_keys_from_env
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.registry import MATCHERS
-from flowverify.verify.verifier import VerifyConfig
 
 
 def register(sub) -> None:
@@ -60,18 +60,18 @@ def register(sub) -> None:
 
 def settings_from_args(args: argparse.Namespace):
     """The :class:`ServeSettings` of the parsed arguments; the objects list is checked now."""
-    from dataclasses import asdict
-
     load_templates(args.objects)  # a bad list stops here, with exit status 2, not in a worker
     if args.workers < 1:
         raise InputError("--workers must be at least 1")
     # a bad file or key stops here too
-    config = VerifyConfig.resolve(args.config, args.verify_weights, args.min_probability)
+    config = VerifyConfig.resolve(
+        args.config, args.verify_weights, args.min_probability, args.matcher
+    )
     return ServeSettings(
         objects=os.path.abspath(args.objects),
         store=os.path.abspath(args.store) if args.store else None,
         matcher=args.matcher,
-        verify_config=asdict(config),
+        verify_config=config.to_dict(),
         weights=args.weights,
         threads=args.threads or max(1, (os.cpu_count() or 1) // args.workers),
         queue_size=args.queue_size,

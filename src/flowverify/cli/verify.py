@@ -32,11 +32,11 @@ from flowverify.rule import Criterion, rerank
 from flowverify.verify import simobj  # the module: a test may stand in for its names
 from flowverify.verify.batch import unverified_note, verify_settings, write_outputs
 from flowverify.verify.checks import all_checks
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.enroll import enroll
 from flowverify.verify.inputs import build_verifier
 from flowverify.verify.registry import MATCHERS
 from flowverify.verify.show import detection_rows, write_sheet
-from flowverify.verify.verifier import VerifyConfig
 
 MAX_SCORE_VALUES = 50_000_000  # N x V values a score file may hold (400 MB as float64)
 
@@ -76,8 +76,8 @@ def _verify_inputs(args, keep_matches: bool = False, all_scores: bool = False, o
     """The detections, image paths and verifier of ``verify`` and ``show``: every input and
     output is checked (``outputs``: the keywords of :func:`check_outputs`) before the template
     images are read and the matcher is loaded."""
-    config = VerifyConfig.resolve(args.config, args.weights, args.min_probability)
-    named = [args.config if args.config not in (None, "default", "paper") else None]
+    config = VerifyConfig.resolve(args.config, args.weights, args.min_probability, args.matcher)
+    named = [args.config if args.config not in (None, "default", "paper", "pass-rule") else None]
     named.append(args.weights if args.weights and Path(args.weights).exists() else None)
     check_outputs(inputs=[*image_inputs(args), args.dets, args.objects, *named], **(outputs or {}))
     dets = load_detections(args.dets)
@@ -123,20 +123,24 @@ def cmd_verify(args) -> int:
     engine.finish()
     print(f"{n_pass} of {len(dets)} detections pass {args.matcher}; wrote {args.out_dir}")
     report_skipped(skipped)
-    none_verified, note = unverified_note(verdicts)
-    if note:  # the reasons of each are in verified.json's failed_tests
-        print(f"{'error' if none_verified else 'warning'}: {note}", file=sys.stderr)
-    return 1 if skipped or none_verified else 0
+    _, note = unverified_note(verdicts)
+    if note:  # the reasons of each are in verified.json's failed_tests; the others are written
+        print(f"error: {note}", file=sys.stderr)
+    return 1 if skipped or note else 0
 
 
 def cmd_enroll(args) -> int:
     entry = enroll(args.out, args.name, args.images, args.category_id, args.replace, args.negative)
     kind = "the negative (distractor) " if args.negative else ""
     print(
-        f"enrolled {kind}{entry['category_name']} (category {entry['category_id']}, {len(entry['image_files'])} views; "
+        f"enrolled {kind}{entry['category_name']} (category {entry['category_id']}, {_count(len(entry['image_files']), 'view')}; "
         f"masks: {', '.join(entry['mask_sources'])}) in {args.out}; inspect the masks in {Path(args.out).parent / 'masks'}"
     )
     return 0
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def cmd_show(args) -> int:
@@ -144,8 +148,11 @@ def cmd_show(args) -> int:
     dets, paths, verifier = _verify_inputs(
         args, keep_matches=True, all_scores=True, outputs=outputs
     )
-    print(f"wrote {write_sheet(verifier, dets, paths, args.ids, args.output)}")
-    return 0
+    path, left_out = write_sheet(verifier, dets, paths, args.ids, args.output)
+    print(f"wrote {path}")
+    for line in left_out:  # drawn: the others; these are reported and the exit is non-zero
+        print(f"error: {line}", file=sys.stderr)
+    return 1 if left_out else 0
 
 
 def cmd_train_head(args) -> int:
@@ -194,9 +201,9 @@ def _add_verify_inputs(p) -> None:
     )
     p.add_argument(
         "--config",
-        help="verify settings: 'default' (the shipped thresholds tuned on the benchmark's val "
-        "splits; the default), 'paper' (the paper's rule) or a JSON file of settings over the "
-        "default",
+        help="verify settings: 'default' (the shipped decision, the verification probability; "
+        "the default), 'pass-rule' (the shipped pass rule of thresholds), 'paper' (the paper's "
+        "rule) or a JSON file of settings over the default",
     )
     p.add_argument("--weights", help="FlowMatchNet weights: a shipped name or a file")
     add_min_probability_option(p)

@@ -35,8 +35,10 @@ from flowverify.detect.calibration import calibrated_batch, detector_cut, requir
 from flowverify.errors import InputError
 from flowverify.formats import load_templates
 from flowverify.formats.coco import Detections
-from flowverify.verify import verifier  # the module: a test may stand in for its names
+from flowverify.verify import objects as enrolled  # modules: a test may stand in for names
+from flowverify.verify import verdict, verifier
 from flowverify.verify.batch import verify_detections
+from flowverify.verify.config import VerifyConfig
 
 
 def enter(cwd: str) -> None:
@@ -61,9 +63,9 @@ class VerifySpec:
 
     def build(self):
         """The :class:`~flowverify.verify.verifier.Verifier` the local ``verify`` builds."""
-        config = verifier.VerifyConfig.resolve(self.config, self.weights, self.min_probability)
+        config = VerifyConfig.resolve(self.config, self.weights, self.min_probability, self.matcher)
         templates = load_templates(self.objects)
-        objects = verifier.load_objects(templates, Path(self.objects).parent, self.viewpoints)
+        objects = enrolled.load_objects(templates, Path(self.objects).parent, self.viewpoints)
         return verifier.Verifier(
             objects, self.matcher, config, all_scores=self.all_scores, runtime=self.runtime
         )
@@ -89,17 +91,19 @@ class DetectSpec:
     runtime: str | None = None  # flowverify.match.runtime (None: its default)
     calibrate_scores: bool = False
 
-    def build(self):
-        """The enrolled :class:`~flowverify.detect.api.Detector` the local ``detect`` builds."""
+    def build(self, objects: dict | None = None):
+        """The enrolled :class:`~flowverify.detect.api.Detector` the local ``detect`` builds;
+        ``objects``: the enrolled objects of ``self.objects``, already read."""
         import torch
 
         # lazy: the detector (torch) loads only for detection jobs
         from flowverify.detect.api import Detector
 
         torch.set_num_threads(self.threads)
-        objects = verifier.load_objects(
-            load_templates(self.objects), Path(self.objects).parent, self.viewpoints
-        )
+        if objects is None:
+            objects = enrolled.load_objects(
+                load_templates(self.objects), Path(self.objects).parent, self.viewpoints
+            )
         cut = detector_cut(self.top_k, self.calibrate_scores)
         detector = Detector.from_pretrained(self.weights, runtime=self.runtime, **cut)
         detector.enroll(objects)
@@ -146,9 +150,7 @@ def encode_verdict(v) -> dict:
 def decode_verdict(d: dict):
     scores = {t: [_decode_float(x) for x in row] for t, row in d["s"].items()}
     probability = None if d.get("q") is None else float(d["q"])
-    return verifier.Verdict(
-        scores, int(d["b"]), bool(d["p"]), list(d["r"]), probability=probability
-    )
+    return verdict.Verdict(scores, int(d["b"]), bool(d["p"]), list(d["r"]), probability=probability)
 
 
 class VerifyRunner:

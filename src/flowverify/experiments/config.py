@@ -10,13 +10,13 @@ from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import bool_value, int_value, real_value, str_value
 from flowverify.scenes.family import FAMILIES
 from flowverify.verify.checks import all_checks
-from flowverify.verify.probability import feature_source
+from flowverify.verify.probability import Combiner, feature_source
 from flowverify.verify.registry import verifier_tests
 
 PRESETS = ("tiny", "small", "full")
 SHIFTS = (None, "realistic", "both")
 # the shipped verification probability's features (verify/weights/probability.json)
-COMBINER_FEATURES = ("FRival", "FSame@object", "FSame@scene", "detector@object")
+COMBINER_FEATURES = Combiner.shipped().names
 
 
 @dataclass(frozen=True)

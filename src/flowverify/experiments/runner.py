@@ -54,10 +54,12 @@ from flowverify.rule import Criterion, rerank_scores
 from flowverify.scenes.family import look_alike_groups
 from flowverify.verify.batch import image_paths_from_coco
 from flowverify.verify.checks import paper_checks
+from flowverify.verify.checks.spec import HEAD
+from flowverify.verify.config import RELATIVE, VerifyConfig
+from flowverify.verify.objects import viewpoint_subset
 from flowverify.verify.probability import SHIPPED_NAME
 from flowverify.verify.registry import MATCHERS
 from flowverify.verify.show import write_sheet
-from flowverify.verify.verifier import VerifyConfig, viewpoint_subset
 
 VERIFIERS = ("sift", "xfeat", "flowmatchnet")  # the report's order
 
@@ -331,7 +333,7 @@ def _probability(config: ExperimentConfig, tuning: dict, out: Path) -> Probabili
 def _shipped_rule(evaluator: CocoEvaluator, tables: dict):
     """``(passed, re-ranked scores)`` of the shipped pass rule (thresholds, one per image) on a
     split's score tables, for comparison with the probability."""
-    config = VerifyConfig.shipped()
+    config = VerifyConfig.shipped_pass_rule()
     thresholds = {t: x for t in tables if (x := config.threshold(t)) is not None}
     passed = rule_passes(evaluator, _criteria(tables, thresholds), config.one_per_image)
     return passed, rerank_scores(evaluator.dets.scores, passed)
@@ -343,18 +345,21 @@ def _shipped(config: ExperimentConfig, thresholds: dict, tuned_on) -> dict:
     weights = sorted(set(config.flow_weights.values()))
     return {
         "config": {
-            "thresholds": thresholds,
+            "decision": RELATIVE,
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
             "rival_refine_top_k": config.rival_refine_top_k,
             "one_per_image": PLUS_UNIQUE,
-            "combiner": SHIPPED_NAME,
+            "decisions": {RELATIVE: {"combiner": SHIPPED_NAME}},
         },
+        "pass_rule": {"decision": "paper", "thresholds": thresholds},
+        "pass_rule_matchers": [m for m, s in MATCHERS.items() if HEAD not in s.provides],
         "made_by": (
             f"flowverify demo --preset {config.preset}: the verification probability "
-            "(OUT/probability.json) decides; the pass rule's FlowVerify+ thresholds tuned on the "
-            f"val splits of every family together ({', '.join(tuned_on)}; objective mAP, "
-            "coordinate search; OUT/default_config.json)"
+            f"(OUT/probability.json, {RELATIVE}) decides; the pass rule's thresholds are "
+            f"FlowVerify+'s, tuned on the val splits of every family together "
+            f"({', '.join(tuned_on)}; objective mAP, coordinate search), and decide for the "
+            "matchers that do not score what the probability reads"
         ),
     }
 

@@ -21,9 +21,10 @@ from flowverify.formats.scores import ScoreTable, load_scores
 from flowverify.progress import SplitBars
 from flowverify.scenes import family as bench_family  # the module: a test may replace its names
 from flowverify.verify import batch, verifier  # the modules: a test may stand in for their names
+from flowverify.verify import objects as enrolled
 from flowverify.verify.checks import SCORE_REVISION
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.registry import matcher_spec, verifier_tests
-from flowverify.verify.verifier import VerifyConfig
 
 
 @dataclass
@@ -177,7 +178,7 @@ def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, 
 
 
 def load_split_objects(bench: Path, split: str, viewpoints: int | None = None) -> dict:
-    return verifier.load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
+    return enrolled.load_objects(load_templates(bench / f"objects_{split}.json"), bench, viewpoints)
 
 
 def subset_table(table: ScoreTable, idx: list[int]) -> ScoreTable:

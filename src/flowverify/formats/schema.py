@@ -142,3 +142,16 @@ def list_value(
         need = f" of at least {min_len}" if min_len else ""
         raise InputError(f"{what} must be a list{need}, got {value!r:.60}", path, entry)
     return value
+
+
+def settings_over(defaults, overrides, owner: str, path: str | None = None):
+    """``overrides`` over ``defaults`` (a frozen mapping): the settings of ``owner`` (e.g.
+    "check FRigid"); an unknown key raises InputError naming the known ones and ``path``."""
+    from types import MappingProxyType
+
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(defaults))
+    if unknown:
+        known = sorted(defaults) or "none"
+        raise InputError(f"unknown settings {unknown} of {owner}; known: {known}", path)
+    return MappingProxyType({**defaults, **overrides})

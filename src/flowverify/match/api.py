@@ -15,7 +15,7 @@ original images with pixel centres at +0.5.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -33,7 +33,9 @@ from flowverify.match.flowmatchnet import (
     FlowMatchNetModule,
     TemplateSide,
 )
-from flowverify.match.matches import Matches
+from flowverify.match.head import head_for, head_inputs, template_colours
+from flowverify.match.layout import HEAD_POINTS
+from flowverify.match.matches import HeadPoints, Matches
 from flowverify.match.onnx_export import export
 from flowverify.match.runtime import cached_export, resolve
 from flowverify.match.stages import GraphHead, GraphStages, TorchStages
@@ -47,9 +49,6 @@ WEIGHTS = {
 }
 DEFAULT_WEIGHTS = "flowmatchnet-s2c"
 MIN_CROP = 8
-HEAD_POINTS = 256  # template points that carry feature products (extras["point_features"])
-FEATURE_CHANNELS = {4: (0, 24), 8: (24, 64), 16: (64, 176)}  # stride -> columns of those
-FEATURE_DIM = 177  # the feature products and the point's confidence
 
 
 @dataclass
@@ -83,7 +82,7 @@ def _to_network(
 
 
 def _template_point_features(features: list, tg: torch.Tensor) -> list:
-    """The template side of ``extras["point_features"]``: its encoder features at the sampled
+    """The template side of ``HeadPoints.features``: its encoder features at the sampled
     points (``tg``, their grid), unit length per level (``[C x n]`` each; computed once, at
     enrolment)."""
     return [
@@ -95,7 +94,7 @@ def _template_point_features(features: list, tg: torch.Tensor) -> list:
 
 
 def _point_features(templates: list, fc: list, xy: list, heads: list) -> list[np.ndarray]:
-    """``extras["point_features"]`` of V templates (see :meth:`FlowMatchNet.match_prepared`):
+    """``HeadPoints.features`` of V templates (see :meth:`FlowMatchNet.match_prepared`):
     ``xy`` each template's predicted network-frame crop positions ``[N x 2]``, ``heads`` the
     rows of those that are the template's sampled points; the crop's features are sampled at
     every template's sampled points in one call per level."""
@@ -233,7 +232,7 @@ class FlowMatchNet:
         passes verification, so this trades little accuracy for most of the time.
 
         ``head_only``: the matches of the template points that carry feature products only
-        (``PreparedTemplate.sample``, what the verification head reads; ``extras["sample"]``
+        (``PreparedTemplate.sample``, what the verification head reads; ``HeadPoints.sample``
         then indexes all of them): the same numbers at those points, without reading the maps
         at every other point.
         """
@@ -266,9 +265,9 @@ class FlowMatchNet:
                 crop_xy = (xy[i] * scale).numpy().astype(np.float32)
                 prob = torch.sigmoid(conf[i]).numpy().astype(np.float32)
                 point_features = np.concatenate([products[i], prob[heads[i], None]], axis=1)
-                extras = {"point_features": point_features, "sample": heads[i]}
+                head = HeadPoints(heads[i], point_features)
                 template_xy = t.template_xy[t.sample] if head_only else t.template_xy
-                result.append(Matches(template_xy, crop_xy, prob, maps[i][0], extras))
+                result.append(Matches(template_xy, crop_xy, prob, maps[i][0], head))
         return result
 
     def _flow_maps(self, ts: TemplateSide, cs: CropSide, v: int, refine_top_k: int | None) -> dict:
@@ -329,10 +328,10 @@ class FlowTemplate:
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
     :meth:`FlowMatchNet.match_prepared`; ``head_refine_top_k``: the same for ``head_only``
-    passes, None: ``refine_top_k``). Every :class:`Matches` carries ``extras``
-    ``point_features``, ``sample``, ``head_inputs`` and, when the weights have a verification
-    head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability of lying on
-    the template's object."""
+    passes, None: ``refine_top_k``). Every :class:`Matches` carries
+    :class:`~flowverify.match.matches.HeadPoints` with ``inputs`` and, when the weights have a
+    verification head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability
+    of lying on the template's object."""
 
     def __init__(
         self,
@@ -340,9 +339,6 @@ class FlowMatcher:
         refine_top_k: int | None = None,
         head_refine_top_k: int | None = None,
     ):
-        # cycle: flowverify.match.head imports this module
-        from flowverify.match.head import head_for
-
         self.net, self.refine_top_k = net, refine_top_k
         self.head_refine_top_k = refine_top_k if head_refine_top_k is None else head_refine_top_k
         self.head = head_for(net.weights)
@@ -350,9 +346,6 @@ class FlowMatcher:
             self.head = GraphHead(net.stages.graphs["head"])
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
-        # cycle: flowverify.match.head imports this module
-        from flowverify.match.head import template_colours
-
         p = self.net.prepare_template(template, mask)
         rgb, _ = as_rgb(template, "template")
         return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample))
@@ -363,17 +356,14 @@ class FlowMatcher:
         """``head_only``: only the points the verification head reads, with ``head_inputs``
         and ``same`` (what FSame needs: the rivals' passes), see
         :meth:`FlowMatchNet.match_prepared`."""
-        # cycle: flowverify.match.head imports this module
-        from flowverify.match.head import head_inputs
-
         k = self.head_refine_top_k if head_only else self.refine_top_k
         matches = self.net.match_prepared(
             [p.net for p in prepared], crop, refine_top_k=k, head_only=head_only
         )
         rgb, _ = as_rgb(crop, "crop")
+        out = []
         for p, m in zip(prepared, matches, strict=True):
             x = head_inputs(p.colours, rgb, m)
-            m.extras["head_inputs"] = x
-            if self.head is not None:
-                m.extras["same"] = self.head.point_probabilities(x)
-        return matches
+            same = self.head.point_probabilities(x) if self.head is not None else None
+            out.append(replace(m, head=replace(m.head, inputs=x, same=same)))
+        return out

@@ -3,7 +3,7 @@
 FlowMatchNet was trained on right pairs only, so its confidence says how sure the flow is, not
 whether the template's object is in the crop at all (on the benchmark's val probes its mean
 confidence does not separate a look-alike from the right object). This head does: a per-point
-MLP on :attr:`flowverify.match.api.Matches.point_features` (the products of template and crop
+MLP on :attr:`flowverify.match.matches.HeadPoints.features` (the products of template and crop
 encoder features at the point and its flow target, three strides, and the confidence) predicts
 "this point landed on the same surface of the same object"; the viewpoint's score is the mean
 probability over the points, in [0, 1]. Beside the network's features each point carries the
@@ -31,10 +31,9 @@ from torch import nn
 
 from flowverify.errors import InputError
 from flowverify.formats.atomic import torch_save_atomic
-from flowverify.match.api import FEATURE_DIM
+from flowverify.io import load_checkpoint
+from flowverify.match.layout import HEAD_DIM
 
-COLOUR_DIM = 9  # Lab of the template, of the crop, their difference
-HEAD_DIM = FEATURE_DIM + COLOUR_DIM
 HEADS = {"flowmatchnet-s2c": "head_s2c.pt"}  # FlowMatchNet weights -> their head
 
 
@@ -67,7 +66,7 @@ class VerificationHead(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> tuple[VerificationHead, dict]:
-        state = torch.load(str(path), map_location="cpu", weights_only=True)
+        state = load_checkpoint(path)
         head = cls(state["dim"], state["hidden"])
         head.load_state_dict(state["model"])
         return head.eval(), state
@@ -91,14 +90,11 @@ def template_colours(
 
 
 def head_inputs(template_lab: np.ndarray, crop: np.ndarray, matches) -> np.ndarray:
-    """``[n x HEAD_DIM]`` float32: the point features of ``matches`` (``extras``) and the points'
-    colours in the template (``template_lab``, :func:`template_colours`) and in the crop."""
-    idx = matches.extras["sample"]
-    b = _lab(crop, matches.crop_xy[idx])
+    """``[n x HEAD_DIM]`` float32: the point features of ``matches`` (``Matches.head``) and the
+    points' colours in the template (``template_lab``, :func:`template_colours`) and in the crop."""
+    b = _lab(crop, matches.crop_xy[matches.head.sample])
     a = template_lab
-    return np.concatenate([matches.extras["point_features"], a, b, a - b], axis=1).astype(
-        np.float32
-    )
+    return np.concatenate([matches.head.features, a, b, a - b], axis=1).astype(np.float32)
 
 
 def head_for(flow_weights: str) -> VerificationHead | None:

@@ -8,10 +8,29 @@ batch them into one forward pass). Register a new matcher in :mod:`flowverify.ve
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class HeadPoints:
+    """What a dense matcher with feature products gives the verification head and FFeat, at the
+    ``n`` template points it samples (:data:`flowverify.match.layout.HEAD_POINTS` at most).
+
+    ``sample [n] int``: their rows in the :class:`Matches`' points; ``features [n x FEATURE_DIM]
+    float32``: the products of template and crop encoder features per level
+    (:data:`flowverify.match.layout.FEATURE_CHANNELS`) and the point's confidence; ``inputs
+    [n x HEAD_DIM] float32`` or None: the head's inputs (the features and the points' colours);
+    ``same [n] float32`` or None: the head's probability that each point landed on the
+    template's object (None: the weights have no head).
+    """
+
+    sample: np.ndarray
+    features: np.ndarray
+    inputs: np.ndarray | None = None
+    same: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -23,15 +42,15 @@ class Matches:
     ``confidence [N] float32`` or None: the matcher's belief in each pair where it has one
     (FlowMatchNet: probability of being within 3 px at 256-px crop resolution);
     ``stride``: the network level a dense flow comes from (None for sparse matchers);
-    ``extras``: further per-point arrays ``{name: [N x ...]}`` a matcher offers its tests
-    (e.g. a feature similarity per point).
+    ``head``: :class:`HeadPoints`, what a matcher with feature products offers the checks that
+    need ``"head"`` (and FFeat), or None.
     """
 
     template_xy: np.ndarray
     crop_xy: np.ndarray
     confidence: np.ndarray | None = None
     stride: int | None = None
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    head: HeadPoints | None = None
 
     def __len__(self) -> int:
         return len(self.template_xy)
@@ -43,7 +62,7 @@ class Matcher(Protocol):
     :data:`flowverify.verify.registry.MATCHERS` is (tests check each against this protocol).
 
     ``head``: the verification head its matches carry per-point probabilities of
-    (``extras["same"]``), or None."""
+    (``Matches.head.same``), or None."""
 
     head: Any
 

@@ -46,6 +46,7 @@ from flowverify.formats.atomic import write_json_atomic
 from flowverify.formats.outputs import staged_dir
 from flowverify.match.backbone import pretrained_path
 from flowverify.match.flowmatchnet import SIZE, CropSide, TemplateSide
+from flowverify.match.head import HEADS, head_for
 
 OPSET = 17
 MANIFEST = "manifest.json"
@@ -198,9 +199,6 @@ def _flowmatch_graphs(net, out: Path) -> dict:
         # first dimension is its own dynamic axis
         dynamic = {k: {0: "B"} for k in inputs}
         graphs[name] = _write_graph(out, name, wrapper, inputs, outputs, dynamic)
-    # cycle: match.head imports match.api, which imports this module
-    from flowverify.match.head import head_for
-
     head = head_for(net.weights)
     if head is not None:
         x = torch.randn(5, head.dim)
@@ -249,9 +247,6 @@ def weight_files(model: str, weights_name: str, weights_path: str | None) -> dic
     detector's encoder is the ImageNet EfficientNet-Lite0 checkpoint alone)."""
     files = [pretrained_path()]
     if model == "flowmatchnet":
-        # cycle: match.head imports match.api, which imports this module
-        from flowverify.match.head import HEADS
-
         files.append(weights_path)
         if weights_name in HEADS:
             files.append(str(resources.files("flowverify.match") / "weights" / HEADS[weights_name]))

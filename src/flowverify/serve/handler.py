@@ -39,14 +39,9 @@ from flowverify.serve.settings import ServeSettings
 from flowverify.serve.store import ObjectStore
 from flowverify.verify.batch import verification_scores
 from flowverify.verify.enroll import extract_mask
-from flowverify.verify.verifier import (
-    EnrolledObject,
-    Verdict,
-    Verifier,
-    VerifyConfig,
-    load_objects,
-    viewpoint_subset,
-)
+from flowverify.verify.objects import EnrolledObject, load_objects, viewpoint_subset
+from flowverify.verify.verdict import Verdict
+from flowverify.verify.verifier import Verifier
 
 MAX_TEMPLATE_SIDE = 1024  # enrolment photos are scaled down to this longer side first
 MIN_PHOTO_SIDE = 32  # as the detector's smallest image
@@ -367,15 +362,14 @@ class RequestHandler:
             verifier = self._subsets[viewpoints]
         if min_probability is None:
             return verifier
-        if verifier.combiner is None:
+        if not verifier.decision.gives_probability:
             raise ApiError(
                 422,
                 "no_probability",
                 "min_probability needs a verification probability; this server decides by "
-                "the pass rule of thresholds (its --config has no combiner)",
+                f"{verifier.config.decision!r}, which gives none (see its --config)",
             )
-        point = VerifyConfig.from_dict({"min_probability": min_probability}, verifier.config)
-        return verifier.variant(point)
+        return verifier.variant(verifier.config.at_operating_point(min_probability))
 
     def _results(
         self, dets: Detections, verdicts: list[Verdict] | None, viewpoints: int | None

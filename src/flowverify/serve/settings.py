@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass, field, fields
 from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.errors import InputError
 from flowverify.match.runtime import check as check_runtime
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.registry import matcher_spec
-from flowverify.verify.verifier import VerifyConfig
 
 SETTINGS_ENV = "FLOWVERIFY_SERVE_SETTINGS"
 API_KEY_ENV = "FLOWVERIFY_API_KEY"  # one key, or several separated by commas
@@ -27,7 +27,7 @@ class ServeSettings:
     objects: str  # template list (OBJECTS.json) loaded at start, read-only through the API
     store: str | None = None  # directory of objects enrolled through the API; None: enrolment off
     matcher: str = "flowmatchnet"  # a name of flowverify.verify.registry.MATCHERS
-    # every VerifyConfig field (asdict of VerifyConfig.named(--config)); {}: VerifyConfig.shipped()
+    # VerifyConfig.to_dict() of VerifyConfig.resolve(--config, ...); {}: the matcher's shipped one
     verify_config: dict = field(default_factory=dict)
     weights: str = DEFAULT_WEIGHTS  # detector weights (name or file)
     threads: int | None = None  # torch threads per worker; None: torch's default
@@ -57,7 +57,7 @@ class ServeSettings:
     def verify(self) -> VerifyConfig:
         """The verifier's configuration: ``verify_config`` as given, or the shipped default."""
         if not self.verify_config:
-            return VerifyConfig.shipped()
+            return VerifyConfig.shipped(self.matcher)
         return VerifyConfig.from_dict(self.verify_config)
 
     def to_json(self) -> str:

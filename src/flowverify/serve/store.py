@@ -38,7 +38,7 @@ from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json, write_bytes_atomic, write_json_atomic
 from flowverify.formats.templates import TemplateObject
 from flowverify.serve.images import encode_png
-from flowverify.verify.verifier import EnrolledObject, load_objects
+from flowverify.verify.objects import EnrolledObject, load_objects
 
 FORMAT = "flowverify-store/1"
 INDEX = "index.json"

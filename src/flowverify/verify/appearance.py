@@ -6,7 +6,7 @@ flavours of one product line, two apples). These tests compare *local* appearanc
 correspondences, which is where a look-alike differs (text, logos, texture, shape details):
 
 * ``FFeat`` = (mean cosine similarity + 1) / 2 of FlowMatchNet's encoder features of the template
-  at p and of the crop at flow(p) (``Matches.extras["point_features"]``, one stride, on an even
+  at p and of the crop at flow(p) (``Matches.head.features``, one stride, on an even
   subsample of the template points); a point mapped outside the crop counts as 0 similarity.
 * ``FTex`` = (weighted mean local NCC + 1) / 2 of the gray template against the crop warped into
   the template's frame by the flow: NCC in a Gaussian window, masked (normalised convolution),
@@ -14,7 +14,7 @@ correspondences, which is where a look-alike differs (text, logos, texture, shap
   contrast so that textured parts decide. A flat template gives 0.5 (no evidence).
 
 * ``FSame`` = the mean over the sampled points of the verification head's probability that the
-  point landed on the template's object (:mod:`flowverify.match.head`, ``extras["same"]``).
+  point landed on the template's object (:mod:`flowverify.match.head`, ``head.same``).
 
 All scores lie in [0, 1]; higher passes. The checks ``FFeat``, ``FTex`` and ``FSame``
 (:mod:`flowverify.verify.checks`) call these functions.
@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from flowverify.geometry import inside
+from flowverify.match.layout import FEATURE_CHANNELS
 from flowverify.verify.flow_scores import _sample
 
 FEATURE_STRIDE = 8  # the encoder level FFeat reads (chosen on val: benchmarks/verify_diagnose.py)
@@ -34,10 +35,7 @@ MIN_CONTRAST = 2.0  # grey levels: template texture below this carries no eviden
 
 
 def feature_score(point_features: np.ndarray, stride: int = FEATURE_STRIDE) -> float:
-    """FFeat from ``Matches.extras["point_features"]``."""
-    # lazy: match.api loads torch, which a SIFT-matched verifier never needs
-    from flowverify.match.api import FEATURE_CHANNELS
-
+    """FFeat from ``Matches.head.features`` (``[n x FEATURE_DIM]``)."""
     if len(point_features) == 0:
         return 0.0
     lo, hi = FEATURE_CHANNELS[stride]
@@ -150,8 +148,8 @@ def _windowed_ncc(t: np.ndarray, warped: np.ndarray, mask: np.ndarray, sigma: fl
 
 def same_score(matches) -> float:
     """FSame of one viewpoint's :class:`flowverify.match.matches.Matches`: the mean of the head's
-    per-point probabilities (``extras["same"]``); 0 without points."""
-    same = matches.extras.get("same")
+    per-point probabilities (``Matches.head.same``); 0 without points."""
+    same = matches.head.same if matches.head is not None else None
     if same is None:
         raise ValueError("FSame needs a matcher with a verification head")
     return float(same.mean()) if len(same) else 0.0

@@ -18,7 +18,8 @@ from flowverify.formats.outputs import staged_dir
 from flowverify.io import read_image
 from flowverify.progress import bar
 from flowverify.rule import rerank_scores
-from flowverify.verify.verifier import Verdict, Verifier
+from flowverify.verify.verdict import Verdict
+from flowverify.verify.verifier import Verifier
 
 _STATE: dict = {}
 
@@ -89,7 +90,7 @@ def verify_detections(
     for image_id, indices, image_verdicts, reason in outputs:
         if image_verdicts is None:
             skipped.append((image_id, reason))
-            unseen = 0.0 if verifier.combiner is not None else None  # (its probability)
+            unseen = 0.0 if verifier.decision.gives_probability else None  # (its probability)
             image_verdicts = [Verdict({}, -1, False, [reason], probability=unseen) for _ in indices]
         for i, v in zip(indices, image_verdicts, strict=True):
             verdicts[i] = v
@@ -99,8 +100,7 @@ def verify_detections(
 def unverified_note(verdicts: list[Verdict]) -> tuple[bool, str]:
     """``(none verified, note)``: the note says how many detections could not be verified and
     why, with the first one's reason ("" when every detection was verified). A batch command
-    whose detections none could be verified says so and exits non-zero; some unverified is a
-    warning."""
+    writes the verdicts of the others, says so and exits non-zero."""
     bad = [v for v in verdicts if not v.verified]
     if not bad:
         return False, ""
@@ -177,7 +177,8 @@ def verify_settings(verifier, matcher: str, viewpoints: int | None, all_scores: 
     return {
         "matcher": matcher,
         "viewpoints": viewpoints,
-        **verifier.config.__dict__,
+        **verifier.config.to_dict(),
         "thresholds": verifier.thresholds,
+        "decision_settings": dict(verifier.config.decision_settings()),
         "all_scores": all_scores,
     }

@@ -22,6 +22,7 @@ class CropFrame:
 
 
 MAX_BOX_FACTOR = 4.0  # a box side above this many image sides is not cropped (see verify.inputs)
+MIN_BOX_SIDE = 8  # pixels on a box's longer side: FlowMatchNet's smallest crop, for every matcher
 
 
 class CropError(ValueError):
@@ -34,6 +35,11 @@ def check_box(image_shape: tuple, box_xywh) -> None:
     x, y, w, h = (float(v) for v in box_xywh)
     if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
         raise CropError(f"box {list(box_xywh)} has zero area or non-finite values")
+    if max(w, h) < MIN_BOX_SIDE:  # a crop of a few pixels carries no evidence to verify
+        raise CropError(
+            f"box {list(box_xywh)} is {w:g} x {h:g} pixels: at least {MIN_BOX_SIDE} on its "
+            "longer side are needed"
+        )
     ih, iw = image_shape[:2]
     if x >= iw or y >= ih or x + w <= 0 or y + h <= 0:
         raise CropError(f"box {list(box_xywh)} lies outside the {iw} x {ih} image")

@@ -1,7 +1,7 @@
 """Enrollment: an object entry (published template-list schema) from a few photos.
 
 Masks come, in this order, from the image's alpha channel, from a mask file given beside the
-image (``<stem>_mask.png``), or are extracted: a plain-background threshold when the border of
+image (``<stem>_mask.png`` or ``<stem>-mask.png``, the benchmark's naming), or are extracted: a plain-background threshold when the border of
 the photo is nearly uniform, GrabCut otherwise. Extracted masks are saved next to the object
 file for the user to inspect (``masks/<name>_<i>.png``), and the entry records how each was made.
 """
@@ -73,6 +73,7 @@ def extract_mask(rgb: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
     return mask, "grabcut"
 
 
+MASK_SUFFIXES = ("_mask.png", "-mask.png")  # a mask file beside its photo: these namings
 NAME = re.compile(r"^\w[\w .+-]{0,99}$")  # a file-name-safe object name (masks/<name>_<i>.png)
 
 
@@ -98,10 +99,14 @@ def _photo(path: str) -> tuple[np.ndarray, np.ndarray, str]:
         raw = np.dstack([raw[..., 0]] * 3 + [raw[..., 1]])
     if raw.ndim == 2:
         raw = cv2.cvtColor(raw, cv2.COLOR_GRAY2BGR)
-    side_mask = Path(path).with_name(Path(path).stem + "_mask.png")
+    beside = [Path(path).with_name(Path(path).stem + s) for s in MASK_SUFFIXES]
+    found = [m for m in beside if m.exists()]
+    if len(found) > 1:
+        raise InputError(f"two mask files beside the image: {found[0].name}, {found[1].name}", path)
+    side_mask = found[0] if found else None
     if raw.shape[2] == 4 and raw[..., 3].min() < 255:
         mask, method = raw[..., 3] > 127, "alpha"
-    elif side_mask.exists():
+    elif side_mask is not None:
         m = read_mask(side_mask)
         if m is None or m.shape != raw.shape[:2]:
             raise InputError("mask file is unreadable or not the size of its image", str(side_mask))

@@ -26,8 +26,10 @@ from flowverify.match.head import VerificationHead
 from flowverify.progress import bar
 from flowverify.scenes.family import look_alike_group
 from flowverify.scenes.probes import make_probes
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.crop import CropError, square_crop
-from flowverify.verify.verifier import Verifier, VerifyConfig, load_objects
+from flowverify.verify.objects import load_objects
+from flowverify.verify.verifier import Verifier
 
 STORED_POINTS = 128  # points per viewpoint kept in the cache (of Matches.point_features)
 
@@ -89,7 +91,7 @@ def collect(
         except CropError:
             continue
         matches = verifier.backend.match(verifier._templates(p["category_id"]), crop)
-        pts = [_stored(m.extras["head_inputs"]) for m in matches]
+        pts = [_stored(m.head.inputs) for m in matches]
         feats.append(np.stack(pts).astype(np.float16))
         labels.append(p["probe"] == "true")
         kinds.append(p["probe"])

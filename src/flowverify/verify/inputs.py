@@ -22,7 +22,8 @@ from flowverify.formats.coco import Detections, ImageEntry
 from flowverify.formats.outputs import check_outputs
 from flowverify.formats.templates import TemplateObject
 from flowverify.io import check_pixels
-from flowverify.verify import verifier  # the module: a test may stand in for its names
+from flowverify.verify import objects as enrolled  # modules: a test may stand in for names
+from flowverify.verify import verifier
 from flowverify.verify.crop import MAX_BOX_FACTOR
 
 
@@ -79,17 +80,21 @@ def covered_objects(dets: Detections, objects: list[TemplateObject], objects_pat
     return unknown
 
 
-def detect_templates(objects_path: str, viewpoints: int | None, source, **outputs) -> list:
-    """The templates of ``objects_path`` for detection, checked with the images of ``source``
-    (``outputs``: the keywords of :func:`check_outputs`) before any model is loaded."""
-    templates = [t for t in load_templates(objects_path) if not t.negative]
+def detect_templates(
+    objects_path: str, viewpoints: int | None, source, templates=None, **outputs
+) -> list:
+    """The templates of ``objects_path`` (``templates``: that list, already read) for detection,
+    checked with the images of ``source`` (``outputs``: the keywords of :func:`check_outputs`)
+    before any model is loaded."""
+    templates = load_templates(objects_path) if templates is None else templates
+    templates = [t for t in templates if not t.negative]
     if not templates:
         raise InputError(
             "the object list has no object to detect (negatives are not searched for): "
             "enroll at least one object",
             objects_path,
         )
-    verifier.check_viewpoints(templates, viewpoints, objects_path)
+    enrolled.check_viewpoints(templates, viewpoints, objects_path)
     check_outputs(inputs=[e.path for e in source.index.values()], **outputs)
     return templates
 
@@ -102,14 +107,17 @@ def build_verifier(
     matcher: str = "flowmatchnet",
     viewpoints: int | None = None,
     outputs=None,
+    templates=None,
+    objects=None,
     **verifier_options,
 ):
     """The image paths of ``dets`` (checked against ``source``, an
     :class:`~flowverify.formats.photos.ImageSource`) and the verifier of the objects in
     ``objects_path``; the template files are checked (``outputs``: the keywords of
-    :func:`check_outputs`) before they are read and the matcher is loaded."""
-    templates = load_templates(objects_path)
-    verifier.check_viewpoints(templates, viewpoints, objects_path)
+    :func:`check_outputs`) before they are read and the matcher is loaded. ``templates`` and
+    ``objects``: that list and its objects, already read (``find`` reads them once)."""
+    templates = load_templates(objects_path) if templates is None else templates
+    enrolled.check_viewpoints(templates, viewpoints, objects_path)
     unknown = covered_objects(dets, templates, objects_path)
     paths = scene_images(dets, source.index, source.label)
     root = Path(objects_path).parent
@@ -121,5 +129,6 @@ def build_verifier(
             "they fail verification (unknown object)",
             file=sys.stderr,
         )
-    objects = verifier.load_objects(templates, root, viewpoints)
+    if objects is None:
+        objects = enrolled.load_objects(templates, root, viewpoints)
     return paths, verifier.Verifier(objects, matcher, config, **verifier_options)

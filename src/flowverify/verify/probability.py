@@ -166,6 +166,12 @@ class Combiner:
         p = 1.0 / (1.0 + np.exp(-np.clip(logit, -50, 50)))
         return np.where(np.isnan(logit), 0.0, p)
 
+    def contributions(self, x: np.ndarray) -> np.ndarray:
+        """``[N x F]`` each feature's term of the logit, ``weight * (x - mean) / scale``: the most
+        negative one is a refused detection's weakest evidence."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, len(self.names))
+        return (x - np.asarray(self.mean)) / np.asarray(self.scale) * np.asarray(self.weights)
+
     def score(
         self,
         best: Mapping[str, np.ndarray],
@@ -218,6 +224,17 @@ class Combiner:
         """The shipped combiner (``verify/weights/probability.json``, which says how it was made)."""
         path = resources.files("flowverify.verify") / "weights" / SHIPPED
         return cls.from_json(read_json(str(path)), str(path))
+
+
+def evidence_phrase(name: str) -> str:
+    """What a low value of feature ``name`` says, for a refused box's reason."""
+    source, how = feature_source(name)
+    what = "the detector's score" if source == DETECTOR else source
+    if how == SCENE:
+        return f"{what} low for its photo"
+    if how == OBJECT:
+        return f"{what} low against its object's other boxes"
+    return f"{what} low"
 
 
 def fit(

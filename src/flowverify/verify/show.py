@@ -13,7 +13,9 @@ from flowverify.errors import InputError
 from flowverify.formats.atomic import write_bytes_atomic
 from flowverify.formats.coco import Detections
 from flowverify.io import read_image
-from flowverify.verify.verifier import EnrolledObject, Verdict, Verifier
+from flowverify.verify.objects import EnrolledObject
+from flowverify.verify.verdict import Verdict
+from flowverify.verify.verifier import Verifier
 
 PANEL = 256
 
@@ -84,11 +86,12 @@ def detection_rows(dets: Detections, ids: list[str]) -> list[int]:
 
 def write_sheet(
     verifier: Verifier, dets: Detections, image_paths: dict, ids: list[str], out
-) -> Path:
+) -> tuple[Path, list[str]]:
     """Verify the detections ``ids`` (their images' other detections as far as their verdicts
     depend on them: SimObj, one instance per image) and write one panel per detection, stacked,
-    as a PNG."""
-    panels = []
+    as a PNG; return its path and why each detection that could not be verified (its box
+    outside or too small for its image) was left out. None drawable: InputError, nothing written."""
+    panels, left_out = [], []
     for det_id, i in zip(ids, detection_rows(dets, ids), strict=True):
         obj = verifier.objects.get(int(dets.category_ids[i]))
         if obj is None:
@@ -98,13 +101,18 @@ def write_sheet(
         same = [j for j, img in enumerate(dets.image_ids) if img == dets.image_ids[i]]
         image = read_image(image_paths[dets.image_ids[i]])
         verdict = verifier.verdict(image, dets.select(same), same.index(i))
+        if not verdict.verified:
+            left_out.append(f"detection {det_id}: {verdict.reasons[0]}")
+            continue
         panels.append(draw_verdict(obj, verdict, verifier.thresholds, f"det {det_id}: {obj.name}"))
+    if not panels:
+        raise InputError(f"nothing to draw: {'; '.join(left_out)}", dets.path)
     width = max(p.shape[1] for p in panels)
     sheet = np.concatenate(
         [np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0)), constant_values=255) for p in panels]
     )
     _, buf = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    return write_bytes_atomic(out, buf.tobytes())
+    return write_bytes_atomic(out, buf.tobytes()), left_out
 
 
 ACCEPTED_RGB = (0, 160, 60)
@@ -128,12 +136,24 @@ def _dashed_rect(img: np.ndarray, p: tuple, q: tuple, colour, thickness: int, da
             )
 
 
-def _label(img: np.ndarray, text: str, corner: tuple, colour, scale: float) -> None:
-    """``text`` in white on a band of ``colour`` above ``corner`` (below it at the top edge)."""
+def _label(
+    img: np.ndarray, text: str, corner: tuple, colour, scale: float, placed: list | None = None
+) -> None:
+    """``text`` in white on a band of ``colour`` above ``corner`` (below it at the top edge);
+    ``placed``: the bands drawn so far ``(x0, y0, x1, y1)``, which this one is moved down to
+    clear (and is added to)."""
     thick = max(1, round(scale * 2))
     (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
     x = int(np.clip(corner[0], 0, max(0, img.shape[1] - w - 4)))
     y = corner[1] - 4 if corner[1] - h - base - 4 >= 0 else corner[1] + h + base + 4
+    placed = [] if placed is None else placed
+    for _ in range(len(placed)):  # each step clears one band; the bands are finite
+        band = (x, y - h - base, x + w + 4, y + base // 2)
+        hit = next((b for b in placed if _overlap(band, b)), None)
+        if hit is None:
+            break
+        y = hit[3] + h + base + 1
+    placed.append((x, y - h - base, x + w + 4, y + base // 2))
     cv2.rectangle(img, (x, y - h - base), (x + w + 4, y + base // 2), colour, -1)
     cv2.putText(
         img,
@@ -145,6 +165,10 @@ def _label(img: np.ndarray, text: str, corner: tuple, colour, scale: float) -> N
         thick,
         cv2.LINE_AA,
     )
+
+
+def _overlap(a: tuple, b: tuple) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 def evidence_label(record: dict) -> str:
@@ -172,15 +196,16 @@ def draw_found(
     thick, font = max(2, side // 320), max(0.4, side / 1600)
     refused = sorted((r for r in records if not r["passed"]), key=lambda r: -r["detector_score"])
     accepted = [r for r in records if r["passed"]]
+    placed: list = []  # the labels' bands, so that none covers another
     for r in [*refused[:refused_shown], *accepted]:
         x, y, w, h = (v * scale for v in r["bbox"])
         p, q = (round(x), round(y)), (round(x + w), round(y + h))
         name = names.get(r["category_id"], str(r["category_id"]))
         if r["passed"]:
             cv2.rectangle(img, p, q, ACCEPTED_RGB, 2 * thick, cv2.LINE_AA)
-            _label(img, f"ACCEPTED {name} ({evidence_label(r)})", p, ACCEPTED_RGB, font)
+            _label(img, f"ACCEPTED {name} ({evidence_label(r)})", p, ACCEPTED_RGB, font, placed)
         else:
             _dashed_rect(img, p, q, REFUSED_RGB, thick, 4 * thick)
             reason = r["failed_tests"][0] if r["failed_tests"] else "refused"
-            _label(img, f"REFUSED {name}: {reason}"[:70], p, REFUSED_RGB, font * 0.8)
+            _label(img, f"REFUSED {name}: {reason}"[:70], p, REFUSED_RGB, font * 0.8, placed)
     return img

@@ -6,308 +6,36 @@
 one image and gives one :class:`Verdict` per detection: per-test scores per viewpoint, the best
 viewpoint, the verdict and the reasons. A detection that cannot be verified (box outside the
 image, unknown object, too few correspondences) gets ``passed=False`` and a reason, never an
-exception. The checks, what they need and their default thresholds are declared in
-:mod:`flowverify.verify.checks`; what each matcher provides in :mod:`flowverify.verify.registry`.
+exception. The verifier scores; its configuration's decision
+(:mod:`flowverify.verify.decisions`) decides. The checks, what they need and their settings
+are declared in :mod:`flowverify.verify.checks`; what each matcher provides in
+:mod:`flowverify.verify.registry`; the settings in :mod:`flowverify.verify.config`.
 """
 
 from __future__ import annotations
 
 import copy
-import os
-from dataclasses import dataclass, field, fields, replace
-from importlib import resources
-from pathlib import Path
+from dataclasses import replace
 
 import numpy as np
 
 from flowverify.errors import InputError
-from flowverify.formats.atomic import read_json
 from flowverify.formats.coco import Detections
-from flowverify.formats.schema import int_value, real_value, str_value
-from flowverify.formats.templates import TemplateObject, load_templates
-from flowverify.io import MIN_SIDE, read_image, read_mask
 from flowverify.match.runtime import chosen
-from flowverify.rule import Check, OnePerImage, best_first, decide
+from flowverify.rule import Check, decide
 from flowverify.verify.checks import all_checks
 from flowverify.verify.checks.spec import RIVALS
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.context import EnrolledView, StageTimes, VerificationContext
 from flowverify.verify.crop import CropError, check_box
-from flowverify.verify.probability import SHIPPED_NAME, Combiner, best_viewpoint_scores
+from flowverify.verify.decisions import Decision, decision_class
+from flowverify.verify.objects import EnrolledObject, viewpoint_subset
 from flowverify.verify.registry import matcher_spec
-from flowverify.verify.rigidity import METHODS, SAMPLES
 from flowverify.verify.rivals import choose_rivals, descriptors
 from flowverify.verify.simobj import SimObjConfig, simobj_scores
+from flowverify.verify.verdict import Verdict
 
-SHIPPED_CONFIG = "default_config.json"  # in verify/weights/, with the command that made it
-
-
-@dataclass(frozen=True)
-class VerifyConfig:
-    """Threshold overrides by test name (pass: strictly above; ``None`` leaves a test out of the
-    rule; the defaults are the paper's, declared by each check in :mod:`flowverify.verify.checks`,
-    where the checks beyond the paper have none) and the methods' settings.
-
-    ``VerifyConfig()`` is the paper's rule; :meth:`shipped` (what :class:`Verifier` and the CLI
-    use when given none) the weights and thresholds tuned on the benchmark's val splits."""
-
-    thresholds: dict[str, float | None] = field(default_factory=dict)
-    simobj_iou: float = 0.5
-    rigidity_method: str = "plain"
-    rigidity_threshold_px: float = 2.0  # at 256-px crop resolution
-    # FRigid's RANSAC (rigidity.py): "paper" (600 random points, 200 uniform 8-point draws) or
-    # "guided" (256 stratified points, 32 confidence-guided draws, batched over viewpoints)
-    rigidity_sample: str = "paper"
-    refine_top_k: int | None = None
-    # the rivals' passes (FRival's FSame of each rival viewpoint): how many of a rival's
-    # viewpoints are refined; None: ``refine_top_k``; 0: none (their coarse level)
-    rival_refine_top_k: int | None = None
-    weights: str | None = None  # FlowMatchNet weights (name or file); None: the matcher's default
-    seed: int = 0
-    # of one object's passing detections in one image, only the detector's best stays passing
-    # (rerank.one_per_image; beyond the paper, on in the shipped default)
-    one_per_image: bool = False
-    # the negative objects' share of the rivals (verify/rivals.py): 0, they compete with the
-    # positive objects for each object's RIVALS places; n > 0, each object gets its RIVALS
-    # rivals among the positive objects and its n most similar negatives besides
-    negative_rivals: int = 0
-    # the verification score (verify/probability.py): None, the pass rule of ``thresholds``
-    # (score: the dense re-rank); "shipped" or a combiner file, the probability that a detection
-    # is right (score), passed when above ``min_probability`` (None: the combiner's own
-    # operating point), one instance per image by probability
-    combiner: str | None = None
-    min_probability: float | None = None
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self, path: str | None = None) -> None:
-        """Refuse settings of the wrong type or out of range (one line naming ``path``, the
-        settings file, when given): thresholds are null or numbers in [0, 1] (every score is),
-        ``simobj_iou`` in (0, 1], ``rigidity_threshold_px`` in (0, 256] (crop pixels),
-        ``refine_top_k`` null or 1..1024, ``rival_refine_top_k`` null or 0..1024, ``weights``
-        null or a name, ``seed`` 0..2**32-1,
-        ``one_per_image`` a boolean, ``negative_rivals`` 0..16, ``combiner`` null or a name,
-        ``min_probability`` null or in [0, 1]."""
-        if not isinstance(self.thresholds, dict):
-            raise InputError("verify setting 'thresholds' must be an object {test: value}", path)
-        known = all_checks()
-        unknown = sorted(set(self.thresholds) - set(known))
-        if unknown:
-            raise InputError(f"unknown tests {unknown} in thresholds; known: {list(known)}", path)
-        for test, value in self.thresholds.items():
-            if value is not None:
-                real_value(value, f"threshold of {test}", path, lo=0.0, hi=1.0)
-        real_value(self.simobj_iou, "'simobj_iou'", path, lo=1e-9, hi=1.0)
-        if not isinstance(self.rigidity_method, str) or self.rigidity_method not in METHODS:
-            raise InputError(
-                f"unknown rigidity_method {self.rigidity_method!r:.40}: use {METHODS}", path
-            )
-        if not isinstance(self.rigidity_sample, str) or self.rigidity_sample not in SAMPLES:
-            raise InputError(
-                f"unknown rigidity_sample {self.rigidity_sample!r:.40}: use {SAMPLES}", path
-            )
-        real_value(self.rigidity_threshold_px, "'rigidity_threshold_px'", path, lo=1e-6, hi=256)
-        if self.refine_top_k is not None:
-            int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
-        if self.rival_refine_top_k is not None:
-            int_value(self.rival_refine_top_k, "'rival_refine_top_k'", path, lo=0, hi=1024)
-        if self.weights is not None:
-            str_value(self.weights, "'weights'", path)
-        int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
-        if not isinstance(self.one_per_image, bool):
-            raise InputError("verify setting 'one_per_image' must be true or false", path)
-        int_value(self.negative_rivals, "'negative_rivals'", path, lo=0, hi=16)
-        if self.combiner is not None:
-            str_value(self.combiner, "'combiner'", path)
-        if self.min_probability is not None:
-            real_value(self.min_probability, "'min_probability'", path, lo=0.0, hi=1.0)
-
-    @classmethod
-    def from_dict(
-        cls, overrides: dict, base: VerifyConfig | None = None, path: str | None = None
-    ) -> VerifyConfig:
-        """Settings over ``base`` (default: the paper's); thresholds are merged by test, and
-        settings that give ``thresholds`` but no ``combiner`` are a pass rule (the combiner
-        off). ``path``: the settings file, named in errors."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(overrides) - known)
-        if unknown:
-            raise InputError(f"unknown verify settings {unknown}; known: {sorted(known)}", path)
-        base = base or cls()
-        overrides = dict(overrides)
-        if "thresholds" in overrides:
-            overrides.setdefault("combiner", None)
-            if not isinstance(overrides["thresholds"], dict):
-                raise InputError(
-                    "verify setting 'thresholds' must be an object {test: value}", path
-                )
-            overrides["thresholds"] = {**base.thresholds, **overrides["thresholds"]}
-        config = object.__new__(cls)  # checked with the file's name before it is built
-        for f in fields(cls):
-            object.__setattr__(config, f.name, overrides.get(f.name, getattr(base, f.name)))
-        config.validate(path)
-        return replace(base, **overrides)
-
-    @classmethod
-    def shipped(cls) -> VerifyConfig:
-        """The default configuration: weights and thresholds tuned on the benchmark's val splits
-        (``verify/weights/default_config.json``, which names the command that made it)."""
-        path = resources.files("flowverify.verify") / "weights" / SHIPPED_CONFIG
-        return cls.from_dict(read_json(str(path))["config"])
-
-    @classmethod
-    def named(cls, name: str | None) -> VerifyConfig:
-        """``None`` or "default": :meth:`shipped`; "paper": the paper's rule; otherwise a JSON file
-        of settings over the shipped ones."""
-        if name in (None, "default"):
-            return cls.shipped()
-        if name == "paper":
-            return cls()
-        data = read_json(name)
-        if not isinstance(data, dict):
-            raise InputError("a verify config must be a JSON object of settings", name)
-        return cls.from_dict(data, cls.shipped(), path=name)
-
-    @classmethod
-    def resolve(
-        cls, name: str | None, weights: str | None = None, min_probability: float | None = None
-    ) -> VerifyConfig:
-        """The settings of the command-line options: ``--config`` (:meth:`named`), then
-        ``--weights`` and ``--min-probability`` over them (the latter needs a combiner)."""
-        config = cls.named(name)
-        if weights:
-            config = cls.from_dict({"weights": weights}, config)
-        if min_probability is not None:
-            if config.combiner is None:
-                raise InputError(
-                    "--min-probability needs a verification probability: these settings use "
-                    "the pass rule of thresholds (set 'combiner' in --config, or use the default)"
-                )
-            config = cls.from_dict({"min_probability": min_probability}, config)
-        return config
-
-    def combiner_model(self):
-        """The :class:`flowverify.verify.probability.Combiner` of ``combiner`` (None: the pass
-        rule), at the operating point ``min_probability`` when set."""
-        if self.combiner is None:
-            return None
-        if self.combiner == SHIPPED_NAME:
-            model = Combiner.shipped()
-        else:
-            model = Combiner.from_json(read_json(self.combiner), self.combiner)
-        return model.with_operating_point(self.min_probability)
-
-    def threshold(self, test: str) -> float | None:
-        value = self.thresholds.get(test, all_checks()[test].threshold)
-        return None if value is None else float(value)
-
-
-@dataclass
-class Verdict:
-    """One detection's verification: ``scores {test: [V floats]}``, best viewpoint, verdict, reasons."""
-
-    scores: dict[str, list[float]]
-    best_viewpoint: int
-    passed: bool
-    reasons: list[str] = field(default_factory=list)
-    # with Verifier(keep_matches=True): the crop and the best viewpoint's correspondences
-    crop: np.ndarray | None = None
-    matches: tuple[np.ndarray, np.ndarray] | None = None
-    # with a combiner (VerifyConfig.combiner): the probability that the detection is right
-    probability: float | None = None
-
-    @property
-    def verified(self) -> bool:
-        """Whether the tests could run (False: box outside or too small for its image, unknown
-        object, unreadable image; the reason says which). Failing them is not this: "0 of N
-        pass" among verified detections is a result, "none could be verified" is not."""
-        return self.best_viewpoint >= 0 or any(len(row) for row in self.scores.values())
-
-
-@dataclass
-class EnrolledObject:
-    """An object's template viewpoints in memory: RGB images and boolean masks; ``negative``:
-    a distractor the user enrolled as "not this one" (a rival of the positive objects, never
-    detected nor accepted)."""
-
-    category_id: int
-    name: str
-    images: list[np.ndarray]
-    masks: list[np.ndarray]
-    negative: bool = False
-
-
-def _one_instance(cat: int, box, by: str = "higher-scored") -> str:
-    """Why a detection is not accepted though another box of its object is (one per image)."""
-    where = "x {:.0f}, y {:.0f}, w {:.0f}, h {:.0f}".format(*box)
-    return f"one instance per image: object {cat} is accepted at a {by} box ({where})"
-
-
-def viewpoint_subset(available: int, wanted: int | None) -> list[int]:
-    """Indices of ``wanted`` equally spaced viewpoints out of ``available`` (all when None or
-    not fewer)."""
-    if not wanted or wanted >= available:
-        return list(range(available))
-    return np.unique(
-        np.round(np.linspace(0, available, wanted, endpoint=False)).astype(int)
-    ).tolist()
-
-
-def check_viewpoints(objects: list[TemplateObject], wanted: int | None, path: str) -> None:
-    """Refuse ``--viewpoints`` outside 1 .. the fewest viewpoints an object of ``path`` has (the
-    subset would silently be all of them, while the run records the number asked for)."""
-    if wanted is None or not objects:
-        return
-    fewest = min(objects, key=lambda o: o.num_viewpoints)
-    if not 1 <= wanted <= fewest.num_viewpoints:
-        raise InputError(
-            f"--viewpoints must be in 1..{fewest.num_viewpoints} (object {fewest.category_id} "
-            f"has {fewest.num_viewpoints}), got {wanted}",
-            path,
-        )
-
-
-def load_objects(
-    objects: list[TemplateObject] | str | os.PathLike,
-    root: str | os.PathLike | None = None,
-    viewpoints: int | None = None,
-) -> dict[int, EnrolledObject]:
-    """Read every object's template images and masks (paths relative to ``root``); with
-    ``viewpoints``, keep that many equally spaced viewpoints. ``objects`` is a template list
-    read by :func:`flowverify.formats.load_templates`, or the path of one (``OBJECTS.json``, as
-    ``enroll`` writes it), whose paths are then relative to its folder unless ``root`` is given."""
-    if isinstance(objects, str | os.PathLike):
-        root = Path(objects).parent if root is None else root
-        objects = load_templates(objects)
-    if root is None:
-        raise InputError("load_objects: a template list needs the root its paths are relative to")
-    out = {}
-    for obj in objects:
-        idx = viewpoint_subset(obj.num_viewpoints, viewpoints)
-        images, masks = [], []
-        for i in idx:
-            images.append(read_image(Path(root) / obj.image_files[i]))
-            m = read_mask(Path(root) / obj.mask_files[i])
-            if m is None:
-                raise InputError(
-                    f"object {obj.category_id} ({obj.category_name}): cannot read mask",
-                    str(Path(root) / obj.mask_files[i]),
-                )
-            if m.shape != images[-1].shape[:2] or not (m > 0).any():
-                raise InputError(
-                    f"object {obj.category_id}: mask is empty or not the size of its image",
-                    obj.mask_files[i],
-                )
-            if min(m.shape[:2]) < MIN_SIDE:
-                raise InputError(
-                    f"object {obj.category_id}: template smaller than {MIN_SIDE} x {MIN_SIDE} pixels",
-                    obj.image_files[i],
-                )
-            masks.append(m > 0)
-        out[obj.category_id] = EnrolledObject(
-            obj.category_id, obj.category_name, images, masks, obj.negative
-        )
-    return out
+__all__ = ["Verdict", "Verifier", "VerifyConfig"]
 
 
 class Verifier:
@@ -324,18 +52,18 @@ class Verifier:
         all_scores: bool = False,
         runtime: str | None = None,
     ):
-        """``config`` None: :meth:`VerifyConfig.shipped`; ``weights`` None: ``config.weights``,
+        """``config`` None: :meth:`VerifyConfig.shipped` for this matcher; ``weights`` None: ``config.weights``,
         else the matcher's default; ``runtime``: where FlowMatchNet runs, "torch", "onnx" or
         "openvino" (None: :func:`flowverify.match.runtime.resolve`'s default).
 
         ``all_scores``: score mode, every test of every viewpoint (what tune, ablate and the
         experiment stages need); otherwise verdict mode, which stops once the pass rule is
-        decided and computes only the tests with a threshold (same verdicts, see
+        decided and computes only what the decision reads (same verdicts, see
         :mod:`flowverify.rule`; scores not computed are NaN in ``Verdict.scores``)."""
         spec = matcher_spec(matcher)
         if weights is not None and spec.default_weights is None:
             raise InputError(f"the {matcher} matcher takes no weights, got {weights!r}")
-        config = VerifyConfig.shipped() if config is None else config
+        config = VerifyConfig.shipped(matcher) if config is None else config
         self.objects, self.matcher, self.config = objects, matcher, config
         self.keep_matches, self.all_scores = keep_matches, all_scores
         self.times = StageTimes()  # seconds and calls per stage, summed over verify calls
@@ -347,8 +75,9 @@ class Verifier:
         has_head = getattr(self.backend, "head", None) is not None
         self.tests = spec.checks(has_head)
         checks = all_checks()
+        reads_thresholds = decision_class(config.decision).reads_thresholds
         for test in spec.checks(True):
-            if test not in self.tests and config.threshold(test) is not None:
+            if reads_thresholds and test not in self.tests and config.threshold(test) is not None:
                 raise InputError(
                     f"{test} has a threshold but the weights {weights!r} have no verification "
                     f"head: use weights with one (flowmatchnet-s2c) or leave {test} out (null)"
@@ -371,24 +100,16 @@ class Verifier:
         return v
 
     def _set_rule(self, config: VerifyConfig) -> None:
-        """The decision of ``config``: the pass rule (:attr:`thresholds`, the tests with a
-        threshold) or, with a combiner, its probability (:attr:`combiner`; no thresholds)."""
+        """The decision of ``config`` (:mod:`flowverify.verify.decisions`), built for the tests
+        this verifier's matcher scores."""
         self.config = config
-        self.combiner = config.combiner_model()
-        missing = [t for t in self.combiner.checks if t not in self.tests] if self.combiner else []
-        if missing and config.combiner == SHIPPED_NAME and config.min_probability is None:
-            # the shipped probability is FlowVerify's (with a head): other matchers and
-            # weights keep the pass rule of thresholds
-            self.combiner = None
-        elif missing:
-            raise InputError(
-                f"the verification probability reads {missing}, which the {self.matcher} "
-                f"matcher with these weights does not score (it scores {list(self.tests)})"
-            )
-        if self.combiner is not None:
-            self.thresholds = {}
-        else:
-            self.thresholds = {t: x for t in self.tests if (x := config.threshold(t)) is not None}
+        self.decision: Decision = decision_class(config.decision)(config, self.tests)
+
+    @property
+    def thresholds(self) -> dict[str, float]:
+        """The tests the decision decides per viewpoint, with their thresholds (the pass rule's;
+        empty for a decision that reads scores only)."""
+        return dict(self.decision.thresholds)
 
     def _templates(self, cat: int) -> list[EnrolledView]:
         """The object's enrolled viewpoints: the matcher's preparation and each check's hook."""
@@ -415,7 +136,7 @@ class Verifier:
         combiner's."""
         if self.all_scores:
             return tuple(self.tests)
-        return self.combiner.checks if self.combiner is not None else tuple(self.thresholds)
+        return (*self.decision.thresholds, *self.decision.reads)
 
     def _scores_rivals(self) -> bool:
         """Whether a check this verifier computes needs the rivals' matches."""
@@ -500,78 +221,7 @@ class Verifier:
     def _verdicts(self, image: np.ndarray, detections: Detections, wanted: int | None) -> dict:
         if len(set(detections.image_ids)) > 1:
             raise InputError("verify takes the detections of one image; use Detections.for_image")
-        simobj = simobj_scores(detections, SimObjConfig(iou=self.config.simobj_iou))
-        cats, boxes = detections.category_ids, detections.boxes_xywh
-        scores = detections.scores
-        if self.combiner is not None:  # (every detection: its features compare it with the rest)
-            return self._probabilities(image, detections, simobj)
-        unique = self.config.one_per_image
-        # one instance per image (flowverify.rule.OnePerImage): best-scored first; once an object
-        # is accepted in this image its other detections are not (score mode verifies them and
-        # demotes them; verdict mode does not verify them at all: their scores stay NaN, as every
-        # score verdict mode skips; the same verdicts)
-        order = best_first(scores) if unique else range(len(cats))
-        if wanted is not None and unique:  # what its verdict depends on: its object's best boxes
-            same = [j for j in order if cats[j] == cats[wanted]]
-            order = same[: same.index(wanted) + 1]
-        elif wanted is not None:
-            order = [wanted]
-        verdicts: dict[int, Verdict] = {}
-        first = OnePerImage()
-        for i in order:
-            cat = int(cats[i])
-            holder = first.holder(cat) if unique else None
-            taken = holder is not None
-            if taken and wanted is not None and i != wanted:
-                continue  # (its object is accepted already: only the wanted verdict matters)
-            if taken and not self.all_scores:
-                verdicts[i] = self._unverified(image, boxes[i].tolist(), cat)
-                if verdicts[i].reasons:  # a bad box says so, as score mode's verdict does
-                    continue
-            else:
-                verdicts[i] = self._verify_one(
-                    image, boxes[i].tolist(), cat, float(simobj[i]), float(scores[i])
-                )
-            if taken and (verdicts[i].passed or not self.all_scores):
-                verdicts[i].passed = False
-                verdicts[i].reasons.append(_one_instance(cat, boxes[holder]))
-            elif verdicts[i].passed and unique:
-                first.claim(cat, int(i))
-        return verdicts
-
-    def _probabilities(self, image: np.ndarray, detections: Detections, simobj) -> dict:
-        """Every detection's verdict by the combiner: its checks on every viewpoint, the
-        probability from the image's detections together, passed above the operating point,
-        one instance per image by probability (when ``one_per_image``)."""
-        cats, boxes, scores = detections.category_ids, detections.boxes_xywh, detections.scores
-        verdicts = [
-            self._verify_one(image, boxes[i].tolist(), int(cats[i]), float(simobj[i]), score)
-            for i, score in enumerate(scores.tolist())
-        ]
-        model = self.combiner
-        width = max(len(v.images) for v in self.objects.values())
-        tables = {
-            t: np.array([(v.scores[t] + [np.nan] * width)[:width] for v in verdicts])
-            for t in model.checks
-        }
-        best = best_viewpoint_scores(tables)
-        p = model.score(best, scores, detections.image_ids, cats)
-        first = OnePerImage()
-        for i in np.lexsort((-scores, -p)):  # (by probability; ties: the detector's score)
-            v = verdicts[i]
-            v.probability = float(p[i]) if v.verified else 0.0
-            if not v.verified:
-                continue
-            lead = tables[model.checks[0]][i] if model.checks else np.zeros(1)
-            v.best_viewpoint = int(np.nanargmax(lead)) if np.isfinite(lead).any() else 0
-            v.passed = bool(p[i] > model.min_probability)
-            if not v.passed:
-                v.reasons = [f"probability {p[i]:.3f} <= {model.min_probability:g}", *v.reasons]
-            elif self.config.one_per_image and not first.claim(int(cats[i]), int(i)):
-                v.passed = False
-                holder = boxes[first.holder(int(cats[i]))]
-                v.reasons.append(_one_instance(int(cats[i]), holder, "more probable"))
-        return dict(enumerate(verdicts))
+        return self.decision.decide(_ImageRun(self, image, detections, wanted))
 
     def _unverified(self, image: np.ndarray, box_xywh: list, cat: int) -> Verdict:
         """A verdict mode's failing verdict without scores (NaN) for a detection it need not
@@ -613,9 +263,10 @@ class Verifier:
         def scorer(test: str):
             return lambda idx: ctx.score(self.checks[test], idx)
 
+        thresholds = self.decision.thresholds
         checks = [
             Check(t, thr, self.checks[t].cost, scorer(t), self.checks[t].batch)
-            for t, thr in self.thresholds.items()
+            for t, thr in thresholds.items()
         ]
         try:
             d = decide(checks, v, ctx.order, all_scores=self.all_scores)
@@ -625,12 +276,12 @@ class Verifier:
             extra = {
                 t: scorer(t)(every) if t in computed else np.full(v, np.nan)
                 for t in self.tests
-                if t not in self.thresholds
+                if t not in thresholds
             }
         except InputError as exc:
             return Verdict(empty, -1, False, [str(exc)])
         scores = {t: (d.scores[t] if t in d.scores else extra[t]).tolist() for t in self.tests}
-        reasons = [f"{t} {scores[t][d.best]:.3f} <= {self.thresholds[t]:g}" for t in d.failed]
+        reasons = [f"{t} {scores[t][d.best]:.3f} <= {thresholds[t]:g}" for t in d.failed]
         if not d.passed and ctx.notes:
             reasons += ctx.notes[:3]
         if self.keep_matches:
@@ -638,3 +289,28 @@ class Verifier:
             pair = (m[d.best].template_xy, m[d.best].crop_xy) if m else None
             return Verdict(scores, d.best, d.passed, reasons, ctx.crop, pair)
         return Verdict(scores, d.best, d.passed, reasons)
+
+
+class _ImageRun:
+    """What a decision reads of one image (:class:`flowverify.verify.decisions.ImageRun`)."""
+
+    def __init__(self, verifier: Verifier, image, detections: Detections, wanted: int | None):
+        iou = verifier.config.check_settings("SimObj")["iou"]
+        self.simobj = simobj_scores(detections, SimObjConfig(iou=iou))
+        self.detections, self.wanted = detections, wanted
+        self.all_scores, self.one_per_image = verifier.all_scores, verifier.config.one_per_image
+        self.width = max((len(o.images) for o in verifier.objects.values()), default=0)
+        self._verifier, self._image = verifier, image
+
+    def verify(self, i: int) -> Verdict:
+        d = self.detections
+        box, cat = d.boxes_xywh[i].tolist(), int(d.category_ids[i])
+        return self._verifier._verify_one(
+            self._image, box, cat, float(self.simobj[i]), float(d.scores[i])
+        )
+
+    def unverified(self, i: int) -> Verdict:
+        d = self.detections
+        return self._verifier._unverified(
+            self._image, d.boxes_xywh[i].tolist(), int(d.category_ids[i])
+        )

@@ -13,7 +13,7 @@ import torch
 from flowverify.detect.features import Encoder, resize_scene
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json, write_json_atomic
-from flowverify.io import read_image
+from flowverify.io import load_checkpoint, read_image
 from flowverify.scenes.family import look_alike_group
 
 SHARD = 100
@@ -77,7 +77,7 @@ class Cache:
         self.feats = np.concatenate([np.load(p) for p in shards])
         if len(self.feats) != len(self.boxes):
             raise InputError(f"{root}: {len(self.feats)} cached scenes for {len(self.boxes)} boxes")
-        self.templates = torch.load(root / "templates.pt", weights_only=True)
+        self.templates = load_checkpoint(root / "templates.pt")
         self.object_ids = sorted(self.templates)
         groups: dict = {}
         for oid in self.object_ids:

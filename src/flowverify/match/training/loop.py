@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from flowverify.errors import InputError
+from flowverify.io import load_checkpoint
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import Context, FlowMatchConfig, FlowMatchNetModule
 from flowverify.match.training.loss import flow_loss, pck
@@ -66,7 +67,7 @@ def to_batch(samples: list[dict]) -> dict[str, torch.Tensor]:
 def build_model(config: TrainConfig) -> FlowMatchNetModule:
     model = FlowMatchNetModule(FlowMatchConfig(encoder=config.encoder, context=config.context))
     if config.init:
-        state = torch.load(config.init, map_location="cpu", weights_only=True)["model"]
+        state = load_checkpoint(config.init)["model"]
         missing, unexpected = model.load_state_dict(state, strict=False)
         # Only new context blocks may be absent from the weights we start from (they start as
         # the identity); anything else is a mismatch.

@@ -15,10 +15,9 @@ package afresh, see the same checks. A plugin's name must not be a built-in one'
 from __future__ import annotations
 
 import functools
-from importlib import import_module
-from importlib.metadata import entry_points
 
 from flowverify.errors import InputError
+from flowverify.plugins import registry
 from flowverify.verify.checks.spec import NEEDS, VerificationCheck, ViewInputs
 
 __all__ = ["ENTRY_POINTS", "NEEDS", "VerificationCheck", "ViewInputs", "all_checks", "check"]
@@ -38,19 +37,9 @@ SCORE_REVISION = 2
 @functools.cache
 def all_checks() -> dict[str, VerificationCheck]:
     """``{name: check}``: the built-in checks in report order, then the plugins by name."""
-    found: dict[str, VerificationCheck] = {}
-    for module in BUILT_IN:
-        c = import_module(f"flowverify.verify.checks.{module}").CHECK
-        found[c.name] = c
-    plugins = sorted(entry_points(group=ENTRY_POINTS), key=lambda e: e.name)
-    for ep in plugins:
-        c = ep.load()
-        if not isinstance(c, VerificationCheck):
-            raise TypeError(f"entry point {ep.name} ({ep.value}) is not a VerificationCheck")
-        if c.name in found:
-            raise ValueError(f"check {c.name!r} ({ep.value}) is registered twice")
-        found[c.name] = c
-    return found
+    return registry(
+        __name__, BUILT_IN, "CHECK", ENTRY_POINTS, lambda c: isinstance(c, VerificationCheck)
+    )
 
 
 def check(name: str) -> VerificationCheck:

@@ -29,7 +29,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE}),
     cost=3,
-    summary="the template's colours agree with the crop's along the flow (NCC)",
     threshold=0.5,
     paper=True,
     grid=(0.0, 0.2, 0.4, 0.6, 0.8),

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from flowverify.match.layout import FEATURE_DIM
 from flowverify.verify.appearance import feature_score
 from flowverify.verify.checks.spec import DENSE, VerificationCheck, ViewInputs
 
 
 def score(inputs: ViewInputs) -> float:
-    return feature_score(inputs.matches.extras.get("point_features", np.zeros((0, 177))))
+    head = inputs.matches.head
+    return feature_score(head.features if head is not None else np.zeros((0, FEATURE_DIM)))
 
 
 CHECK = VerificationCheck(
@@ -18,6 +20,5 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE}),
     cost=4,
-    summary="encoder features of template and crop agree along the flow",
     grid=(0.6, 0.65, 0.7, 0.75, 0.8, 0.85),
 )

@@ -15,7 +15,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE}),
     cost=1,
-    summary="the template's pixels land inside the detector's box",
     threshold=0.9,
     paper=True,
     grid=(0.0, 0.2, 0.4, 0.6, 0.8),

@@ -16,7 +16,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE}),
     cost=2,
-    summary="the mapped template covers the detector's box",
     threshold=0.3,
     paper=True,
     grid=(0.0, 0.1, 0.2, 0.3, 0.5),

@@ -30,7 +30,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE, HEAD, RIVALS}),
     cost=9,
-    summary="the object's own templates explain the crop better than its look-alikes'",
     grid=(0.45, 0.5, 0.55, 0.6),
     many=many,
 )

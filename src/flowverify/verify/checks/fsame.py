@@ -16,6 +16,5 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE, HEAD}),
     cost=5,
-    summary="the verification head finds the template's object along the flow",
     grid=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
 )

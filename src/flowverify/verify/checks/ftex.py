@@ -26,7 +26,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DENSE}),
     cost=8,
-    summary="local texture of template and crop agrees along the flow (local NCC)",
     grid=(0.55, 0.6, 0.65, 0.7, 0.75, 0.8),
     batch=False,
     many=many,

@@ -4,7 +4,15 @@ every viewpoint; it needs no matcher pass."""
 
 from __future__ import annotations
 
+from flowverify.formats.schema import real_value
 from flowverify.verify.checks.spec import DETECTIONS, VerificationCheck, ViewInputs
+
+# ``iou``: the overlap above which a higher-scored detection of another object counts
+DEFAULT_CONF = {"iou": 0.5}
+
+
+def validate(conf, path: str | None = None) -> None:
+    real_value(conf["iou"], "SimObj 'iou'", path, lo=1e-9, hi=1.0)
 
 
 def score(inputs: ViewInputs) -> float:
@@ -16,8 +24,9 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({DETECTIONS}),
     cost=0,
-    summary="no higher-scored detection of another object overlaps the box",
     threshold=0.0,
     paper=True,
     grid=(0.0, 0.25, 0.5),
+    default_conf=DEFAULT_CONF,
+    validate=validate,
 )

@@ -17,7 +17,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({SPARSE}),
     cost=1,
-    summary="enough keypoint matches",
     threshold=0.1,
     paper=True,
     grid=tuple(round(0.05 * i, 2) for i in range(11)),

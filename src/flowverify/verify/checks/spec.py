@@ -14,7 +14,7 @@ the checks it scores need, and a matcher feeds the checks whose needs it provide
   ``detector_score``); the verifier provides them, no network pass;
 * ``"dense"``: a dense matcher's correspondences of every masked template point
   (``ViewInputs.matches``); ``"sparse"``: a keypoint matcher's;
-* ``"head"``: the verification head's per-point probabilities (``Matches.extras["same"]``);
+* ``"head"``: the verification head's per-point probabilities (``Matches.head.same``);
 * ``"rivals"``: the matches of the enrolled objects most like the detection's object on the same
   crop (``ViewInputs.rivals()``, one list of :class:`Matches` per rival; one more pass each, by
   the verifier, with the same matcher).
@@ -22,12 +22,14 @@ the checks it scores need, and a matcher feeds the checks whose needs it provide
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
+from flowverify.formats.schema import settings_over
 from flowverify.match.matches import Matches
 
 DETECTIONS, DENSE, SPARSE, HEAD, RIVALS = "detections", "dense", "sparse", "head", "rivals"
@@ -41,7 +43,8 @@ class ViewInputs:
 
     ``template``: the viewpoint's RGB ``uint8`` image; ``crop``: the detection's square crop,
     RGB ``uint8``; ``box_in_crop``: the detector's box in crop pixels ``[x, y, w, h]``;
-    ``config``: the :class:`flowverify.verify.verifier.VerifyConfig`; ``matches``: the
+    ``conf``: the check's own settings (its ``default_conf`` with the configuration's
+    ``checks: {name: {...}}`` section over it); ``seed``: the verification's seed; ``matches``: the
     viewpoint's :class:`Matches` (None for a check that needs no matcher); ``prepared``: what the
     check's own ``prepare`` hook kept of this viewpoint at enrolment (None without a hook);
     ``rivals()``: the rivals' matches on this crop, a list per rival (only for ``"rivals"``);
@@ -51,7 +54,8 @@ class ViewInputs:
     template: np.ndarray
     crop: np.ndarray
     box_in_crop: Sequence[float]
-    config: Any
+    conf: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    seed: int = 0
     matches: Matches | None = None
     prepared: Any = None
     rivals: Callable[[], list[list[Matches]]] | None = None
@@ -75,23 +79,24 @@ class VerificationCheck:
     (None: outside it unless a configuration gives one); ``paper``: one of the paper's tests (the
     paper's rows use only those); ``grid``: the thresholds the experiment's tuning tries;
     ``prepare(template_rgb, matcher_view) -> data`` (optional): run once per viewpoint at
-    enrolment, its result handed back in ``ViewInputs.prepared``; ``calibration``: how its
-    threshold is set ("fixed": an absolute level, the same for every object); ``summary``: one
-    line for the reports and docs.
+    enrolment, its result handed back in ``ViewInputs.prepared``; ``default_conf``: its own
+    settings and their defaults (frozen), which a configuration's ``checks: {name: {...}}``
+    section overrides key by key (an unknown key is an error); ``validate(conf, path)``
+    (optional): refuses a resolved section with an :class:`InputError` naming the setting.
     """
 
     name: str
     score: Callable[[ViewInputs], Score]
     needs: frozenset[str]
     cost: int
-    summary: str
     threshold: float | None = None
     paper: bool = False
     grid: tuple[float, ...] = field(default=(0.0, 0.25, 0.5, 0.75))
     batch: bool = True
     many: Callable[[list[ViewInputs]], list[Score]] | None = None
     prepare: Callable[[np.ndarray, Any], Any] | None = None
-    calibration: str = "fixed"
+    default_conf: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    validate: Callable[[Mapping[str, Any], str | None], None] | None = None
 
     def __post_init__(self) -> None:
         unknown = set(self.needs) - set(NEEDS)
@@ -99,6 +104,15 @@ class VerificationCheck:
             raise ValueError(f"check {self.name}: unknown needs {sorted(unknown)}; known: {NEEDS}")
         if not self.grid or any(not 0.0 <= g <= 1.0 for g in self.grid):
             raise ValueError(f"check {self.name}: its grid must be thresholds in [0, 1]")
+        object.__setattr__(self, "default_conf", MappingProxyType(dict(self.default_conf)))
+
+    def settings(self, overrides: Mapping[str, Any] | None = None, path: str | None = None):
+        """This check's settings: ``overrides`` over :attr:`default_conf` (frozen); an unknown
+        key, or a value its ``validate`` refuses, raises InputError naming ``path``."""
+        conf = settings_over(self.default_conf, overrides, f"check {self.name}", path)
+        if self.validate is not None:
+            self.validate(conf, path)
+        return conf
 
     def fed_by(self, provided: frozenset[str] | set[str]) -> bool:
         """Whether a matcher that provides ``provided`` feeds this check (the verifier itself

@@ -11,7 +11,6 @@ CHECK = VerificationCheck(
     score=score,
     needs=frozenset({SPARSE}),
     cost=2,
-    summary="the matched keypoints lie inside the detector's box",
     threshold=0.9,
     paper=True,
     grid=tuple(round(0.1 * i, 1) for i in range(11)),

@@ -18,32 +18,19 @@ from __future__ import annotations
 
 import argparse
 import resource
-import statistics
 import time
 from pathlib import Path
 
 import torch
 
+from _harness import add_runtime_option, compared, median_ms, timed, write_results
 from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
 from flowverify.io import read_image
-from flowverify.match.runtime import add_comparison_option, compared
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.objects import load_objects
 from flowverify.verify.verifier import Verifier
-
-
-def _median_ms(values: list[float]) -> float:
-    return 1000 * statistics.median(values)
-
-
-def _timed(func, *args):
-    """``func(*args)``'s result, wall seconds and this process's CPU seconds (on a shared machine the
-    CPU time is the steadier figure: it leaves out the time others' processes ran)."""
-    t0, c0 = time.perf_counter(), time.process_time()
-    out = func(*args)
-    return out, time.perf_counter() - t0, time.process_time() - c0
 
 
 def _runtimes(args, objects, images, bench) -> None:
@@ -66,11 +53,11 @@ def _runtimes(args, objects, images, bench) -> None:
         order = names[k % len(names) :] + names[: k % len(names)]
         dets, verdicts, measured = {}, {}, {}
         for r in order:
-            dets[r], *measured[("detect", r)] = _timed(detectors[r].detect, rgb)
+            dets[r], *measured[("detect", r)] = timed(detectors[r].detect, rgb)
         for r in order:  # every FlowVerify on torch's detections
-            found, *measured[("FlowVerify", r)] = _timed(flow[r].verify, rgb, dets["torch"])
+            found, *measured[("FlowVerify", r)] = timed(flow[r].verify, rgb, dets["torch"])
             verdicts[r] = [v.passed for v in found]
-        _, *measured[("SIFTVerify", "-")] = _timed(sift.verify, rgb, dets["torch"])
+        _, *measured[("SIFTVerify", "-")] = timed(sift.verify, rgb, dets["torch"])
         for r in names[1:]:
             a, b = dets["torch"], dets[r]
             same = len(a) == len(b) and (a.category_ids == b.category_ids).all()
@@ -93,11 +80,11 @@ def _runtimes(args, objects, images, bench) -> None:
     print("| step | runtime | wall | × torch | CPU | × torch | CPU per detection | × SIFTVerify |")
     print("|---|---|---|---|---|---|---|---|")
     per = n_dets / (len(images) - 1)
-    sift = {c: _median_ms(times[("SIFTVerify", "-", c)]) for c in ("wall", "cpu")}
+    sift = {c: median_ms(times[("SIFTVerify", "-", c)]) for c in ("wall", "cpu")}
     for step, runtimes in (("detect", names), ("FlowVerify", names), ("SIFTVerify", ["-"])):
         for r in runtimes:
-            ms = {c: _median_ms(times[(step, r, c)]) for c in ("wall", "cpu")}
-            base = {c: _median_ms(times[(step, runtimes[0], c)]) for c in ("wall", "cpu")}
+            ms = {c: median_ms(times[(step, r, c)]) for c in ("wall", "cpu")}
+            base = {c: median_ms(times[(step, runtimes[0], c)]) for c in ("wall", "cpu")}
             verify = step != "detect"
             tail = (
                 f"{ms['cpu'] / per:.0f} ms | {ms['cpu'] / sift['cpu']:.2f}" if verify else "- | -"
@@ -128,7 +115,7 @@ def _scales(args, objects, images, bench) -> None:
     for k, img in enumerate(images):
         rgb = read_image(bench / img["file_name"])
         for name in names if k % 2 == 0 else names[::-1]:
-            _, wall, cpu = _timed(detectors[name].detect, rgb)
+            _, wall, cpu = timed(detectors[name].detect, rgb)
             if k > 0:  # the first image warms up
                 times.setdefault((name, "wall"), []).append(wall)
                 times.setdefault((name, "cpu"), []).append(cpu)
@@ -138,9 +125,9 @@ def _scales(args, objects, images, bench) -> None:
     )
     print("| detector | wall | x one scale | CPU | x one scale |")
     print("|---|---|---|---|---|")
-    base = {c: _median_ms(times[(names[0], c)]) for c in ("wall", "cpu")}
+    base = {c: median_ms(times[(names[0], c)]) for c in ("wall", "cpu")}
     for name in names:
-        ms = {c: _median_ms(times[(name, c)]) for c in ("wall", "cpu")}
+        ms = {c: median_ms(times[(name, c)]) for c in ("wall", "cpu")}
         print(
             f"| {name} | {ms['wall']:.0f} ms | {ms['wall'] / base['wall']:.2f} | "
             f"{ms['cpu']:.0f} ms | {ms['cpu'] / base['cpu']:.2f} |"
@@ -155,7 +142,7 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=10)
     parser.add_argument("--top-k", type=int, default=10, help="detections verified per image")
     parser.add_argument("--threads", type=int, default=2)
-    add_comparison_option(
+    add_runtime_option(
         parser, "compare the detector and FlowVerify on these runtimes (torch always)", default=None
     )
     parser.add_argument(
@@ -200,7 +187,7 @@ def main() -> None:
             for key, value in measured.items():
                 times[key].append(value)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    detect_ms = _median_ms(times["detect"])
+    detect_ms = median_ms(times["detect"])
     print(
         f"{len(objects)} enrolled objects (enrolment {enroll_s:.2f} s), {len(times['detect'])} "
         f"images of {images[0]['width']} x {images[0]['height']}, {args.threads} threads, "
@@ -210,9 +197,11 @@ def main() -> None:
     print("|---|---|---|")
     print(f"| detector | {detect_ms:.0f} ms | 1.00 |")
     for name in verifiers:
-        ms = _median_ms(times[name])
+        ms = median_ms(times[name])
         print(f"| {name} ({args.top_k} detections) | {ms:.0f} ms | {ms / detect_ms:.2f} |")
     print(f"peak resident memory: {peak:.0f} MB (the detector and every verifier above loaded)")
+    figures = {name: median_ms(times[name]) for name in times}
+    write_results("bench_detect", vars(args), {"median_ms_per_image": figures, "peak_mb": peak})
 
 
 if __name__ == "__main__":

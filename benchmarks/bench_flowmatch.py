@@ -27,12 +27,12 @@ import time
 import cv2
 import torch
 
+from _harness import add_runtime_option, compared, repeat_ms, write_results
 from flowverify.io import shared_data_dir
 from flowverify.match.api import SIZE, FlowMatchNet
 from flowverify.match.backbone import normalise
 from flowverify.match.baselines import SiftMatcher
 from flowverify.match.flowmatchnet import CropSide, TemplateSide
-from flowverify.match.runtime import add_comparison_option, compared
 from flowverify.match.training.pairs import stage1_pairs
 
 
@@ -140,17 +140,6 @@ def _fresh(func, nets):
     return call
 
 
-def _median_ms(func, runs: int) -> float:
-    for _ in range(3):
-        func()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        func()
-        times.append(time.perf_counter() - t0)
-    return 1000 * statistics.median(times)
-
-
 def _each(cs: CropSide, n: int) -> CropSide:
     """Every crop's side repeated ``n`` times (one per template it meets)."""
     return CropSide(
@@ -227,7 +216,7 @@ def main() -> None:
         "--data",
         default=shared_data_dir(),
     )
-    add_comparison_option(
+    add_runtime_option(
         parser, "also compare FlowMatchNet on these runtimes (torch, the baseline, always)"
     )
     parser.add_argument("--runtimes-only", action="store_true", help="only the runtimes' table")
@@ -253,15 +242,15 @@ def main() -> None:
     rows = [
         (
             "FlowMatchNet, all 15 viewpoints refined",
-            _median_ms(lambda: net.match_prepared(templates, crop), args.runs),
+            repeat_ms(lambda: net.match_prepared(templates, crop), args.runs),
         ),
         (
             "FlowMatchNet, 15 coarse + top 3 refined",
-            _median_ms(lambda: net.match_prepared(templates, crop, refine_top_k=3), args.runs),
+            repeat_ms(lambda: net.match_prepared(templates, crop, refine_top_k=3), args.runs),
         ),
         (
             "SIFT: crop keypoints + 15 ratio-test matchings + RANSAC",
-            _median_ms(run_sift, args.runs),
+            repeat_ms(run_sift, args.runs),
         ),
     ]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -273,6 +262,7 @@ def main() -> None:
     for name, ms in rows:
         print(f"| {name} | {ms:.1f} | {ms / rows[-1][1]:.2f} |")
     print(f"peak resident memory of this process: {peak_mb:.0f} MB")
+    write_results("bench_flowmatch", vars(args), {"ms_per_detection": dict(rows)})
     _batching(net, templates, [s["crop"] for s in samples[15:]], max(3, args.runs // 5))
     if args.runtimes != ["torch"]:
         _runtimes(args, samples, crop, run_sift)

@@ -16,9 +16,9 @@ milliseconds per detection:
   batched over viewpoints);
 * ``verdict, paper`` / ``verdict, guided``: verdict mode (the default), which stops once the
   pass rule is decided and computes only the tests with a threshold;
-* ``verdict, rule`` / ``verdict, probability``: verdict mode with the pass rule of thresholds
-  (``combiner`` null) and with the shipped verification probability (which scores its checks on
-  every viewpoint of every detection), both with the paper's FRigid;
+* ``verdict, rule`` / ``verdict, relative-2026`` / ``verdict, absolute-2026``: verdict mode with
+  each decision (the pass rule of thresholds; the probabilities, which score their checks on
+  every viewpoint of every detection), all with the paper's FRigid;
 * ``SIFTVerify``;
 * with ``--runtimes onnx openvino``: ``score, paper, RUNTIME`` and ``verdict, paper, RUNTIME``,
   FlowMatchNet's graphs on ONNX Runtime / OpenVINO (:mod:`flowverify.match.runtime`), in the same
@@ -43,9 +43,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-from flowverify.match.runtime import add_comparison_option, compared
+from _harness import add_json_option, add_runtime_option, compared, median_ms, write_results
 
 
 def worker(args) -> dict:
@@ -95,7 +93,11 @@ def worker(args) -> dict:
         for sample in ("paper", "guided")
     }
     # the two decisions, in verdict mode: the pass rule of thresholds and the probability
-    decisions = {"rule": "paper", "probability": "relative-2026"}
+    decisions = {
+        "rule": "paper",
+        "relative-2026": "relative-2026",
+        "absolute-2026": "absolute-2026",
+    }
     for name, decision in decisions.items():
         paper = {"checks": {"FRigid": {"sample": "paper"}}, "decision": decision}
         verifiers[f"verdict, {name}"] = flow.variant(VerifyConfig.from_dict(paper, cfg), False)
@@ -144,9 +146,9 @@ def _extra(runtimes: list[str]) -> list[str]:
     return compared(runtimes)[1:]
 
 
-def _median_ms(runs: list[dict], key: str, n: int) -> float | None:
+def _per_detection_ms(runs: list[dict], key: str, n: int) -> float | None:
     vals = [r[key] for r in runs if key in r]
-    return 1000 * float(np.median(vals)) / n if vals else None
+    return median_ms(vals) / n if vals else None
 
 
 def report(res: dict) -> None:
@@ -163,7 +165,7 @@ def report(res: dict) -> None:
     for stage in (*res["stages"], "total"):
         cells = []
         for k in variants:
-            v = _median_ms(runs[k], stage, n)
+            v = _per_detection_ms(runs[k], stage, n)
             cells.append("-" if v is None else f"{v:.1f}")
         if any(c != "-" for c in cells):
             label = f"**{stage}**" if stage == "total" else stage
@@ -173,7 +175,7 @@ def report(res: dict) -> None:
         for k in variants
     ]
     print("| FRigid fits per detection | " + " | ".join(fits) + " |")
-    total = {k: _median_ms(runs[k], "total", n) for k in variants}
+    total = {k: _per_detection_ms(runs[k], "total", n) for k in variants}
     print(
         "| × SIFTVerify | "
         + " | ".join(f"{total[k] / total['SIFTVerify']:.2f}" for k in variants)
@@ -233,9 +235,9 @@ def main() -> None:
         "--weights", default=None, help="FlowMatchNet weights (default: the config's)"
     )
     parser.add_argument("--config", default=None, help="verify config: default, paper or a file")
-    add_comparison_option(parser, "FlowMatchNet's runtimes measured beside torch (the baseline)")
+    add_runtime_option(parser, "FlowMatchNet's runtimes measured beside torch (the baseline)")
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
-    parser.add_argument("--json", type=Path, help="write the raw results here")
+    add_json_option(parser)
     args = parser.parse_args()
     if args.worker:
         args.json.write_text(json.dumps(worker(args)))
@@ -263,8 +265,7 @@ def main() -> None:
             results.append(json.loads(out.read_text()))
         report(results[-1])
     print(f"\nload average after: {os.getloadavg()[0]:.1f}")
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+    write_results("bench_verify", vars(args), results, args.json)
 
 
 if __name__ == "__main__":

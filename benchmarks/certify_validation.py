@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,18 +20,16 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(HERE / "tests"))  # the seeded world generator of the tests
 
 from flowverify.certify.rule import AcceptanceFamily  # noqa: E402
 from flowverify.certify.validation import validate_splits  # noqa: E402
 from flowverify.certify.workflow import prepare  # noqa: E402
 from flowverify.evaluate import EvalConfig  # noqa: E402
 from flowverify.evaluate.coco_eval import CocoEvaluator  # noqa: E402
+from flowverify.evaluate.worlds import random_world  # noqa: E402
 from flowverify.formats import ScoreTable, load_detections, load_ground_truth, load_scores  # noqa: E402
 from flowverify.formats.coco import Detections  # noqa: E402
 from flowverify.verify import Criterion  # noqa: E402
-
-from cocogen import random_world  # noqa: E402
 
 WRGBD_CATS = (1004, 1005, 1007, 1053, 1055, 1050, 1052, 1054, 1252)
 

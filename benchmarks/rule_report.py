@@ -1,7 +1,7 @@
 """What a pass rule gives on the demo's detections: mAP, max precision, and what it accepts.
 
     python benchmarks/rule_report.py [--out demo] [--rule default] [--rule paper] [--rule FILE]
-        [--families eth80 synthetic] [--splits val test] [--config CFG]
+        [--families eth80 synthetic] [--splits val test] [--config CFG] [--lmo real/lmo]
 
 For each rule (``default``: the shipped settings, whose verification probability decides;
 ``paper``: the paper's; ``pass-rule``: the shipped pass rule of thresholds; a file: a verify
@@ -17,6 +17,11 @@ keeps one instance per image, as ``flowverify verify`` does.
 For the probability, *ECE* is its expected calibration error on the split, and a row ``SPLIT
 (motion_blur only)`` gives what it accepts on the images of the shift held out of its fit.
 
+With ``--lmo DIR`` (``flowverify bench lmo --out DIR``'s stages) it also prints, for each
+LM-O stage there (``val-topK``, ``test-topK``), the real photos' table of
+:func:`flowverify.experiments.real_report.methods`: the detector, the shipped pass rule, every
+decision that gives a probability, and a perfect verifier.
+
 The last rows, ``ceiling``, are what a perfect verifier would give on the same detections:
 every right one (a true positive of the evaluator's matching under the detector's ranking)
 passes, every other fails. No rule can exceed its mAP; below 1 it is the detector's recall
@@ -29,13 +34,13 @@ import argparse
 from pathlib import Path
 
 from flowverify.evaluate.search import accepted, evaluate_criteria
+from flowverify.experiments import stages
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.probability import HELD_OUT, evidence, measure
 from flowverify.rule import Criterion, rerank_scores
 from flowverify.verify.checks import all_checks
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.decisions import decision_class
-from tune_transfer_val import _problem
 
 
 def main() -> None:
@@ -47,13 +52,18 @@ def main() -> None:
     parser.add_argument(
         "--config", help="the experiment's settings file, when --out was not made by the demo"
     )
+    parser.add_argument("--lmo", type=Path, help="flowverify bench lmo's --out: its tables too")
     args = parser.parse_args()
+    if args.lmo:
+        _lmo(args.lmo)
     if args.config:
         config = ExperimentConfig.from_file(args.config)
     else:
         config = ExperimentConfig.for_preset("small")
     problems = {
-        (f, s): _problem(config, args.out, f, s) for f in args.families for s in args.splits
+        (f, s): stages.demo_problem(config, args.out, f, s)
+        for f in args.families
+        for s in args.splits
     }
     print("| rule | split | mAP | max precision | accepted | right | right accepted | ECE |")
     print("|---|---|---|---|---|---|---|---|")
@@ -92,6 +102,18 @@ def main() -> None:
             f"| ceiling | {family} {split} | {r.map:.3f} | {r.max_precision:.3f} | "
             f"{int(right.sum())} | 1.000 | 1.000 | - |"
         )
+
+
+def _lmo(folder: Path) -> None:
+    from flowverify.experiments.real import LMO_NAMES
+    from flowverify.experiments.real_report import load_split, markdown, methods
+    from flowverify.verify.decisions.absolute import Absolute
+
+    for stage in sorted(p for p in folder.glob("*-top*") if p.is_dir()):
+        split = stage.name.split("-")[0]
+        data = load_split(folder / "bench" / split / "gt.json", stage)
+        print(f"LM-O {stage.name}:\n")
+        print(markdown(methods(data, {"absolute-2026": Absolute}), LMO_NAMES))
 
 
 def _share(value: float | None) -> str:

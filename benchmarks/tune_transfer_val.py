@@ -14,28 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
 from pathlib import Path
 
-from flowverify.evaluate import CocoEvaluator
-from flowverify.evaluate.search import Objective, Problem, coordinate_search, evaluate_criteria
+from flowverify.evaluate.search import Objective, coordinate_search, evaluate_criteria
 from flowverify.experiments import stages
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.runner import _criteria, _out_of_box
-
-
-def _problem(config: ExperimentConfig, out: Path, label: str, split: str) -> Problem:
-    """A family's split (``label``: ``eth80``, ``eth80-shifted``, ...) from the demo's stages."""
-    family, shift = stages.parse_label(label)
-    config = replace(config, shift=shift)
-    bench = stages.bench_dir(family, config, out / "bench")
-    objects = stages.load_split_objects(bench, split)
-    folder = out / label / split
-    d = stages.detect_split(config, bench, split, folder, objects)
-    v = stages.verify_split(
-        config, family, split, "flowmatchnet", objects, d.dets, bench, folder / "flowmatchnet"
-    )
-    return Problem(CocoEvaluator(d.gt, d.dets), v.tables, unique=True)  # as FlowVerify+
 
 
 def main() -> None:
@@ -49,7 +33,9 @@ def main() -> None:
     config = ExperimentConfig.for_preset("small")
     families = args.families or list(config.families)
     splits = ("val", "test") if args.test else ("val",)
-    problems = {(f, s): _problem(config, args.out, f, s) for f in families for s in splits}
+    problems = {
+        (f, s): stages.demo_problem(config, args.out, f, s) for f in families for s in splits
+    }
     val = {f: problems[f, "val"] for f in families}
     grids = config.plus_grids()
     tuned = (

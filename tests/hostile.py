@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cocogen import random_world
+from flowverify.evaluate.worlds import random_world
 
 
 def snapshot(folder: Path) -> dict[str, str]:

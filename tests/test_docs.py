@@ -100,3 +100,11 @@ def test_relative_links_resolve(page):
     links = re.findall(r"\]\(([^)#:\s]+)(?:#[^)]*)?\)", path.read_text())
     broken = [link for link in links if not (path.parent / link).exists()]
     assert not broken, f"{page}: links to missing files {broken}"
+
+
+def test_architecture_md_names_every_module():
+    """docs/architecture.md's tables name exactly the package's modules."""
+    package = DOCS.parent / "src" / "flowverify"
+    modules = {p.relative_to(package).as_posix() for p in package.rglob("*.py")}
+    named = set(re.findall(r"^\| `([\w/]+\.py)` \|", (DOCS / "architecture.md").read_text(), re.M))
+    assert named == modules, f"missing: {sorted(modules - named)}; gone: {sorted(named - modules)}"

@@ -143,3 +143,50 @@ def test_the_service_block_parses():
     assert commands
     for words in commands:
         build_parser().parse_args(words[1:])  # a stale option is a usage error
+
+
+def _table_rows(text: str) -> dict[str, list[str]]:
+    """``{first cell: the other cells}`` of every Markdown table row (bold marks dropped)."""
+    rows = {}
+    for line in text.splitlines():
+        if line.startswith("| ") and not line.startswith("|---"):
+            cells = [c.strip().strip("*").strip() for c in line.strip().strip("|").split("|")]
+            rows.setdefault(cells[0], cells[1:])
+    return rows
+
+
+def _report_rows(path: Path, section: str) -> dict[str, str]:
+    """``{Table 1 method: "mAP / max precision"}`` of a family's section of a demo report."""
+    text = path.read_text()
+    part = re.split(r"(?m)^## ", text)
+    body = next(p for p in part if p.splitlines()[0].strip() == section)
+    rows = _table_rows(body.split("### AP per test object")[0])
+    return {k: f"{v[0]} / {v[1]}" for k, v in rows.items() if len(v) >= 2 and k != "Method"}
+
+
+def test_the_readme_results_are_the_committed_demo_report():
+    """The README's benchmark tables are the rows of `flowverify demo --preset small`'s report,
+    as committed in docs/demo (its first command shows what the README says)."""
+    readme = (REPO / "README.md").read_text()
+    demo = REPO / "docs" / "demo"
+    tables = {
+        "eth80": _report_rows(demo / "report_eth80.md", "eth80"),
+        "synthetic": _report_rows(demo / "report_synthetic.md", "synthetic"),
+        "eth80-shifted": _report_rows(demo / "report_transfer.md", "eth80-shifted"),
+        "synthetic-shifted": _report_rows(demo / "report_transfer.md", "synthetic-shifted"),
+    }
+    results = readme.split("**On the built-in benchmark**")[1].split("On the authors'")[0]
+    first, shifted = results.split("On the **shifted** test splits")
+    checked = 0
+    for text, families, skip in (
+        (first, ("eth80", "synthetic"), 2),
+        (shifted, ("eth80-shifted", "synthetic-shifted"), 0),
+    ):
+        for method, cells in _table_rows(text).items():
+            name = method.split(" (")[0]
+            if name == "method" or name not in tables[families[0]]:
+                continue
+            for family, cell in zip(families, cells[skip:], strict=True):
+                assert cell == tables[family][name], f"{method}, {family}"
+                checked += 1
+    assert checked >= 12  # every row of both tables is one of the report's

@@ -51,6 +51,12 @@ class FindRun:
     skipped: list[tuple]
 
 
+def refused_box(record: dict) -> bool:
+    """Refused for its evidence: neither accepted nor a duplicate of an accepted box (a
+    duplicate is the same object as a more probable box of its photo, not drawn as refused)."""
+    return not record["passed"] and not record.get("duplicate")
+
+
 def find(
     objects: str,
     photos: list,
@@ -125,7 +131,7 @@ def summary_rows(results: list[dict], names: dict) -> list[dict]:
     """Per object (every enrolled one, by name): ``found`` (accepted detections), ``refused`` and
     ``photos`` (photos with an accepted detection of it)."""
     found = Counter(r["category_id"] for r in results if r["passed"])
-    refused = Counter(r["category_id"] for r in results if not r["passed"])
+    refused = Counter(r["category_id"] for r in results if refused_box(r))
     photos = Counter(
         c for c, _ in {(r["category_id"], r["image_id"]) for r in results if r["passed"]}
     )
@@ -155,7 +161,7 @@ def _caption(image: dict, records: list[dict], names: dict) -> str:
         for r in accepted
     )
     found = f'<span class="accepted">found: {shown}</span>' if accepted else "nothing found"
-    refused = len(records) - len(accepted)
+    refused = sum(map(refused_box, records))
     return f"<b>{html.escape(image['file_name'])}</b>: {found}; {refused} refused"
 
 
@@ -235,7 +241,7 @@ def index_html(images: list[dict], found: FoundPage, skipped: dict) -> str:
 <style>{_STYLE}</style>
 </head>
 <body>
-<h1>{n_found} found in {len(images)} photos ({len(results) - n_found} candidates refused)</h1>
+<h1>{n_found} found in {len(images)} photos ({sum(map(refused_box, results))} candidates refused)</h1>
 <table>
 <tr><th>object</th><th>found</th><th>refused</th><th>photos with it</th></tr>
 {rows}

@@ -198,6 +198,21 @@ def one_per_image(passed: np.ndarray, image_ids, category_ids, scores: np.ndarra
     return keep
 
 
+DUPLICATE_RANK = 0.01  # a duplicate ranks by its probability times this: after the others
+
+
+def duplicates(image_ids, category_ids, scores: np.ndarray) -> np.ndarray:
+    """``[N] bool``: not the highest-``scores`` detection of its object in its image (ties: the
+    first in input order); what de-duplication marks."""
+    return ~one_per_image(np.ones(len(scores), bool), image_ids, category_ids, scores)
+
+
+def dedup_ranked(image_ids, category_ids, p: np.ndarray) -> np.ndarray:
+    """``p`` with every duplicate's (:func:`duplicates`) times :data:`DUPLICATE_RANK`."""
+    p = np.asarray(p, dtype=np.float64)
+    return np.where(duplicates(image_ids, category_ids, p), p * DUPLICATE_RANK, p)
+
+
 def rerank_scores(scores: np.ndarray, passed: np.ndarray) -> np.ndarray:
     """Return ``[N]`` scores in (0, 1] ordering passing above failing, detector order within."""
     scores = np.asarray(scores, dtype=np.float64)

@@ -11,11 +11,10 @@ from flowverify.certify.validation import validate_splits
 from flowverify.certify.workflow import calibrate_files, prepare
 from flowverify.cli import main
 from flowverify.evaluate.coco_eval import CocoEvaluator
+from flowverify.evaluate.worlds import random_world
 from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.verify import Criterion
-
-from cocogen import random_world
 
 
 def _world(tmp_path, seed=0, n_images=600, false_pass=0.7525):

@@ -41,7 +41,10 @@ def test_find_writes_results_the_image_list_pictures_and_a_page(found):
     page = (out / "index.html").read_text()
     assert "http" not in page and "//" not in page.replace("<!DOCTYPE html>", "")  # offline
     found_astronaut = sum(1 for _, cat in accepted if cat == 1)
-    refused = sum(1 for r in results if r["category_id"] == 1 and not r["passed"])
+    # (a duplicate of an accepted box is neither found nor refused)
+    refused = sum(
+        1 for r in results if r["category_id"] == 1 and not r["passed"] and not r["duplicate"]
+    )
     row = f"<tr><td>astronaut</td><td>{found_astronaut}</td><td>{refused}</td><td>2</td></tr>"
     assert row in page
     config = read_json(out / "config.json")

@@ -11,10 +11,9 @@ from flowverify.engine import make_engine
 from flowverify.engine.jobs import encode_verdict, merge_verify, verify_shards
 from flowverify.engine.shards import ShardStore, default_work_dir, fingerprint
 from flowverify.errors import InputError
+from flowverify.evaluate.worlds import random_world
 from flowverify.formats import Detections
 from flowverify.verify.verdict import Verdict
-
-from cocogen import random_world
 
 
 def test_engine_ray_without_ray_is_one_line_naming_the_install(monkeypatch, tmp_path, capsys):

@@ -7,9 +7,8 @@ import pytest
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator, EvalConfig
 from flowverify.evaluate.reference import pycocotools_figures
+from flowverify.evaluate.worlds import random_world
 from flowverify.formats.coco import Detections, load_ground_truth
-
-from cocogen import random_world
 
 
 def _ours(tmp_path, gt_dict, dets, config):

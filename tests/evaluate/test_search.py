@@ -12,12 +12,11 @@ from flowverify.evaluate.search import (
     evaluate_criteria,
     grid_search,
 )
+from flowverify.evaluate.worlds import random_world
 from flowverify.formats.coco import Detections, load_ground_truth
 from flowverify.formats.scores import ScoreTable
 from flowverify.rule import rerank_scores
 from flowverify.verify import Criterion
-
-from cocogen import random_world
 
 
 @pytest.fixture

@@ -66,9 +66,9 @@ def turn(angle: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def make_bop(root: Path) -> tuple[Path, Path]:
+def make_bop(root: Path, scene_id: str = "000001") -> tuple[Path, Path]:
     """``(scene folder, models folder)`` of the tiny BOP set under ``root``."""
-    models, scene = root / "models", root / "test" / "000001"
+    models, scene = root / "models", root / "test" / scene_id
     models.mkdir(parents=True)
     (scene / "rgb").mkdir(parents=True)
     meshes = {o: box_mesh(half, colour) for o, (half, colour) in OBJECTS.items()}

@@ -130,7 +130,7 @@ def test_shipped_default_and_paper_configs(tmp_path):
     shipped = VerifyConfig.named(None)
     assert shipped == VerifyConfig.named("default") == VerifyConfig.shipped()
     assert shipped.weights == "flowmatchnet-s2c"
-    assert shipped.decision == "relative-2026" and not shipped.thresholds
+    assert shipped.decision == "absolute-2026" and not shipped.thresholds
     rule = VerifyConfig.named("pass-rule")
     assert rule == VerifyConfig.shipped_pass_rule() and rule.decision == "paper"
     assert set(rule.thresholds) <= set(all_checks()) and rule.one_per_image

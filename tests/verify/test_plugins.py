@@ -188,7 +188,7 @@ def test_a_tiny_experiment_tunes_reports_and_scores_the_plugin(plugin, tiny_eth8
     (tmp_path / "bench" / "eth80-tiny").symlink_to(tiny_eth80)
     settings = {
         "preset": "tiny", "families": ["eth80"], "top_k": 2, "viewpoints": [2],
-        "timing_detections": 2, "panels": 0, "xfeat": False,
+        "timing_detections": 2, "panels": 0, "xfeat": False, "real_top_k": None,
     }  # fmt: skip
     config = tmp_path / "config.json"
     config.write_text(json.dumps(settings))
@@ -209,6 +209,6 @@ def test_a_tiny_experiment_tunes_reports_and_scores_the_plugin(plugin, tiny_eth8
     assert "FConf" not in fam["thresholds"]["FlowVerify"]
     assert not {"FConf", "FKeys"} & set(fam["thresholds"]["SIFTVerify"])
     assert "SIFTVerify/FKeys" in fam["auroc"] and "FlowVerify/FConf" in fam["auroc"]
-    assert "FRival, FConf; one instance per image" in (tmp_path / "report.md").read_text()
+    assert "FFit, FConf; one instance per image" in (tmp_path / "report.md").read_text()
     for name in ("FConf", "FKeys"):
         assert (tmp_path / "eth80" / "test" / "sift" / f"{name}.json").exists()

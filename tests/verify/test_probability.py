@@ -113,5 +113,5 @@ def test_min_probability_needs_a_combiner():
     with pytest.raises(InputError, match="needs a decision that gives a probability"):
         VerifyConfig.resolve("paper", min_probability=0.5)
     config = VerifyConfig.resolve(None, min_probability=0.25)
-    assert config.decision == "relative-2026"
+    assert config.decision == "absolute-2026"
     assert config.decision_settings()["min_probability"] == 0.25

@@ -14,7 +14,7 @@ def test_every_matcher_feeds_registered_tests_with_a_score_function():
         assert all(callable(all_checks()[t].score) for t in spec.checks())
     paper = ("SimObj", "FColor", "FRigid", "FPrec", "FRec")
     assert paper_checks() == (*paper, "SMatches", "SPrecision")
-    assert verifier_tests("flowmatchnet") == (*paper, "FFeat", "FTex", "FSame", "FRival")
+    assert verifier_tests("flowmatchnet") == (*paper, "FFeat", "FTex", "FSame", "FRival", "FFit")
     assert verifier_tests("sift") == ("SimObj", "SMatches", "SPrecision")
     # without a verification head, the checks that need one are not fed
     assert verifier_tests("flowmatchnet", has_head=False) == (*paper, "FFeat", "FTex")
@@ -27,6 +27,7 @@ def test_paper_defaults_and_overrides_by_test_name():
         "FTex": None,
         "FSame": None,
         "FRival": None,
+        "FFit": None,
     }
     config = VerifyConfig.from_dict({"thresholds": {"FColor": 0.6}})
     assert config.threshold("FColor") == 0.6 and config.threshold("FRec") == 0.3

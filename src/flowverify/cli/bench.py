@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from flowverify.cli.options import add_data_option, int_range, positive_int
+from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.outputs import check_outputs
 from flowverify.progress import SplitBars
 from flowverify.scenes.family import generate_family
@@ -44,6 +46,43 @@ def cmd_bench_import_bop(args) -> int:
     )
     print(json.dumps(summary["splits"]))
     return 0
+
+
+def cmd_bench_lmo(args) -> int:
+    from flowverify.experiments.real import LMO_NAMES, run_lmo
+    from flowverify.experiments.real_report import load_split, markdown, methods
+
+    check_outputs(inputs=[args.data], work_dirs=[args.out])
+    out = Path(args.out)
+    bench = run_lmo(Path(args.data), out, args.top_k, args.splits, args.jobs)
+    parts = []
+    for split in args.splits:
+        data = load_split(bench / split / "gt.json", out / f"{split}-top{args.top_k}")
+        rows = methods(data, shipped_extra())
+        parts.append(f"## LM-O {split}, top {args.top_k} per photo\n\n" + markdown(rows, LMO_NAMES))
+    text = "\n".join(parts)
+    write_text_atomic(out / f"report-top{args.top_k}.md", text)
+    print(text, end="")
+    return 0
+
+
+def cmd_bench_dreambooth(args) -> int:
+    from flowverify.experiments.real import run_dreambooth
+    from flowverify.experiments.real_report import claims_markdown
+
+    check_outputs(inputs=[args.data], work_dirs=[args.out])
+    out = run_dreambooth(Path(args.data), Path(args.out))
+    text = claims_markdown(out, shipped_extra())
+    write_text_atomic(out / "report.md", text)
+    print(text, end="")
+    return 0
+
+
+def shipped_extra() -> dict:
+    """The decisions measured beside today's ``relative-2026``."""
+    from flowverify.verify.decisions.absolute import Absolute
+
+    return {"absolute-2026": Absolute}
 
 
 def cmd_bench_stats(args) -> int:
@@ -108,6 +147,21 @@ def register(sub) -> None:
         help="instances less visible than this are ignored, iscrowd (default 0.1)",
     )
     p.set_defaults(func=cmd_bench_import_bop)
+    p = bench.add_parser(
+        "lmo", help="the real-photo evaluation on LM-O (import, detect, verify, report)"
+    )
+    p.add_argument("--out", required=True)
+    p.add_argument("--top-k", type=positive_int, default=100, help="boxes per photo (100)")
+    p.add_argument("--splits", nargs="+", choices=("val", "test"), default=["val", "test"])
+    p.add_argument("--jobs", type=positive_int, default=2)
+    add_data_option(p)
+    p.set_defaults(func=cmd_bench_lmo)
+    p = bench.add_parser(
+        "dreambooth", help="the real-photo claims of DreamBooth's rigid subjects (a report)"
+    )
+    p.add_argument("--out", required=True)
+    add_data_option(p)
+    p.set_defaults(func=cmd_bench_dreambooth)
     p = bench.add_parser("stats", help="statistics of a generated benchmark (Markdown)")
     p.add_argument("dir")
     p.set_defaults(func=cmd_bench_stats)

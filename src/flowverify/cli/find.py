@@ -10,7 +10,7 @@ from flowverify.cli.options import (
     int_range,
     report_skipped,
 )
-from flowverify.found import find
+from flowverify.found import find, refused_box
 
 
 def cmd_find(args) -> int:
@@ -25,9 +25,10 @@ def cmd_find(args) -> int:
         args.calibrate_scores,
     )
     n_found = sum(r["passed"] for r in run.results)
+    n_refused = sum(map(refused_box, run.results))
     print(
-        f"{n_found} found in {run.photos} photos ({len(run.results) - n_found} candidates "
-        f"refused); open {Path(args.out) / 'index.html'}"
+        f"{n_found} found in {run.photos} photos ({n_refused} candidates refused); "
+        f"open {Path(args.out) / 'index.html'}"
     )
     report_skipped(run.skipped)
     return 1 if run.skipped else 0

@@ -10,7 +10,7 @@ longer side is 960 px (the training scenes' size) and the boxes mapped back.
 Two settings, at enrolment and detection time (no retraining), are off by default: on the
 shifted eth80 val split turned templates lowered mAP, and the half-size pass raised it (0.198 ->
 0.209) but lowered the boxes without a per-object shift and costs a second pass; the demo's
-figures are measured without either (``benchmarks/shift_detect.py``; the model card):
+figures are measured without either (``benchmarks/studies/shift_detect.py``; the model card):
 
 * ``rotations``: every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;

@@ -144,13 +144,21 @@ def encode_verdict(v) -> dict:
         "p": bool(v.passed),
         "r": list(v.reasons),
         "q": v.probability,  # (a float to the last bit in JSON, or None)
+        "u": bool(v.duplicate),
     }
 
 
 def decode_verdict(d: dict):
     scores = {t: [_decode_float(x) for x in row] for t, row in d["s"].items()}
     probability = None if d.get("q") is None else float(d["q"])
-    return verdict.Verdict(scores, int(d["b"]), bool(d["p"]), list(d["r"]), probability=probability)
+    return verdict.Verdict(
+        scores,
+        int(d["b"]),
+        bool(d["p"]),
+        list(d["r"]),
+        probability=probability,
+        duplicate=bool(d.get("u", False)),
+    )
 
 
 class VerifyRunner:

@@ -56,6 +56,8 @@ class ExperimentConfig:
     xfeat: bool = True  # add XFeatVerify when the optional extra is installed
     combiner_features: tuple[str, ...] = COMBINER_FEATURES
     combiner_source: str = "eth80-shifted"
+    # the real photos' section: LM-O's test half at this many boxes per photo (None: left out)
+    real_top_k: int | None = 10
 
     def __post_init__(self):
         self.validate()
@@ -81,6 +83,8 @@ class ExperimentConfig:
             str_value(name, "each of 'combiner_features'", path)
             feature_source(name)
         str_value(self.combiner_source, "'combiner_source'", path)
+        if self.real_top_k is not None:
+            int_value(self.real_top_k, "'real_top_k'", path, lo=1, hi=1000)
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
         int_value(self.top_k, "'top_k'", path, lo=1, hi=10_000)
         str_value(self.detector_weights, "'detector_weights'", path)

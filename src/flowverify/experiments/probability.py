@@ -15,8 +15,11 @@ import numpy as np
 
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.search import Accepted, accepted
+from flowverify.experiments.results import MethodRow
 from flowverify.formats.coco import Detections
-from flowverify.rule import one_per_image
+from flowverify.rule import dedup_ranked, one_per_image, rerank_scores
+from flowverify.verify.decisions.absolute import Absolute
+from flowverify.verify.decisions.relative import Relative
 from flowverify.verify.probability import Combiner, best_viewpoint_scores, features, fit
 
 HELD_OUT = "motion_blur"  # the kind of shift kept out of every choice
@@ -157,3 +160,25 @@ def measure(model: Combiner, target: Evidence, rule=None, held_only: bool = Fals
         rule_accepted=rule_acc,
         ece=calibration_error(p[use], right[use]),
     )
+
+
+def shipped_rows(evaluator: CocoEvaluator, tables: dict, passed_rule: np.ndarray, seconds: float):
+    """Table 1's rows of what ships, on one test split's FlowVerify score tables: the shipped
+    pass rule (``passed_rule``, its verdicts) and each decision that gives a probability, with
+    its shipped combiner (``absolute-2026`` ranking a duplicate after the others), as
+    ``verify`` ranks its results."""
+    d = evaluator.dets
+    rank = rerank_scores(d.scores, passed_rule)
+    r = evaluator.evaluate(rank)
+    rows = {"FlowVerify+, the shipped pass rule": MethodRow(r.map, r.max_precision, None, seconds)}
+    best = best_viewpoint_scores({n: t.values for n, t in tables.items()})
+    for decision in (Relative, Absolute):
+        model = decision.model("shipped")
+        if not set(model.checks) <= set(best):
+            continue
+        p = model.score(best, d.scores, d.image_ids, d.category_ids)
+        if decision.marks_duplicates:
+            p = dedup_ranked(d.image_ids, d.category_ids, p)
+        r = evaluator.evaluate(p)
+        rows[f"FlowVerify+, {decision.name}"] = MethodRow(r.map, r.max_precision, None, seconds)
+    return rows

@@ -160,6 +160,8 @@ def write_report(result: ExperimentResult, path: str | Path) -> Path:
     body.append(transfer_table(result.transfer))
     if result.probability is not None:
         body.append(probability_table(result.probability))
+    if result.real is not None:
+        body.append(result.real["markdown"])
     return write_text_atomic(path, "".join(head) + "\n".join(body))
 
 

@@ -109,6 +109,7 @@ class ExperimentResult:
     peak_memory_mb: float
     versions: dict[str, str]
     probability: ProbabilityTransfer | None = None
+    real: dict | None = None  # {"markdown": the real photos' section, "rows": its figures}
 
     def to_json(self) -> dict:
         return _json(self)

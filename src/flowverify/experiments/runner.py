@@ -9,14 +9,13 @@ and the figures under ``OUT/figures``; the per-family detections and score files
 from __future__ import annotations
 
 import platform
-import resource
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from flowverify import __version__
+from flowverify import __version__, memory
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rates
@@ -36,6 +35,7 @@ from flowverify.evaluate.search import (
 )
 from flowverify.experiments import probability, stages
 from flowverify.experiments.config import ExperimentConfig
+from flowverify.experiments.real import real_section
 from flowverify.experiments.report import write_report
 from flowverify.experiments.results import (
     AblationRow,
@@ -55,7 +55,8 @@ from flowverify.scenes.family import look_alike_groups
 from flowverify.verify.batch import image_paths_from_coco
 from flowverify.verify.checks import paper_checks
 from flowverify.verify.checks.spec import HEAD
-from flowverify.verify.config import RELATIVE, VerifyConfig
+from flowverify.verify.config import VerifyConfig
+from flowverify.verify.decisions.absolute import Absolute
 from flowverify.verify.objects import viewpoint_subset
 from flowverify.verify.probability import SHIPPED_NAME
 from flowverify.verify.registry import MATCHERS
@@ -105,6 +106,9 @@ def run_family(
     ev_val, ev_test = CocoEvaluator(val.gt, val.dets), CocoEvaluator(test.gt, test.dets)
     thresholds, rows, curves = _table1(config, label, ev_val, ev_test, val, test)
     _plus(config, ev_val, ev_test, val, test, thresholds, rows, curves)
+    tables = _tables(test, PLUS)
+    shipped, _ = _shipped_rule(ev_test, tables)
+    rows.update(probability.shipped_rows(ev_test, tables, shipped, rows[PLUS].seconds_per_image))
     figures = out / "figures"
     plot_pr_curves(curves, figures / f"pr_{label}.png", f"{label} test split ({config.preset})")
     result = _analyses(config, family, bench, test, ev_test, thresholds, rows, curves, figures)
@@ -345,18 +349,20 @@ def _shipped(config: ExperimentConfig, thresholds: dict, tuned_on) -> dict:
     weights = sorted(set(config.flow_weights.values()))
     return {
         "config": {
-            "decision": RELATIVE,
+            "decision": Absolute.name,
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
             "rival_refine_top_k": config.rival_refine_top_k,
             "one_per_image": PLUS_UNIQUE,
-            "decisions": {RELATIVE: {"combiner": SHIPPED_NAME}},
+            "decisions": {
+                Absolute.name: {"combiner": SHIPPED_NAME, "claim_combiner": SHIPPED_NAME}
+            },
         },
         "pass_rule": {"decision": "paper", "thresholds": thresholds},
         "pass_rule_matchers": [m for m, s in MATCHERS.items() if HEAD not in s.provides],
         "made_by": (
-            f"flowverify demo --preset {config.preset}: the verification probability "
-            f"(OUT/probability.json, {RELATIVE}) decides; the pass rule's thresholds are "
+            f"flowverify demo --preset {config.preset}: {Absolute.name} decides (its combiners: "
+            "benchmarks/fit_absolute.py on the val halves); the pass rule's thresholds are "
             f"FlowVerify+'s, tuned on the val splits of every family together "
             f"({', '.join(tuned_on)}; objective mAP, coordinate search), and decide for the "
             "matchers that do not score what the probability reads"
@@ -462,13 +468,6 @@ def _versions() -> dict:
     }
 
 
-def peak_memory_mb() -> float:
-    """Peak resident memory of this process and of its (forked) children, the larger, MB."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return max(own, kids) / 1024
-
-
 def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) -> ExperimentResult:
     """Run every family; write ``summary.json`` and ``report.md`` under ``out``."""
     out, data = Path(out), Path(data)
@@ -481,9 +480,17 @@ def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) 
             families[label], tuning[label] = run_family(variant, family, out, data)
     transfer = _transfer(config, tuning, out)
     probability = _probability(config, tuning, out)
+    real = real_section(config.real_top_k, config.jobs, out, data)
     wall = time.perf_counter() - t0
     result = ExperimentResult(
-        config.to_json(), families, transfer, wall, peak_memory_mb(), _versions(), probability
+        config.to_json(),
+        families,
+        transfer,
+        wall,
+        memory.peak_mb(),
+        _versions(),
+        probability,
+        real,
     )
     write_json_atomic(out / "summary.json", result.to_json(), indent=2)
     write_report(result, out / "report.md")

@@ -4,10 +4,12 @@ have not changed (so an interrupted run resumes): benchmark, detection, verifica
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from flowverify.errors import InputError
+from flowverify.evaluate import CocoEvaluator
+from flowverify.evaluate.search import Problem
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.formats import (
     Detections,
@@ -186,3 +188,19 @@ def subset_table(table: ScoreTable, idx: list[int]) -> ScoreTable:
     if table.num_viewpoints == 1:
         return table
     return ScoreTable(table.name, table.path, table.values[:, idx])
+
+
+def demo_problem(config, out: Path, label: str, split: str):
+    """A family's split (``label``: ``eth80``, ``eth80-shifted``, ...) from the stages of a
+    demo run under ``out`` (``config``: its :class:`ExperimentConfig`), as a search
+    :class:`~flowverify.evaluate.search.Problem` with one instance per image (FlowVerify+)."""
+    family, shift = parse_label(label)
+    config = replace(config, shift=shift)
+    bench = bench_dir(family, config, out / "bench")
+    objects = load_split_objects(bench, split)
+    folder = out / label / split
+    d = detect_split(config, bench, split, folder, objects)
+    v = verify_split(
+        config, family, split, "flowmatchnet", objects, d.dets, bench, folder / "flowmatchnet"
+    )
+    return Problem(CocoEvaluator(d.gt, d.dets), v.tables, unique=True)  # as FlowVerify+

@@ -38,18 +38,6 @@ INSTALL = "pip install -c constraints.txt -e '.[runtime]'"
 _chosen: ContextVar[str | None] = ContextVar("flowverify_runtime", default=None)
 
 
-def compared(runtimes) -> list[str]:
-    """``runtimes`` for a comparison: torch first (the baseline, always), then each other once."""
-    return ["torch", *(r for r in dict.fromkeys(runtimes) if r != "torch")]
-
-
-def add_comparison_option(parser, help: str, default=("torch",)) -> None:
-    """A benchmark's ``--runtimes`` (several; torch is always measured, as the baseline)."""
-    parser.add_argument(
-        "--runtimes", nargs="+", default=default and list(default), choices=RUNTIMES, help=help
-    )
-
-
 def check(runtime: str) -> str:
     if runtime not in RUNTIMES:
         raise InputError(f"unknown runtime {runtime!r}: use {', '.join(RUNTIMES)}")

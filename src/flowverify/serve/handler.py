@@ -395,6 +395,7 @@ class RequestHandler:
                 "scores": {},
                 "failed_tests": [],
                 "probability": None,
+                "duplicate": None,
             }
             if verdicts is not None:
                 v = verdicts[i]
@@ -404,6 +405,7 @@ class RequestHandler:
                 rec["scores"] = {t: _finite(s) for t, s in v.scores.items()}
                 rec["failed_tests"] = list(v.reasons)
                 rec["probability"] = v.probability
+                rec["duplicate"] = bool(v.duplicate)
             out.append(rec)
         out.sort(key=lambda rec: (-rec["score"], rec["id"]))
         return out

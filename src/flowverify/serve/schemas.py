@@ -47,6 +47,8 @@ class Detection(BaseModel):
     scores: dict[str, list[float | None]]
     failed_tests: list[str]
     probability: float | None = None  # the verification probability (null: the pass rule)
+    # another box of its object in the image is more probable (absolute-2026's de-duplication)
+    duplicate: bool | None = None
 
 
 class Timings(BaseModel):

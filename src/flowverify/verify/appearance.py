@@ -29,7 +29,9 @@ from flowverify.geometry import inside
 from flowverify.match.layout import FEATURE_CHANNELS
 from flowverify.verify.flow_scores import _sample
 
-FEATURE_STRIDE = 8  # the encoder level FFeat reads (chosen on val: benchmarks/verify_diagnose.py)
+FEATURE_STRIDE = (
+    8  # the encoder level FFeat reads (chosen on val: benchmarks/studies/verify_diagnose.py)
+)
 NCC_WINDOW = 2.5  # Gaussian window sigma in pixels of the coarser image
 MIN_CONTRAST = 2.0  # grey levels: template texture below this carries no evidence
 

@@ -17,7 +17,7 @@ from flowverify.formats.coco import Detections
 from flowverify.formats.outputs import staged_dir
 from flowverify.io import read_image
 from flowverify.progress import bar
-from flowverify.rule import rerank_scores
+from flowverify.rule import DUPLICATE_RANK, rerank_scores
 from flowverify.verify.verdict import Verdict
 from flowverify.verify.verifier import Verifier
 
@@ -152,15 +152,17 @@ def verification_scores(dets: Detections, verdicts: list[Verdict]) -> np.ndarray
     right when a combiner decided (a detection it never saw, on an unreadable image, gets 0),
     else the passed above the failed (:func:`~flowverify.rule.rerank_scores`)."""
     if any(v.probability is not None for v in verdicts):
-        return np.array([v.probability or 0.0 for v in verdicts], dtype=np.float64)
+        p = np.array([v.probability or 0.0 for v in verdicts], dtype=np.float64)
+        return np.where([v.duplicate for v in verdicts], p * DUPLICATE_RANK, p)
     return rerank_scores(dets.scores, np.array([v.passed for v in verdicts], dtype=bool))
 
 
 def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
     """``verified.json``'s records: the detections re-ranked (``score``:
     :func:`verification_scores`) with ``detector_score``, ``passed``, ``best_viewpoint``,
-    ``failed_tests`` (the reasons of a failed verdict) and ``probability`` (the verification
-    probability; null when the pass rule of thresholds decided)."""
+    ``failed_tests`` (the reasons of a failed verdict), ``probability`` (the verification
+    probability; null when the pass rule of thresholds decided) and ``duplicate`` (another box
+    of its object in its photo is more probable: it ranks after the boxes that are not)."""
     passed = np.array([v.passed for v in verdicts], dtype=bool)
     return dets.to_records(
         score=verification_scores(dets, verdicts),
@@ -169,6 +171,7 @@ def verified_records(dets: Detections, verdicts: list[Verdict]) -> list[dict]:
         best_viewpoint=[v.best_viewpoint for v in verdicts],
         failed_tests=[v.reasons for v in verdicts],
         probability=[v.probability for v in verdicts],
+        duplicate=[v.duplicate for v in verdicts],
     )
 
 

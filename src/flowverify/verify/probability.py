@@ -220,10 +220,16 @@ class Combiner:
             raise InputError(f"not a combiner file ({exc})", path) from None
 
     @classmethod
-    def shipped(cls) -> Combiner:
-        """The shipped combiner (``verify/weights/probability.json``, which says how it was made)."""
-        path = resources.files("flowverify.verify") / "weights" / SHIPPED
+    def shipped(cls, file: str = SHIPPED) -> Combiner:
+        """A shipped combiner (``verify/weights/FILE``, which says how it was made; default
+        ``probability.json``, relative-2026's)."""
+        path = resources.files("flowverify.verify") / "weights" / file
         return cls.from_json(read_json(str(path)), str(path))
+
+    @property
+    def relative(self) -> bool:
+        """Whether a feature compares a detection with the other detections of its image."""
+        return any(feature_source(n)[1] is not None for n in self.names)
 
 
 def evidence_phrase(name: str) -> str:
@@ -243,28 +249,35 @@ def fit(
     right: np.ndarray,
     l2: float = 1.0,
     iterations: int = 50,
+    weight: np.ndarray | None = None,
     **info,
 ) -> Combiner:
     """Fit a :class:`Combiner` to ``x [N x F]`` and labels ``right [N] bool`` (rows with NaN are
     left out): standardise, then Newton steps on the L2-penalised log-likelihood (``l2`` on the
-    standardised weights, not on the bias). ``info``: ``min_probability``, ``made_by``,
-    ``fitted_on``. Deterministic."""
+    standardised weights, not on the bias); ``weight [N]``: each row's weight in the likelihood
+    (default 1). ``info``: ``min_probability``, ``made_by``, ``fitted_on``. Deterministic."""
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(right, dtype=np.float64)
     keep = ~np.isnan(x).any(axis=1)
     x, y = x[keep], y[keep]
+    r = None if weight is None else np.asarray(weight, dtype=np.float64)[keep]
     if len(y) < 2 or y.min() == y.max():
         raise InputError("fitting a combiner needs right and wrong detections")
-    mean = x.mean(axis=0)
-    scale = x.std(axis=0)
+    if r is None:  # (the unweighted arithmetic as it always was: the same floats)
+        mean, scale = x.mean(axis=0), x.std(axis=0)
+    else:
+        mean = np.average(x, axis=0, weights=r)
+        scale = np.sqrt(np.average((x - mean) ** 2, axis=0, weights=r))
     scale = np.where(scale > 1e-9, scale, 1.0)
     z = np.c_[np.ones(len(y)), (x - mean) / scale]
     w = np.zeros(z.shape[1])
     penalty = np.r_[0.0, np.full(z.shape[1] - 1, l2)]
     for _ in range(iterations):
         p = 1.0 / (1.0 + np.exp(-np.clip(z @ w, -50, 50)))
-        grad = z.T @ (p - y) + penalty * w
-        hess = (z * (p * (1 - p))[:, None]).T @ z + np.diag(penalty + 1e-9)
+        g = p - y if r is None else r * (p - y)
+        h = p * (1 - p) if r is None else r * p * (1 - p)
+        grad = z.T @ g + penalty * w
+        hess = (z * h[:, None]).T @ z + np.diag(penalty + 1e-9)
         step = np.linalg.solve(hess, grad)
         w -= step
         if np.abs(step).max() < 1e-10:

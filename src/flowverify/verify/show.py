@@ -194,7 +194,10 @@ def draw_found(
     img = cv2.resize(image, None, fx=scale, fy=scale, interpolation=shrink)
     side = max(img.shape[:2])
     thick, font = max(2, side // 320), max(0.4, side / 1600)
-    refused = sorted((r for r in records if not r["passed"]), key=lambda r: -r["detector_score"])
+    refused = sorted(
+        (r for r in records if not r["passed"] and not r.get("duplicate")),
+        key=lambda r: -r["detector_score"],
+    )
     accepted = [r for r in records if r["passed"]]
     placed: list = []  # the labels' bands, so that none covers another
     for r in [*refused[:refused_shown], *accepted]:

@@ -20,6 +20,9 @@ class Verdict:
     matches: tuple[np.ndarray, np.ndarray] | None = None
     # from a decision that gives one (relative-2026): the probability that the detection is right
     probability: float | None = None
+    # marked by de-duplication (absolute-2026): another box of its object in its photo is more
+    # probable; its probability is its own, and it ranks after every box that is not a duplicate
+    duplicate: bool = False
 
     @property
     def verified(self) -> bool:

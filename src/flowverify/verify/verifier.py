@@ -301,6 +301,7 @@ class _ImageRun:
         self.all_scores, self.one_per_image = verifier.all_scores, verifier.config.one_per_image
         self.width = max((len(o.images) for o in verifier.objects.values()), default=0)
         self._verifier, self._image = verifier, image
+        self.shape = image.shape
 
     def verify(self, i: int) -> Verdict:
         d = self.detections

@@ -25,7 +25,7 @@ __all__ = ["ENTRY_POINTS", "NEEDS", "VerificationCheck", "ViewInputs", "all_chec
 ENTRY_POINTS = "flowverify.checks"
 # the built-in checks, in report order (plugins follow, by name)
 BUILT_IN = (
-    "simobj", "fcolor", "frigid", "fprec", "frec", "ffeat", "ftex", "fsame", "frival",
+    "simobj", "fcolor", "frigid", "fprec", "frec", "ffeat", "ftex", "fsame", "frival", "ffit",
     "smatches", "sprecision",
 )  # fmt: skip
 

@@ -39,14 +39,14 @@ from flowverify.plugins import registry
 from flowverify.verify.verdict import Verdict
 
 ENTRY_POINTS = "flowverify.decisions"
-BUILT_IN = ("paper", "relative")  # modules, each defining DECISION
+BUILT_IN = ("paper", "relative", "absolute")  # modules, each defining DECISION
 
 
 class ImageRun(Protocol):
     """What a decision reads of one image: its ``detections``, ``simobj [N]``, ``wanted`` (the
     one detection whose verdict is asked, or None for all), ``all_scores`` (score mode: every
     test of every viewpoint, for tuning), ``one_per_image``, ``width`` (the most viewpoints an
-    enrolled object has); ``verify(i)``, detection ``i`` scored (the decision's ``thresholds``
+    enrolled object has), ``shape`` (the image's); ``verify(i)``, detection ``i`` scored (the decision's ``thresholds``
     with early exit, its ``reads`` on every viewpoint); ``unverified(i)``, a failing verdict
     without scores (a bad box's says why)."""
 
@@ -56,6 +56,7 @@ class ImageRun(Protocol):
     all_scores: bool
     one_per_image: bool
     width: int
+    shape: tuple
 
     def verify(self, i: int) -> Verdict: ...
 

@@ -1,6 +1,6 @@
 """Would a per-object calibration at enrolment help the verification probability? A probe.
 
-    python benchmarks/enrol_calibration.py --experiment DEMO --family eth80-shifted [--split val]
+    python benchmarks/studies/enrol_calibration.py --experiment DEMO --family eth80-shifted [--split val]
 
 At enrolment the only wrong crops to hand are the other enrolled objects' template photos. For
 every object of the split this scores its templates' FSame on each other object's template photos

@@ -1,6 +1,6 @@
 """Why verification fails on real objects: every test's scores for right and wrong labels.
 
-    python benchmarks/verify_diagnose.py --bench demo/bench/eth80-small --split val \
+    python benchmarks/studies/verify_diagnose.py --bench demo/bench/eth80-small --split val \
         [--weights flowmatchnet-s1] [--images 40] [--json OUT.json]
 
 Probes (``scenes/probes.py``): each ground-truth box labelled with its object ("true"), a

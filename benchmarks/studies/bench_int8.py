@@ -1,6 +1,6 @@
 """FlowMatchNet's graphs in int8 (ONNX Runtime's post-training quantization) against float32.
 
-    python benchmarks/bench_int8.py --calib B_TRAIN --bench B --dets D [--split val]
+    python benchmarks/studies/bench_int8.py --calib B_TRAIN --bench B --dets D [--split val]
         [--calib-images 12] [--images 10] [--threads 1] [--repeats 3] [--keep DIR]
 
 * **Calibration** on training crops only: the ground-truth boxes of the first

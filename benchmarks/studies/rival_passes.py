@@ -1,6 +1,6 @@
 """The rivals' passes: what refining fewer of each rival's viewpoints saves and costs.
 
-    python benchmarks/rival_passes.py --bench B --dets D [--split val] [--refine 3 1 0]
+    python benchmarks/studies/rival_passes.py --bench B --dets D [--split val] [--refine 3 1 0]
         [--images N] [--threads 1]
 
 The shipped verification probability reads FRival, which matches the crop against both rivals'

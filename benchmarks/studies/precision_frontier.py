@@ -1,6 +1,6 @@
 """How much of the right detections any FlowVerify+ rule can accept at a given precision.
 
-    python benchmarks/precision_frontier.py [--out demo] [--split val] [--families eth80 synthetic]
+    python benchmarks/studies/precision_frontier.py [--out demo] [--split val] [--families eth80 synthetic]
         [--detector-score] [--every-instance]
 
 For every rule of a grid over SimObj, FColor, FSame, FRigid, FFeat and FRival (each out of the rule or
@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from flowverify.evaluate.search import accepted
+from flowverify.experiments import stages
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.formats.scores import ScoreTable
 from flowverify.rule import Criterion
-from tune_transfer_val import _problem
 
 GRIDS = {
     "SimObj": (None, 0.0, 0.25),
@@ -56,7 +56,7 @@ def main() -> None:
     print("| family | precision at least | right accepted | accepted | precision | rule |")
     print("|---|---|---|---|---|---|")
     for family in args.families:
-        p = _problem(config, args.out, family, args.split)
+        p = stages.demo_problem(config, args.out, family, args.split)
         grids, tables = dict(GRIDS), dict(p.tables)
         if args.detector_score:
             score = np.asarray(p.evaluator.dets.scores, float)

@@ -1,4 +1,5 @@
-"""Random COCO ground truth and detections for tests (seeded).
+"""Random COCO ground truth and detections, seeded: the evaluator's tests and the certification's
+validation run on them.
 
 The worlds include what trips evaluators: images without ground truth, classes without
 detections, classes without ground truth, crowd boxes, tied scores, more detections per image

@@ -1,6 +1,6 @@
 """Realism check of a benchmark family: the right object's FSame on its own photos and in scenes.
 
-    python benchmarks/shift_realism.py --bench DIR [DIR ...] [--split test] [--images 40]
+    python benchmarks/studies/shift_realism.py --bench DIR [DIR ...] [--split test] [--images 40]
 
 On real tabletop frames (the verification issue) the shipped head's FSame for the right object
 is about 0.9 on the object's own enrolment photos and about 0.2-0.3 in the scenes; a shifted

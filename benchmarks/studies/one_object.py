@@ -1,7 +1,7 @@
 """What the shipped default accepts when one object is enrolled (the README's quickstart), against
 every object of the split enrolled together, on the same scenes.
 
-    python benchmarks/one_object.py --bench DIR [--split val] [--images 30] [--top-k 10] [--jobs 2]
+    python benchmarks/studies/one_object.py --bench DIR [--split val] [--images 30] [--top-k 10] [--jobs 2]
 
 DIR from ``flowverify bench generate``. For each object of the split: the detector searches for it
 alone (``Detector.detect(..., object_ids=[it])``, top k per image) and a verifier that knows only

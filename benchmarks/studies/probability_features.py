@@ -1,6 +1,6 @@
 """Which features the verification probability combines: feature sets compared on val splits only.
 
-    python benchmarks/probability_features.py --experiment DEMO \\
+    python benchmarks/studies/probability_features.py --experiment DEMO \\
         [--families eth80-shifted synthetic-shifted] [--l2 1 30]
 
 For every feature set (``SETS``) and L2 weight, a combiner is fitted on each family's val split

@@ -3,7 +3,7 @@ its raw scores: mAP, max precision, the most frequent object's share of the top 
 with AP < 0.2; and the same with one object made "hot" (its logits raised by ``--hot``, as an
 object that scores high in every image), averaged over the objects made hot in turn.
 
-    python benchmarks/detector_calibration.py --bench DIR [DIR ...] [--split val] [--top-k 10]
+    python benchmarks/studies/detector_calibration.py --bench DIR [DIR ...] [--split val] [--top-k 10]
         [--weights detector-s1] [--hot 3] [--threads 1] [--verify] [--jobs 2]
 
 DIR from ``flowverify bench generate``. The detector keeps every object's own top k per image

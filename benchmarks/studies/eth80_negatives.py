@@ -1,7 +1,7 @@
 """A distractor gallery for an eth80 benchmark: its split's objects plus, as negatives, the
 train-split instances its scenes paste as unannotated distractors.
 
-    python benchmarks/eth80_negatives.py --bench B [--split test] [--data ../shared/data]
+    python benchmarks/studies/eth80_negatives.py --bench B [--split test] [--data ../shared/data]
         [--preset small] [--seed 0] -o B/objects_test_negatives.json
 
 Which instances a split's scenes hold as distractors is not in its ground truth (they are not

@@ -1,6 +1,6 @@
 """Each shift on its own: the detector's AP and the shipped rule's accepted-right share per shift.
 
-    python benchmarks/shift_detect.py --bench DIR [DIR ...] [--split test] [--top-k 10]
+    python benchmarks/studies/shift_detect.py --bench DIR [DIR ...] [--split test] [--top-k 10]
         [--images N] [--no-verify] [--weights W] [--rotations 0 90 180 270] [--scales 1 0.5]
         [--calibrate-scores]
 

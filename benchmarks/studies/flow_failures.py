@@ -1,6 +1,6 @@
 """Where FlowMatchNet's flow goes wrong, on the synthetic test objects within 30 degrees azimuth.
 
-    python benchmarks/flow_failures.py [--weights flowmatchnet-s2] [--pairs 150] [--threads 2]
+    python benchmarks/studies/flow_failures.py [--weights flowmatchnet-s2] [--pairs 150] [--threads 2]
 
 Reports, over the valid template pixels of the pairs of ``flow-eval --source synthetic`` (same
 seed, same pairs) whose azimuth difference is below 30 degrees:

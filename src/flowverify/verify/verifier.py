@@ -272,7 +272,12 @@ class Verifier:
             d = decide(checks, v, ctx.order, all_scores=self.all_scores)
             # the tests outside the rule: every one for tune / ablate, the combiner's for its
             # probability, none in verdict mode
-            every, computed = np.arange(v), self._computed()
+            every = np.arange(v)
+            computed = (
+                self._computed()
+                if self.all_scores
+                else (*thresholds, *self.decision.reads_for(box_xywh, image.shape))
+            )
             extra = {
                 t: scorer(t)(every) if t in computed else np.full(v, np.nan)
                 for t in self.tests

@@ -14,7 +14,7 @@ with:
   the tests the verifier's matcher scores (InputError when it needs a test they lack);
 * ``thresholds``: ``{test: threshold}`` the verifier decides per viewpoint with early exit (the
   pass rule's; empty for a decision that reads scores only); ``reads``: the tests it needs
-  scored on every viewpoint besides;
+  scored on every viewpoint besides, and ``reads_for(box, shape)`` those of one box (a subset);
 * ``decide(run) -> {index: Verdict}``: the verdicts of one image's detections
   (:class:`ImageRun` gives what it may read).
 
@@ -71,6 +71,8 @@ class Decision(Protocol):
     thresholds: Mapping[str, float]
     reads: tuple[str, ...]
 
+    def reads_for(self, box_xywh, shape) -> tuple[str, ...]: ...
+
     def decide(self, run: ImageRun) -> dict[int, Verdict]: ...
 
 
@@ -85,6 +87,10 @@ class DecisionBase:
     @classmethod
     def validate(cls, conf: Mapping[str, Any], path: str | None = None) -> None:
         """Refuse a resolved settings section (none to refuse by default)."""
+
+    def reads_for(self, box_xywh, shape) -> tuple[str, ...]:
+        """The tests this decision reads of one box (``shape``: its image's): ``reads``."""
+        return tuple(self.reads)
 
     @classmethod
     def settings(cls, overrides: Mapping | None = None, path: str | None = None):

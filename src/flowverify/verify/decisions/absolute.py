@@ -80,10 +80,18 @@ class Absolute(Relative):
 
     def models(self, run: ImageRun) -> list[Combiner]:
         """The claims' combiner for a box over the whole photo, the boxes' for the others."""
-        h, w = run.shape[:2]
         boxes = run.detections.boxes_xywh
-        claim = (boxes[:, 2] >= CLAIM_COVER * w) & (boxes[:, 3] >= CLAIM_COVER * h)
-        return [self.claims if c else self.combiner for c in claim]
+        return [self.claims if is_claim(b, run.shape) else self.combiner for b in boxes]
+
+    def reads_for(self, box_xywh, shape) -> tuple[str, ...]:
+        """A claim's combiner's checks, or the boxes' (the other's are not computed)."""
+        return (self.claims if is_claim(box_xywh, shape) else self.combiner).checks
+
+
+def is_claim(box_xywh, shape) -> bool:
+    """Whether a box covers its photo (of ``shape``) enough to be a claim about it."""
+    h, w = shape[:2]
+    return bool(box_xywh[2] >= CLAIM_COVER * w and box_xywh[3] >= CLAIM_COVER * h)
 
 
 DECISION = Absolute

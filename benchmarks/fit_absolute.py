@@ -159,18 +159,15 @@ def choose(data: dict, sets, what: str, command: str, labels=box_labels):
 
 def compare(data: dict, boxes) -> None:
     """mAP and what is accepted on each val source: relative-2026 against absolute-2026."""
-    from flowverify.rule import dedup_ranked
-    from flowverify.verify.probability import Combiner
+    from flowverify.verify.decisions.absolute import Absolute
+    from flowverify.verify.decisions.relative import Relative
 
     print("\n| val source | decision | mAP | accepted | right |\n|---|---|---|---|---|")
     for label, split in data.items():
         d = split.dets
-        for name, model, dedup in (
-            ("relative-2026", Combiner.shipped(), False),
-            ("absolute-2026", boxes, True),
-        ):
-            p = model.score(split.best, d.scores, d.image_ids, d.category_ids)
-            rank = dedup_ranked(d.image_ids, d.category_ids, p) if dedup else p
+        for decision, model in ((Relative, Relative.model("shipped")), (Absolute, boxes)):
+            name = decision.name
+            _, rank = decision.on_tables(model, split.best, d)
             n, right = accepted_precision(split, model, model.min_probability)
             share = "-" if right is None else f"{right:.3f}"
             print(

@@ -207,10 +207,15 @@ def duplicates(image_ids, category_ids, scores: np.ndarray) -> np.ndarray:
     return ~one_per_image(np.ones(len(scores), bool), image_ids, category_ids, scores)
 
 
-def dedup_ranked(image_ids, category_ids, p: np.ndarray) -> np.ndarray:
-    """``p`` with every duplicate's (:func:`duplicates`) times :data:`DUPLICATE_RANK`."""
+def duplicate_ranked(p: np.ndarray, duplicate: np.ndarray) -> np.ndarray:
+    """The ranking score of probabilities ``p``: a ``duplicate``'s times :data:`DUPLICATE_RANK`."""
     p = np.asarray(p, dtype=np.float64)
-    return np.where(duplicates(image_ids, category_ids, p), p * DUPLICATE_RANK, p)
+    return np.where(np.asarray(duplicate, dtype=bool), p * DUPLICATE_RANK, p)
+
+
+def dedup_ranked(image_ids, category_ids, p: np.ndarray) -> np.ndarray:
+    """``p`` ranked with every duplicate (:func:`duplicates`) after the others."""
+    return duplicate_ranked(p, duplicates(image_ids, category_ids, np.asarray(p, np.float64)))
 
 
 def rerank_scores(scores: np.ndarray, passed: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.search import Accepted, accepted
 from flowverify.experiments.results import MethodRow
 from flowverify.formats.coco import Detections
-from flowverify.rule import dedup_ranked, one_per_image, rerank_scores
+from flowverify.rule import one_per_image, rerank_scores
 from flowverify.verify.decisions.absolute import Absolute
 from flowverify.verify.decisions.relative import Relative
 from flowverify.verify.probability import Combiner, best_viewpoint_scores, features, fit
@@ -176,9 +176,7 @@ def shipped_rows(evaluator: CocoEvaluator, tables: dict, passed_rule: np.ndarray
         model = decision.model("shipped")
         if not set(model.checks) <= set(best):
             continue
-        p = model.score(best, d.scores, d.image_ids, d.category_ids)
-        if decision.marks_duplicates:
-            p = dedup_ranked(d.image_ids, d.category_ids, p)
-        r = evaluator.evaluate(p)
+        _, rank = decision.on_tables(model, best, d)
+        r = evaluator.evaluate(rank)
         rows[f"FlowVerify+, {decision.name}"] = MethodRow(r.map, r.max_precision, None, seconds)
     return rows

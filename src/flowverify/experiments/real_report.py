@@ -27,7 +27,7 @@ from flowverify.formats.atomic import read_json
 from flowverify.formats.coco import Detections, GroundTruth, load_detections, load_ground_truth
 from flowverify.formats.scores import load_scores
 from flowverify.geometry import iou_matrix_coco
-from flowverify.rule import Criterion, dedup_ranked, one_per_image, rerank_scores
+from flowverify.rule import Criterion, one_per_image, rerank_scores
 from flowverify.verify.checks import all_checks
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.decisions.relative import Relative
@@ -212,9 +212,8 @@ def methods(split: Split, extra: dict | None = None) -> list[Row]:
     rows.append(measure(split, "pass rule (--config pass-rule)", rerank_scores(d.scores, ok), ok))
     for label, decision in {"relative-2026": Relative, **(extra or {})}.items():
         model = decision.model("shipped")
-        p = model.score(split.best, d.scores, d.image_ids, d.category_ids)
+        p, rank = decision.on_tables(model, split.best, d)
         passed, _ = decided(split, p, model.min_probability)
-        rank = dedup_ranked(d.image_ids, d.category_ids, p) if decision.marks_duplicates else p
         rows.append(measure(split, label, rank, passed, p))
     rows.append(ceiling(split))
     return rows

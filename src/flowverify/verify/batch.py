@@ -17,7 +17,7 @@ from flowverify.formats.coco import Detections
 from flowverify.formats.outputs import staged_dir
 from flowverify.io import read_image
 from flowverify.progress import bar
-from flowverify.rule import DUPLICATE_RANK, rerank_scores
+from flowverify.rule import duplicate_ranked, rerank_scores
 from flowverify.verify.verdict import Verdict
 from flowverify.verify.verifier import Verifier
 
@@ -153,7 +153,7 @@ def verification_scores(dets: Detections, verdicts: list[Verdict]) -> np.ndarray
     else the passed above the failed (:func:`~flowverify.rule.rerank_scores`)."""
     if any(v.probability is not None for v in verdicts):
         p = np.array([v.probability or 0.0 for v in verdicts], dtype=np.float64)
-        return np.where([v.duplicate for v in verdicts], p * DUPLICATE_RANK, p)
+        return duplicate_ranked(p, [v.duplicate for v in verdicts])
     return rerank_scores(dets.scores, np.array([v.passed for v in verdicts], dtype=bool))
 
 

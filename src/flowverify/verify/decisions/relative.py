@@ -15,7 +15,7 @@ import numpy as np
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import real_value, str_value
-from flowverify.rule import OnePerImage, duplicates
+from flowverify.rule import OnePerImage, dedup_ranked, duplicates
 from flowverify.verify.decisions import DecisionBase, ImageRun, one_instance
 from flowverify.verify.probability import (
     SHIPPED,
@@ -64,6 +64,15 @@ class Relative(DecisionBase):
     def models(self, run: ImageRun) -> list[Combiner]:
         """The combiner that judges each detection of the image (here: the one combiner)."""
         return [self.combiner] * len(run.detections)
+
+    @classmethod
+    def on_tables(cls, model: Combiner, best, dets) -> tuple[np.ndarray, np.ndarray]:
+        """``(probability, ranking score)`` of ``model`` over detections ``dets`` whose
+        best-viewpoint scores are ``best`` (``{check: [N]}``, from score files): what ``verify``
+        gives them, duplicates ranked after the others where this decision marks them."""
+        p = model.score(best, dets.scores, dets.image_ids, dets.category_ids)
+        marked = cls.marks_duplicates
+        return p, dedup_ranked(dets.image_ids, dets.category_ids, p) if marked else p
 
     @staticmethod
     def second_box(cat: int, holder) -> str:

@@ -47,6 +47,22 @@ def repeat_ms(func, runs: int, warmup: int = 3) -> float:
     return median_ms(times)
 
 
+def named_layer(text: str) -> tuple[str, dict]:
+    """An argument ``NAME=JSON`` -> (name, a layer of verify settings over the shipped ones)."""
+    import argparse
+
+    name, sep, layer = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=JSON")
+    try:
+        value = json.loads(layer or "{}")
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from exc
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"{text!r}: the layer must be a JSON object")
+    return name, value
+
+
 def compared(runtimes) -> list[str]:
     """``runtimes`` for a comparison: torch first (the baseline, always), then each other once."""
     return ["torch", *(r for r in dict.fromkeys(runtimes) if r != "torch")]

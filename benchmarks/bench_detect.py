@@ -5,13 +5,16 @@ paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
         [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino] [--scales 1 0.5]
+        [--compare NAME=JSON ...]
 
 The benchmark folder comes from ``flowverify bench generate --family synthetic --preset small``
 (or ``flowverify demo``, which writes ``demo/bench/synthetic-small``). Reports medians over the
 images after one warm-up image. With ``--runtimes``, the detector and FlowVerify run on each
 (:mod:`flowverify.match.runtime`), every step of every runtime on the same image in turn (the
 order rotating from image to image), with ratios to torch's in the same run and how many
-detections and verdicts differ from torch's.
+detections and verdicts differ from torch's. ``--compare NAME=JSON`` adds FlowVerify with
+that layer of verify settings over the shipped ones (``before={"rival_refine_top_k": null}``),
+timed on the same images in the same run.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from _harness import add_runtime_option, compared, median_ms, timed, write_results
+from _harness import add_runtime_option, compared, median_ms, named_layer, timed, write_results
 from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
@@ -146,6 +149,12 @@ def main() -> None:
         parser, "compare the detector and FlowVerify on these runtimes (torch always)", default=None
     )
     parser.add_argument(
+        "--compare",
+        type=named_layer,
+        nargs="+",
+        help="NAME=JSON: FlowVerify with these verify settings over the shipped ones too",
+    )
+    parser.add_argument(
         "--scales", type=float, nargs="+", help="time Detector(scales=...) against one scale"
     )
     args = parser.parse_args()
@@ -170,6 +179,9 @@ def main() -> None:
         "FlowVerify, paper rule": Verifier(objects, "flowmatchnet", VerifyConfig(refine_top_k=3)),
         "SIFTVerify": Verifier(objects, "sift"),
     }
+    for name, layer in args.compare or ():  # other settings, in the same run
+        config = VerifyConfig.from_dict(layer, VerifyConfig.shipped())
+        verifiers[f"FlowVerify, {name}"] = Verifier(objects, "flowmatchnet", config)
     for v in verifiers.values():
         v.prepare(objects)
     times: dict[str, list[float]] = {"detect": [], **{k: [] for k in verifiers}}

@@ -14,7 +14,8 @@ verification ``head``) are wrapped to time them and, on a first pass, to count t
 once per viewpoint at enrolment and reported apart. The checks' times are the verifier's own
 (``Verifier.times``); "the rest" is the total less the stages and checks: crops, resizing,
 sampling the flow maps, building each check's inputs, the decision. The peak: a float32
-2048 x 2048 matrix product at the same threads, in the same run.
+2048 x 2048 matrix product at the same threads, in the same run; SIFTVerify (its shipped
+settings) is timed on the same detections in the same run, the yardstick of the ratio.
 """
 
 from __future__ import annotations
@@ -142,6 +143,17 @@ def run(args) -> dict:
             seconds[k].append(m.seconds)
         checks.append({k: v for k, v in verifier.times.items() if not k.startswith("#")})
     best = int(np.argsort(totals)[len(totals) // 2])  # the median run, whole
+    # SIFTVerify (the yardstick) on the same detections, its shipped settings, the same repeats
+    sift = Verifier(objects, "sift")
+    sift.prepare(objects)
+    for image, dets in work:
+        sift.verify(image, dets)
+    sift_s = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        for image, dets in work:
+            sift.verify(image, dets)
+        sift_s.append(time.perf_counter() - t0)
     peak = matmul_peak(args.threads)
     return {
         "detections": n,
@@ -151,6 +163,7 @@ def run(args) -> dict:
         "config": config.decision,
         "peak_gflops": peak,
         "total_s": totals[best],
+        "sift_s": float(np.median(sift_s)),
         "stage_s": {k: seconds[k][best] for k in meters},
         "stage_flops": flops,
         "stage_calls_per_detection": {k: calls[k] / n for k in meters},
@@ -165,7 +178,8 @@ def report(res: dict) -> None:
     print(
         f"\n{n} detections on {res['images']} images, {res['viewpoints']} viewpoints, "
         f"{res['threads']} thread(s), decision {res['config']}; matmul peak {peak:.1f} GFLOP/s; "
-        f"total {1000 * total / n:.1f} ms per detection\n"
+        f"total {1000 * total / n:.1f} ms per detection; SIFTVerify on the same detections "
+        f"{1000 * res['sift_s'] / n:.1f} ms ({total / res['sift_s']:.1f}x)\n"
     )
     print(
         "| stage | calls / detection | ms / detection | share | GFLOP / detection | GFLOP/s | of peak |"

@@ -241,6 +241,7 @@ def test_verify_config_with_a_bad_value_is_refused_before_any_work(world, capsys
         ({"thresholds": {"FColor": 2}}, "threshold of FColor"),
         ({"refine_top_k": 0}, "'refine_top_k'"),
         ({"rival_refine_top_k": -1}, "'rival_refine_top_k'"),
+        ({"rival_top_k": 0}, "'rival_top_k'"),
     ]:
         (world / "c.json").write_text(json.dumps(config))
         argv = [*verify_args(world), "--config", str(world / "c.json")]

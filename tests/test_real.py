@@ -82,6 +82,23 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     # a re-run reuses every stage: the same report
     assert main([*argv, "--splits", "test"]) == 0
     assert capsys.readouterr().out == report
+    # a stage scored with other rival settings scores only the checks that read the rivals
+    # again (the same numbers under the shipped ones); other settings of the object's own
+    # pass are refused
+    stage = out / "test-top3" / "flowmatchnet"
+    settings = json.loads((stage / "config.json").read_text())
+    frival, fsame = (stage / "FRival.json").read_text(), (stage / "FSame.json").stat().st_mtime_ns
+    (stage / "config.json").write_text(json.dumps({**settings, "rival_top_k": 2}))
+    (stage / "FRival.json").write_text("[]")  # what a stale file would hold: not read
+    assert main([*argv, "--splits", "test"]) == 0
+    assert capsys.readouterr().out == report
+    assert (stage / "FRival.json").read_text() == frival
+    assert (stage / "FSame.json").stat().st_mtime_ns == fsame
+    assert json.loads((stage / "config.json").read_text()) == settings
+    (stage / "config.json").write_text(json.dumps({**settings, "refine_top_k": 1}))
+    assert main([*argv, "--splits", "test"]) == 2
+    assert "object's pass" in capsys.readouterr().err
+    (stage / "config.json").write_text(json.dumps(settings))
     # the stage records the detector's scene passes, and refuses other ones
     record = json.loads((out / "test-top3" / "detector.json").read_text())
     assert record == {"scales": [1.0]}

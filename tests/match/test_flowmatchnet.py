@@ -277,9 +277,57 @@ def test_head_only_passes_refine_their_own_number_of_viewpoints():
     img, mask, crop, _ = _pair()
     img2, mask2, _, _ = _pair(angle=-20, seed=1)
     net = FlowMatchNet.from_pretrained("flowmatchnet-s2c", threads=2)
-    same, coarse = FlowMatcher(net, 1), FlowMatcher(net, 1, head_refine_top_k=0)
+    same, coarse = FlowMatcher(net, 1), FlowMatcher(net, 1, rival_refine_top_k=0)
     prepared = [same.prepare(img, mask > 0), same.prepare(img2, mask2 > 0)]
-    assert sorted(m.stride for m in same.match(prepared, crop, head_only=True)) == [4, 16]
-    assert [m.stride for m in coarse.match(prepared, crop, head_only=True)] == [16, 16]
+    assert sorted(m.stride for m in same.match(prepared, crop, True, rival=True)) == [4, 16]
+    assert [m.stride for m in coarse.match(prepared, crop, True, rival=True)] == [16, 16]
+    # the object's own pass keeps refine_top_k, on every point or the head's only
+    assert sorted(m.stride for m in coarse.match(prepared, crop, head_only=True)) == [4, 16]
     own = [m.stride for m in coarse.match(prepared, crop)]
     assert own == [m.stride for m in same.match(prepared, crop)] and sorted(own) == [4, 16]
+
+
+def test_a_pass_that_refines_fewer_gives_the_coarse_level_beside_the_refined_one():
+    # the rivals' passes refine none: the object's refined viewpoints carry their coarse level
+    # (the head's points), the numbers the rivals' coarse passes give for the same templates
+    from flowverify.match.api import FlowMatcher
+
+    img, mask, crop, _ = _pair()
+    img2, mask2, _, _ = _pair(angle=-20, seed=1)
+    net = FlowMatchNet.from_pretrained("flowmatchnet-s2c", threads=2)
+    fair, plain = FlowMatcher(net, 1, rival_refine_top_k=0), FlowMatcher(net, 1)
+    assert fair.coarse_levels and not plain.coarse_levels
+    assert not FlowMatcher(net, 3, rival_refine_top_k=3).coarse_levels
+    prepared = [fair.prepare(img, mask > 0), fair.prepare(img2, mask2 > 0)]
+    own = fair.match(prepared, crop)
+    assert all(m.coarse is None for m in plain.match(prepared, crop))
+    rivals = fair.match(prepared, crop, True, rival=True)  # every viewpoint at stride 16
+    refined = [i for i, m in enumerate(own) if m.stride == 4]
+    assert len(refined) == 1 and own[1 - refined[0]].coarse is None
+    i = refined[0]
+    c, r = own[i].coarse, rivals[i]
+    assert c.stride == 16 == r.stride and c.coarse is None
+    close = dict(rtol=1e-5, atol=1e-6)
+    assert np.allclose(c.crop_xy, r.crop_xy, **close)
+    assert np.allclose(c.head.same, r.head.same, **close)
+    assert not np.allclose(c.head.same, own[i].head.same[: len(c.head.same)])
+
+
+def test_a_head_pass_can_match_only_the_viewpoints_most_like_the_crop():
+    from flowverify.match.api import FlowMatcher
+
+    img, mask, crop, _ = _pair()
+    other = cv2.resize(skimage_data.coffee(), (256, 256), interpolation=cv2.INTER_AREA)
+    flipped = np.ascontiguousarray(img[::-1])
+    net = FlowMatchNet.from_pretrained("flowmatchnet-s2c", threads=2)
+    top1 = FlowMatcher(net, 1, rival_refine_top_k=0, rival_top_k=1)
+    prepared = [top1.prepare(t, mask > 0) for t in (other, img, flipped)]
+    # the crop is a warp of the second template: it is the one most like it
+    assert net.most_like([p.net for p in prepared], crop, 1) == [1]
+    assert net.most_like([p.net for p in prepared], crop, 2)[0] <= 1
+    assert net.most_like([p.net for p in prepared], crop, 9) == [0, 1, 2]
+    kept = top1.match(prepared, crop, True, rival=True)
+    alone = FlowMatcher(net, 1, rival_refine_top_k=0).match(prepared[1:2], crop, True, rival=True)
+    assert len(kept) == 1 and np.allclose(kept[0].head.same, alone[0].head.same, atol=1e-6)
+    # the object's own pass matches every viewpoint, whatever rival_top_k says
+    assert len(top1.match(prepared, crop)) == len(top1.match(prepared, crop, True)) == 3

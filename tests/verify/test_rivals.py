@@ -135,3 +135,40 @@ def test_a_negative_joins_the_rivals_and_refuses_its_look_alike():
     beyond = with_negative.variant(extra).rivals()  # (chosen again: not the shared places)
     assert sorted(beyond[1][:2]) == [3, 4] and beyond[1][2:] == (2,)
     assert with_negative.rivals() == rivals
+
+
+def test_frival_compares_the_object_and_its_rivals_at_the_same_level():
+    # a viewpoint with a coarse level is compared there, as coarse rivals are
+    own = Matches(np.zeros((2, 2)), np.zeros((2, 2)), None, 16, _head(np.array([0.5, 0.7])))
+    m = Matches(np.zeros((3, 2)), np.zeros((3, 2)), None, 4, _head(np.array([0.9] * 3)), own)
+    rival = Matches(np.zeros((2, 2)), np.zeros((2, 2)), None, 16, _head(np.array([0.4, 0.4])))
+    view = ViewInputs(None, None, None, matches=m, rivals=lambda: [[rival]])
+    assert check("FRival").score(view) == pytest.approx(0.6)  # coarse 0.6 against 0.4
+    assert check("FSame").score(view) == pytest.approx(0.9)  # FSame stays the refined level's
+
+
+def test_the_look_alike_fails_frival_when_no_rival_viewpoint_is_refined():
+    # the rivals' coarse passes against the object's coarse level: the exact look-alike (the
+    # rival's own template) is refused as it is with every pass refined
+    pytest.importorskip("torch")
+    from flowverify.formats.coco import Detections
+    from flowverify.verify.config import VerifyConfig
+    from flowverify.verify.objects import EnrolledObject
+    from flowverify.verify.verifier import Verifier
+
+    mask, astronaut, tinted, coffee, chelsea = _look_alikes()
+    photos = {1: astronaut, 2: tinted, 3: coffee, 4: chelsea}
+    objects = {c: EnrolledObject(c, f"o{c}", [p], [mask]) for c, p in photos.items()}
+    scene = np.full((400, 600, 3), 90, np.uint8)
+    scene[40:200, 40:200] = astronaut
+    scene[40:200, 300:460] = tinted
+    records = [
+        {"image_id": 1, "bbox": [40, 40, 160, 160], "category_id": 1, "score": 0.9},  # right
+        {"image_id": 1, "bbox": [300, 40, 160, 160], "category_id": 1, "score": 0.8},  # look-alike
+    ]
+    dets = Detections.from_records(records)
+    for layer in ({"rival_refine_top_k": 0}, {"rival_refine_top_k": 0, "rival_top_k": 1}):
+        config = VerifyConfig.from_dict(layer, VerifyConfig.shipped())
+        found = Verifier(objects, "flowmatchnet", config, all_scores=True).verify(scene, dets)
+        right, wrong = (max(v.scores["FRival"]) for v in found)
+        assert right > 0.5 > wrong, layer

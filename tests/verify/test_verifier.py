@@ -345,3 +345,28 @@ def test_the_probability_decides_ranks_and_says_why(world, tmp_path):
     kept = [v.passed for v in loose]
     assert sum(kept) >= sum(v.passed for v in verdicts)
     assert not (loose[0].passed and loose[1].passed)
+
+
+@pytest.mark.parametrize("decision", ["paper", "absolute-2026"])
+def test_only_the_viewpoints_most_like_the_crop_are_matched(world, decision):
+    """``viewpoint_top_k``: the object's k viewpoints most like the crop are matched, the others
+    score NaN in every check that reads matches (not matched, never the best viewpoint); the
+    checks of the detection alone (SimObj) score every viewpoint; SIFT, which cannot rank
+    viewpoints before matching, matches all."""
+    root, dets = world
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    some = Detections.from_records(dets[:3])
+    base = VerifyConfig.shipped() if decision != "paper" else VerifyConfig()
+    config = VerifyConfig.from_dict({"viewpoint_top_k": 1, "decision": decision}, base)
+    full = Verifier(objects, "flowmatchnet", config, all_scores=True).verify(scene, some)
+    for v in full:
+        same = np.array(v.scores["FSame"])
+        assert len(same) == 3 and np.isfinite(same).sum() == 1
+        assert np.isfinite(v.scores["SimObj"]).all()
+        if v.best_viewpoint >= 0 and v.passed:
+            assert np.isfinite(same[v.best_viewpoint])
+    verdicts = Verifier(objects, "flowmatchnet", config).verify(scene, some)
+    assert [v.passed for v in verdicts] == [v.passed for v in full]
+    sift = Verifier(objects, "sift", VerifyConfig(viewpoint_top_k=1), all_scores=True)
+    assert np.isfinite(sift.verify(scene, some)[0].scores["SMatches"]).all()

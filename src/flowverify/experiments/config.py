@@ -48,6 +48,8 @@ class ExperimentConfig:
     )
     refine_top_k: int = 3
     rival_refine_top_k: int | None = None
+    viewpoint_top_k: int | None = None
+    rival_top_k: int | None = None
     viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
     timing_detections: int = 24
     jobs: int = 2
@@ -96,6 +98,9 @@ class ExperimentConfig:
             int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
         if self.rival_refine_top_k is not None:
             int_value(self.rival_refine_top_k, "'rival_refine_top_k'", path, lo=0, hi=1024)
+        for name in ("viewpoint_top_k", "rival_top_k"):
+            if getattr(self, name) is not None:
+                int_value(getattr(self, name), f"'{name}'", path, lo=1, hi=1024)
         if not isinstance(self.viewpoints, tuple) or not self.viewpoints:
             raise InputError("'viewpoints' must be a non-empty list of counts", path)
         for v in self.viewpoints:

@@ -34,6 +34,7 @@ from flowverify.verify.batch import (
     write_outputs,
 )
 from flowverify.verify.checks import all_checks
+from flowverify.verify.checks.spec import RIVALS
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.decisions.absolute import Absolute
 from flowverify.verify.enroll import enroll
@@ -46,6 +47,10 @@ LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox"
 LMO_NAMES[12] = "holepuncher"
 PETS = ("dog", "cat")  # DreamBooth classes that are not rigid: out of scope
 ENROL_PHOTOS = 3  # DreamBooth: each subject enrolled from its first photos
+# the verify settings a stage's scores depend on: those of the object's own pass (every check)
+# and those of the rivals' passes (only the checks that read them, scored again on a change)
+OWN_PASS = ("weights", "refine_top_k", "viewpoint_top_k", "seed")
+RIVAL_PASSES = ("rival_refine_top_k", "rival_top_k", "negative_rivals")
 
 
 def lmo_bench(data: Path, out: Path) -> Path:
@@ -104,7 +109,20 @@ def score_split(bench: Path, split: str, dets_path: Path, out: Path, jobs: int =
     the score files of checks registered since computed alone: :func:`add_missing_scores`)."""
     folder = out / "flowmatchnet"
     if (folder / "verified.json").exists():
+        saved = read_json(folder / "config.json")
+        now = VerifyConfig.shipped().to_dict()
+        if any(saved.get(k) != now[k] for k in OWN_PASS):
+            raise InputError(
+                f"{folder} was scored with other settings of the object's pass "
+                f"({ {k: saved.get(k) for k in OWN_PASS} }): move it away to score it again"
+            )
+        if any(saved.get(k) != now[k] for k in RIVAL_PASSES):
+            # only the checks that read the rivals' passes changed: those are scored again
+            for name, c in all_checks().items():
+                if RIVALS in c.needs:
+                    (folder / f"{name}.json").unlink(missing_ok=True)
         add_missing_scores(bench, split, dets_path, folder, jobs)
+        write_json_atomic(folder / "config.json", {**saved, **{k: now[k] for k in RIVAL_PASSES}})
         return folder
 
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)

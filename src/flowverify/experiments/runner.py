@@ -353,6 +353,8 @@ def _shipped(config: ExperimentConfig, thresholds: dict, tuned_on) -> dict:
             "weights": weights[0] if len(weights) == 1 else None,
             "refine_top_k": config.refine_top_k,
             "rival_refine_top_k": config.rival_refine_top_k,
+            "viewpoint_top_k": config.viewpoint_top_k,
+            "rival_top_k": config.rival_top_k,
             "one_per_image": PLUS_UNIQUE,
             "decisions": {
                 Absolute.name: {"combiner": SHIPPED_NAME, "claim_combiner": SHIPPED_NAME}

@@ -135,6 +135,8 @@ def verify_split(
         "weights": weights,
         "refine_top_k": config.refine_top_k,
         "rival_refine_top_k": config.rival_refine_top_k,
+        # (named only when set: a stage scored before these settings existed stays fresh)
+        **{k: getattr(config, k) for k in ("viewpoint_top_k", "rival_top_k") if getattr(config, k)},
         "detections": len(dets),
         "top_k": config.top_k,
         "revision": SCORE_REVISION,
@@ -172,6 +174,8 @@ def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, 
     vconfig = VerifyConfig(  # scores only
         refine_top_k=config.refine_top_k,
         rival_refine_top_k=config.rival_refine_top_k,
+        viewpoint_top_k=config.viewpoint_top_k,
+        rival_top_k=config.rival_top_k,
         seed=config.seed,
     )
     weights = _weights(config, family, matcher)

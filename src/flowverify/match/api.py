@@ -27,6 +27,8 @@ from flowverify.errors import InputError
 from flowverify.io import as_rgb, load_checkpoint, resolve_weights
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import (
+    COARSE_FIELDS,
+    REFINE_FIELDS,
     SIZE,
     CropSide,
     FlowMatchConfig,
@@ -97,21 +99,20 @@ def _point_features(templates: list, fc: list, xy: list, heads: list) -> list[np
     """``HeadPoints.features`` of V templates (see :meth:`FlowMatchNet.match_prepared`):
     ``xy`` each template's predicted network-frame crop positions ``[N x 2]``, ``heads`` the
     rows of those that are the template's sampled points; the crop's features are sampled at
-    every template's sampled points in one call per level."""
+    every template's sampled points in one call per level, made unit length per point in one
+    call, and multiplied by the templates' side (concatenated) in one."""
     cg = torch.cat([x[torch.from_numpy(i)] for i, x in zip(heads, xy, strict=True)])
     cg = (cg / SIZE * 2 - 1).view(1, 1, -1, 2)
     sizes = [len(t.sample) for t in templates]
     parts = []
     for level, c in enumerate(fc):
         b = F.grid_sample(c, cg, align_corners=False, padding_mode="zeros")[0, :, 0]
-        pieces = b.split(sizes, dim=1)
-        parts.append(
-            [
-                t.sample_features[level] * F.normalize(x, dim=0)
-                for t, x in zip(templates, pieces, strict=True)
-            ]
-        )
-    return [torch.cat(p).t().numpy().astype(np.float32) for p in zip(*parts, strict=True)]
+        side = torch.cat([t.sample_features[level] for t in templates], dim=1)
+        # unit length per point (F.normalize over dim 0 of this strided view is twice as slow)
+        unit = b / (b * b).sum(0, keepdim=True).sqrt().clamp_min(1e-12)
+        parts.append((side * unit).t())
+    every = torch.cat(parts, dim=1).numpy().astype(np.float32)
+    return np.split(every, np.cumsum(sizes)[:-1])
 
 
 def _sample_levels(maps: dict, grids: list) -> tuple[list, list]:
@@ -134,6 +135,46 @@ def _sample_maps(maps: torch.Tensor, grids: list[torch.Tensor]) -> list[torch.Te
     grid = torch.cat([F.pad(g, (0, 0, 0, longest - g.shape[2])) for g in grids])
     out = F.grid_sample(maps, grid, align_corners=False, padding_mode="border")[:, :, 0]
     return [o[:, : g.shape[2]].t() for o, g in zip(out, grids, strict=True)]
+
+
+def _network_crop(crop_rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """A crop resized to the network's input (and its height and width), refused when it is
+    smaller than :data:`MIN_CROP`."""
+    rgb, _ = as_rgb(crop_rgb, "crop")
+    h, w = rgb.shape[:2]
+    if h < MIN_CROP or w < MIN_CROP:
+        raise InputError(f"crop is {h} x {w} pixels; at least {MIN_CROP} x {MIN_CROP} is needed")
+    interp = cv2.INTER_AREA if max(h, w) > SIZE else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (SIZE, SIZE), interpolation=interp), (h, w)
+
+
+def likeness(ts: TemplateSide, cs: CropSide) -> torch.Tensor:
+    """``[V]`` how much each viewpoint looks like the crop, before any decoder: the mean over
+    the template's mask of each stride-16 template cell's best correlation with a crop cell
+    (the coarse level's all-pairs product, one matrix product for every viewpoint)."""
+    best = torch.matmul(ts.t16, cs.c16).amax(dim=-1)  # [V x HWt]
+    m = ts.m16.flatten(1)  # [V x HWt]
+    return (best * m).sum(1) / m.sum(1).clamp_min(1e-6)
+
+
+def _build(templates: list, fc: list, maps: dict, head_only: bool, scale) -> list[Matches]:
+    """The :class:`Matches` of ``templates`` from their ``maps`` (:meth:`FlowMatchNet._flow_maps`,
+    keyed by position) and the crop's encoder features ``fc``; ``scale`` takes network pixels
+    to the crop's."""
+    # the template points read: all, or those that carry feature products
+    grids = [t.head_grid if head_only else t.grid for t in templates]
+    heads = [np.arange(len(t.sample)) if head_only else t.sample for t in templates]
+    xy, conf = _sample_levels(maps, grids)
+    products = _point_features(templates, fc, xy, heads)
+    result = []
+    for i, t in enumerate(templates):
+        crop_xy = (xy[i] * scale).numpy().astype(np.float32)
+        prob = torch.sigmoid(conf[i]).numpy().astype(np.float32)
+        point_features = np.concatenate([products[i], prob[heads[i], None]], axis=1)
+        head = HeadPoints(heads[i], point_features)
+        template_xy = t.template_xy[t.sample] if head_only else t.template_xy
+        result.append(Matches(template_xy, crop_xy, prob, maps[i][0], head))
+    return result
 
 
 class FlowMatchNet:
@@ -223,6 +264,7 @@ class FlowMatchNet:
         crop_rgb: np.ndarray,
         refine_top_k: int | None = None,
         head_only: bool = False,
+        coarse: bool = False,
     ) -> list[Matches]:
         """Match one crop against V prepared templates in one batched pass.
 
@@ -235,45 +277,46 @@ class FlowMatchNet:
         (``PreparedTemplate.sample``, what the verification head reads; ``HeadPoints.sample``
         then indexes all of them): the same numbers at those points, without reading the maps
         at every other point.
+
+        ``coarse``: a refined viewpoint's matches carry its coarse level too (``Matches.coarse``,
+        the head's points only), what a comparison with coarse matches reads.
         """
-        rgb, _ = as_rgb(crop_rgb, "crop")
-        h, w = rgb.shape[:2]
-        if h < MIN_CROP or w < MIN_CROP:
-            raise InputError(
-                f"crop is {h} x {w} pixels; at least {MIN_CROP} x {MIN_CROP} is needed"
-            )
+        crop, (h, w) = _network_crop(crop_rgb)
         if not templates:
             return []
-        crop = cv2.resize(
-            rgb,
-            (SIZE, SIZE),
-            interpolation=cv2.INTER_AREA if max(h, w) > SIZE else cv2.INTER_LINEAR,
-        )
-        v = len(templates)
         scale = torch.tensor([w / SIZE, h / SIZE])
         with torch.inference_mode():
             fc, cs = self._crop_features(crop)
-            ts = TemplateSide.cat([t.side for t in templates])
-            maps = self._flow_maps(ts, cs, v, refine_top_k)
-            # the template points read: all, or those that carry feature products
-            grids = [t.head_grid if head_only else t.grid for t in templates]
-            heads = [np.arange(len(t.sample)) if head_only else t.sample for t in templates]
-            xy, conf = _sample_levels(maps, grids)
-            products = _point_features(templates, fc, xy, heads)
-            result = []
-            for i, t in enumerate(templates):
-                crop_xy = (xy[i] * scale).numpy().astype(np.float32)
-                prob = torch.sigmoid(conf[i]).numpy().astype(np.float32)
-                point_features = np.concatenate([products[i], prob[heads[i], None]], axis=1)
-                head = HeadPoints(heads[i], point_features)
-                template_xy = t.template_xy[t.sample] if head_only else t.template_xy
-                result.append(Matches(template_xy, crop_xy, prob, maps[i][0], head))
+            maps, levels16 = self._flow_maps([t.side for t in templates], cs, refine_top_k)
+            result = _build(templates, fc, maps, head_only, scale)
+            refined = [i for i in maps if maps[i][0] != 16]
+            if coarse and refined:
+                chosen = [templates[i] for i in refined]
+                found = _build(
+                    chosen, fc, {j: levels16[i] for j, i in enumerate(refined)}, True, scale
+                )
+                for i, m in zip(refined, found, strict=True):
+                    result[i] = replace(result[i], coarse=m)
         return result
 
-    def _flow_maps(self, ts: TemplateSide, cs: CropSide, v: int, refine_top_k: int | None) -> dict:
-        """``{viewpoint: (stride, flow map, confidence map)}`` of the ``v`` viewpoints: each one's
-        coarse level, refined to stride 4 for all or (``refine_top_k``) the k most confident over
-        the mask."""
+    def most_like(self, templates: list[PreparedTemplate], crop_rgb: np.ndarray, k: int) -> list:
+        """The indices of the ``k`` of ``templates`` most like the crop (:func:`likeness`,
+        before any decoder; the crop's encoding is the one its match reuses), in order."""
+        crop, _ = _network_crop(crop_rgb)
+        with torch.inference_mode():
+            _, cs = self._crop_features(crop)
+            score = likeness(TemplateSide.cat([t.side for t in templates], ("t16", "m16")), cs)
+        return sorted(torch.topk(score, min(max(1, k), len(templates))).indices.tolist())
+
+    def _flow_maps(
+        self, sides: list[TemplateSide], cs: CropSide, refine_top_k: int | None
+    ) -> tuple[dict, dict]:
+        """``({viewpoint: (stride, flow map, confidence map)}, the same of the coarse level)``
+        of the viewpoints whose template sides are ``sides``: each one's coarse level, refined
+        to stride 4 for all or (``refine_top_k``) the k most confident over the mask (each
+        level batches only the fields it reads)."""
+        v = len(sides)
+        ts = TemplateSide.cat(sides, COARSE_FIELDS)
         xy16, conf16, z = self.stages.coarse(ts, cs)
         chosen = list(range(v))
         if refine_top_k is not None and refine_top_k < v:
@@ -282,14 +325,16 @@ class FlowMatchNet:
                 1e-6
             )
             chosen = sorted(torch.topk(score, max(0, refine_top_k)).indices.tolist())
-        maps = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
+        levels16 = {i: (16, xy16[i : i + 1], conf16[i : i + 1]) for i in range(v)}
+        maps = dict(levels16)
         if chosen:
             idx = torch.tensor(chosen)
-            fine = self.stages.refine(ts[idx], cs, xy16[idx], z[idx])
+            chosen_sides = TemplateSide.cat([sides[i] for i in chosen], REFINE_FIELDS)
+            fine = self.stages.refine(chosen_sides, cs, xy16[idx], z[idx])
             _, xy4, conf4 = fine[-1]
             for j, i in enumerate(chosen):
                 maps[i] = (4, xy4[j : j + 1], conf4[j : j + 1])
-        return maps
+        return maps, levels16
 
     def _crop_features(self, crop: np.ndarray) -> tuple[list[torch.Tensor], CropSide]:
         """Encoder features of a network-frame crop and the decoders' crop side; the last
@@ -327,23 +372,39 @@ class FlowTemplate:
 
 class FlowMatcher:
     """FlowMatchNet as a :class:`flowverify.match.matches.Matcher` (``refine_top_k``: see
-    :meth:`FlowMatchNet.match_prepared`; ``head_refine_top_k``: the same for ``head_only``
-    passes, None: ``refine_top_k``). Every :class:`Matches` carries
+    :meth:`FlowMatchNet.match_prepared`; ``rival_refine_top_k``: the same for the rivals'
+    passes, None: ``refine_top_k``; ``rival_top_k``: a rival's pass matches only its k
+    viewpoints most like the crop, None: all). Every :class:`Matches` carries
     :class:`~flowverify.match.matches.HeadPoints` with ``inputs`` and, when the weights have a
     verification head (:mod:`flowverify.match.head`), ``same``: each sampled point's probability
-    of lying on the template's object."""
+    of lying on the template's object. Where the rivals' passes refine fewer viewpoints than
+    the object's, a refined viewpoint's matches carry their coarse level too
+    (``Matches.coarse``), so that the two can be compared at the same level."""
 
     def __init__(
         self,
         net: FlowMatchNet,
         refine_top_k: int | None = None,
-        head_refine_top_k: int | None = None,
+        rival_refine_top_k: int | None = None,
+        rival_top_k: int | None = None,
     ):
         self.net, self.refine_top_k = net, refine_top_k
-        self.head_refine_top_k = refine_top_k if head_refine_top_k is None else head_refine_top_k
+        self.rival_refine_top_k = refine_top_k if rival_refine_top_k is None else rival_refine_top_k
+        self.rival_top_k = rival_top_k
         self.head = head_for(net.weights)
         if self.head is not None and net.runtime != "torch":
             self.head = GraphHead(net.stages.graphs["head"])
+
+    @property
+    def coarse_levels(self) -> bool:
+        """Whether matches carry their coarse level: the rivals' passes refine fewer."""
+        mine, theirs = self.refine_top_k, self.rival_refine_top_k
+        return theirs is not None and (mine is None or theirs < mine)
+
+    def most_like(self, prepared: list[FlowTemplate], crop: np.ndarray, k: int) -> list[int]:
+        """The indices of the ``k`` viewpoints most like the crop, before any decoder
+        (:meth:`FlowMatchNet.most_like`)."""
+        return self.net.most_like([p.net for p in prepared], crop, k)
 
     def prepare(self, template: np.ndarray, mask: np.ndarray) -> FlowTemplate:
         p = self.net.prepare_template(template, mask)
@@ -351,22 +412,35 @@ class FlowMatcher:
         return FlowTemplate(p, template_colours(rgb, p.template_xy, p.sample))
 
     def match(
-        self, prepared: list[FlowTemplate], crop: np.ndarray, head_only: bool = False
+        self,
+        prepared: list[FlowTemplate],
+        crop: np.ndarray,
+        head_only: bool = False,
+        rival: bool = False,
     ) -> list[Matches]:
         """``head_only``: only the points the verification head reads, with ``head_inputs``
-        and ``same`` (what FSame needs: the rivals' passes), see
-        :meth:`FlowMatchNet.match_prepared`."""
-        k = self.head_refine_top_k if head_only else self.refine_top_k
-        matches = self.net.match_prepared(
-            [p.net for p in prepared], crop, refine_top_k=k, head_only=head_only
-        )
+        and ``same``, see :meth:`FlowMatchNet.match_prepared`. ``rival``: a rival's pass (its
+        own ``rival_refine_top_k``; with ``rival_top_k``, of that many viewpoints only: the
+        list is shorter, FRival asks for a rival's best viewpoint)."""
+        k = self.rival_refine_top_k if rival else self.refine_top_k
+        nets = [p.net for p in prepared]
+        top = self.rival_top_k if rival else None
+        if top is not None and top < len(prepared):
+            keep = self.most_like(prepared, crop, top)
+            prepared, nets = [prepared[i] for i in keep], [nets[i] for i in keep]
+        matches = self.net.match_prepared(nets, crop, k, head_only, self.coarse_levels)
         rgb, _ = as_rgb(crop, "crop")
-        inputs = [head_inputs(p.colours, rgb, m) for p, m in zip(prepared, matches, strict=True)]
+        # every viewpoint's points (and their coarse levels') in one colour lookup, one head call
+        flat = [(p, m) for p, m in zip(prepared, matches, strict=True)]
+        flat += [(p, m.coarse) for p, m in zip(prepared, matches, strict=True) if m.coarse]
+        inputs = head_inputs([p.colours for p, _ in flat], rgb, [m for _, m in flat])
         same: list = [None] * len(inputs)
-        if self.head is not None and inputs:  # every viewpoint's points in one call
+        if self.head is not None and inputs:
             found = self.head.point_probabilities(np.concatenate(inputs))
             same = np.split(found, np.cumsum([len(x) for x in inputs])[:-1])
-        return [
+        done = [
             replace(m, head=replace(m.head, inputs=x, same=s))
-            for m, x, s in zip(matches, inputs, same, strict=True)
+            for (_, m), x, s in zip(flat, inputs, same, strict=True)
         ]
+        out, rest = done[: len(matches)], iter(done[len(matches) :])
+        return [replace(m, coarse=next(rest)) if m.coarse else m for m in out]

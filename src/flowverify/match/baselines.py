@@ -22,7 +22,9 @@ class SparseMatcher:
     def prepare(self, template: np.ndarray, mask: np.ndarray):
         return self.describe(template, mask)
 
-    def match(self, prepared: list, crop: np.ndarray, head_only: bool = False) -> list[Matches]:
+    def match(
+        self, prepared: list, crop: np.ndarray, head_only: bool = False, rival: bool = False
+    ) -> list[Matches]:
         crop_desc = self.describe(crop)
         return [Matches(*self.match_pair(t, crop_desc)) for t in prepared]
 

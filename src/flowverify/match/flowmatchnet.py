@@ -99,6 +99,10 @@ def _split(total: int, template: list[int]) -> tuple[list[int], list[int]]:
     return template, [c for c in range(total) if c not in own]
 
 
+COARSE_FIELDS = ("t16", "pre16", "m16")  # what the coarse level reads of a TemplateSide
+REFINE_FIELDS = ("t8", "pre8", "t4", "pre4")  # what refinement reads
+
+
 @dataclass
 class TemplateSide:
     """What the decoders take from ``B`` templates alone (:meth:`FlowMatchNetModule.template_side`).
@@ -121,8 +125,17 @@ class TemplateSide:
         return TemplateSide(*(getattr(self, f.name)[idx] for f in fields(self)))
 
     @classmethod
-    def cat(cls, sides: list[TemplateSide]) -> TemplateSide:
-        return cls(*(torch.cat([getattr(s, f.name) for s in sides]) for f in fields(cls)))
+    def cat(cls, sides: list[TemplateSide], only: tuple[str, ...] | None = None) -> TemplateSide:
+        """The sides of several templates as one batch; ``only``: just those fields (the
+        others None: the coarse level reads :data:`COARSE_FIELDS`, refinement the rest)."""
+        return cls(
+            *(
+                torch.cat([getattr(s, f.name) for s in sides])
+                if only is None or f.name in only
+                else None
+                for f in fields(cls)
+            )
+        )
 
 
 @dataclass

@@ -89,12 +89,18 @@ def template_colours(
     return _lab(template, template_xy[sample])
 
 
-def head_inputs(template_lab: np.ndarray, crop: np.ndarray, matches) -> np.ndarray:
-    """``[n x HEAD_DIM]`` float32: the point features of ``matches`` (``Matches.head``) and the
-    points' colours in the template (``template_lab``, :func:`template_colours`) and in the crop."""
-    b = _lab(crop, matches.crop_xy[matches.head.sample])
-    a = template_lab
-    return np.concatenate([matches.head.features, a, b, a - b], axis=1).astype(np.float32)
+def head_inputs(template_labs: list, crop: np.ndarray, matches: list) -> list[np.ndarray]:
+    """``[n x HEAD_DIM]`` float32 per viewpoint: the point features of each of ``matches``
+    (``Matches.head``) and the points' colours in its template (``template_labs``, each
+    :func:`template_colours`) and in the crop (every viewpoint's points in one lookup)."""
+    if not matches:
+        return []
+    xy = np.concatenate([m.crop_xy[m.head.sample] for m in matches])
+    crop_lab = np.split(_lab(crop, xy), np.cumsum([len(m.head.sample) for m in matches])[:-1])
+    return [
+        np.concatenate([m.head.features, a, b, a - b], axis=1).astype(np.float32)
+        for a, b, m in zip(template_labs, crop_lab, matches, strict=True)
+    ]
 
 
 def head_for(flow_weights: str) -> VerificationHead | None:

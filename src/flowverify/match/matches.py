@@ -43,7 +43,9 @@ class Matches:
     (FlowMatchNet: probability of being within 3 px at 256-px crop resolution);
     ``stride``: the network level a dense flow comes from (None for sparse matchers);
     ``head``: :class:`HeadPoints`, what a matcher with feature products offers the checks that
-    need ``"head"`` (and FFeat), or None.
+    need ``"head"`` (and FFeat), or None;
+    ``coarse``: the same viewpoint's matches at the network's coarse level (the head's points
+    only) where a refined viewpoint was asked for them, or None.
     """
 
     template_xy: np.ndarray
@@ -51,6 +53,7 @@ class Matches:
     confidence: np.ndarray | None = None
     stride: int | None = None
     head: HeadPoints | None = None
+    coarse: Matches | None = None
 
     def __len__(self) -> int:
         return len(self.template_xy)
@@ -71,8 +74,14 @@ class Matcher(Protocol):
         ...
 
     def match(
-        self, prepared: Sequence[Any], crop: np.ndarray, head_only: bool = False
+        self,
+        prepared: Sequence[Any],
+        crop: np.ndarray,
+        head_only: bool = False,
+        rival: bool = False,
     ) -> list[Matches]:
         """One crop (RGB ``uint8``) against prepared viewpoints: one :class:`Matches` each.
-        ``head_only``: only what the verification head reads (a matcher without one ignores it)."""
+        ``head_only``: only what the verification head reads (a matcher without one ignores it);
+        ``rival``: the pass is of a rival's viewpoints (a matcher may match fewer of them, those
+        most like the crop, and refine them less: only a rival's best viewpoint is asked)."""
         ...

@@ -57,7 +57,12 @@ class VerifyConfig:
     leaves a test out; unnamed tests keep their check's paper threshold, the checks beyond the
     paper have none); read by decisions that decide by thresholds (``paper``).
     ``refine_top_k``: how many of an object's viewpoints are refined to stride 4;
-    ``rival_refine_top_k``: the same for the rivals' passes (None: ``refine_top_k``; 0: none);
+    ``rival_refine_top_k``: the same for the rivals' passes (None: ``refine_top_k``; 0: none;
+    fewer than ``refine_top_k``: FRival compares both sides at the coarse level);
+    ``viewpoint_top_k``: how many of the object's viewpoints are matched on a crop, those most
+    like it before any decoder (:meth:`flowverify.match.api.FlowMatchNet.most_like`; the others
+    score NaN, not matched; None: all; a matcher that cannot rank them matches all);
+    ``rival_top_k``: the same for each rival's viewpoints;
     ``weights``: FlowMatchNet weights (None: the matcher's default); ``one_per_image``: of one
     object's accepted boxes in one image only the best stays accepted; ``negative_rivals``: 0,
     the negative objects compete with the positive ones for each object's rival places; n > 0,
@@ -70,6 +75,8 @@ class VerifyConfig:
     checks: dict[str, dict] = field(default_factory=dict)
     refine_top_k: int | None = None
     rival_refine_top_k: int | None = None
+    viewpoint_top_k: int | None = None
+    rival_top_k: int | None = None
     weights: str | None = None
     seed: int = 0
     one_per_image: bool = False
@@ -110,6 +117,9 @@ class VerifyConfig:
             int_value(self.refine_top_k, "'refine_top_k'", path, lo=1, hi=1024)
         if self.rival_refine_top_k is not None:
             int_value(self.rival_refine_top_k, "'rival_refine_top_k'", path, lo=0, hi=1024)
+        for name in ("viewpoint_top_k", "rival_top_k"):
+            if getattr(self, name) is not None:
+                int_value(getattr(self, name), f"'{name}'", path, lo=1, hi=1024)
         if self.weights is not None:
             str_value(self.weights, "'weights'", path)
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)

@@ -52,7 +52,9 @@ class VerificationContext:
 
     ``backend``: the matcher; ``views``: the object's :class:`EnrolledView` list; ``rival_views``:
     a function giving the views of each of the object's rivals (called only when a check needs
-    rivals); ``config``: the verify settings; ``simobj`` / ``detector_score``: the detection's.
+    rivals); ``config``: the verify settings; ``simobj`` / ``detector_score``: the detection's;
+    ``head_points``: every check scored reads only the head's points (``"head"`` without
+    ``"dense"``), so the matcher maps only those (``head_only``).
     Building it crops the image (:class:`flowverify.verify.crop.CropError` for a box that cannot
     be cropped). The matcher runs once, when the first check that needs matches is scored, and
     the rivals' passes once, when the first check that needs rivals is.
@@ -69,6 +71,7 @@ class VerificationContext:
         times: StageTimes,
         simobj: float = float("nan"),
         detector_score: float = float("nan"),
+        head_points: bool = False,
     ):
         with times("crop"):
             self.crop, frame = square_crop(image, box_xywh)
@@ -76,19 +79,33 @@ class VerificationContext:
         self.backend, self.views, self.config, self.times = backend, views, config, times
         self._rival_views = rival_views
         self.simobj, self.detector_score = simobj, detector_score
+        self.head_points = head_points
         self.notes: list[str] = []  # why viewpoints failed, for the reasons
         self._matches: list[Matches] | None = None
         self._rivals: list[list[Matches]] | None = None
 
     @property
-    def matched(self) -> list[Matches] | None:
+    def matched(self) -> list[Matches | None] | None:
         """The viewpoints' matches if the matcher ran, else None."""
         return self._matches
 
-    def matches(self) -> list[Matches]:
+    def matches(self) -> list[Matches | None]:
+        """One :class:`Matches` per viewpoint; with ``config.viewpoint_top_k`` and a matcher
+        that ranks viewpoints before matching (``most_like``), only those k are matched and
+        the others are None (every check that needs matches scores them NaN: not matched)."""
         if self._matches is None:
             with self.times("network"):
-                self._matches = self.backend.match([v.matcher for v in self.views], self.crop)
+                prepared = [v.matcher for v in self.views]
+                chosen = list(range(len(prepared)))
+                k, rank = self.config.viewpoint_top_k, getattr(self.backend, "most_like", None)
+                if k is not None and k < len(prepared) and rank is not None:
+                    chosen = rank(prepared, self.crop, k)
+                found = self.backend.match(
+                    [prepared[i] for i in chosen], self.crop, head_only=self.head_points
+                )
+                self._matches = [None] * len(prepared)
+                for i, m in zip(chosen, found, strict=True):
+                    self._matches[i] = m
         return self._matches
 
     def rivals(self) -> list[list[Matches]]:
@@ -99,7 +116,7 @@ class VerificationContext:
             for views in self._rival_views():
                 with self.times("network"):
                     found = self.backend.match(
-                        [v.matcher for v in views], self.crop, head_only=True
+                        [v.matcher for v in views], self.crop, head_only=True, rival=True
                     )
                 self._rivals.append(found)
         return self._rivals
@@ -123,7 +140,15 @@ class VerificationContext:
     def score(self, check: VerificationCheck, idx: np.ndarray) -> np.ndarray:
         """``check``'s scores of viewpoints ``idx`` (``[k]`` float). A viewpoint whose check
         raises a geometry error scores 0 with a note (a batch is never lost: on an error the
-        viewpoints are scored one at a time)."""
+        viewpoints are scored one at a time); one that was not matched (:meth:`matches`) scores
+        NaN in a check that needs matches."""
+        if check.needs & MATCHES:
+            matched = np.array([self.matches()[int(i)] is not None for i in idx], bool)
+            if not matched.all():
+                out = np.full(len(idx), np.nan)
+                if matched.any():
+                    out[matched] = self.score(check, np.asarray(idx)[matched])
+                return out
         if RIVALS in check.needs:
             self.rivals()  # (their passes count as the network's time, not the check's)
         inputs = [self.inputs(check, int(i)) for i in idx]
@@ -150,7 +175,9 @@ class VerificationContext:
     def order(self) -> list[int]:
         """Verdict mode's visiting order: the most confident viewpoints first."""
         conf = [
-            float(x.confidence.mean()) if x.confidence is not None and len(x) else 0.0
+            float(x.confidence.mean())
+            if x is not None and x.confidence is not None and len(x)
+            else (0.0 if x is not None else -1.0)
             for x in self.matches()
         ]
         return sorted(range(len(self.views)), key=lambda i: -conf[i])

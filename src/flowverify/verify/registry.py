@@ -53,7 +53,10 @@ def _flowmatchnet(config, weights):
     from flowverify.match.api import FlowMatcher, FlowMatchNet
 
     return FlowMatcher(
-        FlowMatchNet.from_pretrained(weights), config.refine_top_k, config.rival_refine_top_k
+        FlowMatchNet.from_pretrained(weights),
+        config.refine_top_k,
+        config.rival_refine_top_k,
+        config.rival_top_k,
     )
 
 

@@ -24,7 +24,7 @@ from flowverify.formats.coco import Detections
 from flowverify.match.runtime import chosen
 from flowverify.rule import Check, decide
 from flowverify.verify.checks import all_checks
-from flowverify.verify.checks.spec import RIVALS
+from flowverify.verify.checks.spec import DENSE, RIVALS, SPARSE
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.context import EnrolledView, StageTimes, VerificationContext
 from flowverify.verify.crop import CropError, check_box
@@ -244,6 +244,18 @@ class Verifier:
             return Verdict(empty, -1, False, [f"unknown object id {cat}"])
         if self.objects[cat].negative:
             return Verdict(empty, -1, False, [f"object {cat} is a negative (distractor) object"])
+        thresholds = self.decision.thresholds
+        # the tests outside the rule: every one for tune / ablate, the combiner's for its
+        # probability, none in verdict mode
+        computed = (
+            self._computed()
+            if self.all_scores
+            else (*thresholds, *self.decision.reads_for(box_xywh, image.shape))
+        )
+        # where every test computed reads only the head's points, the matcher maps only those
+        head_points = not self.keep_matches and not any(
+            self.checks[t].needs & {DENSE, SPARSE} for t in computed
+        )
         try:
             ctx = VerificationContext(
                 image,
@@ -255,6 +267,7 @@ class Verifier:
                 self.times,
                 simobj,
                 score,
+                head_points,
             )
         except CropError as exc:
             return Verdict(empty, -1, False, [str(exc)])
@@ -263,21 +276,13 @@ class Verifier:
         def scorer(test: str):
             return lambda idx: ctx.score(self.checks[test], idx)
 
-        thresholds = self.decision.thresholds
         checks = [
             Check(t, thr, self.checks[t].cost, scorer(t), self.checks[t].batch)
             for t, thr in thresholds.items()
         ]
         try:
             d = decide(checks, v, ctx.order, all_scores=self.all_scores)
-            # the tests outside the rule: every one for tune / ablate, the combiner's for its
-            # probability, none in verdict mode
             every = np.arange(v)
-            computed = (
-                self._computed()
-                if self.all_scores
-                else (*thresholds, *self.decision.reads_for(box_xywh, image.shape))
-            )
             extra = {
                 t: scorer(t)(every) if t in computed else np.full(v, np.nan)
                 for t in self.tests
@@ -291,7 +296,8 @@ class Verifier:
             reasons += ctx.notes[:3]
         if self.keep_matches:
             m = ctx.matched
-            pair = (m[d.best].template_xy, m[d.best].crop_xy) if m else None
+            best = m[d.best] if m and d.best >= 0 else None
+            pair = (best.template_xy, best.crop_xy) if best is not None else None
             return Verdict(scores, d.best, d.passed, reasons, ctx.crop, pair)
         return Verdict(scores, d.best, d.passed, reasons)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from flowverify.geometry import iou_xywh
-from flowverify.verify.checks.spec import DENSE, HEAD, VerificationCheck, ViewInputs
+from flowverify.verify.checks.spec import HEAD, VerificationCheck, ViewInputs
 
 MIN_POINTS = 8  # fewer points on the object span no box
 SAME = 0.5  # the head's probability above which a point is on the object
@@ -32,7 +32,7 @@ def score(inputs: ViewInputs) -> float:
 CHECK = VerificationCheck(
     name="FFit",
     score=score,
-    needs=frozenset({DENSE, HEAD}),
+    needs=frozenset({HEAD}),
     cost=5,
     grid=(0.2, 0.3, 0.4, 0.5, 0.6),
 )

@@ -4,7 +4,7 @@ points landed on the template's object (:func:`flowverify.verify.appearance.same
 from __future__ import annotations
 
 from flowverify.verify.appearance import same_score
-from flowverify.verify.checks.spec import DENSE, HEAD, VerificationCheck, ViewInputs
+from flowverify.verify.checks.spec import HEAD, VerificationCheck, ViewInputs
 
 
 def score(inputs: ViewInputs) -> float:
@@ -14,7 +14,7 @@ def score(inputs: ViewInputs) -> float:
 CHECK = VerificationCheck(
     name="FSame",
     score=score,
-    needs=frozenset({DENSE, HEAD}),
+    needs=frozenset({HEAD}),
     cost=5,
     grid=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
 )

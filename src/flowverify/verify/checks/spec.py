@@ -14,7 +14,10 @@ the checks it scores need, and a matcher feeds the checks whose needs it provide
   ``detector_score``); the verifier provides them, no network pass;
 * ``"dense"``: a dense matcher's correspondences of every masked template point
   (``ViewInputs.matches``); ``"sparse"``: a keypoint matcher's;
-* ``"head"``: the verification head's per-point probabilities (``Matches.head.same``);
+* ``"head"``: the verification head's per-point probabilities (``Matches.head.same``) at the
+  template points it samples (``Matches.head.sample``); a check that needs ``"head"`` and
+  neither ``"dense"`` nor ``"sparse"`` reads only those points, and where every check scored
+  is such, the matcher maps only them (the same numbers there, a fraction of the work);
 * ``"rivals"``: the matches of the enrolled objects most like the detection's object on the same
   crop (``ViewInputs.rivals()``, one list of :class:`Matches` per rival; one more pass each, by
   the verifier, with the same matcher).

@@ -8,6 +8,7 @@ the path); no script imports another script or the tests.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -49,8 +50,6 @@ def repeat_ms(func, runs: int, warmup: int = 3) -> float:
 
 def named_layer(text: str) -> tuple[str, dict]:
     """An argument ``NAME=JSON`` -> (name, a layer of verify settings over the shipped ones)."""
-    import argparse
-
     name, sep, layer = text.partition("=")
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"{text!r}: give NAME=JSON")

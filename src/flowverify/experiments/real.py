@@ -116,13 +116,15 @@ def score_split(bench: Path, split: str, dets_path: Path, out: Path, jobs: int =
                 f"{folder} was scored with other settings of the object's pass "
                 f"({ {k: saved.get(k) for k in OWN_PASS} }): move it away to score it again"
             )
-        if any(saved.get(k) != now[k] for k in RIVAL_PASSES):
-            # only the checks that read the rivals' passes changed: those are scored again
+        stale = any(saved.get(k) != now[k] for k in RIVAL_PASSES)
+        if stale:  # only the checks that read the rivals' passes changed: scored again
             for name, c in all_checks().items():
                 if RIVALS in c.needs:
                     (folder / f"{name}.json").unlink(missing_ok=True)
         add_missing_scores(bench, split, dets_path, folder, jobs)
-        write_json_atomic(folder / "config.json", {**saved, **{k: now[k] for k in RIVAL_PASSES}})
+        if stale:
+            settings = {**saved, **{k: now[k] for k in RIVAL_PASSES}}
+            write_json_atomic(folder / "config.json", settings)
         return folder
 
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)

@@ -121,9 +121,6 @@ class TemplateSide:
     t4: torch.Tensor
     pre4: torch.Tensor
 
-    def __getitem__(self, idx) -> TemplateSide:
-        return TemplateSide(*(getattr(self, f.name)[idx] for f in fields(self)))
-
     @classmethod
     def cat(cls, sides: list[TemplateSide], only: tuple[str, ...] | None = None) -> TemplateSide:
         """The sides of several templates as one batch; ``only``: just those fields (the

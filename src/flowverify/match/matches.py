@@ -65,7 +65,9 @@ class Matcher(Protocol):
     :data:`flowverify.verify.registry.MATCHERS` is (tests check each against this protocol).
 
     ``head``: the verification head its matches carry per-point probabilities of
-    (``Matches.head.same``), or None."""
+    (``Matches.head.same``), or None. A matcher that can rank viewpoints before matching them
+    also has ``most_like(prepared, crop, k) -> [indices]`` (``viewpoint_top_k`` reads it; one
+    without it matches every viewpoint)."""
 
     head: Any
 

@@ -296,7 +296,7 @@ class Verifier:
             reasons += ctx.notes[:3]
         if self.keep_matches:
             m = ctx.matched
-            best = m[d.best] if m and d.best >= 0 else None
+            best = m[d.best] if m else None  # (None: a viewpoint not matched)
             pair = (best.template_xy, best.crop_xy) if best is not None else None
             return Verdict(scores, d.best, d.passed, reasons, ctx.crop, pair)
         return Verdict(scores, d.best, d.passed, reasons)

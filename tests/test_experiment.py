@@ -121,6 +121,25 @@ def test_rerun_reuses_stages_and_gives_the_same_numbers(run):
     assert {p: p.stat().st_mtime_ns for p in stages} == written
 
 
+@pytest.mark.slow
+def test_a_stage_scored_with_other_rival_settings_scores_only_the_rival_checks_again(run):
+    out, args = run
+    stage = out / "eth80" / "test" / "flowmatchnet"
+    before = json.loads((out / "summary.json").read_text())["families"]["eth80"]["table1"]
+    stamp_path = stage / "verify_timing.json"
+    record = json.loads(stamp_path.read_text())
+    frival, fsame = (stage / "FRival.json").read_text(), (stage / "FSame.json").stat().st_mtime_ns
+    stale = {**record["stamp"], "rival_top_k": None}  # (scored before the setting existed)
+    stamp_path.write_text(json.dumps({**record, "stamp": stale}))
+    (stage / "FRival.json").write_text("[]")  # what a stale file would hold: not read
+    assert main([*args, "--data", str(shared_data_dir())]) == 0
+    assert (stage / "FRival.json").read_text() == frival  # scored again: the same numbers
+    assert (stage / "FSame.json").stat().st_mtime_ns == fsame  # the object's pass kept
+    assert json.loads(stamp_path.read_text()) == record
+    after = json.loads((out / "summary.json").read_text())["families"]["eth80"]["table1"]
+    assert {k: v["map"] for k, v in after.items()} == {k: v["map"] for k, v in before.items()}
+
+
 def test_config_rejects_unknown_settings(tmp_path):
     from flowverify.errors import InputError
 

@@ -110,3 +110,69 @@ def test_a_whole_photo_box_is_a_claim_judged_without_box_fit(run):
     claims = verifier.decision.claims
     x = np.array([[max(v.scores[t]) for t in claims.names]])
     assert v.probability == pytest.approx(float(claims.probability(x)[0]))
+
+
+def _with(verifier, **cascade):
+    """``verifier`` with absolute-2026's settings ``cascade`` over its own."""
+    layer = {
+        "decisions": {"absolute-2026": {**verifier.config.decisions["absolute-2026"], **cascade}}
+    }
+    return verifier.variant(VerifyConfig.from_dict(layer, verifier.config))
+
+
+def test_the_cascade_skips_only_rival_passes_that_could_not_lift_a_box(run):
+    """Verdict mode leaves out the rivals' passes of a box whose probability, with FRival at its
+    bound (no rival at all), is at most ``cascade_below``; everything else is what scoring every
+    check gives, and the bound is a true bound."""
+    from flowverify.verify.decisions.absolute import Absolute
+    from flowverify.verify.probability import best_viewpoint_scores
+
+    verifier, scene, dets = run
+    verifier = verifier.variant(VerifyConfig.shipped())  # (the shipped combiner and cascade)
+    boxes = Detections.from_records(dets)
+    rival_passes = []
+    match = verifier.backend.match
+
+    def counted(prepared, crop, **kwargs):
+        rival_passes.append(bool(kwargs.get("rival")))
+        return match(prepared, crop, **kwargs)
+
+    verifier.backend.match = counted
+    try:
+        full = verifier.variant(all_scores=True).verify(scene, boxes)
+        n_full = sum(rival_passes)
+        rival_passes.clear()
+        fast = verifier.verify(scene, boxes)
+        n_fast = sum(rival_passes)
+        rival_passes.clear()
+        off = _with(verifier, cascade_below=None).verify(scene, boxes)
+        n_off = sum(rival_passes)
+    finally:
+        verifier.backend.match = match
+    bounded = [i for i, v in enumerate(fast) if v.bounded]
+    assert bounded and len(bounded) < len(fast)  # the background box, not the true one
+    per_box = n_full // len(fast)  # (one pass per rival, every box has as many)
+    assert per_box >= 1 and n_fast == n_full - per_box * len(bounded) and n_off == n_full
+    for f, s, o in zip(fast, full, off, strict=True):
+        assert f.passed == s.passed == o.passed
+        assert o.probability == pytest.approx(s.probability, abs=1e-12) and not o.bounded
+        if f.bounded:
+            assert f.bounded == ("FRival",) and s.probability <= f.probability <= 0.01
+            assert np.all(np.array(f.scores["FRival"]) >= np.array(s.scores["FRival"]))
+            assert "at most" in f.reasons[0] and "FRival not scored" in f.reasons[0]
+        else:
+            assert f.probability == pytest.approx(s.probability, abs=1e-12)
+    # from score files (every real score), the experiments' tables give what verify gave
+    model = verifier.decision.combiner
+    tables = {t: np.array([v.scores[t] for v in full]) for t in model.checks}
+    p, _ = Absolute.on_tables(model, best_viewpoint_scores(tables), boxes)
+    assert p == pytest.approx([v.probability for v in fast], abs=1e-12)
+
+
+def test_the_cascade_is_off_where_fsame_does_not_bound_frival(run):
+    verifier = run[0]
+    coarse = verifier.variant(VerifyConfig.from_dict({"rival_refine_top_k": 0}, verifier.config))
+    assert coarse.decision.cascade_below is None
+    assert verifier.decision.cascade_below == 0.01
+    with pytest.raises(InputError, match="cascade_below"):
+        _with(verifier, cascade_below=1.5)

@@ -194,7 +194,7 @@ def test_verdict_mode_agrees_with_score_mode(world):
         return cache[key]
 
     base.backend.match = memo
-    passed = []
+    passed, bounded = [], 0
     for config in _random_configs(base.tests, 0, 8):
         verdicts = {}
         for all_scores in (True, False):
@@ -206,11 +206,17 @@ def test_verdict_mode_agrees_with_score_mode(world):
             for test, vals in f.scores.items():
                 got = np.array(vals, dtype=float)
                 known = ~np.isnan(got)
-                assert np.array_equal(got[known], np.array(s.scores[test])[known]), test
+                real = np.array(s.scores[test])[known]
+                if test in f.bounded:  # (the cascade: not scored, its upper bound reported)
+                    assert np.all(got[known] >= real - 1e-12), test
+                    bounded += 1
+                else:
+                    assert np.array_equal(got[known], real), test
             if f.passed:  # the viewpoint verdict mode chose passes every rule test
                 assert all(s.scores[t][f.best_viewpoint] > x for t, x in v.thresholds.items())
         passed.append([x.passed for x in full])
     assert any(any(p) for p in passed) and not all(all(p) for p in passed)  # both verdicts seen
+    assert bounded  # (the shipped decision's cascade left some rival passes out)
 
 
 def test_one_instance_per_image_keeps_the_best_scored_passing_box(world):

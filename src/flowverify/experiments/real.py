@@ -21,20 +21,18 @@ from pathlib import Path
 
 from flowverify.errors import InputError
 from flowverify.experiments.real_report import load_split, markdown, methods
-from flowverify.formats import write_scores
+from flowverify.experiments.stages import RIVAL_PASSES, rival_checks, score_checks
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.coco import Detections, load_detections
 from flowverify.formats.templates import load_templates
 from flowverify.scenes.bop import import_bop
 from flowverify.verify.batch import (
     image_paths_from_coco,
-    score_matrix,
     verify_detections,
     verify_settings,
     write_outputs,
 )
 from flowverify.verify.checks import all_checks
-from flowverify.verify.checks.spec import RIVALS
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.decisions.absolute import Absolute
 from flowverify.verify.enroll import enroll
@@ -48,9 +46,8 @@ LMO_NAMES[12] = "holepuncher"
 PETS = ("dog", "cat")  # DreamBooth classes that are not rigid: out of scope
 ENROL_PHOTOS = 3  # DreamBooth: each subject enrolled from its first photos
 # the verify settings a stage's scores depend on: those of the object's own pass (every check)
-# and those of the rivals' passes (only the checks that read them, scored again on a change)
+# and the rivals' passes' (RIVAL_PASSES: only the checks that read them, scored again on a change)
 OWN_PASS = ("weights", "refine_top_k", "viewpoint_top_k", "seed")
-RIVAL_PASSES = ("rival_refine_top_k", "rival_top_k", "negative_rivals")
 
 
 def lmo_bench(data: Path, out: Path) -> Path:
@@ -105,32 +102,19 @@ def detect_split(
 
 
 def score_split(bench: Path, split: str, dets_path: Path, out: Path, jobs: int = 2) -> Path:
-    """Every FlowVerify check of every viewpoint of every detection (score mode; reused, with
-    the score files of checks registered since computed alone: :func:`add_missing_scores`)."""
+    """Every FlowVerify check of every viewpoint of every detection (score mode; reused:
+    :func:`reuse_stage`)."""
     folder = out / "flowmatchnet"
-    if (folder / "verified.json").exists():
-        saved = read_json(folder / "config.json")
-        now = VerifyConfig.shipped().to_dict()
-        if any(saved.get(k) != now[k] for k in OWN_PASS):
-            raise InputError(
-                f"{folder} was scored with other settings of the object's pass "
-                f"({ {k: saved.get(k) for k in OWN_PASS} }): move it away to score it again"
-            )
-        stale = any(saved.get(k) != now[k] for k in RIVAL_PASSES)
-        if stale:  # only the checks that read the rivals' passes changed: scored again
-            for name, c in all_checks().items():
-                if RIVALS in c.needs:
-                    (folder / f"{name}.json").unlink(missing_ok=True)
-        add_missing_scores(bench, split, dets_path, folder, jobs)
-        if stale:
-            settings = {**saved, **{k: now[k] for k in RIVAL_PASSES}}
-            write_json_atomic(folder / "config.json", settings)
-        return folder
 
-    objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
+    def inputs():
+        objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
+        paths = image_paths_from_coco(read_json(str(bench / split / "gt.json")), bench)
+        return objects, load_detections(str(dets_path)), paths
+
+    if reuse_stage(folder, inputs, jobs):
+        return folder
+    objects, dets, paths = inputs()
     verifier = Verifier(objects, "flowmatchnet", VerifyConfig.shipped(), all_scores=True)
-    dets = load_detections(str(dets_path))
-    paths = image_paths_from_coco(read_json(str(bench / split / "gt.json")), bench)
     verdicts, skipped = verify_detections(verifier, dets, paths, jobs=jobs)
     if skipped:
         raise InputError(f"{len(skipped)} photos could not be verified: {skipped[:2]}")
@@ -139,28 +123,34 @@ def score_split(bench: Path, split: str, dets_path: Path, out: Path, jobs: int =
     return folder
 
 
-def add_missing_scores(bench: Path, split: str, dets_path: Path, folder: Path, jobs: int = 2):
-    """The score files of the FlowVerify checks that ``folder`` lacks (a check registered after
-    its stage was scored), each on every viewpoint: the paper decision with only those checks'
-    thresholds, in verdict mode (every viewpoint of a batched check is scored)."""
-
+def reuse_stage(folder: Path, inputs, jobs: int = 2) -> bool:
+    """Whether a stage scored with the shipped settings is in ``folder``, brought up to date:
+    the checks that read the rivals' passes scored again where those passes' settings changed,
+    and the checks registered since it was scored added (each on every viewpoint, with the
+    shipped matcher settings: :func:`flowverify.experiments.stages.score_checks`; ``inputs()``
+    gives ``(objects, detections, image paths)``). Other settings of the object's own pass
+    are refused (InputError): such a stage is scored again from nothing in a new folder."""
+    if not (folder / "verified.json").exists():
+        return False
+    saved = read_json(folder / "config.json")
+    now = VerifyConfig.shipped().to_dict()
+    if any(saved.get(k) != now[k] for k in OWN_PASS):
+        raise InputError(
+            f"{folder} was scored with other settings of the object's pass "
+            f"({ {k: saved.get(k) for k in OWN_PASS} }): move it away to score it again"
+        )
+    stale = any(saved.get(k) != now[k] for k in RIVAL_PASSES)
+    if stale:  # only the checks that read the rivals' passes changed: scored again
+        for name in rival_checks(all_checks()):
+            (folder / f"{name}.json").unlink(missing_ok=True)
     missing = [t for t in verifier_tests("flowmatchnet") if not (folder / f"{t}.json").exists()]
-    if not missing:
-        return
-    if not all(all_checks()[t].batch for t in missing):
-        raise InputError(f"{missing}: a check scored a viewpoint at a time needs a new stage")
-    rule = {t: (0.0 if t in missing else None) for t in all_checks()}
-    layer = {"decision": "paper", "thresholds": rule, "one_per_image": False}
-    config = VerifyConfig.from_dict(layer, VerifyConfig.shipped())
-    objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
-    verifier = Verifier(objects, "flowmatchnet", config)
-    dets = load_detections(str(dets_path))
-    paths = image_paths_from_coco(read_json(str(bench / split / "gt.json")), bench)
-    verdicts, skipped = verify_detections(verifier, dets, paths, jobs=jobs)
-    if skipped:
-        raise InputError(f"{len(skipped)} photos could not be verified: {skipped[:2]}")
-    for t in missing:
-        write_scores(folder / f"{t}.json", dets, score_matrix(verdicts, t))
+    if missing:
+        objects, dets, paths = inputs()
+        score_checks(VerifyConfig.shipped(), objects, missing, dets, paths, folder, jobs)
+    if stale:
+        settings = {**saved, **{k: now[k] for k in RIVAL_PASSES}}
+        write_json_atomic(folder / "config.json", settings)
+    return True
 
 
 def run_lmo(
@@ -249,11 +239,15 @@ def run_dreambooth(data: Path, out: Path) -> Path:
     write_json_atomic(out / "images.json", {"images": images})
     write_json_atomic(out / "detections.json", records)
     stage = out / "flowmatchnet"
-    if not (stage / "verified.json").exists():
+
+    def inputs():
         objects = load_objects(load_templates(objects_path), objects_path.parent)
-        verifier = Verifier(objects, "flowmatchnet", VerifyConfig.shipped(), all_scores=True)
         dets = Detections.from_records(records, str(out / "detections.json"))
-        paths = {img["id"]: Path(img["file_name"]) for img in images}
+        return objects, dets, {img["id"]: Path(img["file_name"]) for img in images}
+
+    if not reuse_stage(stage, inputs, jobs=1):
+        objects, dets, paths = inputs()
+        verifier = Verifier(objects, "flowmatchnet", VerifyConfig.shipped(), all_scores=True)
         # each claim alone, as a caller asks it: one photo may hold claims of several subjects
         verdicts = [None] * len(dets)
         for i in range(len(dets)):

@@ -19,14 +19,50 @@ from flowverify.formats import (
     load_templates,
 )
 from flowverify.formats.atomic import read_json, write_json_atomic
-from flowverify.formats.scores import ScoreTable, load_scores
+from flowverify.formats.scores import ScoreTable, load_scores, write_scores
 from flowverify.progress import SplitBars
 from flowverify.scenes import family as bench_family  # the module: a test may replace its names
 from flowverify.verify import batch, verifier  # the modules: a test may stand in for their names
 from flowverify.verify import objects as enrolled
-from flowverify.verify.checks import SCORE_REVISION
+from flowverify.verify.checks import SCORE_REVISION, all_checks
+from flowverify.verify.checks.spec import RIVALS
 from flowverify.verify.config import VerifyConfig
 from flowverify.verify.registry import matcher_spec, verifier_tests
+
+# the settings of the rivals' passes: a change of them scores only the checks that read those again
+RIVAL_PASSES = ("rival_refine_top_k", "rival_top_k", "negative_rivals")
+
+
+def only_rivals_differ(saved: dict, now: dict) -> bool:
+    """Whether two stages' settings differ, and only in the rivals' passes (:data:`RIVAL_PASSES`)."""
+    differ = {k for k in {*saved, *now} if saved.get(k) != now.get(k)}
+    return bool(differ) and differ <= set(RIVAL_PASSES)
+
+
+def rival_checks(tests) -> list[str]:
+    """Those of ``tests`` that read the rivals' passes."""
+    checks = all_checks()
+    return [t for t in tests if RIVALS in checks[t].needs]
+
+
+def score_checks(
+    config: VerifyConfig, objects, names, dets, paths, folder: Path, jobs: int, weights=None
+):
+    """Score the FlowVerify checks ``names`` on every viewpoint of every detection with the
+    matcher settings of ``config``, and write their score files into ``folder`` (the others
+    untouched): the paper decision with only their thresholds, in verdict mode (every viewpoint
+    of a batched check is scored)."""
+    if not all(all_checks()[t].batch for t in names):
+        raise InputError(f"{names}: a check scored a viewpoint at a time needs a new stage")
+    rule = {t: (0.0 if t in names else None) for t in all_checks()}
+    layer = {"decision": "paper", "thresholds": rule, "one_per_image": False}
+    vconfig = VerifyConfig.from_dict(layer, config)
+    v = verifier.Verifier(objects, "flowmatchnet", vconfig, weights=weights)
+    verdicts, skipped = batch.verify_detections(v, dets, paths, jobs=jobs)
+    if skipped:
+        raise InputError(f"{len(skipped)} photos could not be verified: {skipped[:2]}")
+    for t in names:
+        write_scores(folder / f"{t}.json", dets, batch.score_matrix(verdicts, t))
 
 
 @dataclass
@@ -142,11 +178,18 @@ def verify_split(
         "revision": SCORE_REVISION,
     }
     stamp_path = out / "verify_timing.json"
-    if not _fresh(stamp_path, stamp):
+    saved = read_json(stamp_path)["stamp"] if stamp_path.exists() else None
+    paths = batch.image_paths_from_coco(
+        {"images": read_json(bench / split / "gt.json")["images"]}, bench
+    )
+    if saved is not None and only_rivals_differ(saved, stamp) and matcher == "flowmatchnet":
+        names = rival_checks(tests)  # (the seconds per image stay the whole stage's)
+        print(f"verify {family} {split}: {names} of {len(dets)} detections again (rival passes)")
+        score_checks(verify_config(config), objects, names, dets, paths, out, config.jobs, weights)
+        write_json_atomic(out / "config.json", {"matcher": matcher, **stamp}, indent=2)
+        write_json_atomic(stamp_path, {**read_json(stamp_path), "stamp": stamp})
+    elif saved != stamp:
         verifier = make_verifier(config, family, matcher, objects)
-        paths = batch.image_paths_from_coco(
-            {"images": read_json(bench / split / "gt.json")["images"]}, bench
-        )
         print(f"verify {family} {split} with {matcher}: {len(dets)} detections")
         t0 = time.perf_counter()
         verdicts, skipped = batch.verify_detections(verifier, dets, paths, jobs=config.jobs)
@@ -170,17 +213,21 @@ def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:
     return config.flow_weights.get(family) if matcher_spec(matcher).default_weights else None
 
 
-def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
-    vconfig = VerifyConfig(  # scores only
+def verify_config(config: ExperimentConfig) -> VerifyConfig:
+    """The matcher settings of an experiment's verification (it scores; nothing decides)."""
+    return VerifyConfig(
         refine_top_k=config.refine_top_k,
         rival_refine_top_k=config.rival_refine_top_k,
         viewpoint_top_k=config.viewpoint_top_k,
         rival_top_k=config.rival_top_k,
         seed=config.seed,
     )
+
+
+def make_verifier(config: ExperimentConfig, family: str, matcher: str, objects, **kwargs):
     weights = _weights(config, family, matcher)
     kwargs.setdefault("all_scores", True)  # score mode: tuning needs every score
-    return verifier.Verifier(objects, matcher, vconfig, weights=weights, **kwargs)
+    return verifier.Verifier(objects, matcher, verify_config(config), weights=weights, **kwargs)
 
 
 def load_split_objects(bench: Path, split: str, viewpoints: int | None = None) -> dict:

@@ -37,7 +37,7 @@ from flowverify.match.flowmatchnet import (
 )
 from flowverify.match.head import head_for, head_inputs, template_colours
 from flowverify.match.layout import HEAD_POINTS
-from flowverify.match.matches import HeadPoints, Matches
+from flowverify.match.matches import HeadPoints, Matches, rivals_refine_fewer
 from flowverify.match.onnx_export import export
 from flowverify.match.runtime import cached_export, resolve
 from flowverify.match.stages import GraphHead, GraphStages, TorchStages
@@ -398,8 +398,7 @@ class FlowMatcher:
     @property
     def coarse_levels(self) -> bool:
         """Whether matches carry their coarse level: the rivals' passes refine fewer."""
-        mine, theirs = self.refine_top_k, self.rival_refine_top_k
-        return theirs is not None and (mine is None or theirs < mine)
+        return rivals_refine_fewer(self.refine_top_k, self.rival_refine_top_k)
 
     def most_like(self, prepared: list[FlowTemplate], crop: np.ndarray, k: int) -> list[int]:
         """The indices of the ``k`` viewpoints most like the crop, before any decoder

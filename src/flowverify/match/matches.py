@@ -87,3 +87,10 @@ class Matcher(Protocol):
         ``rival``: the pass is of a rival's viewpoints (a matcher may match fewer of them, those
         most like the crop, and refine them less: only a rival's best viewpoint is asked)."""
         ...
+
+
+def rivals_refine_fewer(refine_top_k: int | None, rival_refine_top_k: int | None) -> bool:
+    """Whether the rivals' passes refine fewer viewpoints than the object's (FRival then compares
+    both sides at the coarse level): ``None`` refines all, a rival's ``None`` as many as the object."""
+    theirs = refine_top_k if rival_refine_top_k is None else rival_refine_top_k
+    return theirs is not None and (refine_top_k is None or theirs < refine_top_k)

@@ -31,6 +31,7 @@ from types import MappingProxyType
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import int_value, real_value, str_value
+from flowverify.match.matches import rivals_refine_fewer
 from flowverify.verify.checks import all_checks
 from flowverify.verify.decisions import decision_class
 
@@ -126,6 +127,12 @@ class VerifyConfig:
         if not isinstance(self.one_per_image, bool):
             raise InputError("verify setting 'one_per_image' must be true or false", path)
         int_value(self.negative_rivals, "'negative_rivals'", path, lo=0, hi=16)
+
+    @property
+    def rivals_coarse(self) -> bool:
+        """Whether FRival compares the object and its rivals at the coarse level (the rivals'
+        passes refine fewer viewpoints, ``rival_refine_top_k``)."""
+        return rivals_refine_fewer(self.refine_top_k, self.rival_refine_top_k)
 
     def check_settings(self, name: str) -> MappingProxyType:
         """Check ``name``'s settings: its ``default_conf`` with ``checks[name]`` over it."""

@@ -70,6 +70,11 @@ def choose_rivals(
     return out
 
 
+def rival_scores(own_same, rival_same) -> np.ndarray:
+    """FRival of viewpoints whose FSame is ``own_same`` (an array) against the best rival's."""
+    return np.clip(0.5 + (np.asarray(own_same, float) - rival_same) / 2, 0.0, 1.0)
+
+
 def rival_score(own_same: float, rival_same: float) -> float:
     """FRival of a viewpoint whose FSame is ``own_same`` against the best rival's FSame."""
-    return float(np.clip(0.5 + (own_same - rival_same) / 2, 0.0, 1.0))
+    return float(rival_scores(own_same, rival_same))

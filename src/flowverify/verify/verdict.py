@@ -23,6 +23,9 @@ class Verdict:
     # marked by de-duplication (absolute-2026): another box of its object in its photo is more
     # probable; its probability is its own, and it ranks after every box that is not a duplicate
     duplicate: bool = False
+    # the checks not scored, their upper bounds reported instead: the decision's cascade found
+    # that no score of theirs could change the verdict (absolute-2026's ``cascade_below``)
+    bounded: tuple[str, ...] = ()
 
     @property
     def verified(self) -> bool:

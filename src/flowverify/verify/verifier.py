@@ -282,15 +282,12 @@ class Verifier:
         ]
         try:
             d = decide(checks, v, ctx.order, all_scores=self.all_scores)
-            every = np.arange(v)
-            extra = {
-                t: scorer(t)(every) if t in computed else np.full(v, np.nan)
-                for t in self.tests
-                if t not in thresholds
-            }
+            wanted = [t for t in self.tests if t not in thresholds and t in computed]
+            extra, bounded = self._scored(wanted, scorer, v, box_xywh, image.shape, score)
         except InputError as exc:
             return Verdict(empty, -1, False, [str(exc)])
-        scores = {t: (d.scores[t] if t in d.scores else extra[t]).tolist() for t in self.tests}
+        nan = np.full(v, np.nan)
+        scores = {t: d.scores.get(t, extra.get(t, nan)).tolist() for t in self.tests}
         reasons = [f"{t} {scores[t][d.best]:.3f} <= {thresholds[t]:g}" for t in d.failed]
         if not d.passed and ctx.notes:
             reasons += ctx.notes[:3]
@@ -298,8 +295,23 @@ class Verifier:
             m = ctx.matched
             best = m[d.best] if m else None  # (None: a viewpoint not matched)
             pair = (best.template_xy, best.crop_xy) if best is not None else None
-            return Verdict(scores, d.best, d.passed, reasons, ctx.crop, pair)
-        return Verdict(scores, d.best, d.passed, reasons)
+            return Verdict(scores, d.best, d.passed, reasons, ctx.crop, pair, bounded=bounded)
+        return Verdict(scores, d.best, d.passed, reasons, bounded=bounded)
+
+    def _scored(self, wanted, scorer, v: int, box_xywh, shape, score: float):
+        """``({test: [V] scores}, bounded)`` of the tests ``wanted`` on every viewpoint. In verdict
+        mode the tests with an upper bound come last, and those the decision says need not be
+        scored (its ``bounded``: none could change the verdict) report their bounds instead."""
+        every = np.arange(v)
+        ask = getattr(self.decision, "bounded", None)
+        later = [t for t in wanted if self.checks[t].upper is not None]
+        if self.all_scores or ask is None:
+            later = []
+        out = {t: scorer(t)(every) for t in wanted if t not in later}
+        bounded = tuple(ask(box_xywh, shape, score, out)) if later else ()
+        for t in later:
+            out[t] = self.checks[t].upper(out) if t in bounded else scorer(t)(every)
+        return out, bounded
 
 
 class _ImageRun:

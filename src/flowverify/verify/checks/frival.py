@@ -5,13 +5,18 @@ the object's rivals, the enrolled objects most like it (:mod:`flowverify.verify.
 of a viewpoint is :func:`flowverify.verify.rivals.rival_score` of its own FSame against ``R``.
 Both sides are compared at the same level of the network: where the rivals' passes refine fewer
 viewpoints than the object's (``rival_refine_top_k``), the matcher gives each refined viewpoint's
-coarse level too (``Matches.coarse``) and every FSame here is read there."""
+coarse level too (``Matches.coarse``) and every FSame here is read there.
+
+Its upper bound (no rival explaining the crop at all, ``R = 0``) follows from the viewpoint's
+FSame alone, where FRival reads FSame's own level (every rival pass refined as far as the
+object's, the default): a decision may skip the rivals' passes where even that bound cannot lift
+a box's probability (:mod:`flowverify.verify.decisions.absolute`)."""
 
 from __future__ import annotations
 
 from flowverify.verify.appearance import same_score
 from flowverify.verify.checks.spec import HEAD, RIVALS, VerificationCheck, ViewInputs
-from flowverify.verify.rivals import rival_score
+from flowverify.verify.rivals import rival_score, rival_scores
 
 
 def level_same(matches) -> float:
@@ -33,6 +38,11 @@ def many(inputs: list[ViewInputs]) -> list[float]:
     return [rival_score(level_same(x.matches), r) for x in inputs]
 
 
+def upper(scores):
+    """The most FRival can be on each viewpoint: its score against no rival (``R = 0``)."""
+    return rival_scores(scores["FSame"], 0.0)
+
+
 CHECK = VerificationCheck(
     name="FRival",
     score=score,
@@ -40,4 +50,6 @@ CHECK = VerificationCheck(
     cost=9,
     grid=(0.45, 0.5, 0.55, 0.6),
     many=many,
+    upper=upper,
+    upper_reads=("FSame",),
 )

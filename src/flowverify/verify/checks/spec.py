@@ -85,7 +85,12 @@ class VerificationCheck:
     enrolment, its result handed back in ``ViewInputs.prepared``; ``default_conf``: its own
     settings and their defaults (frozen), which a configuration's ``checks: {name: {...}}``
     section overrides key by key (an unknown key is an error); ``validate(conf, path)``
-    (optional): refuses a resolved section with an :class:`InputError` naming the setting.
+    (optional): refuses a resolved section with an :class:`InputError` naming the setting;
+    ``upper(scores) -> [... x V]`` (optional): the most the check can score on each viewpoint
+    given other checks' scores of them (``scores {check: [... x V] array}``, the checks it names
+    in ``upper_reads``), without its costly part: a decision may report it in place of scoring
+    the check where no score could change the verdict (``cascade_below`` of
+    :mod:`flowverify.verify.decisions.absolute`).
     """
 
     name: str
@@ -100,6 +105,8 @@ class VerificationCheck:
     prepare: Callable[[np.ndarray, Any], Any] | None = None
     default_conf: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     validate: Callable[[Mapping[str, Any], str | None], None] | None = None
+    upper: Callable[[Mapping[str, np.ndarray]], np.ndarray] | None = None
+    upper_reads: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         unknown = set(self.needs) - set(NEEDS)

@@ -120,10 +120,13 @@ class Relative(DecisionBase):
             v.best_viewpoint = int(np.nanargmax(lead)) if np.isfinite(lead).any() else 0
             v.passed = bool(p[i] > model.min_probability)
             if not v.passed:
-                why = f"probability {p[i]:.3f} <= {model.min_probability:g}"
+                at_most = "at most " if v.bounded else ""  # (the cascade: bounds, not scores)
+                why = f"probability {at_most}{p[i]:.3f} <= {model.min_probability:g}"
                 if np.isfinite(terms[i]).any():  # its weakest evidence, named
                     weakest = model.names[int(np.nanargmin(terms[i]))]
                     why += f": {evidence_phrase(weakest)} ({weakest})"
+                if v.bounded:
+                    why += f"; {', '.join(v.bounded)} not scored: no score of it could lift this"
                 v.reasons = [why, *v.reasons]
             if self.marks_duplicates and run.one_per_image and dup[i]:
                 v.duplicate = True

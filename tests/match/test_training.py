@@ -82,3 +82,28 @@ def test_init_that_does_not_fit_is_refused(tmp_path):
     torch.save(state, tmp_path / "partial.pt")
     with pytest.raises(ValueError, match="head16"):
         build_model(TrainConfig(init=str(tmp_path / "partial.pt")))
+
+
+def test_a_distilled_student_trains_only_its_lighter_refinement(tmp_path):
+    from flowverify.match.api import FlowMatchNet
+    from flowverify.match.training.export import export_weights
+    from flowverify.match.training.loop import load_teacher
+
+    teacher = load_teacher("flowmatchnet-s2c")
+    config = _config(steps=2, context=True, refine="light", distil="flowmatchnet-s2c")
+    student = build_model(config)
+    light = sum(p.numel() for n, p in student.named_parameters() if n.startswith(("ref8", "ref4")))
+    full = sum(p.numel() for n, p in teacher.named_parameters() if n.startswith(("ref8", "ref4")))
+    assert light < full / 3
+    train(config, tmp_path / "run", Pairs(), Pairs())
+    trained = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
+    kept = teacher.state_dict()
+    for k, v in trained.items():  # the encoder and the coarse level stay the teacher's
+        if not k.startswith(("ref8.", "ref4.")):
+            assert torch.equal(v, kept[k]), k
+    assert not torch.equal(trained["ref8.proj.weight"], kept["ref8.proj.weight"])  # (trained)
+    path = export_weights(tmp_path / "run" / "last.pt", tmp_path / "light.pt")
+    net = FlowMatchNet.from_pretrained(str(path), runtime="torch")
+    assert net.module.config.refine == "light"
+    with pytest.raises(ValueError, match="outside the refinement"):  # no context: not its teacher's
+        build_model(TrainConfig(refine="light", distil="flowmatchnet-s2c"))

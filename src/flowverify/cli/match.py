@@ -35,6 +35,8 @@ def cmd_train_flow(args) -> int:
         init=args.init,
         mix_stage1=args.mix_stage1,
         max_azimuth=args.max_azimuth,
+        refine=args.refine,
+        distil=args.distil,
     )
     check_outputs(inputs=[args.init], work_dirs=[args.out])
     train_pairs, val_pairs = training_pairs(
@@ -135,6 +137,18 @@ def _add_train_flow(sub) -> None:
         "--context",
         action="store_true",
         help="add dilated context blocks to every decoder level (new blocks start as identity)",
+    )
+    p.add_argument(
+        "--refine",
+        choices=("standard", "light"),
+        default="standard",
+        help="the refinement decoders (light: fewer channels, no context blocks at strides 8, 4)",
+    )
+    p.add_argument(
+        "--distil",
+        default=None,
+        help="teacher weights (a name or a file): train only the refinement levels, distilled "
+        "from the teacher's, the rest of the network the teacher's",
     )
     p.set_defaults(func=cmd_train_flow)
 

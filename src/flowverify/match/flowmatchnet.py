@@ -38,12 +38,16 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from flowverify.errors import InputError
 from flowverify.io import load_checkpoint
 from flowverify.match.backbone import EfficientNetLite0, pretrained_path
 
 SIZE = 256  # network input size (template and crop)
 TAP_S4, TAP_S8, LAST_S16 = 2, 4, 10  # EfficientNet-Lite0 block indices
 LOOKUP_MAX_CELLS = 32 * 32  # levels up to this size use the all-pairs lookup (see Refine)
+# the refinement decoders by name: (stride-8 widths, stride-4 widths, context blocks there when
+# FlowMatchConfig.context); "light" is distilled from "standard" (``train-flow --distil``)
+REFINE_DECODERS = {"standard": ((64, 32), (24,), True), "light": ((32,), (16,), False)}
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,12 @@ class FlowMatchConfig:
     radius8: int = 3
     radius4: int = 2
     context: bool = False  # dilated context blocks at every level (see Context)
+    refine: str = "standard"  # the refinement decoders (REFINE_DECODERS)
+
+    def __post_init__(self) -> None:
+        if self.refine not in REFINE_DECODERS:
+            known = ", ".join(REFINE_DECODERS)
+            raise InputError(f"unknown refinement decoder {self.refine!r}: use {known}")
 
 
 def coord_grid(b: int, h: int, w: int, stride: float, device=None) -> torch.Tensor:
@@ -334,9 +344,11 @@ class FlowMatchNetModule(nn.Module):
         self._channels16 = _split(
             96 + d + 5, [*range(96, 96 + d), 96 + d + 2, 96 + d + 3, 96 + d + 4]
         )
-        ctx8, ctx4 = context(config.context, 32, (2, 4, 8)), context(config.context, 24, (2, 4, 8))
-        self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=(64, 32), ctx=ctx8)
-        self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=32, widths=(24,), ctx=ctx4)
+        w8, w4, ctx = REFINE_DECODERS[config.refine]
+        ctx8 = context(config.context and ctx, w8[-1], (2, 4, 8))
+        ctx4 = context(config.context and ctx, w4[-1], (2, 4, 8))
+        self.ref8 = Refine(c8, config.dim8, config.radius8, hidden_in=64, widths=w8, ctx=ctx8)
+        self.ref4 = Refine(c4, config.dim4, config.radius4, hidden_in=w8[-1], widths=w4, ctx=ctx4)
 
     def for_inference(self) -> FlowMatchNetModule:
         """In eval mode with the encoder's batch norms folded into its convolutions (the same

@@ -16,7 +16,9 @@ def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike) -> Pat
     state = load_checkpoint(checkpoint)
     train_cfg = state["config"]
     config = FlowMatchConfig(
-        encoder=train_cfg["encoder"], context=bool(train_cfg.get("context", False))
+        encoder=train_cfg["encoder"],
+        context=bool(train_cfg.get("context", False)),
+        refine=train_cfg.get("refine", "standard"),
     )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -27,6 +29,7 @@ def export_weights(checkpoint: str | os.PathLike, out: str | os.PathLike) -> Pat
         "train_seconds": float(state["elapsed"]),
         "batch": train_cfg["batch"],
         "seed": train_cfg["seed"],
+        **({"distilled_from": train_cfg["distil"]} if train_cfg.get("distil") else {}),
     }
     torch.save({"model": state["model"], "config": config.__dict__, "meta": meta}, tmp)
     os.replace(tmp, out)

@@ -4,6 +4,13 @@
 steps), ``log.jsonl`` (one line per ``log_every`` steps, and one per validation) and
 ``config.json``. Re-running the same command resumes from ``last.pt``; the data are a pure
 function of (seed, step), so an interrupted run continues with the batches it would have seen.
+
+**Distillation** (``distil``: the teacher's weights; ``refine``: the student's refinement
+decoders, :data:`flowverify.match.flowmatchnet.REFINE_DECODERS`): the student starts as the
+teacher wherever their layers agree (the encoder, the coarse level, the refinement levels'
+projections), trains only its refinement levels, on the teacher's encoder features, against
+the true flow and the teacher's coordinates and confidences at strides 8 and 4
+(:func:`flowverify.match.training.loss.distil_loss`).
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ from flowverify.errors import InputError
 from flowverify.io import load_checkpoint
 from flowverify.match.backbone import normalise
 from flowverify.match.flowmatchnet import Context, FlowMatchConfig, FlowMatchNetModule
-from flowverify.match.training.loss import flow_loss, pck
+from flowverify.match.training.loss import distil_loss, flow_loss, pck
 from flowverify.progress import bar
 from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
 
@@ -43,6 +50,8 @@ class TrainConfig:
     init: str | None = None  # weights to start from (stage 2 starts from stage 1)
     mix_stage1: float = 0.0  # stage 2: share of training pairs drawn from stage 1
     max_azimuth: float = 60.0  # stage 2: largest training viewpoint change (validation keeps 60)
+    refine: str = "standard"  # FlowMatchConfig.refine: the refinement decoders
+    distil: str | None = None  # the teacher's weights (a name or a file): distil its refinement
     val_pairs: int = 48
     val_every: int = 250
     ckpt_every: int = 50
@@ -64,8 +73,29 @@ def to_batch(samples: list[dict]) -> dict[str, torch.Tensor]:
     }
 
 
+REFINEMENT = ("ref8.", "ref4.")  # what a distilled student trains
+SHARED = ("ref8.proj.", "ref4.proj.")  # of those, what it starts with from its teacher
+
+
 def build_model(config: TrainConfig) -> FlowMatchNetModule:
-    model = FlowMatchNetModule(FlowMatchConfig(encoder=config.encoder, context=config.context))
+    arch = FlowMatchConfig(encoder=config.encoder, context=config.context, refine=config.refine)
+    model = FlowMatchNetModule(arch)
+    if config.distil and config.init:
+        raise InputError("a distilled student starts from its teacher: give --distil or --init")
+    if config.distil:
+        teacher = load_teacher(config.distil)
+        state = {
+            k: v
+            for k, v in teacher.state_dict().items()
+            if not k.startswith(REFINEMENT) or k.startswith(SHARED)
+        }
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        outside = [k for k in [*missing, *unexpected] if not k.startswith(REFINEMENT)]
+        if outside:
+            raise InputError(
+                f"the student differs from its teacher {config.distil} outside the refinement "
+                f"levels ({outside[:3]}): give it the teacher's encoder and --context"
+            )
     if config.init:
         state = load_checkpoint(config.init)["model"]
         missing, unexpected = model.load_state_dict(state, strict=False)
@@ -83,6 +113,20 @@ def build_model(config: TrainConfig) -> FlowMatchNetModule:
                 f"--init {config.init} does not fit: missing {new}, unexpected {unexpected}"
             )
     return model
+
+
+def load_teacher(weights: str) -> FlowMatchNetModule:
+    """The teacher's network (shipped weights by name or a file), unfolded, in eval mode."""
+    from flowverify.io import resolve_weights
+    from flowverify.match.api import WEIGHTS
+
+    path = resolve_weights(weights, "flowverify.match", WEIGHTS, "FlowMatchNet")
+    state = load_checkpoint(path)
+    teacher = FlowMatchNetModule(FlowMatchConfig(**state["config"]))
+    teacher.load_state_dict(state["model"])
+    for p in teacher.parameters():
+        p.requires_grad = False
+    return teacher.eval()
 
 
 def _frozen(model: FlowMatchNetModule) -> list[torch.nn.Module]:
@@ -116,11 +160,15 @@ def _set_frozen_eval(model: FlowMatchNetModule) -> None:
             module.eval()
 
 
-def _trainable(model: FlowMatchNetModule) -> list[torch.nn.Parameter]:
-    """Freeze the ImageNet blocks (:data:`FROZEN_BLOCKS`); return the parameters left to train."""
+def _trainable(model: FlowMatchNetModule, distil: bool = False) -> list[torch.nn.Parameter]:
+    """Freeze the ImageNet blocks (:data:`FROZEN_BLOCKS`), and for a distilled student every
+    layer but its refinement levels; return the parameters left to train."""
     for module in _frozen(model):
         for p in module.parameters():
             p.requires_grad = False
+    if distil:
+        for name, p in model.named_parameters():
+            p.requires_grad = name.startswith(REFINEMENT)
     return [p for p in model.parameters() if p.requires_grad]
 
 
@@ -132,13 +180,23 @@ def _val_batches(config: TrainConfig, val_pairs) -> list[dict]:
     ]
 
 
-def _train_step(model, opt, params, config: TrainConfig, step: int, train_pairs):
+def _train_step(model, opt, params, config: TrainConfig, step: int, train_pairs, teacher=None):
     """One optimiser step on step ``step``'s batch; return its loss and loss figures."""
     batch = to_batch([train_pairs.sample(step * config.batch + i) for i in range(config.batch)])
     for group in opt.param_groups:
         group["lr"] = _lr(config, step)
-    out = model(batch["template"], batch["mask"], batch["crop"])
-    loss, stats = flow_loss(out["levels"], batch["flow"], batch["valid"] * batch["mask"])
+    valid = batch["valid"] * batch["mask"]
+    if teacher is None:
+        out = model(batch["template"], batch["mask"], batch["crop"])
+        loss, stats = flow_loss(out["levels"], batch["flow"], valid)
+    else:  # (the student's encoder and coarse level are its teacher's: computed once)
+        with torch.no_grad():
+            ft, fc = teacher.encode(batch["template"]), teacher.encode(batch["crop"])
+            taught = teacher.forward_features(ft, fc, batch["mask"], False)["levels"][1:]
+        levels = model.forward_features(ft, fc, batch["mask"], False)["levels"][1:]
+        loss, stats = flow_loss(levels, batch["flow"], valid)
+        gap, more = distil_loss(levels, taught, batch["mask"])
+        loss, stats = loss + gap, {**stats, **more}
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, 5.0)
@@ -161,7 +219,8 @@ def train(
     torch.manual_seed(config.seed)
     claim_run(run, asdict(config))
     model = build_model(config)
-    params = _trainable(model)
+    teacher = load_teacher(config.distil) if config.distil else None
+    params = _trainable(model, teacher is not None)
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=1e-4)
     last = run / "last.pt"
     step, elapsed = resume(last, model, opt)
@@ -175,7 +234,7 @@ def train(
     steps = bar(total=end, initial=min(step, end), desc="train-flow", unit="steps")
     while step < end:
         t0 = time.perf_counter()
-        loss, stats = _train_step(model, opt, params, config, step, train_pairs)
+        loss, stats = _train_step(model, opt, params, config, step, train_pairs, teacher)
         step += 1
         elapsed += time.perf_counter() - t0
         if step % config.log_every == 0:

@@ -51,3 +51,20 @@ def pck(pred: torch.Tensor, flow: torch.Tensor, valid: torch.Tensor) -> dict:
         "epe": float(epe.mean()),
         **{f"pck{t}": float((epe < t).float().mean()) for t in (1, 3, 5)},
     }
+
+
+def distil_loss(levels: list, teacher: list, mask: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """A student's levels against its teacher's, over the template's mask: the mean distance
+    between their coordinates and the BCE of the student's confidence against the teacher's
+    probability, weighted as :func:`flow_loss` weighs the levels. ``mask [B x 1 x H x W]``."""
+    total = mask.new_zeros(())
+    stats = {}
+    for (stride, pred, conf), (_, t_pred, t_conf) in zip(levels, teacher, strict=True):
+        ok = F.avg_pool2d(mask, stride) > 0.5
+        n = ok.sum().clamp_min(1)
+        gap = ((pred - t_pred).norm(dim=1, keepdim=True) * ok).sum() / n
+        target = torch.sigmoid(t_conf)
+        bce = (F.binary_cross_entropy_with_logits(conf, target, reduction="none") * ok).sum() / n
+        total = total + LEVEL_WEIGHTS[stride] * gap + CONF_WEIGHT * bce
+        stats[f"gap{stride}"] = float(gap.detach())
+    return total, stats

@@ -129,7 +129,7 @@ def test_a_stage_scored_with_other_rival_settings_scores_only_the_rival_checks_a
     stamp_path = stage / "verify_timing.json"
     record = json.loads(stamp_path.read_text())
     frival, fsame = (stage / "FRival.json").read_text(), (stage / "FSame.json").stat().st_mtime_ns
-    stale = {**record["stamp"], "rival_top_k": None}  # (scored before the setting existed)
+    stale = {**record["stamp"], "rival_top_k": 2}  # (scored with other rival settings)
     stamp_path.write_text(json.dumps({**record, "stamp": stale}))
     (stage / "FRival.json").write_text("[]")  # what a stale file would hold: not read
     assert main([*args, "--data", str(shared_data_dir())]) == 0

@@ -88,7 +88,7 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     stage = out / "test-top3" / "flowmatchnet"
     settings = json.loads((stage / "config.json").read_text())
     frival, fsame = (stage / "FRival.json").read_text(), (stage / "FSame.json").stat().st_mtime_ns
-    (stage / "config.json").write_text(json.dumps({**settings, "rival_top_k": None}))
+    (stage / "config.json").write_text(json.dumps({**settings, "rival_top_k": 2}))
     (stage / "FRival.json").write_text("[]")  # what a stale file would hold: not read
     assert main([*argv, "--splits", "test"]) == 0
     assert capsys.readouterr().out == report

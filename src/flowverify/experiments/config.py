@@ -49,7 +49,7 @@ class ExperimentConfig:
     refine_top_k: int = 3
     rival_refine_top_k: int | None = None
     viewpoint_top_k: int | None = None
-    rival_top_k: int | None = 2  # (the shipped verify settings': docs/benchmarks.md)
+    rival_top_k: int | None = None
     viewpoints: tuple[int, ...] = (3, 6, 9, 12, 15)
     timing_detections: int = 24
     jobs: int = 2

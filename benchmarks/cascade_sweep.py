@@ -1,9 +1,10 @@
-"""The rival cascade of ``absolute-2026`` (its ``cascade_below``) measured on val splits, from
+"""The rival cascade of ``absolute-2026`` (its ``cascade_below``) measured on val splits (and
+reported on test splits), from
 their stage folders (no network runs): for each level, the share of boxes whose rivals' passes
 verify leaves out, and what ranking by the resulting probability gives against scoring every box.
 
     python benchmarks/cascade_sweep.py --split 'LM-O val' real/lmo/bench/val/gt.json real/lmo/val-top100 \
-        [--split NAME GT STAGE ...] [--top-k 10] [--levels 0.05 0.02 0.01 0.005]
+        [--split NAME GT STAGE ...] [--top-k 10] [--levels 0.05 0.02 0.01 0.005] [--json FILE]
 
 A stage folder holds ``detections.json`` and ``flowmatchnet/`` (every check's score file, as
 ``flowverify bench lmo`` and ``flowverify demo`` write them). Each box's probability is the
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _harness import write_results
+from _harness import add_json_option, write_results
 from flowverify.experiments.real_report import decided, load_split, measure
 from flowverify.verify.decisions.absolute import Absolute, upper_probability
 
@@ -57,6 +58,7 @@ def sweep(split, levels) -> list[dict]:
                 "max_precision": row.max_precision,
                 "accepted": row.accepted,
                 "accepted_right": row.accepted_right,
+                "ece": row.ece,
                 "passed": passed,
             }
         )
@@ -73,10 +75,11 @@ def main() -> None:
     )
     parser.add_argument("--top-k", type=int, default=None)
     parser.add_argument("--levels", type=float, nargs="+", default=[0.05, 0.02, 0.01, 0.005])
+    add_json_option(parser)
     args = parser.parse_args()
     results = {}
     print(
-        "| val split (boxes) | cascade_below | rival passes left out | mAP | max precision | accepted, right | verdicts differ |"
+        "| split (boxes) | cascade_below | rival passes left out | mAP | max precision | accepted, right, ECE | verdicts differ |"
     )
     print("|---|---|---|---|---|---|---|")
     for name, gt, stage in args.split:
@@ -90,12 +93,13 @@ def main() -> None:
                 else f"{r['cascade_below']:g}"
             )
             right = "-" if r["accepted_right"] is None else f"{100 * r['accepted_right']:.1f} %"
+            right += "" if r["ece"] is None else f", {r['ece']:.3f}"
             print(
                 f"| {name} ({len(split.dets)}) | {level} | {100 * r['skipped']:.1f} % | {r['map50']:.4f} "
                 f"| {r['max_precision']:.4f} | {r['accepted']}, {right} | {r['verdicts_differ']} |"
             )
     settings = {"splits": args.split, "top_k": args.top_k, "levels": args.levels}
-    write_results("cascade_sweep", settings, results)
+    write_results("cascade_sweep", settings, results, args.json)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,12 @@ with:
   pass rule's; empty for a decision that reads scores only); ``reads``: the tests it needs
   scored on every viewpoint besides, and ``reads_for(box, shape)`` those of one box (a subset);
 * ``decide(run) -> {index: Verdict}``: the verdicts of one image's detections
-  (:class:`ImageRun` gives what it may read).
+  (:class:`ImageRun` gives what it may read);
+* ``bounded(box_xywh, shape, detector_score, scores) -> (test, ...)`` (optional): of the tests
+  it reads that declare an upper bound (``VerificationCheck.upper``), those one box need not
+  score, given the scores ``{test: [V]}`` of its others: no score of theirs could change its
+  verdict (``absolute-2026``'s cascade). In verdict mode the verifier then reports their bounds
+  and names them in ``Verdict.bounded``.
 
 Built in: ``paper`` (:mod:`.paper`, the paper's pass rule) and ``relative-2026``
 (:mod:`.relative`, the probability of relative evidence). **Plugins**: a package registers one

@@ -5,7 +5,7 @@ paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
         [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino] [--scales 1 0.5]
-        [--compare NAME=JSON ...]
+        [--weights W] [--compare NAME=JSON ...]
 
 The benchmark folder comes from ``flowverify bench generate --family synthetic --preset small``
 (or ``flowverify demo``, which writes ``demo/bench/synthetic-small``). Reports medians over the
@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 
 from _harness import add_runtime_option, compared, median_ms, named_layer, timed, write_results
+from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
 from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
@@ -103,12 +104,20 @@ def _runtimes(args, objects, images, bench) -> None:
     )
 
 
-def _scales(args, objects, images, bench) -> None:
-    """The shipped detector against ``Detector(scales=args.scales)``, interleaved image by image."""
+def _against(args, objects, images, bench) -> None:
+    """The shipped detector against other weights (``args.weights``) or scene passes
+    (``args.scales``), interleaved image by image."""
+    other = []
+    if args.weights:
+        other.append(Path(args.weights).stem)
+    if args.scales:
+        other.append(f"scales {tuple(args.scales)}")
     detectors = {
-        "one scale": Detector.from_pretrained(top_k=args.top_k, scales=(1.0,)),
-        f"scales {tuple(args.scales)}": Detector.from_pretrained(
-            top_k=args.top_k, scales=tuple(args.scales)
+        "shipped": Detector.from_pretrained(top_k=args.top_k),
+        ", ".join(other): Detector.from_pretrained(
+            args.weights or DEFAULT_WEIGHTS,
+            top_k=args.top_k,
+            scales=tuple(args.scales or SCENE_SCALES),
         ),
     }
     for d in detectors.values():
@@ -126,7 +135,7 @@ def _scales(args, objects, images, bench) -> None:
         f"{len(objects)} enrolled objects, {len(images) - 1} images of {images[0]['width']} x "
         f"{images[0]['height']}, {args.threads} threads, top {args.top_k}; medians per image"
     )
-    print("| detector | wall | x one scale | CPU | x one scale |")
+    print("| detector | wall | x shipped | CPU | x shipped |")
     print("|---|---|---|---|---|")
     base = {c: median_ms(times[(names[0], c)]) for c in ("wall", "cpu")}
     for name in names:
@@ -155,7 +164,10 @@ def main() -> None:
         help="NAME=JSON: FlowVerify with these verify settings over the shipped ones too",
     )
     parser.add_argument(
-        "--scales", type=float, nargs="+", help="time Detector(scales=...) against one scale"
+        "--scales", type=float, nargs="+", help="time Detector(scales=...) against the shipped"
+    )
+    parser.add_argument(
+        "--weights", help="time these detector weights (a name or a file) against the shipped"
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -166,8 +178,8 @@ def main() -> None:
     if args.runtimes:
         _runtimes(args, objects, images, bench)
         return
-    if args.scales:
-        _scales(args, objects, images, bench)
+    if args.scales or args.weights:
+        _against(args, objects, images, bench)
         return
     detector = Detector.from_pretrained(top_k=args.top_k)
     t0 = time.perf_counter()

@@ -2,7 +2,7 @@
 10, 100 and 1000, for named detector configurations, beside its mAP and time.
 
     python benchmarks/detector_recall.py --bench DIR [DIR ...] [--split val]
-        [--configs shipped scene-2x ...] [--objects FILE] [--threads 1] [--json OUT]
+        [--configs shipped scene-2x ...] [--objects FILE] [--weights W] [--threads 1] [--json OUT]
 
 DIR: a benchmark folder (``bench generate``, ``bench import-bop``; LM-O's is ``bench lmo``'s
 ``OUT/bench``). An instance (a non-crowd ground-truth box) is *found* at k when one of the
@@ -10,7 +10,7 @@ photo's k best detections is of its object at IoU >= 0.5 (``found_instances``, t
 report's measure). mAP@0.5 and the per-object AP are over the photo's best 100 (the report's
 cut). Time: wall and CPU seconds per photo of ``detect`` (encoder and heads, one process).
 ``--objects``: a template list instead of ``DIR/objects_SPLIT.json`` (templates rendered from
-meshes, say). Detections are written to ``DIR/SPLIT/detector_recall/CONFIG.json`` and reused.
+meshes, say). ``--weights``: detector weights (a shipped name or a file) instead of the default. Detections are written to ``DIR/SPLIT/detector_recall/CONFIG.json`` and reused.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 import _harness
+from flowverify.detect import DEFAULT_WEIGHTS
 from flowverify.detect.api import Detector
 from flowverify.detect.batch import detect_images
 from flowverify.evaluate import CocoEvaluator
@@ -44,19 +45,21 @@ CUTS = (10, 100, 1000)
 WIDE = {"top_k": 1000, "per_object": 1000}  # every box the heads keep, for recall at 1000
 
 
-def detections(bench: Path, split: str, name: str, objects_file: Path | None) -> tuple:
-    out = (
-        bench
-        / split
-        / "detector_recall"
-        / f"{name}{'-' + objects_file.stem if objects_file else ''}.json"
+def detections(
+    bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None
+) -> tuple:
+    tags = (
+        [name]
+        + ([objects_file.stem] if objects_file else [])
+        + ([Path(weights).stem] if weights else [])
     )
+    out = bench / split / "detector_recall" / f"{'-'.join(tags)}.json"
     if out.exists():
         saved = read_json(str(out))
         return saved["records"], saved["timing"]
     listed = objects_file or bench / f"objects_{split}.json"
     objects = load_objects(load_templates(listed), listed.parent)
-    detector = Detector.from_pretrained(**WIDE, **CONFIGS[name])
+    detector = Detector.from_pretrained(weights or DEFAULT_WEIGHTS, **WIDE, **CONFIGS[name])
     detector.enroll(objects)
     images = read_json(str(bench / split / "gt.json"))["images"]
     c0 = time.process_time()
@@ -77,12 +80,15 @@ def best(records: list[dict], k: int) -> Detections:
     return Detections.from_records(cut, "<detector>")
 
 
-def measure(bench: Path, split: str, name: str, objects_file: Path | None) -> dict:
-    records, timing = detections(bench, split, name, objects_file)
+def measure(
+    bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None
+) -> dict:
+    records, timing = detections(bench, split, name, objects_file, weights)
     gt = load_ground_truth(str(bench / split / "gt.json"))
     instances = sum(not a.get("iscrowd", 0) for a in gt.dataset["annotations"])
     row = {"bench": bench.name, "split": split, "config": name, "instances": instances}
     row["objects"] = str(objects_file) if objects_file else "photos"
+    row["weights"] = weights or DEFAULT_WEIGHTS
     for k in CUTS:
         row[f"recall@{k}"] = len(found_instances(gt, best(records, k))) / max(instances, 1)
     top = best(records, 100)
@@ -99,6 +105,7 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     parser.add_argument("--objects", type=Path, help="a template list for every bench")
+    parser.add_argument("--weights", help="detector weights: a shipped name or a file")
     parser.add_argument("--threads", type=int, default=1)
     _harness.add_json_option(parser)
     args = parser.parse_args()
@@ -110,7 +117,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for bench in args.bench:
         for name in args.configs:
-            r = measure(bench, args.split, name, args.objects)
+            r = measure(bench, args.split, name, args.objects, args.weights)
             rows.append(r)
             print(
                 f"| {bench.name} {args.split} | {name} | {Path(r['objects']).parent.name if r['objects'] != 'photos' else 'photos'} | "

@@ -38,7 +38,15 @@ COMMAND_GROUPS = {
     "find": ("find", "detect"),
     "verify": ("verify", "show", "simobj", "rerank", "calibrate", "apply"),
     "evaluate": ("evaluate", "tune", "ablate", "flow-eval", "experiment"),
-    "train": ("train-detector", "export-detector", "train-flow", "export-flow", "train-head"),
+    "train": (
+        "train-detector",
+        "export-detector",
+        "train-refiner",
+        "export-refiner",
+        "train-flow",
+        "export-flow",
+        "train-head",
+    ),
     "serve": ("serve", "export-onnx"),
 }
 QUIET_HELP = "no progress bars or progress lines (results, warnings and errors are still printed)"

@@ -91,6 +91,48 @@ def cmd_export_detector(args) -> int:
     return 0
 
 
+# train-refiner --inputs: (scene feature channels, template-similarity channels) at stride 8
+REFINER_INPUTS = {"scene": (40, 0), "scene+template": (40, 1), "template": (0, 1)}
+
+
+def cmd_train_refiner(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
+    import torch
+
+    from flowverify.detect.api import Detector
+    from flowverify.detect.training.refine import RefineTrainConfig, Shards, build_shards, train
+
+    check_outputs(inputs=list(args.bench), work_dirs=[args.out])
+    torch.set_num_threads(args.threads)
+    detector = Detector.from_pretrained(args.weights, runtime="torch")
+    paths = []
+    for bench in args.bench:
+        paths += build_shards(bench, Path(args.out) / "shards" / Path(bench).name, detector)
+    c8, cond8 = REFINER_INPUTS[args.inputs]
+    config = RefineTrainConfig(
+        steps=args.steps,
+        c8=c8,
+        cond8=cond8,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    figures = train(config, args.out, Shards(paths))
+    print(json.dumps({"run": args.out, "last": figures}))
+    return 0
+
+
+def cmd_export_refiner(args) -> int:
+    # lazy: training loads torch, too heavy for `flowverify --help`
+    from flowverify.detect.training.export import export_refiner
+
+    check_outputs(inputs=[args.checkpoint], files=[args.output])
+    path, meta = export_refiner(args.checkpoint, args.weights, args.output)
+    print(f"wrote {path}: {json.dumps(meta)}")
+    return 0
+
+
 def register(sub) -> None:
 
     p = sub.add_parser("detect", help="one-shot detection of enrolled objects; COCO results")
@@ -153,3 +195,43 @@ def register(sub) -> None:
         help="fit the box re-scoring on the run's cached training scenes (RUN/cache)",
     )
     p.set_defaults(func=cmd_export_detector)
+
+    p = sub.add_parser(
+        "train-refiner",
+        help="train the detector's box refiner on benchmark training scenes (heads frozen)",
+    )
+    p.add_argument(
+        "--bench",
+        nargs="+",
+        required=True,
+        help="benchmark folders (bench generate --splits train); their train split is used",
+    )
+    p.add_argument("--out", required=True, help="run folder (training data, checkpoints, log)")
+    p.add_argument(
+        "--weights",
+        default="detector-s2",
+        help="the detector whose kept boxes it learns to refit (a shipped name or a file)",
+    )
+    p.add_argument(
+        "--inputs",
+        choices=list(REFINER_INPUTS),
+        default="scene",
+        help="what the refiner sees at stride 8: the scene's features, the object's template "
+        "similarity, or both (beside the object's stride-16 maps)",
+    )
+    p.add_argument("--steps", type=positive_int, default=3000)
+    p.add_argument("--batch", type=int_range(1, 4096), default=32)
+    p.add_argument("--lr", type=float_range(0.0, 10.0, lo_open=True), default=1e-3)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
+    p.add_argument("--threads", type=int_range(1, 256), default=2)
+    p.set_defaults(func=cmd_train_refiner)
+
+    p = sub.add_parser(
+        "export-refiner", help="write detector weights with a trained box refiner added"
+    )
+    p.add_argument("checkpoint", help="train-refiner's RUN/last.pt")
+    p.add_argument("--weights", default="detector-s2", help="the detector it was trained on")
+    p.add_argument(
+        "-o", "--output", required=True, help="e.g. src/flowverify/detect/weights/detector_s3.pt"
+    )
+    p.set_defaults(func=cmd_export_refiner)

@@ -4,7 +4,9 @@
 ImageNet EfficientNet-Lite0 from its PyPI package; no network); ``det.enroll(objects)`` caches
 each object's template features once; ``det.detect(image_rgb)`` returns :class:`flowverify.formats.coco.Detections` of every
 enrolled object, after
-per-object NMS at IoU 0.5 and a top-k per image. Images of any size are resized so that their
+per-object NMS at IoU 0.5, the box refiner where the weights carry one
+(:mod:`flowverify.detect.refine`; NMS again over the refitted boxes), the box re-scoring and a
+top-k per image. Images of any size are resized so that their
 longer side is 960 px (the training scenes' size) and the boxes mapped back.
 
 Two settings, at enrolment and detection time (no retraining):
@@ -39,7 +41,15 @@ from flowverify.detect.model import (
     QueryFeatures,
     decode,
 )
-from flowverify.detect.rescore import RawQuery, Rescorer, box_features, integral_image, raw_query
+from flowverify.detect.refine import BoxRefiner, RefineConfig, part_map8, refit, template_cells8
+from flowverify.detect.rescore import (
+    RawQuery,
+    Rescorer,
+    box_features,
+    integral_image,
+    raw_query,
+    similarity_maps,
+)
 from flowverify.errors import InputError
 from flowverify.formats.coco import Detections
 from flowverify.geometry import nms
@@ -47,7 +57,11 @@ from flowverify.io import as_rgb, load_checkpoint, resolve_weights
 from flowverify.match.onnx_export import export, read_manifest
 from flowverify.match.runtime import Graph, cached_export, resolve
 
-WEIGHTS = {"detector-s1": "detector_s1.pt", "detector-s2": "detector_s2.pt"}
+WEIGHTS = {
+    "detector-s1": "detector_s1.pt",
+    "detector-s2": "detector_s2.pt",
+    "detector-s3": "detector_s3.pt",  # detector-s2 with the box refiner
+}
 MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
 
 
@@ -59,6 +73,7 @@ class Detector:
         self,
         head: DetectorHead,
         rescorer: Rescorer | None = None,
+        refiner: BoxRefiner | None = None,
         nms_iou: float = 0.5,
         top_k: int | None = 100,
         score_floor: float = 0.01,
@@ -80,6 +95,7 @@ class Detector:
         self.scales = tuple(float(s) for s in scales)
         self.head = head.eval()
         self.rescorer = rescorer
+        self.refiner = refiner.eval() if refiner is not None else None
         self.encoder = Encoder()
         self.runtime = resolve(runtime, "detector")
         if self.runtime != "torch":
@@ -88,6 +104,7 @@ class Detector:
         self.score_floor, self.per_object = score_floor, per_object
         self._queries: dict[int, QueryFeatures] = {}
         self._raw: dict[int, RawQuery] = {}
+        self._cells8: dict[int, torch.Tensor] = {}
 
     @classmethod
     def from_pretrained(cls, weights: str | Path = DEFAULT_WEIGHTS, **kwargs) -> Detector:
@@ -97,7 +114,11 @@ class Detector:
         head = DetectorHead(DetectorConfig(**state["config"]))
         head.load_state_dict(state["model"])
         rescorer = Rescorer.from_json(state["rescore"]) if state.get("rescore") else None
-        return cls(head, rescorer, **kwargs)
+        refiner = None
+        if state.get("refine"):
+            refiner = BoxRefiner(RefineConfig(**state["refine"]["config"]))
+            refiner.load_state_dict(state["refine"]["model"])
+        return cls(head, rescorer, refiner, **kwargs)
 
     @property
     def enrolled(self) -> list[int]:
@@ -114,15 +135,21 @@ class Detector:
             if not obj.images:
                 raise InputError(f"object {cat} has no templates")
             images, masks = rotated(obj.images, obj.masks, self.rotations)
-            self.enroll_features(int(cat), *self.encoder.templates(images, masks))
+            stride8 = self.refiner is not None and self.refiner.config.cond8 > 0
+            self.enroll_features(int(cat), *self.encoder.templates(images, masks, stride8))
 
     @torch.no_grad()
-    def enroll_features(self, cat: int, feats: list, cells: list) -> None:
-        """Enroll from template features and cell masks per scale (``Encoder.templates``)."""
+    def enroll_features(
+        self, cat: int, feats: list, cells: list, feats8: list = (), cells8: list = ()
+    ) -> None:
+        """Enroll from template features and cell masks per scale (``Encoder.templates``; the
+        stride-8 ones where the refiner matches templates at stride 8)."""
         feats = [f.float() for f in feats]
         cells = [c.float() for c in cells]
         self._queries[cat] = self.head.query(feats, cells)
         self._raw[cat] = raw_query(feats, cells)
+        if feats8:
+            self._cells8[cat] = template_cells8(feats8, cells8)
 
     @torch.no_grad()
     def detect(
@@ -138,8 +165,10 @@ class Detector:
         found: dict[int, list] = {}
         for fraction, shortest in zip(self.scales, pass_floors(self.scales), strict=True):
             scaled, s = resize_scene(rgb, round(SCENE_LONG_SIDE * fraction))
-            for cat, boxes, head_score, feats in self.candidates(self.encoder(scaled), ids):
+            feat8, feat = self.encoder.both(scaled)
+            for cat, boxes, head_score, feats, fit in self.candidates(feat, ids, feat8):
                 score = self.rescorer(head_score, feats) if self.rescorer else head_score
+                score = score * fit
                 mine = _long_side(boxes) / fraction >= shortest  # in the 960-px scene
                 found.setdefault(cat, []).append((boxes[mine] / s, score[mine]))
         records = []
@@ -179,24 +208,54 @@ class Detector:
         return ids
 
     @torch.no_grad()
-    def candidates(self, feat: torch.Tensor, ids: list[int]):
-        """Per object: NMS-kept boxes ``[n x 4]`` (pixels of the encoded image), head scores
-        ``[n]`` and re-scoring features ``[n x 3]``, from encoder features ``[1 x C x H x W]``."""
+    def kept_boxes(self, feat: torch.Tensor, ids: list[int]):
+        """Per object: the heads' NMS-kept boxes ``[n x 4]`` (pixels of the encoded image),
+        their scores ``[n]`` and the object's maps ``[3 x H x W]`` (part and view similarity,
+        objectness: the refiner's conditioning), from encoder features ``[1 x C x H x W]``."""
         unit, base = self.head.scene(feat)
         raw_unit = F.normalize(feat[0].float(), dim=0)
-        integral = integral_image(feat[0].float())
         for start in range(0, len(ids), 16):
             chunk = ids[start : start + 16]
-            score, boxes = decode(self.head(unit, base, [self._queries[i] for i in chunk]))
-            for cat, sc, bx in zip(chunk, score, boxes, strict=True):
+            raw = self.head(unit, base, [self._queries[i] for i in chunk])
+            score, boxes = decode(raw)
+            for cat, sc, bx, r in zip(chunk, score, boxes, raw, strict=True):
                 sc, bx = sc.flatten().numpy(), bx.reshape(-1, 4).numpy()
                 order = np.argsort(-sc, kind="stable")[: 4 * PER_OBJECT]  # any per_object
                 order = order[sc[order] >= self.score_floor]
                 keep = order[nms(bx[order], sc[order], self.nms_iou)[: self.per_object]]
                 if not len(keep):
                     continue
-                feats = box_features(raw_unit, integral, self._raw[cat], bx[keep])
-                yield cat, bx[keep], sc[keep], feats
+                maps = torch.cat([similarity_maps(raw_unit, self._raw[cat]), torch.sigmoid(r[:1])])
+                yield cat, bx[keep], sc[keep], maps
+
+    @torch.no_grad()
+    def candidates(self, feat: torch.Tensor, ids: list[int], feat8: torch.Tensor | None = None):
+        """Per object: kept boxes ``[n x 4]`` (pixels of the encoded image), head scores
+        ``[n]``, re-scoring features ``[n x 3]`` and fits ``[n]``, from encoder features ``[1 x
+        C x H x W]``. With the stride-8 features ``feat8`` and a refiner, the boxes are
+        refitted, their fit is the refiner's IoU for the refitted box (1 otherwise), and NMS
+        keeps them again in the order of head score times fit."""
+        integral = integral_image(feat[0].float())
+        refine = self.refiner is not None and feat8 is not None
+        if refine:
+            f8 = feat8[0].float()
+            unit8 = F.normalize(f8, dim=0) if self.refiner.config.cond8 else None
+        for cat, boxes, score, maps in self.kept_boxes(feat, ids):
+            fit = np.ones(len(boxes), np.float32)
+            if refine:
+                boxes, fit = refit(self.refiner, self.inputs8(f8, unit8, cat), maps, boxes)
+                keep = nms(boxes, score * fit, self.nms_iou)
+                boxes, score, fit = boxes[keep], score[keep], fit[keep]
+            feats = box_features(maps[:2], integral, self._raw[cat], boxes)
+            yield cat, boxes, score, feats, fit
+
+    def inputs8(self, f8: torch.Tensor, unit8: torch.Tensor | None, cat: int) -> torch.Tensor:
+        """The refiner's stride-8 input for one object: the scene's features (where it sees
+        them), then the object's stride-8 template similarity (where it uses it)."""
+        parts = [f8] if self.refiner.config.c8 else []
+        if self.refiner.config.cond8:
+            parts.append(part_map8(unit8, self._cells8[cat]))
+        return torch.cat(parts)
 
 
 def pass_floors(scales: tuple[float, ...]) -> list[float]:

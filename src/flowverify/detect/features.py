@@ -8,6 +8,7 @@ import torch
 from torch.nn import functional as F
 
 from flowverify.detect.model import STRIDE, TEMPLATE_SCALES
+from flowverify.detect.refine import TAP
 from flowverify.match.backbone import EfficientNetLite0, normalise
 from flowverify.match.flowmatchnet import LAST_S16
 from flowverify.memory import tune_allocator
@@ -33,15 +34,30 @@ class Encoder:
         if isinstance(rgb, np.ndarray):
             rgb = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
         if self.graph is not None:
-            return self.graph(normalise(rgb))[0]
+            return self.graph(normalise(rgb))[-1]
         return self.net.features(normalise(rgb))[-1]
 
+    @torch.no_grad()
+    def both(self, rgb: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[H x W x 3]`` uint8 (or ``[B x 3 x H x W]``) -> the stride-8 features ``[B x 40 x
+        H/8 x W/8]`` (block ``flowverify.detect.refine.TAP``) and the stride-16 ones ``[B x 112
+        x H/16 x W/16]``."""
+        if isinstance(rgb, np.ndarray):
+            rgb = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
+        x = normalise(rgb)
+        if self.graph is not None:
+            f8, f16 = self.graph(x)
+            return f8, f16
+        f8, f16 = self.net.features(x, taps=(TAP,))
+        return f8, f16
+
     def templates(
-        self, images: list[np.ndarray], masks: list[np.ndarray]
-    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        self, images: list[np.ndarray], masks: list[np.ndarray], stride8: bool = False
+    ) -> tuple[list[torch.Tensor], ...]:
         """Template features and cell masks per scale (``TEMPLATE_SCALES``): each view is cut to
-        its mask's bounding square, resized, and masked to white outside the object."""
-        feats, cells = [], []
+        its mask's bounding square, resized, and masked to white outside the object. With
+        ``stride8``, also the stride-8 features and cell masks per scale (the refiner's)."""
+        feats, cells, feats8, cells8 = [], [], [], []
         squares = [_square(i, m) for i, m in zip(images, masks, strict=True)]
         for size in TEMPLATE_SCALES:
             batch = []
@@ -52,9 +68,16 @@ class Encoder:
                 im = np.where(mk[..., None] > 0.5, im, 255).astype(np.uint8)
                 batch.append(torch.from_numpy(im).permute(2, 0, 1))
                 mask_batch.append(torch.from_numpy(mk))
-            feats.append(self(torch.stack(batch)))
-            cells.append(F.avg_pool2d(torch.stack(mask_batch)[:, None], STRIDE)[:, 0])
-        return feats, cells
+            mk = torch.stack(mask_batch)[:, None]
+            if stride8:
+                f8, f16 = self.both(torch.stack(batch))
+                feats8.append(f8)
+                cells8.append(F.avg_pool2d(mk, STRIDE // 2)[:, 0])
+            else:
+                f16 = self(torch.stack(batch))
+            feats.append(f16)
+            cells.append(F.avg_pool2d(mk, STRIDE)[:, 0])
+        return (feats, cells, feats8, cells8) if stride8 else (feats, cells)
 
 
 def _square(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

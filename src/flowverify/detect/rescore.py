@@ -57,17 +57,24 @@ def _cells(boxes: np.ndarray, h: int, w: int) -> tuple[np.ndarray, ...]:
     return i0, i1, j0, j1
 
 
-def box_features(
-    unit: torch.Tensor, feat_integral: np.ndarray, query: RawQuery, boxes: np.ndarray
-) -> np.ndarray:
-    """``[N x 3]`` (part, view, roi) of boxes ``[N x 4]`` (x0 y0 x1 y1, pixels of the encoded
-    image) for one object; ``unit`` ``[C x H x W]`` unit features, ``feat_integral`` the
-    integral image of the raw features ``[C x H+1 x W+1]``."""
+def similarity_maps(unit: torch.Tensor, query: RawQuery) -> torch.Tensor:
+    """``[2 x H x W]``: each cell's best similarity with a template cell (part) and with a
+    view's masked mean (view), from unit features ``[C x H x W]``."""
     _, h, w = unit.shape
     flat = unit.flatten(1)
     part = (query.cells @ flat).amax(0).view(h, w)
     view = (query.views @ flat).amax(0).view(h, w)
-    maps = integral_image(torch.stack([part, view]))
+    return torch.stack([part, view])
+
+
+def box_features(
+    sims: torch.Tensor, feat_integral: np.ndarray, query: RawQuery, boxes: np.ndarray
+) -> np.ndarray:
+    """``[N x 3]`` (part, view, roi) of boxes ``[N x 4]`` (x0 y0 x1 y1, pixels of the encoded
+    image) for one object; ``sims`` its :func:`similarity_maps`, ``feat_integral`` the
+    integral image of the raw features ``[C x H+1 x W+1]``."""
+    _, h, w = sims.shape
+    maps = integral_image(sims)
     i0, i1, j0, j1 = _cells(boxes, h, w)
     area = ((i1 - i0) * (j1 - j0)).astype(np.float64)
 

@@ -21,7 +21,7 @@ head       ``x [N x 186]`` head inputs                          ``logit [N]`` (t
 ========== ==================================================== =====================================
 
 The detector becomes one graph, ``encoder``: ``image [B x 3 x H x W]`` normalised (H, W
-dynamic) -> ``f16 [B x 112 x H/16 x W/16]`` (:class:`flowverify.detect.features.Encoder`; the
+dynamic) -> ``f8 [B x 40 x H/8 x W/8]`` (the refiner's input) and ``f16 [B x 112 x H/16 x W/16]`` (:class:`flowverify.detect.features.Encoder`; the
 heads stay in PyTorch).
 
 :func:`export` writes the graphs and ``manifest.json``: the model, the weights' name and the
@@ -45,7 +45,7 @@ from torch import nn
 from flowverify.formats.atomic import write_json_atomic
 from flowverify.formats.outputs import staged_dir
 from flowverify.match.backbone import pretrained_path
-from flowverify.match.flowmatchnet import SIZE, CropSide, TemplateSide
+from flowverify.match.flowmatchnet import SIZE, TAP_S8, CropSide, TemplateSide
 from flowverify.match.head import HEADS, head_for
 
 OPSET = 17
@@ -54,7 +54,7 @@ EXPORT_REVISION = 1  # bumped when what is exported changes without its modules'
 # the modules whose code the graphs are traced from (their text is part of the cache key)
 SOURCES = {
     "flowmatchnet": ("flowmatchnet.py", "backbone.py", "head.py", "onnx_export.py"),
-    "detector": ("backbone.py", "onnx_export.py"),
+    "detector": ("backbone.py", "flowmatchnet.py", "onnx_export.py"),
 }
 TEMPLATE_FIELDS = ("t16", "pre16", "m16", "t8", "pre8", "t4", "pre4")
 CROP_FIELDS = ("c16", "cp16", "c8", "c4")
@@ -214,7 +214,7 @@ class _DetectorEncoder(nn.Module):
         self.net = encoder.net
 
     def forward(self, image):
-        return self.net.features(image)[-1]
+        return tuple(self.net.features(image, taps=(TAP_S8,)))
 
 
 def _detector_graphs(encoder, out: Path) -> dict:
@@ -227,8 +227,12 @@ def _detector_graphs(encoder, out: Path) -> dict:
             (image,),
             str(path),
             input_names=["image"],
-            output_names=["f16"],
-            dynamic_axes={**dynamic, "f16": {0: "B", 2: "h", 3: "w"}},
+            output_names=["f8", "f16"],
+            dynamic_axes={
+                **dynamic,
+                "f8": {0: "B", 2: "h8", 3: "w8"},
+                "f16": {0: "B", 2: "h", 3: "w"},
+            },
             opset_version=OPSET,
             dynamo=False,
         )
@@ -236,7 +240,7 @@ def _detector_graphs(encoder, out: Path) -> dict:
         "encoder": {
             "file": path.name,
             "inputs": {"image": ["B", 3, "H", "W"]},
-            "outputs": ["f16"],
+            "outputs": ["f8", "f16"],
             "sha256": sha256_file(path),
         }
     }

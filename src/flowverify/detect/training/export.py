@@ -40,3 +40,18 @@ def export_detector(
         {"model": model, "config": asdict(DetectorConfig()), "rescore": rescore, "meta": meta}, out
     )
     return path, meta
+
+
+def export_refiner(
+    checkpoint: str | os.PathLike, weights: str | os.PathLike, out: str | os.PathLike
+) -> tuple[Path, dict]:
+    """Write detector ``weights`` (a shipped name or a file) with the box refiner of a
+    ``train-refiner`` checkpoint added, atomically. Returns the path and the refiner's meta."""
+    from flowverify.detect.api import weights_state
+    from flowverify.detect.training.refine import refine_state
+
+    state = dict(weights_state(weights))
+    refine = refine_state(checkpoint)
+    refine["meta"]["base"] = str(weights)
+    state["refine"] = refine
+    return torch_save_atomic(state, out), refine["meta"]

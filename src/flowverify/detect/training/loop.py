@@ -10,7 +10,6 @@ batches it would have seen. ``run_dir`` holds ``last.pt``, ``log.jsonl`` and ``c
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,8 +21,7 @@ from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
 from flowverify.errors import InputError
-from flowverify.progress import bar
-from flowverify.runs import claim_run, cosine_lr, log_line, resume, save_checkpoint
+from flowverify.runs import claim_run, cosine_lr, run_steps
 
 
 @dataclass(frozen=True)
@@ -153,47 +151,26 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
     claim_run(run, saved)
     head = DetectorHead(DetectorConfig())
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=1e-4)
-    last = run / "last.pt"
-    step, elapsed = resume(last, head, opt)
-    if step == 0 and config.init is not None:
+    if not (run / "last.pt").exists() and config.init is not None:
         head.load_state_dict(initial_weights(config.init))
     templates = _template_tensors(caches)
-    log = open(run / "log.jsonl", "a")
-    figures: dict = {}
-    sums: dict[str, float] = {}
-    t_last = time.perf_counter()
-    steps = bar(total=config.steps, initial=step, desc="train-detector", unit="steps")
-    while step < config.steps:
-        t0 = time.perf_counter()
-        for group in opt.param_groups:
-            group["lr"] = _lr(config, step)
+
+    def loss_at(step: int) -> tuple[torch.Tensor, dict]:
         totals, n_pos = _batch_losses(head, caches, templates, config, step)
         norm = max(n_pos, 1)
         loss = (totals["focal"] + totals["box"] + totals["centredness"]) / norm
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(head.parameters(), 5.0)
-        opt.step()
-        step += 1
-        elapsed += time.perf_counter() - t0
-        for key, value in totals.items():
-            sums[key] = sums.get(key, 0.0) + float(value.detach()) / norm
-        sums["positives"] = sums.get("positives", 0.0) + n_pos
-        if step % config.log_every == 0:
-            figures = {k: v / config.log_every for k, v in sums.items()}
-            record = {
-                "step": step,
-                **figures,
-                "lr": _lr(config, step - 1),
-                "sec_per_step": (time.perf_counter() - t_last) / config.log_every,
-                "elapsed_s": elapsed,
-            }
-            log_line(log, record)
-            sums, t_last = {}, time.perf_counter()
-            steps.set_postfix_str(f"focal {figures['focal']:.3f}", refresh=False)
-        steps.update(1)
-        if step % config.ckpt_every == 0 or step == config.steps:
-            save_checkpoint(last, head, opt, step, elapsed, saved)
-    steps.close()
-    log.close()
-    return figures
+        figures = {k: float(v.detach()) / norm for k, v in totals.items()}
+        return loss, {**figures, "positives": n_pos}
+
+    return run_steps(
+        run,
+        head,
+        opt,
+        saved,
+        config.steps,
+        lambda step: _lr(config, step),
+        loss_at,
+        config.log_every,
+        config.ckpt_every,
+        "train-detector",
+    )

@@ -34,7 +34,7 @@ def collect(
         pick = rng.permutation(look)[: absent // 2].tolist()
         pick += rng.permutation(others)[: absent - len(pick)].tolist()
         queries = present + [int(q) for q in pick]
-        for cat, boxes, head_score, feats in detector.candidates(feat, queries):
+        for cat, boxes, head_score, feats, _ in detector.candidates(feat, queries):
             mine = gt[(gt[:, 0] == cat) & (gt[:, 5] == 0), 1:5]
             label = np.zeros(len(boxes), bool)
             if len(mine):

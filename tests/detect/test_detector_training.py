@@ -21,7 +21,7 @@ def test_initial_weights_are_the_shipped_heads():
         state = initial_weights(name)
         assert state.keys() == shipped.keys()
         assert all(torch.equal(state[k], shipped[k]) for k in state)
-    # the default is detector-s2, and its heads differ from detector-s1's
+    # the default's heads are detector-s2's (detector-s3 adds the refiner), not detector-s1's
     default = Detector.from_pretrained().head.state_dict()
     assert all(torch.equal(default[k], v) for k, v in initial_weights("detector-s2").items())
     assert not all(torch.equal(default[k], v) for k, v in initial_weights("detector-s1").items())

@@ -13,9 +13,11 @@ from flowverify.detect.refine import (
     DELTA_STD,
     MIN_WINDOW,
     BoxRefiner,
+    PartMap8,
     RefineConfig,
     apply,
     part_map8,
+    refit,
     sample_windows,
     targets,
     windows,
@@ -121,6 +123,26 @@ def test_the_stride8_template_similarity_is_one_where_the_scene_shows_a_template
     assert got.shape == (1, 6, 7)
     assert float(got[0, 2, 3]) == pytest.approx(1.0, abs=1e-6)
     assert float(got.flatten()[torch.arange(42) != 2 * 7 + 3].max()) < 0.9
+
+
+def test_the_map_filled_under_the_windows_gives_what_the_whole_map_gives():
+    torch.manual_seed(1)
+    config = RefineConfig(c8=0, cond8=1)
+    refiner = BoxRefiner(config).eval()
+    with torch.no_grad():  # corrections and IoU that depend on what it sees
+        refiner.net[-1].weight.normal_(0, 0.05)
+    cells = torch.nn.functional.normalize(torch.randn(30, 40), dim=1)
+    unit8 = torch.nn.functional.normalize(torch.randn(40, 34, 60), dim=0)
+    maps = torch.rand(3, 17, 30)
+    xy = torch.rand(12, 2) * torch.tensor([400.0, 200.0])
+    boxes = torch.cat([xy, xy + 20 + torch.rand(12, 2) * 120], 1).numpy()
+    lazy = PartMap8(unit8, cells, config)
+    whole = part_map8(unit8, cells)
+    a = refit(refiner, lazy.for_boxes, maps, boxes, passes=2)
+    b = refit(refiner, lambda _: whole, maps, boxes, passes=2)
+    assert np.allclose(a[0], b[0], atol=1e-5) and np.allclose(a[1], b[1], atol=1e-6)
+    assert 0 < int(lazy.done.sum()) < lazy.done.numel()  # only part of the map was computed
+    assert torch.equal(lazy.map[0][lazy.done], whole[0][lazy.done])
 
 
 def test_a_refiner_matching_templates_at_stride8_enrolls_them(tiny_eth80):

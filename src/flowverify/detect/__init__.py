@@ -1,9 +1,10 @@
 """The one-shot detector: :mod:`flowverify.detect.api` (``Detector``), its training, batches and
 the adapter to supervision."""
 
-# The shipped weights a user gets without --weights: detector-s2 (detector-s1's heads fine-tuned on
-# shifted training scenes) ranked better on the val splits that chose nothing (weights/MODEL_CARD.md).
-DEFAULT_WEIGHTS = "detector-s2"
+# The shipped weights a user gets without --weights: detector-s3 (detector-s2's heads with the box
+# refiner, which refits every kept box from the object's stride-8 template similarity) ranked
+# better on LM-O val and on every family's val split (weights/MODEL_CARD.md).
+DEFAULT_WEIGHTS = "detector-s3"
 # The scene passes a user gets without --scales (fractions of the 960-px scene). One pass: the
 # best measured within the detector's time budget (1.5 times one pass). The scene at twice its
 # size and then at its size (--scales 2 1) ranked better on LM-O val (mAP 0.144 -> 0.258) and

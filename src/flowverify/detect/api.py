@@ -41,7 +41,7 @@ from flowverify.detect.model import (
     QueryFeatures,
     decode,
 )
-from flowverify.detect.refine import BoxRefiner, RefineConfig, part_map8, refit, template_cells8
+from flowverify.detect.refine import BoxRefiner, PartMap8, RefineConfig, refit, template_cells8
 from flowverify.detect.rescore import (
     RawQuery,
     Rescorer,
@@ -62,6 +62,9 @@ WEIGHTS = {
     "detector-s2": "detector_s2.pt",
     "detector-s3": "detector_s3.pt",  # detector-s2 with the box refiner
 }
+# the boxes refitted per scene pass, as a multiple of top_k (the best before refitting): on LM-O
+# val the image's best 100 were the same as with every box refitted (docs/benchmarks.md)
+REFINED_PER_KEPT = 3
 MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
 
 
@@ -166,9 +169,9 @@ class Detector:
         for fraction, shortest in zip(self.scales, pass_floors(self.scales), strict=True):
             scaled, s = resize_scene(rgb, round(SCENE_LONG_SIDE * fraction))
             feat8, feat = self.encoder.both(scaled)
-            for cat, boxes, head_score, feats, fit in self.candidates(feat, ids, feat8):
-                score = self.rescorer(head_score, feats) if self.rescorer else head_score
-                score = score * fit
+            limit = None if self.top_k is None else REFINED_PER_KEPT * self.top_k
+            for cat, boxes, head_score, feats, fit in self.candidates(feat, ids, feat8, limit):
+                score = self._scored(head_score, feats) * fit
                 mine = _long_side(boxes) / fraction >= shortest  # in the 960-px scene
                 found.setdefault(cat, []).append((boxes[mine] / s, score[mine]))
         records = []
@@ -229,33 +232,61 @@ class Detector:
                 yield cat, bx[keep], sc[keep], maps
 
     @torch.no_grad()
-    def candidates(self, feat: torch.Tensor, ids: list[int], feat8: torch.Tensor | None = None):
+    def candidates(
+        self,
+        feat: torch.Tensor,
+        ids: list[int],
+        feat8: torch.Tensor | None = None,
+        limit: int | None = None,
+    ):
         """Per object: kept boxes ``[n x 4]`` (pixels of the encoded image), head scores
         ``[n]``, re-scoring features ``[n x 3]`` and fits ``[n]``, from encoder features ``[1 x
         C x H x W]``. With the stride-8 features ``feat8`` and a refiner, the boxes are
         refitted, their fit is the refiner's IoU for the refitted box (1 otherwise), and NMS
-        keeps them again in the order of head score times fit."""
+        keeps them again in the order of head score times fit; with ``limit``, only the
+        ``limit`` best boxes over all objects (by their score before refitting) are refitted
+        and kept."""
         integral = integral_image(feat[0].float())
-        refine = self.refiner is not None and feat8 is not None
-        if refine:
-            f8 = feat8[0].float()
-            unit8 = F.normalize(f8, dim=0) if self.refiner.config.cond8 else None
-        for cat, boxes, score, maps in self.kept_boxes(feat, ids):
-            fit = np.ones(len(boxes), np.float32)
-            if refine:
-                boxes, fit = refit(self.refiner, self.inputs8(f8, unit8, cat), maps, boxes)
-                keep = nms(boxes, score * fit, self.nms_iou)
-                boxes, score, fit = boxes[keep], score[keep], fit[keep]
-            feats = box_features(maps[:2], integral, self._raw[cat], boxes)
-            yield cat, boxes, score, feats, fit
+        kept = list(self.kept_boxes(feat, ids))
+        feats = [box_features(m[:2], integral, self._raw[c], b) for c, b, _, m in kept]
+        if self.refiner is None or feat8 is None:
+            for (cat, boxes, score, _), f in zip(kept, feats, strict=True):
+                yield cat, boxes, score, f, np.ones(len(boxes), np.float32)
+            return
+        if limit is not None and sum(len(k[1]) for k in kept) > limit:
+            before = [self._scored(k[2], f) for k, f in zip(kept, feats, strict=True)]
+            floor = np.sort(np.concatenate(before))[::-1][limit - 1]
+            kept = [
+                (cat, boxes[b >= floor], score[b >= floor], maps)
+                for (cat, boxes, score, maps), b in zip(kept, before, strict=True)
+                if (b >= floor).any()
+            ]
+        f8 = feat8[0].float()
+        unit8 = F.normalize(f8, dim=0) if self.refiner.config.cond8 else None
+        for cat, boxes, score, maps in kept:
+            boxes, fit = refit(self.refiner, self.inputs8(f8, unit8, cat), maps, boxes)
+            keep = nms(boxes, score * fit, self.nms_iou)
+            boxes, score, fit = boxes[keep], score[keep], fit[keep]
+            yield cat, boxes, score, box_features(maps[:2], integral, self._raw[cat], boxes), fit
 
-    def inputs8(self, f8: torch.Tensor, unit8: torch.Tensor | None, cat: int) -> torch.Tensor:
-        """The refiner's stride-8 input for one object: the scene's features (where it sees
-        them), then the object's stride-8 template similarity (where it uses it)."""
-        parts = [f8] if self.refiner.config.c8 else []
-        if self.refiner.config.cond8:
-            parts.append(part_map8(unit8, self._cells8[cat]))
-        return torch.cat(parts)
+    def _scored(self, head_score: np.ndarray, feats: np.ndarray) -> np.ndarray:
+        """The re-scored score of boxes (the head's where the weights carry no re-scoring)."""
+        return self.rescorer(head_score, feats) if self.rescorer else head_score
+
+    def inputs8(self, f8: torch.Tensor, unit8: torch.Tensor | None, cat: int):
+        """The refiner's stride-8 input for one object, as a function of the boxes it refits:
+        the scene's features (where it sees them), then the object's stride-8 template
+        similarity (where it uses it; computed under the boxes' windows only)."""
+        config = self.refiner.config
+        part = PartMap8(unit8, self._cells8[cat], config) if config.cond8 else None
+
+        def of(boxes: torch.Tensor) -> torch.Tensor:
+            parts = [f8] if config.c8 else []
+            if part is not None:
+                parts.append(part.for_boxes(boxes))
+            return torch.cat(parts)
+
+        return of
 
 
 def pass_floors(scales: tuple[float, ...]) -> list[float]:

@@ -25,13 +25,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from flowverify.detect.model import STRIDE, template_cells
+from flowverify.detect.model import STRIDE, best_similarity, template_cells
 from flowverify.match.flowmatchnet import TAP_S8
 
 STRIDE8 = 8
 TAP = TAP_S8  # the EfficientNet-Lite0 block whose output is the stride-8 input (40 channels)
 DELTA_STD = (0.1, 0.1, 0.2, 0.2)  # the corrections' scale: the network predicts them divided by it
-PASSES = 1  # corrections applied in turn, each from the window of the box the last one gave
+PASSES = 2  # corrections applied in turn, each from the window of the box the last one gave (val)
 MIN_WINDOW = 32.0  # px: the smallest window side, so that a tiny box still sees its surroundings
 
 
@@ -103,7 +103,7 @@ def part_map8(unit8: torch.Tensor, cells8: torch.Tensor) -> torch.Tensor:
     """``[1 x H x W]``: each stride-8 cell's best similarity with a template cell, from unit
     stride-8 features ``[40 x H x W]``."""
     _, h, w = unit8.shape
-    return (cells8 @ unit8.flatten(1)).amax(0).view(1, h, w)
+    return best_similarity(cells8, unit8.flatten(1)).view(1, h, w)
 
 
 def windows(boxes: torch.Tensor, context: float) -> torch.Tensor:
@@ -154,19 +154,47 @@ def targets(boxes: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return torch.cat([dc, ds], 1) / boxes.new_tensor(DELTA_STD)
 
 
+class PartMap8:
+    """An object's :func:`part_map8` computed only where a window needs it: ``for_boxes``
+    fills the cells under the windows of the given boxes (and their bilinear neighbours) that
+    are not filled yet, so the refiner sees the same values as from the whole map, at the cost
+    of the cells its boxes look at."""
+
+    def __init__(self, unit8: torch.Tensor, cells8: torch.Tensor, config: RefineConfig):
+        self.unit, self.cells, self.config = unit8.flatten(1), cells8, config
+        _, self.h, self.w = unit8.shape
+        self.map = torch.zeros(1, self.h, self.w)
+        self.done = torch.zeros(self.h, self.w, dtype=torch.bool)
+
+    def for_boxes(self, boxes: torch.Tensor) -> torch.Tensor:
+        win = windows(boxes, self.config.context) / STRIDE8 - 0.5
+        lo = win[:, :2].floor().long() - 1
+        hi = win[:, 2:].floor().long() + 2
+        need = torch.zeros(self.h, self.w, dtype=torch.bool)
+        for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist(), strict=True):
+            need[max(y0, 0) : max(y1, 0), max(x0, 0) : max(x1, 0)] = True
+        todo = torch.nonzero((need & ~self.done).flatten())[:, 0]
+        if len(todo):
+            self.map.view(-1)[todo] = best_similarity(self.cells, self.unit[:, todo])
+            self.done.view(-1)[todo] = True
+        return self.map
+
+
+@torch.no_grad()
 def refit(
     refiner: BoxRefiner,
-    feat8: torch.Tensor,
+    feat8,
     maps: torch.Tensor,
     boxes: np.ndarray,
     passes: int = PASSES,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One object's ``boxes`` ``[N x 4]`` (pixels of the encoded scene) corrected by the
     refiner ``passes`` times (not clipped: the detector clips its boxes to the image last, as
-    without one), and the refiner's IoU for each corrected box ``[N]`` (its fit, 0..1)."""
+    without one), and the refiner's IoU for each corrected box ``[N]`` (its fit, 0..1).
+    ``feat8(boxes)``: the refiner's stride-8 input for windows around those boxes."""
     b = torch.from_numpy(np.ascontiguousarray(boxes, np.float32))
     for _ in range(passes):
-        deltas, _ = refiner(feat8, maps, b)
+        deltas, _ = refiner(feat8(b), maps, b)
         b = apply(b, deltas)
-    _, logit = refiner(feat8, maps, b)
+    _, logit = refiner(feat8(b), maps, b)
     return b.numpy(), torch.sigmoid(logit).numpy()

@@ -23,7 +23,7 @@ import torch
 from torch.nn import functional as F
 
 from flowverify.detect.calibration import logit
-from flowverify.detect.model import STRIDE, template_cells
+from flowverify.detect.model import STRIDE, best_similarity, template_cells
 
 FEATURES = ("head_logit", "part", "view", "roi")
 
@@ -62,8 +62,8 @@ def similarity_maps(unit: torch.Tensor, query: RawQuery) -> torch.Tensor:
     view's masked mean (view), from unit features ``[C x H x W]``."""
     _, h, w = unit.shape
     flat = unit.flatten(1)
-    part = (query.cells @ flat).amax(0).view(h, w)
-    view = (query.views @ flat).amax(0).view(h, w)
+    part = best_similarity(query.cells, flat).view(h, w)
+    view = best_similarity(query.views, flat).view(h, w)
     return torch.stack([part, view])
 
 

@@ -19,6 +19,15 @@ from flowverify.scenes.family import look_alike_group
 SHARD = 100
 
 
+def truth_boxes(gt: dict) -> dict:
+    """``{image id: [[category, x0, y0, x1, y1, crowd], ...]}`` of a COCO ground truth."""
+    boxes: dict = {img["id"]: [] for img in gt["images"]}
+    for a in gt["annotations"]:
+        x, y, w, h = a["bbox"]
+        boxes[a["image_id"]].append([a["category_id"], x, y, x + w, y + h, a.get("iscrowd", 0)])
+    return boxes
+
+
 def build(bench: str | Path, out: str | Path, split: str = "train", progress: bool = True) -> Path:
     """Encode a benchmark split's scenes and templates into ``out``; return ``out``."""
     bench, out = Path(bench), Path(out)
@@ -26,10 +35,7 @@ def build(bench: str | Path, out: str | Path, split: str = "train", progress: bo
     enc = Encoder()
     gt = read_json(bench / split / "gt.json")
     images = gt["images"]
-    boxes: dict = {img["id"]: [] for img in images}
-    for a in gt["annotations"]:
-        x, y, w, h = a["bbox"]
-        boxes[a["image_id"]].append([a["category_id"], x, y, x + w, y + h, a.get("iscrowd", 0)])
+    boxes = truth_boxes(gt)
     objects = read_json(bench / f"objects_{split}.json")
     if not (out / "templates.pt").exists():
         templates = {}

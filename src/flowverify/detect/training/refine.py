@@ -34,6 +34,7 @@ from flowverify.detect.refine import (
     targets,
     template_cells8,
 )
+from flowverify.detect.training.cache import truth_boxes
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json, torch_save_atomic
 from flowverify.io import load_checkpoint, read_image
@@ -70,10 +71,7 @@ def build_shards(
     ids = sorted(groups)
     gt = read_json(bench / split / "gt.json")
     images = gt["images"]
-    truth: dict = {img["id"]: [] for img in images}
-    for a in gt["annotations"]:
-        x, y, w, h = a["bbox"]
-        truth[a["image_id"]].append([a["category_id"], x, y, x + w, y + h, a.get("iscrowd", 0)])
+    truth = truth_boxes(gt)
     paths = []
     for s0 in range(0, len(images), SHARD):
         path = out / f"shard_{s0 // SHARD:03d}.pt"

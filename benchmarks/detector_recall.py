@@ -10,7 +10,8 @@ photo's k best detections is of its object at IoU >= 0.5 (``found_instances``, t
 report's measure). mAP@0.5 and the per-object AP are over the photo's best 100 (the report's
 cut). Time: wall and CPU seconds per photo of ``detect`` (encoder and heads, one process).
 ``--objects``: a template list instead of ``DIR/objects_SPLIT.json`` (templates rendered from
-meshes, say). ``--weights``: detector weights (a shipped name or a file) instead of the default. Detections are written to ``DIR/SPLIT/detector_recall/CONFIG.json`` and reused.
+meshes, say). ``--weights``: detector weights (a shipped name or a file) instead of the default. Detections are written to ``DIR/SPLIT/detector_recall/CONFIG[-TEMPLATES]-WEIGHTS.json`` and
+reused.
 """
 
 from __future__ import annotations
@@ -48,18 +49,15 @@ WIDE = {"top_k": 1000, "per_object": 1000}  # every box the heads keep, for reca
 def detections(
     bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None
 ) -> tuple:
-    tags = (
-        [name]
-        + ([objects_file.stem] if objects_file else [])
-        + ([Path(weights).stem] if weights else [])
-    )
+    weights = weights or DEFAULT_WEIGHTS  # named in the file, so that another default re-detects
+    tags = [name] + ([objects_file.stem] if objects_file else []) + [Path(weights).stem]
     out = bench / split / "detector_recall" / f"{'-'.join(tags)}.json"
     if out.exists():
         saved = read_json(str(out))
         return saved["records"], saved["timing"]
     listed = objects_file or bench / f"objects_{split}.json"
     objects = load_objects(load_templates(listed), listed.parent)
-    detector = Detector.from_pretrained(weights or DEFAULT_WEIGHTS, **WIDE, **CONFIGS[name])
+    detector = Detector.from_pretrained(weights, **WIDE, **CONFIGS[name])
     detector.enroll(objects)
     images = read_json(str(bench / split / "gt.json"))["images"]
     c0 = time.process_time()

@@ -12,6 +12,7 @@ from flowverify.detect.api import Detector
 from flowverify.detect.refine import (
     DELTA_STD,
     MIN_WINDOW,
+    PASSES,
     BoxRefiner,
     PartMap8,
     RefineConfig,
@@ -101,9 +102,9 @@ def _image(tiny_eth80):
 def test_an_untrained_refiner_leaves_the_detections_as_they_were(tiny_eth80):
     """Its last layer starts at zero: no correction and an IoU of 0.5 for every box, so the
     boxes are the heads' and every score is half of what it was."""
-    plain = Detector.from_pretrained()
-    refined = Detector.from_pretrained()
-    refined.refiner = BoxRefiner().eval()
+    plain = Detector.from_pretrained("detector-s2")
+    refined = Detector.from_pretrained("detector-s2")
+    refined.refiner = BoxRefiner(RefineConfig(c8=40, cond8=0)).eval()  # the scene-feature variant
     objects = _objects(tiny_eth80)
     plain.enroll(objects)
     refined.enroll(objects)
@@ -148,8 +149,8 @@ def test_the_map_filled_under_the_windows_gives_what_the_whole_map_gives():
 def test_a_refiner_matching_templates_at_stride8_enrolls_them(tiny_eth80):
     """A refiner that sees only the object's maps (no scene features) enrolls stride-8
     template cells; untrained, it leaves the detections as they were."""
-    plain = Detector.from_pretrained()
-    refined = Detector.from_pretrained()
+    plain = Detector.from_pretrained("detector-s2")
+    refined = Detector.from_pretrained("detector-s2")
     refined.refiner = BoxRefiner(RefineConfig(c8=0, cond8=1)).eval()
     objects = _objects(tiny_eth80)
     plain.enroll(objects)
@@ -162,11 +163,11 @@ def test_a_refiner_matching_templates_at_stride8_enrolls_them(tiny_eth80):
 
 
 def test_a_refiner_moves_every_box_by_its_correction(tiny_eth80):
-    """A refiner whose output is a constant shift of 10 % of the width to the right and an IoU
-    of 0.5 (without the re-scoring, so that a box keeps half the heads' score and can be found
-    again by it)."""
-    plain = Detector.from_pretrained(top_k=None)
-    moved = Detector.from_pretrained(top_k=None)
+    """A refiner whose output is a constant shift of 10 % of the width to the right, applied
+    ``PASSES`` times, and an IoU of 0.5 (without the re-scoring, so that a box keeps half the
+    heads' score and can be found again by it)."""
+    plain = Detector.from_pretrained("detector-s2", top_k=None)
+    moved = Detector.from_pretrained("detector-s2", top_k=None)
     plain.rescorer = moved.rescorer = None
     moved.refiner = BoxRefiner().eval()
     with torch.no_grad():
@@ -177,8 +178,8 @@ def test_a_refiner_moves_every_box_by_its_correction(tiny_eth80):
     image = _image(tiny_eth80)
     w = image.shape[1]
     a, b = plain.detect(image), moved.detect(image)
-    # every refined box is a heads' box moved by a tenth of its width (where the image does not
-    # clip it); moved boxes overlap differently, so NMS may keep fewer
+    # every refined box is a heads' box moved by a tenth of its width per correction (where the
+    # image does not clip it); moved boxes overlap differently, so NMS may keep fewer
     before = {
         (int(a.category_ids[i]), round(float(a.scores[i]) / 2, 6)): a.boxes_xywh[i]
         for i in range(len(a))
@@ -186,7 +187,7 @@ def test_a_refiner_moves_every_box_by_its_correction(tiny_eth80):
     checked = 0
     for i in range(len(b)):
         x, y, bw, bh = before[(int(b.category_ids[i]), round(float(b.scores[i]), 6))]
-        x1 = x + 0.1 * bw
+        x1 = x + PASSES * 0.1 * bw
         if x > 0.5 and x1 + bw < w - 1:  # neither box clipped by the image
             assert np.allclose(b.boxes_xywh[i], [x1, y, bw, bh], atol=0.05)
             checked += 1
@@ -201,7 +202,7 @@ def test_training_data_learn_and_export(tmp_path, monkeypatch):
     bench = tmp_path / "eth80-train"
     args = ["bench", "generate", "--family", "eth80", "--preset", "tiny", "--out", str(bench)]
     assert main([*args, "--data", str(data), "--splits", "train", "--scenes", "3", "-q"]) == 0
-    detector = Detector.from_pretrained()
+    detector = Detector.from_pretrained("detector-s2")
     paths = build_shards(bench, tmp_path / "shards", detector, progress=False)
     shards = Shards(paths)
     # every item is one query of one scene: the heads' kept boxes, the object's maps
@@ -249,7 +250,16 @@ def test_training_data_learn_and_export(tmp_path, monkeypatch):
     loaded = Detector.from_pretrained(str(out))
     assert loaded.refiner is not None
     assert all(torch.equal(loaded.refiner.state_dict()[k], a[k]) for k in a)
-    base = Detector.from_pretrained()
+    base = Detector.from_pretrained("detector-s2")
     assert all(
         torch.equal(loaded.head.state_dict()[k], v) for k, v in base.head.state_dict().items()
     )
+
+
+def test_the_default_detector_carries_the_refiner_on_detector_s2s_heads():
+    default, base = Detector.from_pretrained(), Detector.from_pretrained("detector-s2")
+    assert base.refiner is None and default.refiner is not None
+    assert default.refiner.config == RefineConfig(c8=0, cond8=1)
+    heads = base.head.state_dict()
+    assert all(torch.equal(default.head.state_dict()[k], v) for k, v in heads.items())
+    assert np.allclose(default.rescorer.weights, base.rescorer.weights)

@@ -215,9 +215,9 @@ def register(sub) -> None:
     p.add_argument(
         "--inputs",
         choices=list(REFINER_INPUTS),
-        default="scene",
-        help="what the refiner sees at stride 8: the scene's features, the object's template "
-        "similarity, or both (beside the object's stride-16 maps)",
+        default="template",
+        help="what the refiner sees at stride 8: the object's template similarity (the shipped "
+        "refiner's), the scene's features, or both (beside the object's stride-16 maps)",
     )
     p.add_argument("--steps", type=positive_int, default=3000)
     p.add_argument("--batch", type=int_range(1, 4096), default=32)

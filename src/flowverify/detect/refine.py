@@ -44,9 +44,9 @@ class RefineConfig:
     sees (0: none, only the object's maps), ``cond`` the object's stride-16 maps, ``cond8`` its
     stride-8 maps (the best template-cell similarity at stride 8, ``part_map8``)."""
 
-    c8: int = 40
+    c8: int = 0
     cond: int = 3
-    cond8: int = 0
+    cond8: int = 1
     grid: int = 10
     context: float = 2.0
     hidden: int = 64

@@ -121,8 +121,8 @@ class RefineTrainConfig:
     """Everything that determines a training run."""
 
     steps: int = 3000
-    c8: int = 40  # the refiner's inputs (RefineConfig): the scene's stride-8 channels
-    cond8: int = 0  # and the object's stride-8 template similarity (1: seen)
+    c8: int = 0  # the refiner's inputs (RefineConfig): the scene's stride-8 channels
+    cond8: int = 1  # and the object's stride-8 template similarity (1: seen)
     batch: int = 32
     kept: int = 12
     jitter: int = 6

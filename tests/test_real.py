@@ -12,6 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
+from flowverify.detect import DEFAULT_WEIGHTS
+
 pytest.importorskip("torch")
 skimage_data = pytest.importorskip("skimage.data")
 sys.path.insert(0, str(Path(__file__).parent / "scenes"))
@@ -99,15 +101,22 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     assert main([*argv, "--splits", "test"]) == 2
     assert "object's pass" in capsys.readouterr().err
     (stage / "config.json").write_text(json.dumps(settings))
-    # the stage records the detector's scene passes, and refuses other ones
+    # the stage records the detector's scene passes and weights, and refuses other ones
     record = json.loads((out / "test-top3" / "detector.json").read_text())
-    assert record == {"scales": [1.0]}
+    assert record == {"scales": [1.0], "weights": DEFAULT_WEIGHTS}
     assert main([*argv, "--splits", "test", "--scales", "2", "1"]) == 2
+    assert "use another --out" in capsys.readouterr().err
+    assert main([*argv, "--splits", "test", "--weights", "detector-s2"]) == 2
     assert "use another --out" in capsys.readouterr().err
     other = tmp_path / "other"
     argv2 = ["bench", "lmo", "--data", str(data), "--out", str(other), "--top-k", "3"]
     assert main([*argv2, "--splits", "test", "--scales", "2", "1"]) == 0
-    assert json.loads((other / "test-top3" / "detector.json").read_text()) == {"scales": [2.0, 1.0]}
+    record = json.loads((other / "test-top3" / "detector.json").read_text())
+    assert record == {"scales": [2.0, 1.0], "weights": DEFAULT_WEIGHTS}
+    # a stage recorded before the weights were is detector-s2's
+    (out / "test-top3" / "detector.json").write_text(json.dumps({"scales": [1.0]}))
+    assert main([*argv, "--splits", "test"]) == 2
+    assert main([*argv, "--splits", "test", "--weights", "detector-s2"]) == 0
 
 
 def test_box_and_presence_labels_judge_each_box_on_its_own(tmp_path):

@@ -57,7 +57,9 @@ def cmd_bench_lmo(args) -> int:
 
     check_outputs(inputs=[args.data], work_dirs=[args.out])
     out = Path(args.out)
-    bench = run_lmo(Path(args.data), out, args.top_k, args.splits, args.jobs, tuple(args.scales))
+    bench = run_lmo(
+        Path(args.data), out, args.top_k, args.splits, args.jobs, tuple(args.scales), args.weights
+    )
     parts = []
     for split in args.splits:
         data = load_split(bench / split / "gt.json", out / f"{split}-top{args.top_k}")
@@ -168,6 +170,10 @@ def register(sub) -> None:
     p.add_argument("--splits", nargs="+", choices=("val", "test"), default=["val", "test"])
     p.add_argument("--jobs", type=positive_int, default=2)
     add_scales_option(p)
+    p.add_argument(
+        "--weights",
+        help="detector weights (a shipped name or a file; default: the shipped default)",
+    )
     add_data_option(p)
     p.set_defaults(func=cmd_bench_lmo)
     p = bench.add_parser(

@@ -17,6 +17,7 @@ photo of one subject of another class (wrong), each checked by FlowVerify's ever
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from flowverify.errors import InputError
@@ -68,18 +69,36 @@ def lmo_bench(data: Path, out: Path) -> Path:
     return bench
 
 
-def detect_split(
-    bench: Path, split: str, top_k: int, out: Path, scales: tuple | None = None
-) -> Path:
-    """The shipped detector's top ``top_k`` per photo of ``bench``'s ``split`` (reused);
-    ``scales``: its scene passes (None: the default), recorded beside the stage: a stage of
-    other passes is refused, not reused."""
-    from flowverify.detect import SCENE_SCALES
+def detector_record(scales: tuple | None = None, weights: str | None = None) -> dict:
+    """What a stage records of its detector: its scene passes and weights (None: defaults)."""
+    from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
 
+    return {"scales": list(scales or SCENE_SCALES), "weights": weights or DEFAULT_WEIGHTS}
+
+
+def stage_detector(stage: Path) -> dict:
+    """The detector a stage's detections were made with (stages recorded before the weights
+    were: one pass, or their record, and ``detector-s2``)."""
+    record = stage / "detector.json"
+    had = {"scales": [1.0], "weights": "detector-s2"}
+    return had | (read_json(str(record)) if record.exists() else {})
+
+
+def detect_split(
+    bench: Path,
+    split: str,
+    top_k: int,
+    out: Path,
+    scales: tuple | None = None,
+    weights: str | None = None,
+) -> Path:
+    """The detector's top ``top_k`` per photo of ``bench``'s ``split`` (reused); ``scales``:
+    its scene passes (None: the default), ``weights`` (None: the shipped default), both
+    recorded beside the stage: a stage made with others is refused, not reused."""
     path, record = out / "detections.json", out / "detector.json"
-    wanted = {"scales": list(scales or SCENE_SCALES)}
+    wanted = detector_record(scales, weights)
     if path.exists():
-        had = read_json(str(record)) if record.exists() else {"scales": [1.0]}
+        had = stage_detector(out)
         if had != wanted:
             raise InputError(
                 f"this stage's detections were made with {had}, not {wanted}: use another --out",
@@ -90,7 +109,9 @@ def detect_split(
     from flowverify.detect.batch import detect_images
 
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
-    detector = Detector.from_pretrained(top_k=top_k, scales=tuple(wanted["scales"]))
+    detector = Detector.from_pretrained(
+        wanted["weights"], top_k=top_k, scales=tuple(wanted["scales"])
+    )
     detector.enroll(objects)
     gt = read_json(str(bench / split / "gt.json"))
     records, skipped, _ = detect_images(detector, gt["images"], bench)
@@ -160,14 +181,16 @@ def run_lmo(
     splits=("val", "test"),
     jobs: int = 2,
     scales: tuple | None = None,
+    weights: str | None = None,
 ):
     """The LM-O stages of ``splits`` under ``out`` (see the module's docs; ``scales``: the
-    detector's scene passes, None: its default); gives the bench."""
+    detector's scene passes, ``weights`` its weights, None: its defaults); gives the bench."""
     bench = lmo_bench(Path(data), Path(out))
     for split in splits:
         stage = Path(out) / f"{split}-top{top_k}"
         stage.mkdir(parents=True, exist_ok=True)
-        score_split(bench, split, detect_split(bench, split, top_k, stage, scales), stage, jobs)
+        dets = detect_split(bench, split, top_k, stage, scales, weights)
+        score_split(bench, split, dets, stage, jobs)
     return bench
 
 
@@ -268,6 +291,9 @@ def real_section(top_k: int | None, jobs: int, out: Path, data: Path) -> dict | 
     if top_k is None or not (data / "lmo").is_dir():
         return None
     k, folder = top_k, out / "real" / "lmo"
+    stage = folder / f"test-top{k}"
+    if (stage / "detections.json").exists() and stage_detector(stage) != detector_record():
+        shutil.rmtree(stage)  # made with another detector: the demo makes it again
     bench = run_lmo(data, folder, k, ("test",), jobs)
     split = load_split(bench / "test" / "gt.json", folder / f"test-top{k}")
     rows = methods(split, {"absolute-2026": Absolute})

@@ -183,3 +183,21 @@ def test_a_shifted_run_generates_the_shifted_families_in_their_own_folder(tmp_pa
     assert stages.family_label("eth80", "realistic") == "eth80-shifted"
     assert stages.family_label("eth80", None) == "eth80"
     assert calls == [("eth80", "eth80-tiny-realistic", ("val", "test"), "realistic")]
+
+
+def test_a_verification_stage_is_stale_when_its_detections_move():
+    """The stage's stamp names its detections' digest, not only their count: a detector that
+    gives as many boxes elsewhere (top k per image) must be verified again."""
+    from flowverify.experiments.stages import detections_digest
+    from flowverify.formats.coco import Detections
+
+    records = [
+        {"image_id": 1, "category_id": 3, "bbox": [10.0, 20.0, 30.0, 40.0], "score": 0.9},
+        {"image_id": 2, "category_id": 4, "bbox": [5.0, 5.0, 50.0, 60.0], "score": 0.4},
+    ]
+    a = detections_digest(Detections.from_records(records, "<a>"))
+    assert a == detections_digest(Detections.from_records([dict(r) for r in records], "<b>"))
+    moved = [dict(records[0], bbox=[11.0, 20.0, 30.0, 40.0]), records[1]]
+    assert detections_digest(Detections.from_records(moved, "<c>")) != a
+    rescored = [records[0], dict(records[1], score=0.5)]
+    assert detections_digest(Detections.from_records(rescored, "<d>")) != a

@@ -7,6 +7,8 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.search import Problem
@@ -174,6 +176,7 @@ def verify_split(
         # (named only when set: a stage scored before these settings existed stays fresh)
         **{k: getattr(config, k) for k in ("viewpoint_top_k", "rival_top_k") if getattr(config, k)},
         "detections": len(dets),
+        "detections_sha256": detections_digest(dets),  # the same count of other boxes is stale
         "top_k": config.top_k,
         "revision": SCORE_REVISION,
     }
@@ -206,6 +209,18 @@ def verify_split(
         )
     tables = {t: load_scores(out / f"{t}.json", dets, t) for t in tests}
     return Verified(tables, read_json(stamp_path)["seconds_per_image"])
+
+
+def detections_digest(dets) -> str:
+    """A digest of what verification reads of detections: per detection its image, object,
+    box and score, in order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(repr([str(i) for i in dets.image_ids]).encode())
+    for array in (dets.category_ids, dets.boxes_xywh, dets.scores):
+        h.update(np.ascontiguousarray(np.asarray(array, np.float64)).tobytes())
+    return h.hexdigest()[:16]
 
 
 def _weights(config: ExperimentConfig, family: str, matcher: str) -> str | None:

@@ -172,6 +172,9 @@ class Detector:
             limit = None if self.top_k is None else REFINED_PER_KEPT * self.top_k
             for cat, boxes, head_score, feats, fit in self.candidates(feat, ids, feat8, limit):
                 score = self._scored(head_score, feats) * fit
+                if self.refiner is not None and len(score) > self.per_object:
+                    top = np.argsort(-score, kind="stable")[: self.per_object]
+                    boxes, score = boxes[top], score[top]
                 mine = _long_side(boxes) / fraction >= shortest  # in the 960-px scene
                 found.setdefault(cat, []).append((boxes[mine] / s, score[mine]))
         records = []
@@ -217,6 +220,9 @@ class Detector:
         objectness: the refiner's conditioning), from encoder features ``[1 x C x H x W]``."""
         unit, base = self.head.scene(feat)
         raw_unit = F.normalize(feat[0].float(), dim=0)
+        # with a refiner, the per-object cut comes after refitting (detect), from as many boxes
+        # as without a smaller per_object, so that a smaller cut keeps the same best boxes
+        kept = self.per_object if self.refiner is None else max(self.per_object, PER_OBJECT)
         for start in range(0, len(ids), 16):
             chunk = ids[start : start + 16]
             raw = self.head(unit, base, [self._queries[i] for i in chunk])
@@ -225,7 +231,7 @@ class Detector:
                 sc, bx = sc.flatten().numpy(), bx.reshape(-1, 4).numpy()
                 order = np.argsort(-sc, kind="stable")[: 4 * PER_OBJECT]  # any per_object
                 order = order[sc[order] >= self.score_floor]
-                keep = order[nms(bx[order], sc[order], self.nms_iou)[: self.per_object]]
+                keep = order[nms(bx[order], sc[order], self.nms_iou)[:kept]]
                 if not len(keep):
                     continue
                 maps = torch.cat([similarity_maps(raw_unit, self._raw[cat]), torch.sigmoid(r[:1])])

@@ -63,7 +63,7 @@ WEIGHTS = {
     "detector-s3": "detector_s3.pt",  # detector-s2 with the box refiner
 }
 # the boxes refitted per scene pass, as a multiple of top_k (the best before refitting): on LM-O
-# val the image's best 100 were the same as with every box refitted (docs/benchmarks.md)
+# val the image's best 100 were the same as with every box refitted (the model card)
 REFINED_PER_KEPT = 3
 MIN_SIDE = 32  # smaller images cannot hold a 40-px object at the training scale
 

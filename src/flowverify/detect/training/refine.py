@@ -177,7 +177,7 @@ def step_loss(
 ) -> tuple[torch.Tensor, dict]:
     """The loss of step ``step``'s batch and its figures."""
     rng = np.random.default_rng([config.seed, step])
-    reg, fit, n_reg, n_all = 0.0, 0.0, 0, 0
+    reg, fit, n_reg, n_all = torch.zeros(()), torch.zeros(()), 0, 0
     for idx in rng.integers(len(shards.items), size=config.batch):
         item = shards.items[int(idx)]
         kept = item["boxes"]
@@ -203,9 +203,12 @@ def step_loss(
             reg = reg + F.smooth_l1_loss(deltas[pos], t, reduction="sum", beta=1.0)
             n_reg += int(pos.sum())
     loss = reg / max(n_reg, 1) + fit / max(n_all, 1)
+    if not n_all:  # no box in the batch (boxes under 2 px only): a step with a zero loss
+        loss = loss + sum(p.sum() * 0 for p in refiner.parameters())
+    reg, fit = reg.detach(), fit.detach()
     figures = {
-        "regression": float(reg.detach() if torch.is_tensor(reg) else reg) / max(n_reg, 1),
-        "iou_bce": float(fit.detach() if torch.is_tensor(fit) else fit) / max(n_all, 1),
+        "regression": float(reg) / max(n_reg, 1),
+        "iou_bce": float(fit) / max(n_all, 1),
         "matched": n_reg,
         "boxes": n_all,
     }

@@ -253,14 +253,18 @@ class Detector:
         ``limit`` best boxes over all objects (by their score before refitting) are refitted
         and kept."""
         integral = integral_image(feat[0].float())
-        kept = list(self.kept_boxes(feat, ids))
-        feats = [box_features(m[:2], integral, self._raw[c], b) for c, b, _, m in kept]
         if self.refiner is None or feat8 is None:
-            for (cat, boxes, score, _), f in zip(kept, feats, strict=True):
-                yield cat, boxes, score, f, np.ones(len(boxes), np.float32)
+            for cat, boxes, score, maps in self.kept_boxes(feat, ids):
+                feats = box_features(maps[:2], integral, self._raw[cat], boxes)
+                yield cat, boxes, score, feats, np.ones(len(boxes), np.float32)
             return
+        kept = list(self.kept_boxes(feat, ids))
         if limit is not None and sum(len(k[1]) for k in kept) > limit:
-            before = [self._scored(k[2], f) for k, f in zip(kept, feats, strict=True)]
+            # the scores before refitting, only to choose what is refitted
+            before = [
+                self._scored(score, box_features(maps[:2], integral, self._raw[cat], boxes))
+                for cat, boxes, score, maps in kept
+            ]
             floor = np.sort(np.concatenate(before))[::-1][limit - 1]
             kept = [
                 (cat, boxes[b >= floor], score[b >= floor], maps)

@@ -2,7 +2,8 @@
 10, 100 and 1000, for named detector configurations, beside its mAP and time.
 
     python benchmarks/detector_recall.py --bench DIR [DIR ...] [--split val]
-        [--configs shipped scene-2x ...] [--objects FILE] [--weights W] [--threads 1] [--json OUT]
+        [--configs shipped scene-2x ...] [--objects FILE] [--weights W] [--precision P]
+        [--threads 1] [--json OUT]
 
 DIR: a benchmark folder (``bench generate``, ``bench import-bop``; LM-O's is ``bench lmo``'s
 ``OUT/bench``). An instance (a non-crowd ground-truth box) is *found* at k when one of the
@@ -10,8 +11,9 @@ photo's k best detections is of its object at IoU >= 0.5 (``found_instances``, t
 report's measure). mAP@0.5 and the per-object AP are over the photo's best 100 (the report's
 cut). Time: wall and CPU seconds per photo of ``detect`` (encoder and heads, one process).
 ``--objects``: a template list instead of ``DIR/objects_SPLIT.json`` (templates rendered from
-meshes, say). ``--weights``: detector weights (a shipped name or a file) instead of the default. Detections are written to ``DIR/SPLIT/detector_recall/CONFIG[-TEMPLATES]-WEIGHTS.json`` and
-reused.
+meshes, say). ``--weights``: detector weights (a shipped name or a file) instead of the default;
+``--precision``: the similarity products' (``Detector``'s setting). Detections are written to
+``DIR/SPLIT/detector_recall/CONFIG[-TEMPLATES]-WEIGHTS[-bfloat16].json`` and reused.
 """
 
 from __future__ import annotations
@@ -23,9 +25,10 @@ from pathlib import Path
 import torch
 
 import _harness
-from flowverify.detect import DEFAULT_WEIGHTS
+from flowverify.detect import DEFAULT_WEIGHTS, PRECISIONS
 from flowverify.detect.api import Detector
 from flowverify.detect.batch import detect_images
+from flowverify.detect.model import similarity_dtype
 from flowverify.evaluate import CocoEvaluator
 from flowverify.experiments.real_report import found_instances
 from flowverify.formats import load_ground_truth, load_templates
@@ -47,17 +50,19 @@ WIDE = {"top_k": 1000, "per_object": 1000}  # every box the heads keep, for reca
 
 
 def detections(
-    bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None
+    bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None, precision
 ) -> tuple:
     weights = weights or DEFAULT_WEIGHTS  # named in the file, so that another default re-detects
     tags = [name] + ([objects_file.stem] if objects_file else []) + [Path(weights).stem]
+    if similarity_dtype(precision) != torch.float32:
+        tags.append(str(similarity_dtype(precision)).removeprefix("torch."))
     out = bench / split / "detector_recall" / f"{'-'.join(tags)}.json"
     if out.exists():
         saved = read_json(str(out))
         return saved["records"], saved["timing"]
     listed = objects_file or bench / f"objects_{split}.json"
     objects = load_objects(load_templates(listed), listed.parent)
-    detector = Detector.from_pretrained(weights, **WIDE, **CONFIGS[name])
+    detector = Detector.from_pretrained(weights, **WIDE, **CONFIGS[name], precision=precision)
     detector.enroll(objects)
     images = read_json(str(bench / split / "gt.json"))["images"]
     c0 = time.process_time()
@@ -79,14 +84,15 @@ def best(records: list[dict], k: int) -> Detections:
 
 
 def measure(
-    bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None
+    bench: Path, split: str, name: str, objects_file: Path | None, weights: str | None, precision
 ) -> dict:
-    records, timing = detections(bench, split, name, objects_file, weights)
+    records, timing = detections(bench, split, name, objects_file, weights, precision)
     gt = load_ground_truth(str(bench / split / "gt.json"))
     instances = sum(not a.get("iscrowd", 0) for a in gt.dataset["annotations"])
     row = {"bench": bench.name, "split": split, "config": name, "instances": instances}
     row["objects"] = str(objects_file) if objects_file else "photos"
     row["weights"] = weights or DEFAULT_WEIGHTS
+    row["precision"] = str(similarity_dtype(precision)).removeprefix("torch.")
     for k in CUTS:
         row[f"recall@{k}"] = len(found_instances(gt, best(records, k))) / max(instances, 1)
     top = best(records, 100)
@@ -104,6 +110,7 @@ def main() -> None:
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     parser.add_argument("--objects", type=Path, help="a template list for every bench")
     parser.add_argument("--weights", help="detector weights: a shipped name or a file")
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS)
     parser.add_argument("--threads", type=int, default=1)
     _harness.add_json_option(parser)
     args = parser.parse_args()
@@ -115,7 +122,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for bench in args.bench:
         for name in args.configs:
-            r = measure(bench, args.split, name, args.objects, args.weights)
+            r = measure(bench, args.split, name, args.objects, args.weights, args.precision)
             rows.append(r)
             print(
                 f"| {bench.name} {args.split} | {name} | {Path(r['objects']).parent.name if r['objects'] != 'photos' else 'photos'} | "

@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).parent / "scenes"))
 import bop_world  # noqa: E402
 
 from flowverify.cli import main  # noqa: E402
+from flowverify.detect.model import similarity_dtype  # noqa: E402
 
 SUBJECTS = {"mug_a": "mug", "mug_b": "mug", "toy": "toy", "pup": "dog"}  # the dog: a pet
 PHOTOS = {"mug_a": "coffee", "mug_b": "coffee", "toy": "astronaut", "pup": "chelsea"}
@@ -101,9 +102,14 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     assert main([*argv, "--splits", "test"]) == 2
     assert "object's pass" in capsys.readouterr().err
     (stage / "config.json").write_text(json.dumps(settings))
-    # the stage records the detector's scene passes and weights, and refuses other ones
+    # the stage records the detector's scene passes, weights and similarity dtype, and refuses
+    # other ones
+    auto = str(similarity_dtype()).removeprefix("torch.")
     record = json.loads((out / "test-top3" / "detector.json").read_text())
-    assert record == {"scales": [1.0], "weights": DEFAULT_WEIGHTS}
+    assert record == {"scales": [1.0], "weights": DEFAULT_WEIGHTS, "similarity": auto}
+    other_dtype = "float32" if auto == "bfloat16" else "bfloat16"
+    assert main([*argv, "--splits", "test", "--precision", other_dtype]) == 2
+    assert "use another --out" in capsys.readouterr().err
     assert main([*argv, "--splits", "test", "--scales", "2", "1"]) == 2
     assert "use another --out" in capsys.readouterr().err
     assert main([*argv, "--splits", "test", "--weights", "detector-s2"]) == 2
@@ -112,11 +118,12 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     argv2 = ["bench", "lmo", "--data", str(data), "--out", str(other), "--top-k", "3"]
     assert main([*argv2, "--splits", "test", "--scales", "2", "1"]) == 0
     record = json.loads((other / "test-top3" / "detector.json").read_text())
-    assert record == {"scales": [2.0, 1.0], "weights": DEFAULT_WEIGHTS}
-    # a stage recorded before the weights were is detector-s2's
+    assert record == {"scales": [2.0, 1.0], "weights": DEFAULT_WEIGHTS, "similarity": auto}
+    # a stage recorded before the weights (and the dtype) were is detector-s2's, in float32
     (out / "test-top3" / "detector.json").write_text(json.dumps({"scales": [1.0]}))
     assert main([*argv, "--splits", "test"]) == 2
-    assert main([*argv, "--splits", "test", "--weights", "detector-s2"]) == 0
+    s2 = ["--splits", "test", "--weights", "detector-s2", "--precision", "float32"]
+    assert main([*argv, *s2]) == 0
 
 
 def test_box_and_presence_labels_judge_each_box_on_its_own(tmp_path):

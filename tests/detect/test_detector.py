@@ -136,3 +136,27 @@ def test_every_shipped_detector_finds_the_objects_of_a_scene(tiny_eth80, weights
     ]
     # Among its 10 best, most of the scene's objects at their boxes (one untrained would find ~0).
     assert boxes and sum(right) >= len(boxes) / 2, (weights, right)
+
+
+def test_bfloat16_similarity_gives_the_float32_detections_within_a_pixel(tiny_eth80):
+    objects = load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80)
+    gt = json.loads((tiny_eth80 / "test" / "gt.json").read_text())
+    image = read_image(tiny_eth80 / gt["images"][0]["file_name"])
+    found = {}
+    for precision in ("float32", "bfloat16"):
+        det = Detector.from_pretrained(top_k=10, precision=precision)
+        det.enroll(objects)
+        found[precision] = det.detect(image)
+    exact, fast = found["float32"], found["bfloat16"]
+    assert len(exact) == len(fast) > 0
+    # every box clear of the cut (near-ties there may trade places) is found again, within a
+    # pixel and 0.01 of its score
+    clear = exact.scores > exact.scores[-1] + 0.01
+    assert clear.sum() >= len(exact) // 2
+    for i in np.flatnonzero(clear):
+        same = fast.category_ids == exact.category_ids[i]
+        near = np.abs(fast.boxes_xywh - exact.boxes_xywh[i]).max(1) < 1.0
+        match = np.flatnonzero(same & near)
+        assert len(match) and abs(fast.scores[match[0]] - exact.scores[i]) < 0.01
+    with pytest.raises(InputError, match="precision"):
+        Detector.from_pretrained(precision="half")

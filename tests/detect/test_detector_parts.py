@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from flowverify.detect.model import STRIDE, DetectorHead, decode
+from flowverify.detect.model import STRIDE, DetectorHead, best_similarity, decode, similarity_dtype
 from flowverify.detect.training.targets import detection_loss, giou_loss, targets
+from flowverify.errors import InputError
 from flowverify.geometry import nms
 from flowverify.scenes.compose import scene_items
 
@@ -97,3 +98,25 @@ def test_train_split_distractors_are_annotated():
         assert all(annotated for _, annotated in scene_items(rng, catalogue, catalogue))
         for o, annotated in scene_items(rng, catalogue, others):
             assert annotated == (o in catalogue)
+
+
+@pytest.mark.parametrize("k", [1, 127, 128, 300])  # within one chunk, at its edge, several
+def test_best_similarity_is_the_maximum_of_the_products_in_either_dtype(k):
+    g = torch.Generator().manual_seed(k)
+    rows = torch.nn.functional.normalize(torch.randn(k, 96, generator=g), dim=1)
+    flat = torch.nn.functional.normalize(torch.randn(96, 500, generator=g), dim=0)
+    exact = (rows @ flat).amax(0)
+    assert torch.allclose(best_similarity(rows, flat), exact, atol=1e-6)
+    fast = best_similarity(rows.bfloat16(), flat)
+    assert fast.dtype == torch.float32
+    # bfloat16 keeps 8 bits of each factor: a product of unit vectors within 2 * 2**-8
+    assert (fast - exact).abs().max() < 2 * 2**-8
+    assert (fast - exact).abs().max() > 0  # it did multiply in bfloat16
+
+
+def test_similarity_dtype_names_and_refusals():
+    assert similarity_dtype("float32") == torch.float32
+    assert similarity_dtype("bfloat16") == torch.bfloat16
+    assert similarity_dtype("auto") in (torch.float32, torch.bfloat16)
+    with pytest.raises(InputError, match="precision"):
+        similarity_dtype("float16")

@@ -180,16 +180,20 @@ def test_a_refiner_moves_every_box_by_its_correction(tiny_eth80):
     a, b = plain.detect(image), moved.detect(image)
     # every refined box is a heads' box moved by a tenth of its width per correction (where the
     # image does not clip it); moved boxes overlap differently, so NMS may keep fewer
-    before = {
-        (int(a.category_ids[i]), round(float(a.scores[i]) / 2, 6)): a.boxes_xywh[i]
-        for i in range(len(a))
-    }
+    # (boxes of one object may share a score: each refined box is one of its score's boxes moved)
+    before: dict = {}
+    for i in range(len(a)):
+        key = (int(a.category_ids[i]), round(float(a.scores[i]) / 2, 6))
+        before.setdefault(key, []).append(a.boxes_xywh[i])
     checked = 0
     for i in range(len(b)):
-        x, y, bw, bh = before[(int(b.category_ids[i]), round(float(b.scores[i]), 6))]
-        x1 = x + PASSES * 0.1 * bw
-        if x > 0.5 and x1 + bw < w - 1:  # neither box clipped by the image
-            assert np.allclose(b.boxes_xywh[i], [x1, y, bw, bh], atol=0.05)
+        moved_from = []
+        for x, y, bw, bh in before[(int(b.category_ids[i]), round(float(b.scores[i]), 6))]:
+            x1 = x + PASSES * 0.1 * bw
+            if x > 0.5 and x1 + bw < w - 1:  # neither box clipped by the image
+                moved_from.append(np.allclose(b.boxes_xywh[i], [x1, y, bw, bh], atol=0.05))
+        if moved_from:
+            assert any(moved_from)
             checked += 1
     assert checked > 0.5 * len(a)
 

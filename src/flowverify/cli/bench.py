@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from flowverify.cli.options import add_data_option, add_scales_option, int_range, positive_int
+from flowverify.detect import PRECISIONS
 from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.outputs import check_outputs
 from flowverify.progress import SplitBars
@@ -58,7 +59,14 @@ def cmd_bench_lmo(args) -> int:
     check_outputs(inputs=[args.data], work_dirs=[args.out])
     out = Path(args.out)
     bench = run_lmo(
-        Path(args.data), out, args.top_k, args.splits, args.jobs, tuple(args.scales), args.weights
+        Path(args.data),
+        out,
+        args.top_k,
+        args.splits,
+        args.jobs,
+        tuple(args.scales),
+        args.weights,
+        args.precision,
     )
     parts = []
     for split in args.splits:
@@ -173,6 +181,13 @@ def register(sub) -> None:
     p.add_argument(
         "--weights",
         help="detector weights (a shipped name or a file; default: the shipped default)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="the dtype of the detector's similarity products (auto: bfloat16 where the CPU "
+        "multiplies it natively, float32 elsewhere; float32: the exact products)",
     )
     add_data_option(p)
     p.set_defaults(func=cmd_bench_lmo)

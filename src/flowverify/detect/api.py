@@ -40,6 +40,7 @@ from flowverify.detect.model import (
     DetectorHead,
     QueryFeatures,
     decode,
+    similarity_dtype,
 )
 from flowverify.detect.refine import BoxRefiner, PartMap8, RefineConfig, refit, template_cells8
 from flowverify.detect.rescore import (
@@ -84,18 +85,22 @@ class Detector:
         runtime: str | None = None,
         rotations: tuple[int, ...] = (0,),
         scales: tuple[float, ...] = SCENE_SCALES,
+        precision: str = "auto",
     ):
         """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
         :func:`flowverify.match.runtime.resolve`, ONNX Runtime where the ``runtime`` extra is
         installed; the heads run in PyTorch). ``top_k``: detections kept per image (None: no
         cut; ``per_object`` per object still). ``rotations`` (degrees), ``scales`` (fractions of
-        the 960-px scene): see the module's docstring."""
+        the 960-px scene): see the module's docstring. ``precision``: the dtype of the
+        template-to-scene similarity products (:func:`flowverify.detect.model.similarity_dtype`;
+        "auto": bfloat16 where the CPU multiplies it natively, "float32" for the exact ones)."""
         if not rotations or any(r % 90 for r in rotations):
             raise InputError(f"rotations must be multiples of 90 degrees, got {rotations}")
         if not scales or any(not 0.1 <= s <= 2 for s in scales):
             raise InputError(f"scales must lie in 0.1..2, got {scales}")
         self.rotations = tuple(sorted({int(r) % 360 for r in rotations}))
         self.scales = tuple(float(s) for s in scales)
+        self.dtype = similarity_dtype(precision)
         self.head = head.eval()
         self.rescorer = rescorer
         self.refiner = refiner.eval() if refiner is not None else None
@@ -149,10 +154,12 @@ class Detector:
         stride-8 ones where the refiner matches templates at stride 8)."""
         feats = [f.float() for f in feats]
         cells = [c.float() for c in cells]
-        self._queries[cat] = self.head.query(feats, cells)
-        self._raw[cat] = raw_query(feats, cells)
+        # the template cells in the similarity products' dtype (the view means stay float32)
+        query, raw = self.head.query(feats, cells), raw_query(feats, cells)
+        self._queries[cat] = QueryFeatures(query.cells.to(self.dtype), query.views)
+        self._raw[cat] = RawQuery(raw.cells.to(self.dtype), raw.views)
         if feats8:
-            self._cells8[cat] = template_cells8(feats8, cells8)
+            self._cells8[cat] = template_cells8(feats8, cells8).to(self.dtype)
 
     @torch.no_grad()
     def detect(

@@ -27,6 +27,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from flowverify.detect import PRECISIONS
+from flowverify.errors import InputError
+
 STRIDE = 16
 TEMPLATE_SCALES = (192, 96, 48)
 
@@ -103,13 +106,27 @@ class DetectorHead(nn.Module):
 
 
 def best_similarity(rows: torch.Tensor, flat: torch.Tensor, chunk: int = 128) -> torch.Tensor:
-    """``(rows @ flat).amax(0)`` (``[K x C]``, ``[C x N]`` -> ``[N]``), a chunk of rows at a
-    time: the same values, without the ``K x N`` product in memory (3.5 times faster at K =
-    1,830, N = 8,160 on this machine)."""
+    """``(rows @ flat).amax(0)`` (``[K x C]``, ``[C x N]`` -> ``[N]`` float32), a chunk of rows
+    at a time: the same values, without the ``K x N`` product in memory (3.5 times faster at K =
+    1,830, N = 8,160 on this machine). The products are taken in ``rows``' dtype: bfloat16
+    template cells (:func:`similarity_dtype`) give each similarity within about 0.004 (2**-8)."""
+    flat = flat.to(rows.dtype)
     out = (rows[:chunk] @ flat).amax(0)
     for i in range(chunk, len(rows), chunk):
         out = torch.maximum(out, (rows[i : i + chunk] @ flat).amax(0))
-    return out
+    return out.float()
+
+
+def similarity_dtype(precision: str = "auto") -> torch.dtype:
+    """The dtype of the detector's template-to-scene similarity products: ``auto`` takes
+    bfloat16 where the CPU's oneDNN multiplies it natively (AVX-512 or AMX; about 5 times the
+    float32 rate on this machine), float32 elsewhere, where bfloat16 products are slower."""
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        fast = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        return torch.bfloat16 if fast else torch.float32
+    return getattr(torch, precision)
 
 
 def template_cells(

@@ -69,18 +69,27 @@ def lmo_bench(data: Path, out: Path) -> Path:
     return bench
 
 
-def detector_record(scales: tuple | None = None, weights: str | None = None) -> dict:
-    """What a stage records of its detector: its scene passes and weights (None: defaults)."""
+def detector_record(
+    scales: tuple | None = None, weights: str | None = None, precision: str = "auto"
+) -> dict:
+    """What a stage records of its detector: its scene passes, weights (None: defaults) and
+    the dtype of its similarity products (``precision`` resolved on this machine)."""
     from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
+    from flowverify.detect.model import similarity_dtype
 
-    return {"scales": list(scales or SCENE_SCALES), "weights": weights or DEFAULT_WEIGHTS}
+    return {
+        "scales": list(scales or SCENE_SCALES),
+        "weights": weights or DEFAULT_WEIGHTS,
+        "similarity": str(similarity_dtype(precision)).removeprefix("torch."),
+    }
 
 
 def stage_detector(stage: Path) -> dict:
     """The detector a stage's detections were made with (stages recorded before the weights
-    were: one pass, or their record, and ``detector-s2``)."""
+    were: one pass, or their record, and ``detector-s2``; before the similarity dtype was:
+    float32)."""
     record = stage / "detector.json"
-    had = {"scales": [1.0], "weights": "detector-s2"}
+    had = {"scales": [1.0], "weights": "detector-s2", "similarity": "float32"}
     return had | (read_json(str(record)) if record.exists() else {})
 
 
@@ -91,12 +100,14 @@ def detect_split(
     out: Path,
     scales: tuple | None = None,
     weights: str | None = None,
+    precision: str = "auto",
 ) -> Path:
     """The detector's top ``top_k`` per photo of ``bench``'s ``split`` (reused); ``scales``:
-    its scene passes (None: the default), ``weights`` (None: the shipped default), both
-    recorded beside the stage: a stage made with others is refused, not reused."""
+    its scene passes (None: the default), ``weights`` (None: the shipped default),
+    ``precision`` (its similarity products'), recorded beside the stage: a stage made with
+    others is refused, not reused."""
     path, record = out / "detections.json", out / "detector.json"
-    wanted = detector_record(scales, weights)
+    wanted = detector_record(scales, weights, precision)
     if path.exists():
         had = stage_detector(out)
         if had != wanted:
@@ -110,7 +121,7 @@ def detect_split(
 
     objects = load_objects(load_templates(bench / f"objects_{split}.json"), bench)
     detector = Detector.from_pretrained(
-        wanted["weights"], top_k=top_k, scales=tuple(wanted["scales"])
+        wanted["weights"], top_k=top_k, scales=tuple(wanted["scales"]), precision=precision
     )
     detector.enroll(objects)
     gt = read_json(str(bench / split / "gt.json"))
@@ -182,14 +193,16 @@ def run_lmo(
     jobs: int = 2,
     scales: tuple | None = None,
     weights: str | None = None,
+    precision: str = "auto",
 ):
     """The LM-O stages of ``splits`` under ``out`` (see the module's docs; ``scales``: the
-    detector's scene passes, ``weights`` its weights, None: its defaults); gives the bench."""
+    detector's scene passes, ``weights`` its weights, None: its defaults, ``precision`` its
+    similarity products'); gives the bench."""
     bench = lmo_bench(Path(data), Path(out))
     for split in splits:
         stage = Path(out) / f"{split}-top{top_k}"
         stage.mkdir(parents=True, exist_ok=True)
-        dets = detect_split(bench, split, top_k, stage, scales, weights)
+        dets = detect_split(bench, split, top_k, stage, scales, weights, precision)
         score_split(bench, split, dets, stage, jobs)
     return bench
 

@@ -126,10 +126,14 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
     """Run the detector on a split (top_k per image)."""
     dets_path = out / "detections.json"
     stamp_path = out / "detect_timing.json"
+    # lazy: the detector loads torch, too heavy for `flowverify --help`
+    from flowverify.detect.model import similarity_dtype
+
+    similarity = str(similarity_dtype()).removeprefix("torch.")
     stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
+    stamp["similarity"] = similarity  # the dtype of the detector's similarity products
     gt_path = bench / split / "gt.json"
     if not _fresh(stamp_path, stamp):
-        # lazy: the detector loads torch, too heavy for `flowverify --help`
         import torch
 
         from flowverify.detect.api import Detector

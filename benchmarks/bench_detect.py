@@ -5,7 +5,7 @@ paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
         [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino] [--scales 1 0.5]
-        [--weights W] [--compare NAME=JSON ...]
+        [--weights W] [--precision P] [--compare NAME=JSON ...]
 
 The benchmark folder comes from ``flowverify bench generate --family synthetic --preset small``
 (or ``flowverify demo``, which writes ``demo/bench/synthetic-small``). Reports medians over the
@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from _harness import add_runtime_option, compared, median_ms, named_layer, timed, write_results
-from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
+from flowverify.detect import DEFAULT_WEIGHTS, PRECISIONS, SCENE_SCALES
 from flowverify.detect.api import Detector
 from flowverify.formats import load_templates
 from flowverify.formats.atomic import read_json
@@ -105,19 +105,22 @@ def _runtimes(args, objects, images, bench) -> None:
 
 
 def _against(args, objects, images, bench) -> None:
-    """The shipped detector against other weights (``args.weights``) or scene passes
-    (``args.scales``), interleaved image by image."""
+    """The shipped detector against other weights (``args.weights``), scene passes
+    (``args.scales``) or similarity dtype (``args.precision``), interleaved image by image."""
     other = []
     if args.weights:
         other.append(Path(args.weights).stem)
     if args.scales:
         other.append(f"scales {tuple(args.scales)}")
+    if args.precision:
+        other.append(f"precision {args.precision}")
     detectors = {
         "shipped": Detector.from_pretrained(top_k=args.top_k),
         ", ".join(other): Detector.from_pretrained(
             args.weights or DEFAULT_WEIGHTS,
             top_k=args.top_k,
             scales=tuple(args.scales or SCENE_SCALES),
+            precision=args.precision or "auto",
         ),
     }
     for d in detectors.values():
@@ -169,6 +172,11 @@ def main() -> None:
     parser.add_argument(
         "--weights", help="time these detector weights (a name or a file) against the shipped"
     )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        help="time Detector(precision=...) (its similarity products' dtype) against the shipped",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     bench = Path(args.bench)
@@ -178,7 +186,7 @@ def main() -> None:
     if args.runtimes:
         _runtimes(args, objects, images, bench)
         return
-    if args.scales or args.weights:
+    if args.scales or args.weights or args.precision:
         _against(args, objects, images, bench)
         return
     detector = Detector.from_pretrained(top_k=args.top_k)

@@ -28,7 +28,7 @@ import _harness
 from flowverify.detect import DEFAULT_WEIGHTS, PRECISIONS
 from flowverify.detect.api import Detector
 from flowverify.detect.batch import detect_images
-from flowverify.detect.model import similarity_dtype
+from flowverify.detect.model import similarity_name
 from flowverify.evaluate import CocoEvaluator
 from flowverify.experiments.real_report import found_instances
 from flowverify.formats import load_ground_truth, load_templates
@@ -54,8 +54,8 @@ def detections(
 ) -> tuple:
     weights = weights or DEFAULT_WEIGHTS  # named in the file, so that another default re-detects
     tags = [name] + ([objects_file.stem] if objects_file else []) + [Path(weights).stem]
-    if similarity_dtype(precision) != torch.float32:
-        tags.append(str(similarity_dtype(precision)).removeprefix("torch."))
+    if similarity_name(precision) != "float32":
+        tags.append(similarity_name(precision))
     out = bench / split / "detector_recall" / f"{'-'.join(tags)}.json"
     if out.exists():
         saved = read_json(str(out))
@@ -92,7 +92,7 @@ def measure(
     row = {"bench": bench.name, "split": split, "config": name, "instances": instances}
     row["objects"] = str(objects_file) if objects_file else "photos"
     row["weights"] = weights or DEFAULT_WEIGHTS
-    row["precision"] = str(similarity_dtype(precision)).removeprefix("torch.")
+    row["precision"] = similarity_name(precision)
     for k in CUTS:
         row[f"recall@{k}"] = len(found_instances(gt, best(records, k))) / max(instances, 1)
     top = best(records, 100)

@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).parent / "scenes"))
 import bop_world  # noqa: E402
 
 from flowverify.cli import main  # noqa: E402
-from flowverify.detect.model import similarity_dtype  # noqa: E402
+from flowverify.detect.model import similarity_name  # noqa: E402
 
 SUBJECTS = {"mug_a": "mug", "mug_b": "mug", "toy": "toy", "pup": "dog"}  # the dog: a pet
 PHOTOS = {"mug_a": "coffee", "mug_b": "coffee", "toy": "astronaut", "pup": "chelsea"}
@@ -104,7 +104,7 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     (stage / "config.json").write_text(json.dumps(settings))
     # the stage records the detector's scene passes, weights and similarity dtype, and refuses
     # other ones
-    auto = str(similarity_dtype()).removeprefix("torch.")
+    auto = similarity_name()
     record = json.loads((out / "test-top3" / "detector.json").read_text())
     assert record == {"scales": [1.0], "weights": DEFAULT_WEIGHTS, "similarity": auto}
     other_dtype = "float32" if auto == "bfloat16" else "bfloat16"

@@ -109,7 +109,7 @@ def best_similarity(rows: torch.Tensor, flat: torch.Tensor, chunk: int = 128) ->
     """``(rows @ flat).amax(0)`` (``[K x C]``, ``[C x N]`` -> ``[N]`` float32), a chunk of rows
     at a time: the same values, without the ``K x N`` product in memory (3.5 times faster at K =
     1,830, N = 8,160 on this machine). The products are taken in ``rows``' dtype: bfloat16
-    template cells (:func:`similarity_dtype`) give each similarity within about 0.004 (2**-8)."""
+    template cells (:func:`similarity_dtype`) give each similarity within 2 x 2**-8."""
     flat = flat.to(rows.dtype)
     out = (rows[:chunk] @ flat).amax(0)
     for i in range(chunk, len(rows), chunk):
@@ -124,9 +124,15 @@ def similarity_dtype(precision: str = "auto") -> torch.dtype:
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision == "auto":
-        fast = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        native = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+        fast = torch.backends.mkldnn.is_available() and native is not None and native()
         return torch.bfloat16 if fast else torch.float32
     return getattr(torch, precision)
+
+
+def similarity_name(precision: str = "auto") -> str:
+    """:func:`similarity_dtype`'s name, as stages record it: "bfloat16" or "float32"."""
+    return str(similarity_dtype(precision)).removeprefix("torch.")
 
 
 def template_cells(

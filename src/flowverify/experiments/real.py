@@ -75,12 +75,12 @@ def detector_record(
     """What a stage records of its detector: its scene passes, weights (None: defaults) and
     the dtype of its similarity products (``precision`` resolved on this machine)."""
     from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
-    from flowverify.detect.model import similarity_dtype
+    from flowverify.detect.model import similarity_name
 
     return {
         "scales": list(scales or SCENE_SCALES),
         "weights": weights or DEFAULT_WEIGHTS,
-        "similarity": str(similarity_dtype(precision)).removeprefix("torch."),
+        "similarity": similarity_name(precision),
     }
 
 

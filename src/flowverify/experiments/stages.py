@@ -127,11 +127,10 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
     dets_path = out / "detections.json"
     stamp_path = out / "detect_timing.json"
     # lazy: the detector loads torch, too heavy for `flowverify --help`
-    from flowverify.detect.model import similarity_dtype
+    from flowverify.detect.model import similarity_name
 
-    similarity = str(similarity_dtype()).removeprefix("torch.")
     stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
-    stamp["similarity"] = similarity  # the dtype of the detector's similarity products
+    stamp["similarity"] = similarity_name()  # the dtype of the detector's similarity products
     gt_path = bench / split / "gt.json"
     if not _fresh(stamp_path, stamp):
         import torch

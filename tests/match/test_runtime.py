@@ -256,6 +256,28 @@ def test_the_detector_on_the_runtime_finds_what_torch_finds(cache, world, name):
     }
     a, b = found["torch"], found[name]
     assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
+    # the encoders' features differ in their last bits; where the similarity products are in
+    # bfloat16 (the default on CPUs that multiply it natively) such a difference can round a
+    # template-to-scene product differently (by up to 2**-8), so the boxes agree to 0.1 px
+    assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.1  # px
+    assert np.abs(a.scores - b.scores).max() < 1e-3
+
+
+@pytest.mark.parametrize("name", ["onnx", "openvino"])
+def test_the_detector_on_the_runtime_in_float32_finds_what_torch_finds(cache, world, name):
+    from flowverify.detect.api import Detector
+
+    _needs(name)
+    root, _ = world
+    scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    objects = load_objects(load_templates(root / "objects.json"), root)
+    found = {}
+    for r in ("torch", name):
+        detector = Detector.from_pretrained(top_k=20, runtime=r, precision="float32")
+        detector.enroll(objects)
+        found[r] = detector.detect(scene)
+    a, b = found["torch"], found[name]
+    assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
     assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.01  # px
     assert np.abs(a.scores - b.scores).max() < 1e-4
 

@@ -9,7 +9,7 @@ per-object NMS at IoU 0.5, the box refiner where the weights carry one
 top-k per image. Images of any size are resized so that their
 longer side is 960 px (the training scenes' size) and the boxes mapped back.
 
-Two settings, at enrolment and detection time (no retraining):
+Three settings, at enrolment and detection time (no retraining):
 
 * ``scales`` (default :data:`flowverify.detect.SCENE_SCALES`, one pass): the scene is searched
   at these fractions of its 960-px size. The largest pass keeps every box; a smaller pass is
@@ -21,7 +21,10 @@ Two settings, at enrolment and detection time (no retraining):
   (the model card's recall study);
 * ``rotations`` (off): every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
-  on the shifted eth80 val split it lowered mAP (``benchmarks/studies/shift_detect.py``).
+  on the shifted eth80 val split it lowered mAP (``benchmarks/studies/shift_detect.py``);
+* ``precision`` ("auto"): the template-to-scene similarity products in bfloat16 where the CPU
+  multiplies it natively (each similarity within 2 x 2**-8; val recall and mAP within 0.001 of
+  float32's, 0.79 times its time: the model card), "float32" for the exact products.
 """
 
 from __future__ import annotations

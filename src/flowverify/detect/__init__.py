@@ -13,6 +13,7 @@ DEFAULT_WEIGHTS = "detector-s3"
 SCENE_SCALES = (1.0,)
 PER_OBJECT = 50  # boxes the detector keeps per object and image after the object's NMS
 # The dtypes of the template-to-scene similarity products (detect.model.similarity_dtype): auto,
-# bfloat16 where the CPU multiplies it natively, gave LM-O val and every family's val split the
-# same recall and mAP within 0.001 as float32 at 0.62 times the detector's time (the model card).
+# bfloat16 where the CPU multiplies it natively, gave LM-O val and every family's val split mAP
+# within 0.001 and recall within 0.003 of float32's at 0.79 times the detector's time (the model
+# card).
 PRECISIONS = ("auto", "float32", "bfloat16")

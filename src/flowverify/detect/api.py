@@ -23,8 +23,8 @@ Three settings, at enrolment and detection time (no retraining):
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
   on the shifted eth80 val split it lowered mAP (``benchmarks/studies/shift_detect.py``);
 * ``precision`` ("auto"): the template-to-scene similarity products in bfloat16 where the CPU
-  multiplies it natively (each similarity within 2 x 2**-8; val recall and mAP within 0.001 of
-  float32's, 0.79 times its time: the model card), "float32" for the exact products.
+  multiplies it natively (each similarity within 2 x 2**-8; val mAP within 0.001 of float32's,
+  recall within 0.003, at 0.79 times its time: the model card), "float32" for the exact products.
 """
 
 from __future__ import annotations

@@ -86,9 +86,11 @@ class DetectorHead(nn.Module):
         :meth:`scene`, batch 1)."""
         _, d, h, w = unit.shape
         flat = unit.flatten(2)[0]  # d x HW
+        # the scene side in the template cells' dtype once, not per query
+        cast = flat.to(queries[0].cells.dtype) if queries else flat
         match = []
         for q in queries:
-            part = best_similarity(q.cells, flat)
+            part = best_similarity(q.cells, cast)
             view_sim = q.views @ flat  # V x HW
             best = view_sim.argmax(0)
             match.append(

@@ -161,7 +161,8 @@ class PartMap8:
     of the cells its boxes look at."""
 
     def __init__(self, unit8: torch.Tensor, cells8: torch.Tensor, config: RefineConfig):
-        self.unit, self.cells, self.config = unit8.flatten(1), cells8, config
+        # the scene side in the template cells' dtype once, not per window
+        self.unit, self.cells, self.config = unit8.flatten(1).to(cells8.dtype), cells8, config
         _, self.h, self.w = unit8.shape
         self.map = torch.zeros(1, self.h, self.w)
         self.done = torch.zeros(self.h, self.w, dtype=torch.bool)

@@ -36,14 +36,19 @@ from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.coco import Detections
 from flowverify.verify.objects import load_objects
 
-# the named configurations: Detector settings (scales: fractions of the 960-px scene)
+# the named configurations: Detector settings (scales: fractions of the 960-px scene; rotations:
+# each template view also enrolled turned by these angles)
 CONFIGS = {
     "shipped": {},
     "scene-1x": {"scales": (1.0,)},
+    "scene-1.2x": {"scales": (1.2,)},
+    "scene-1.25x": {"scales": (1.25,)},
     "scene-1.5x": {"scales": (1.5,)},
     "scene-2x": {"scales": (2.0, 1.0)},
     "scene-2x-only": {"scales": (2.0,)},
     "scene-1x-half": {"scales": (1.0, 0.5)},
+    "turned-2": {"rotations": (0, 180)},
+    "turned-4": {"rotations": (0, 90, 180, 270)},
 }
 CUTS = (10, 100, 1000)
 WIDE = {"top_k": 1000, "per_object": 1000}  # every box the heads keep, for recall at 1000

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from flowverify.detect import DEFAULT_WEIGHTS
+from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
 
 pytest.importorskip("torch")
 skimage_data = pytest.importorskip("skimage.data")
@@ -106,7 +106,7 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     # other ones
     auto = similarity_name()
     record = json.loads((out / "test-top3" / "detector.json").read_text())
-    assert record == {"scales": [1.0], "weights": DEFAULT_WEIGHTS, "similarity": auto}
+    assert record == {"scales": list(SCENE_SCALES), "weights": DEFAULT_WEIGHTS, "similarity": auto}
     other_dtype = "float32" if auto == "bfloat16" else "bfloat16"
     assert main([*argv, "--splits", "test", "--precision", other_dtype]) == 2
     assert "use another --out" in capsys.readouterr().err
@@ -122,7 +122,7 @@ def test_bench_lmo_on_a_tiny_bop_folder(tmp_path, monkeypatch, capsys):
     # a stage recorded before the weights (and the dtype) were is detector-s2's, in float32
     (out / "test-top3" / "detector.json").write_text(json.dumps({"scales": [1.0]}))
     assert main([*argv, "--splits", "test"]) == 2
-    s2 = ["--splits", "test", "--weights", "detector-s2", "--precision", "float32"]
+    s2 = ["--splits", "test", "--weights", "detector-s2", "--precision", "float32", "--scales", "1"]
     assert main([*argv, *s2]) == 0
 
 

@@ -10,6 +10,7 @@ from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import bool_value, int_value, real_value, str_value
 from flowverify.scenes.family import FAMILIES
 from flowverify.verify.checks import all_checks
+from flowverify.verify.config import VerifyConfig
 from flowverify.verify.probability import Combiner, feature_source
 from flowverify.verify.registry import verifier_tests
 
@@ -46,7 +47,7 @@ class ExperimentConfig:
     flow_weights: dict = field(
         default_factory=lambda: {"synthetic": "flowmatchnet-s2c", "eth80": "flowmatchnet-s2c"}
     )
-    refine_top_k: int = 3
+    refine_top_k: int | None = field(default_factory=lambda: VerifyConfig.shipped().refine_top_k)
     rival_refine_top_k: int | None = None
     viewpoint_top_k: int | None = None
     rival_top_k: int | None = None

@@ -127,10 +127,12 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
     dets_path = out / "detections.json"
     stamp_path = out / "detect_timing.json"
     # lazy: the detector loads torch, too heavy for `flowverify --help`
+    from flowverify.detect import SCENE_SCALES
     from flowverify.detect.model import similarity_name
 
     stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
     stamp["similarity"] = similarity_name()  # the dtype of the detector's similarity products
+    stamp["scales"] = list(SCENE_SCALES)  # its scene passes
     gt_path = bench / split / "gt.json"
     if not _fresh(stamp_path, stamp):
         import torch

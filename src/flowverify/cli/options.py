@@ -320,6 +320,6 @@ def add_scales_option(parser) -> None:
         type=float_range(0.1, 2.0),
         default=list(SCENE_SCALES),
         help="the detector's scene passes, as fractions of its 960-px scene (default: "
-        f"{' '.join(f'{s:g}' for s in SCENE_SCALES)}); 2 1 finds small objects in clutter "
-        "(LM-O) at about 5 times the detector's time (docs/benchmarks.md)",
+        f"{' '.join(f'{s:g}' for s in SCENE_SCALES)}); 2 1 finds more small objects in clutter "
+        "at about 3 times the default's time (docs/benchmarks.md)",
     )

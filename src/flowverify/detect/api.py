@@ -11,14 +11,14 @@ longer side is 960 px (the training scenes' size) and the boxes mapped back.
 
 Three settings, at enrolment and detection time (no retraining):
 
-* ``scales`` (default :data:`flowverify.detect.SCENE_SCALES`, one pass): the scene is searched
-  at these fractions of its 960-px size. The largest pass keeps every box; a smaller pass is
-  for what the largest cannot match, the boxes at least the largest template (192 px) long in
-  the largest pass's frame (:func:`pass_floors`); one object's boxes are merged over the passes
-  by NMS. ``(2.0, 1.0)`` sees an object at twice as many stride-16 cells, so its boxes fit small
-  and middle-sized objects better (LM-O val: instances with a box among a photo's best 100,
-  38.7 % -> 57.5 %; the full-size pass keeps the large ones), at about five times the time
-  (the model card's recall study);
+* ``scales`` (default :data:`flowverify.detect.SCENE_SCALES`, one pass at 1.2): the scene is
+  searched at these fractions of its 960-px size. The largest pass keeps every box; a smaller
+  pass is for what the largest cannot match, the boxes at least the largest template (192 px)
+  long in the largest pass's frame (:func:`pass_floors`); one object's boxes are merged over the
+  passes by NMS. A larger scene sees a small object at more stride-16 cells: 1.2 against 1.0
+  found 5.9 points more of LM-O val's instances among a photo's best 100 at 1.29 times the
+  time; ``(2.0, 1.0)`` (the full-size pass keeps the large objects) more again, at about 3.3
+  times the default's (the model card's recall study);
 * ``rotations`` (off): every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
   on the shifted eth80 val split it lowered mAP (``benchmarks/studies/shift_detect.py``);

@@ -22,7 +22,12 @@ from pathlib import Path
 
 from flowverify.errors import InputError
 from flowverify.experiments.real_report import load_split, markdown, methods
-from flowverify.experiments.stages import RIVAL_PASSES, rival_checks, score_checks
+from flowverify.experiments.stages import (
+    RIVAL_PASSES,
+    detector_record,
+    rival_checks,
+    score_checks,
+)
 from flowverify.formats.atomic import read_json, write_json_atomic
 from flowverify.formats.coco import Detections, load_detections
 from flowverify.formats.templates import load_templates
@@ -67,21 +72,6 @@ def lmo_bench(data: Path, out: Path) -> Path:
             names=LMO_NAMES,
         )
     return bench
-
-
-def detector_record(
-    scales: tuple | None = None, weights: str | None = None, precision: str = "auto"
-) -> dict:
-    """What a stage records of its detector: its scene passes, weights (None: defaults) and
-    the dtype of its similarity products (``precision`` resolved on this machine)."""
-    from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
-    from flowverify.detect.model import similarity_name
-
-    return {
-        "scales": list(scales or SCENE_SCALES),
-        "weights": weights or DEFAULT_WEIGHTS,
-        "similarity": similarity_name(precision),
-    }
 
 
 def stage_detector(stage: Path) -> dict:

@@ -122,17 +122,29 @@ def ensure_bench(family: str, config: ExperimentConfig, root: Path, data: Path) 
     return out
 
 
+def detector_record(
+    scales: tuple | None = None, weights: str | None = None, precision: str = "auto"
+) -> dict:
+    """What a stage records of its detector: its scene passes, weights (None: defaults) and
+    the dtype of its similarity products (``precision`` resolved on this machine)."""
+    # lazy: the detector loads torch, too heavy for `flowverify --help`
+    from flowverify.detect import DEFAULT_WEIGHTS, SCENE_SCALES
+    from flowverify.detect.model import similarity_name
+
+    return {
+        "scales": list(scales or SCENE_SCALES),
+        "weights": weights or DEFAULT_WEIGHTS,
+        "similarity": similarity_name(precision),
+    }
+
+
 def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, objects) -> Split:
     """Run the detector on a split (top_k per image)."""
     dets_path = out / "detections.json"
     stamp_path = out / "detect_timing.json"
-    # lazy: the detector loads torch, too heavy for `flowverify --help`
-    from flowverify.detect import SCENE_SCALES
-    from flowverify.detect.model import similarity_name
-
-    stamp = {"weights": config.detector_weights, "top_k": config.top_k, "bench": str(bench)}
-    stamp["similarity"] = similarity_name()  # the dtype of the detector's similarity products
-    stamp["scales"] = list(SCENE_SCALES)  # its scene passes
+    # the detector's scene passes, weights and similarity dtype, its top k and the benchmark
+    stamp = {**detector_record(weights=config.detector_weights), "top_k": config.top_k}
+    stamp["bench"] = str(bench)
     gt_path = bench / split / "gt.json"
     if not _fresh(stamp_path, stamp):
         import torch

@@ -5,7 +5,7 @@ paper-rule variant beside it.
 
     python benchmarks/bench_detect.py --bench runs/bench/synthetic-small [--objects 10]
         [--images 10] [--top-k 10] [--threads 2] [--runtimes torch onnx openvino] [--scales 1 0.5]
-        [--weights W] [--precision P] [--compare NAME=JSON ...]
+        [--weights W] [--precision P] [--rounds R] [--compare NAME=JSON ...]
 
 The benchmark folder comes from ``flowverify bench generate --family synthetic --preset small``
 (or ``flowverify demo``, which writes ``demo/bench/synthetic-small``). Reports medians over the
@@ -24,6 +24,7 @@ import resource
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from _harness import add_runtime_option, compared, median_ms, named_layer, timed, write_results
@@ -127,16 +128,23 @@ def _against(args, objects, images, bench) -> None:
         d.enroll(objects)
     names = list(detectors)
     times: dict[tuple, list[float]] = {}
+    paired: list[float] = []  # per image: the other's median time over the shipped one's
     for k, img in enumerate(images):
         rgb = read_image(bench / img["file_name"])
-        for name in names if k % 2 == 0 else names[::-1]:
-            _, wall, cpu = timed(detectors[name].detect, rgb)
-            if k > 0:  # the first image warms up
-                times.setdefault((name, "wall"), []).append(wall)
-                times.setdefault((name, "cpu"), []).append(cpu)
+        mine: dict[str, list[float]] = {}
+        for r in range(args.rounds):
+            for name in names if (k + r) % 2 == 0 else names[::-1]:
+                _, wall, cpu = timed(detectors[name].detect, rgb)
+                if k > 0:  # the first image warms up
+                    times.setdefault((name, "wall"), []).append(wall)
+                    times.setdefault((name, "cpu"), []).append(cpu)
+                    mine.setdefault(name, []).append(wall)
+        if k > 0:
+            paired.append(float(np.median(mine[names[1]]) / np.median(mine[names[0]])))
     print(
         f"{len(objects)} enrolled objects, {len(images) - 1} images of {images[0]['width']} x "
-        f"{images[0]['height']}, {args.threads} threads, top {args.top_k}; medians per image"
+        f"{images[0]['height']}, {args.threads} threads, top {args.top_k}, {args.rounds} "
+        "round(s) per image; medians per call"
     )
     print("| detector | wall | x shipped | CPU | x shipped |")
     print("|---|---|---|---|---|")
@@ -147,6 +155,11 @@ def _against(args, objects, images, bench) -> None:
             f"| {name} | {ms['wall']:.0f} ms | {ms['wall'] / base['wall']:.2f} | "
             f"{ms['cpu']:.0f} ms | {ms['cpu'] / base['cpu']:.2f} |"
         )
+    q = np.percentile(paired, [25, 50, 75])
+    print(
+        f"paired, image by image: {names[1]} / shipped, median {q[1]:.2f} "
+        f"(quartiles {q[0]:.2f}-{q[2]:.2f}; the machine's drift falls on both)"
+    )
 
 
 def main() -> None:
@@ -175,7 +188,14 @@ def main() -> None:
     parser.add_argument(
         "--precision",
         choices=PRECISIONS,
-        help="time Detector(precision=...) (its similarity products' dtype) against the shipped",
+        help="time Detector(precision=...) (its arithmetic's dtype) against the shipped",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="with --scales/--weights/--precision: calls per detector and image, the order "
+        "alternating; the paired ratio is the median over images of their medians' ratio",
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -43,6 +43,7 @@ CONFIGS = {
     "scene-1x": {"scales": (1.0,)},
     "scene-1.2x": {"scales": (1.2,)},
     "scene-1.25x": {"scales": (1.25,)},
+    "scene-1.3x": {"scales": (1.3,)},
     "scene-1.5x": {"scales": (1.5,)},
     "scene-2x": {"scales": (2.0, 1.0)},
     "scene-2x-only": {"scales": (2.0,)},

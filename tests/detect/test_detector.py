@@ -8,6 +8,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from flowverify.cli import main
 from flowverify.detect.api import WEIGHTS, Detector
@@ -138,13 +139,15 @@ def test_every_shipped_detector_finds_the_objects_of_a_scene(tiny_eth80, weights
     assert boxes and sum(right) >= len(boxes) / 2, (weights, right)
 
 
-def test_bfloat16_similarity_gives_the_float32_detections_within_a_pixel(tiny_eth80):
+def test_bfloat16_arithmetic_gives_the_float32_detections_within_a_pixel(tiny_eth80):
+    """bfloat16: the similarity products and the heads' and refiner's layers."""
     objects = load_objects(load_templates(tiny_eth80 / "objects_test.json"), tiny_eth80)
     gt = json.loads((tiny_eth80 / "test" / "gt.json").read_text())
     image = read_image(tiny_eth80 / gt["images"][0]["file_name"])
     found = {}
     for precision in ("float32", "bfloat16"):
         det = Detector.from_pretrained(top_k=10, precision=precision)
+        assert det.head.compute_dtype == det.refiner.compute_dtype == getattr(torch, precision)
         det.enroll(objects)
         found[precision] = det.detect(image)
     exact, fast = found["float32"], found["bfloat16"]

@@ -143,7 +143,38 @@ def test_the_map_filled_under_the_windows_gives_what_the_whole_map_gives():
     b = refit(refiner, lambda _: whole, maps, boxes, passes=2)
     assert np.allclose(a[0], b[0], atol=1e-5) and np.allclose(a[1], b[1], atol=1e-6)
     assert 0 < int(lazy.done.sum()) < lazy.done.numel()  # only part of the map was computed
-    assert torch.equal(lazy.map[0][lazy.done], whole[0][lazy.done])
+    # the same values, to the float rounding of products over other columns
+    assert torch.allclose(lazy.map[0][lazy.done], whole[0][lazy.done], atol=1e-6)
+
+
+def test_a_wide_window_computes_only_the_cells_its_samples_read():
+    """A window many cells wide is sampled on a 10 x 10 lattice: only the cells around the
+    lattice's points are computed, and the refit is the whole map's."""
+    torch.manual_seed(2)
+    config = RefineConfig(c8=0, cond8=1)
+    refiner = BoxRefiner(config).eval()
+    with torch.no_grad():
+        refiner.net[-1].weight.normal_(0, 0.05)
+    cells = torch.nn.functional.normalize(torch.randn(20, 40), dim=1)
+    unit8 = torch.nn.functional.normalize(torch.randn(40, 80, 120), dim=0)
+    maps = torch.rand(3, 40, 60)
+    # one box 300 x 200 px: its window (twice the size) spans 75 x 50 cells; and a box whose
+    # lattice points fall on stride-8 cell centres exactly (its window from -4 to 156 px: points
+    # at 4 + 16 i, the centres of cells 2 i)
+    boxes = np.array([[300.0, 200.0, 600.0, 400.0], [36.0, 36.0, 116.0, 116.0]], np.float32)
+    lazy = PartMap8(unit8, cells, config)
+    whole = part_map8(unit8, cells)
+    a = refit(refiner, lazy.for_boxes, maps, boxes[:1], passes=1)
+    b = refit(refiner, lambda _: whole, maps, boxes[:1], passes=1)
+    assert np.allclose(a[0], b[0], atol=1e-5) and np.allclose(a[1], b[1], atol=1e-6)
+    assert int(lazy.done.sum()) < 0.5 * 75 * 50
+    lazy = PartMap8(unit8, cells, config)
+    samples = sample_windows(
+        lazy.for_boxes(torch.from_numpy(boxes[1:])), torch.from_numpy(boxes[1:]), config, 8
+    )
+    assert torch.allclose(
+        samples, sample_windows(whole, torch.from_numpy(boxes[1:]), config, 8), atol=1e-6
+    )
 
 
 def test_a_refiner_matching_templates_at_stride8_enrolls_them(tiny_eth80):

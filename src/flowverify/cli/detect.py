@@ -114,6 +114,10 @@ def cmd_train_refiner(args) -> int:
         c8=c8,
         cond8=cond8,
         batch=args.batch,
+        context=args.context,
+        jitter=args.jitter,
+        jitter_shift=args.jitter_shift,
+        jitter_scale=args.jitter_scale,
         lr=args.lr,
         seed=args.seed,
         threads=args.threads,
@@ -221,6 +225,30 @@ def register(sub) -> None:
     )
     p.add_argument("--steps", type=positive_int, default=3000)
     p.add_argument("--batch", type=int_range(1, 4096), default=32)
+    p.add_argument(
+        "--context",
+        type=float_range(1.0, 8.0),
+        default=2.0,
+        help="the window the refiner sees around a box, times the box's size",
+    )
+    p.add_argument(
+        "--jitter",
+        type=int_range(0, 256),
+        default=6,
+        help="true boxes moved at random per (scene, object) item, beside the heads' boxes",
+    )
+    p.add_argument(
+        "--jitter-shift",
+        type=float_range(0.0, 2.0),
+        default=0.15,
+        help="their centres' spread, a fraction of the box's size",
+    )
+    p.add_argument(
+        "--jitter-scale",
+        type=float_range(0.0, 2.0),
+        default=0.25,
+        help="their sides' spread, in log size",
+    )
     p.add_argument("--lr", type=float_range(0.0, 10.0, lo_open=True), default=1e-3)
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
     p.add_argument("--threads", type=int_range(1, 256), default=2)

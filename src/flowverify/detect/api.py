@@ -11,20 +11,22 @@ longer side is 960 px (the training scenes' size) and the boxes mapped back.
 
 Three settings, at enrolment and detection time (no retraining):
 
-* ``scales`` (default :data:`flowverify.detect.SCENE_SCALES`, one pass at 1.2): the scene is
+* ``scales`` (default :data:`flowverify.detect.SCENE_SCALES`, one pass at 1.25): the scene is
   searched at these fractions of its 960-px size. The largest pass keeps every box; a smaller
   pass is for what the largest cannot match, the boxes at least the largest template (192 px)
   long in the largest pass's frame (:func:`pass_floors`); one object's boxes are merged over the
-  passes by NMS. A larger scene sees a small object at more stride-16 cells: 1.2 against 1.0
-  found 5.9 points more of LM-O val's instances among a photo's best 100 at 1.29 times the
-  time; ``(2.0, 1.0)`` (the full-size pass keeps the large objects) more again, at about 3.3
-  times the default's (the model card's recall study);
+  passes by NMS. A larger scene sees a small object at more stride-16 cells: 1.25 against 1.0
+  found 9.4 points more of LM-O val's instances among a photo's best 100; ``(2.0, 1.0)`` (the
+  full-size pass keeps the large objects) more again, at about 3 times the default's time (the
+  model card's recall study);
 * ``rotations`` (off): every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;
   on the shifted eth80 val split it lowered mAP (``benchmarks/studies/shift_detect.py``);
 * ``precision`` ("auto"): the template-to-scene similarity products in bfloat16 where the CPU
   multiplies it natively (each similarity within 2 x 2**-8; val mAP within 0.001 of float32's,
-  recall within 0.003, at 0.79 times its time: the model card), "float32" for the exact products.
+  recall within 0.003, at 0.79 times its time: the model card), and the heads' and the
+  refiner's layers with them (:func:`flowverify.detect.model.reduced`); "float32" for the exact
+  arithmetic.
 """
 
 from __future__ import annotations
@@ -95,8 +97,9 @@ class Detector:
         installed; the heads run in PyTorch). ``top_k``: detections kept per image (None: no
         cut; ``per_object`` per object still). ``rotations`` (degrees), ``scales`` (fractions of
         the 960-px scene): see the module's docstring. ``precision``: the dtype of the
-        template-to-scene similarity products (:func:`flowverify.detect.model.similarity_dtype`;
-        "auto": bfloat16 where the CPU multiplies it natively, "float32" for the exact ones)."""
+        template-to-scene similarity products and of the heads' and the refiner's layers
+        (:func:`flowverify.detect.model.similarity_dtype`; "auto": bfloat16 where the CPU
+        multiplies it natively, "float32" for the exact arithmetic)."""
         if not rotations or any(r % 90 for r in rotations):
             raise InputError(f"rotations must be multiples of 90 degrees, got {rotations}")
         if not scales or any(not 0.1 <= s <= 2 for s in scales):
@@ -107,6 +110,10 @@ class Detector:
         self.head = head.eval()
         self.rescorer = rescorer
         self.refiner = refiner.eval() if refiner is not None else None
+        # the heads' and the refiner's layers in the products' dtype too
+        for module in (self.head, self.refiner):
+            if module is not None:
+                module.compute_dtype = self.dtype
         self.encoder = Encoder()
         self.runtime = resolve(runtime, "detector")
         if self.runtime != "torch":

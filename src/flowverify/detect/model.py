@@ -21,6 +21,7 @@ once per image, so each further enrolled object costs only the match features an
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -65,6 +66,9 @@ class DetectorHead(nn.Module):
         )
         self.out = nn.Conv2d(h, 6, 3, padding=1)  # objectness, centred-ness, l t r b
         nn.init.constant_(self.out.bias[0], -4.0)  # focal-loss prior (most cells are background)
+        # the dtype of the per-object convolutions (float32; the Detector sets its similarity
+        # products' dtype, see ``reduced``)
+        self.compute_dtype = torch.float32
 
     def project(self, feat: torch.Tensor) -> torch.Tensor:
         """Backbone features ``[B x C x H x W]`` -> matching features ``[B x dim x H x W]``."""
@@ -104,7 +108,8 @@ class DetectorHead(nn.Module):
                 )
             )
         match = torch.stack(match).view(len(queries), d + 3, h, w)
-        return self.out(self.tower(base + self.match_in(match)))
+        with reduced(self.compute_dtype):
+            return self.out(self.tower(base + self.match_in(match))).float()
 
 
 def best_similarity(rows: torch.Tensor, flat: torch.Tensor, chunk: int = 128) -> torch.Tensor:
@@ -117,6 +122,15 @@ def best_similarity(rows: torch.Tensor, flat: torch.Tensor, chunk: int = 128) ->
     for i in range(chunk, len(rows), chunk):
         out = torch.maximum(out, (rows[i : i + chunk] @ flat).amax(0))
     return out.float()
+
+
+def reduced(dtype: torch.dtype):
+    """A context that runs convolutions and linear layers in ``dtype`` (bfloat16: CPU autocast,
+    about 1.8 times the float32 rate of the heads' convolutions on this machine; LM-O val mAP
+    0.351 against 0.352, the model card), or as they are (float32)."""
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    return torch.autocast("cpu", dtype=dtype)
 
 
 def similarity_dtype(precision: str = "auto") -> torch.dtype:

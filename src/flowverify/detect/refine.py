@@ -25,7 +25,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from flowverify.detect.model import STRIDE, best_similarity, template_cells
+from flowverify.detect.model import STRIDE, best_similarity, reduced, template_cells
 from flowverify.match.flowmatchnet import TAP_S8
 
 STRIDE8 = 8
@@ -72,6 +72,7 @@ class BoxRefiner(nn.Module):
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
+        self.compute_dtype = torch.float32  # its layers' dtype (model.reduced; the Detector's)
 
     def forward(self, feat8: torch.Tensor, cond: torch.Tensor, boxes: torch.Tensor):
         """``feat8`` ``[c8 + cond8 x H8 x W8]`` (the scene's stride-8 features, then the
@@ -87,7 +88,8 @@ class BoxRefiner(nn.Module):
             ],
             1,
         )
-        out = self.net(x)
+        with reduced(self.compute_dtype):
+            out = self.net(x).float()
         return out[:, :4], out[:, 4]
 
 
@@ -119,12 +121,9 @@ def sample_windows(
 ) -> torch.Tensor:
     """Bilinear samples ``[N x C x grid x grid]`` of ``maps`` ``[C x H x W]`` (cells of
     ``stride`` px) at the centres of a ``grid`` x ``grid`` lattice over each box's window
-    (zeros outside the scene)."""
+    (:func:`lattice`; zeros outside the scene)."""
     g = config.grid
-    win = windows(boxes, config.context)
-    t = (torch.arange(g, dtype=torch.float32, device=boxes.device) + 0.5) / g
-    xs = win[:, 0:1] + t[None] * (win[:, 2:3] - win[:, 0:1])  # N x g
-    ys = win[:, 1:2] + t[None] * (win[:, 3:4] - win[:, 1:2])
+    xs, ys = lattice(boxes, config)
     _, h, w = maps.shape
     gx = xs / (stride * w) * 2 - 1
     gy = ys / (stride * h) * 2 - 1
@@ -155,10 +154,11 @@ def targets(boxes: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
 
 
 class PartMap8:
-    """An object's :func:`part_map8` computed only where a window needs it: ``for_boxes``
-    fills the cells under the windows of the given boxes (and their bilinear neighbours) that
-    are not filled yet, so the refiner sees the same values as from the whole map, at the cost
-    of the cells its boxes look at."""
+    """An object's :func:`part_map8` computed only where a window reads it: ``for_boxes``
+    fills the cells that the bilinear samples of the given boxes' windows
+    (:func:`sample_windows`) read and that are not filled yet, so the refiner sees the values
+    of the whole map (to float rounding), at the cost of the cells it reads (a window more than
+    ``grid`` cells wide reads only two of every few columns and rows)."""
 
     def __init__(self, unit8: torch.Tensor, cells8: torch.Tensor, config: RefineConfig):
         # the scene side in the template cells' dtype once, not per window
@@ -168,17 +168,35 @@ class PartMap8:
         self.done = torch.zeros(self.h, self.w, dtype=torch.bool)
 
     def for_boxes(self, boxes: torch.Tensor) -> torch.Tensor:
-        win = windows(boxes, self.config.context) / STRIDE8 - 0.5
-        lo = win[:, :2].floor().long() - 1
-        hi = win[:, 2:].floor().long() + 2
+        xs, ys = lattice(boxes, self.config)
         need = torch.zeros(self.h, self.w, dtype=torch.bool)
-        for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist(), strict=True):
-            need[max(y0, 0) : max(y1, 0), max(x0, 0) : max(x1, 0)] = True
+        rows, cols = read_cells(ys, self.h), read_cells(xs, self.w)
+        need[rows[:, :, None], cols[:, None, :]] = True
         todo = torch.nonzero((need & ~self.done).flatten())[:, 0]
         if len(todo):
             self.map.view(-1)[todo] = best_similarity(self.cells, self.unit[:, todo])
             self.done.view(-1)[todo] = True
         return self.map
+
+
+def lattice(boxes: torch.Tensor, config: RefineConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sample points of each box's window, ``xs`` and ``ys`` ``[N x grid]`` (pixels), as
+    :func:`sample_windows` takes them."""
+    win = windows(boxes, config.context)
+    t = (torch.arange(config.grid, dtype=torch.float32, device=boxes.device) + 0.5) / config.grid
+    xs = win[:, 0:1] + t[None] * (win[:, 2:3] - win[:, 0:1])
+    ys = win[:, 1:2] + t[None] * (win[:, 3:4] - win[:, 1:2])
+    return xs, ys
+
+
+def read_cells(coords: torch.Tensor, size: int, eps: float = 1e-3) -> torch.Tensor:
+    """``[N x 3 grid]``: the stride-8 cell indices (clipped to ``0..size-1``) whose values a
+    bilinear sample at ``coords`` ``[N x grid]`` (pixels) reads: the two cells around it, and
+    a third where it lies within ``eps`` of a cell centre, so that rounding cannot drop one."""
+    u = coords / STRIDE8 - 0.5  # in cell units, cell centres at integers
+    lo = torch.floor(u - eps)
+    idx = torch.cat([lo, lo + 1, torch.floor(u + eps) + 1], 1)
+    return idx.clamp(0, size - 1).long()
 
 
 @torch.no_grad()

@@ -123,9 +123,12 @@ class RefineTrainConfig:
     steps: int = 3000
     c8: int = 0  # the refiner's inputs (RefineConfig): the scene's stride-8 channels
     cond8: int = 1  # and the object's stride-8 template similarity (1: seen)
+    context: float = 2.0  # the window around a box, times its size (RefineConfig)
     batch: int = 32
     kept: int = 12
     jitter: int = 6
+    jitter_shift: float = 0.15  # the jittered true boxes' spread (jittered)
+    jitter_scale: float = 0.25
     lr: float = 1e-3
     warmup: int = 100
     seed: int = 0
@@ -158,17 +161,23 @@ def iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return inter / (area(a)[:, None] + area(b)[None] - inter).clamp_min(1e-6)
 
 
-def jittered(truth: torch.Tensor, n: int, rng: np.random.Generator) -> torch.Tensor:
-    """``n`` boxes near random true boxes: centres moved by about 15 % of the size, sides
-    scaled by about exp(0.25)."""
+def jittered(
+    truth: torch.Tensor,
+    n: int,
+    rng: np.random.Generator,
+    shift: float = 0.15,
+    scale: float = 0.25,
+) -> torch.Tensor:
+    """``n`` boxes near random true boxes: centres moved by about ``shift`` of the size (the
+    normal's sigma), sides scaled by about exp(``scale``)."""
     if not len(truth) or n == 0:
         return truth.new_zeros(0, 4)
     pick = truth[torch.from_numpy(rng.integers(len(truth), size=n))]
     size = pick[:, 2:] - pick[:, :2]
     c = (pick[:, :2] + pick[:, 2:]) / 2 + torch.from_numpy(
-        rng.normal(0, 0.15, (n, 2))
+        rng.normal(0, shift, (n, 2))
     ).float() * size
-    half = size * torch.exp(torch.from_numpy(rng.normal(0, 0.25, (n, 2))).float()) / 2
+    half = size * torch.exp(torch.from_numpy(rng.normal(0, scale, (n, 2))).float()) / 2
     return torch.cat([c - half, c + half], 1)
 
 
@@ -182,7 +191,14 @@ def step_loss(
         item = shards.items[int(idx)]
         kept = item["boxes"]
         kept = kept[torch.from_numpy(rng.permutation(len(kept))[: config.kept])]
-        boxes = torch.cat([kept, jittered(item["truth"], config.jitter, rng)])
+        boxes = torch.cat(
+            [
+                kept,
+                jittered(
+                    item["truth"], config.jitter, rng, config.jitter_shift, config.jitter_scale
+                ),
+            ]
+        )
         boxes = boxes[(boxes[:, 2:] - boxes[:, :2]).amin(1) >= 2]
         if not len(boxes):
             continue
@@ -240,7 +256,7 @@ def train(config: RefineTrainConfig, run_dir: str | os.PathLike, shards: Shards)
 
 def refine_config(config: RefineTrainConfig) -> RefineConfig:
     """The architecture a training run trains."""
-    return RefineConfig(c8=config.c8, cond8=config.cond8)
+    return RefineConfig(c8=config.c8, cond8=config.cond8, context=config.context)
 
 
 def refine_state(checkpoint: str | os.PathLike) -> dict:

@@ -15,6 +15,7 @@ import serve_world
 from serve_world import object_photo, running, scene
 
 from flowverify.client import Client, ServiceError, ServiceUnavailable
+from flowverify.verify.decisions.absolute import CASCADE_BELOW
 
 pytestmark = pytest.mark.slow  # server processes killed and restarted
 
@@ -47,16 +48,21 @@ def test_objects_survive_restart_and_kill_9_and_a_full_queue_says_503(world, tmp
         assert {r["category_id"] for r in before} <= set(ids) and len(before) == 1
         assert all(len(r["scores"]["FColor"]) == 1 for r in before)  # FlowVerify's tests ran
         # the verification probability decides (the shipped default): the score is it, and a
-        # request's operating point moves what passes, not the probability
+        # request's operating point moves what passes, not the probability, at every point from
+        # the rival cascade's level up; below it no check is skipped, so a box the cascade
+        # reported at its bound ("at most") gets its exact probability, never above the bound
         (rec,) = before
         assert rec["score"] == rec["probability"] and 0 <= rec["probability"] <= 1
         assert rec["passed"] == (rec["probability"] > 0.5)
-        for point in (0.0, 1.0):
+        for point in (0.0, CASCADE_BELOW, 0.2, 1.0):
             (other_point,) = client.detect(
                 image, object_ids=ids, min_probability=point, **ask
             ).records
-            assert other_point["probability"] == rec["probability"]
-            assert other_point["passed"] == (rec["probability"] > point)
+            if point >= CASCADE_BELOW:
+                assert other_point["probability"] == rec["probability"]
+            else:
+                assert other_point["probability"] <= rec["probability"]
+            assert other_point["passed"] == (other_point["probability"] > point)
 
         def one(_):
             with Client(server.url) as c:

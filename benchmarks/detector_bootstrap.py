@@ -33,13 +33,12 @@ from flowverify.formats.atomic import read_json
 from flowverify.formats.coco import Detections
 
 
-def _measure(gt: dict, tops: list[dict], sample: list, folder: Path) -> list[tuple[float, float]]:
+def _measure(
+    gt: dict, anns: dict, tops: list[dict], sample: list, folder: Path
+) -> list[tuple[float, float]]:
     """``[(mAP@0.5, found @100)]`` per configuration on the photos ``sample`` (ids, repeats
-    allowed: each copy is a photo of its own)."""
+    allowed: each copy is a photo of its own); ``anns``: ``{image id: its annotations}``."""
     images = {im["id"]: im for im in gt["images"]}
-    anns: dict = {}
-    for a in gt["annotations"]:
-        anns.setdefault(a["image_id"], []).append(a)
     new_images, new_anns, dets = [], [], [[] for _ in tops]
     for j, i in enumerate(sample):
         new_images.append({**images[i], "id": j})
@@ -83,11 +82,14 @@ def main() -> None:
             by.setdefault(r["image_id"], []).append({k: v for k, v in r.items() if k != "id"})
         tops.append(by)
     ids = [im["id"] for im in gt["images"]]
+    anns: dict = {}
+    for a in gt["annotations"]:
+        anns.setdefault(a["image_id"], []).append(a)
     rng = np.random.default_rng(args.seed)
     with tempfile.TemporaryDirectory() as tmp:
-        whole = _measure(gt, tops, ids, Path(tmp))
+        whole = _measure(gt, anns, tops, ids, Path(tmp))
         draws = [
-            _measure(gt, tops, list(rng.choice(ids, len(ids), replace=True)), Path(tmp))
+            _measure(gt, anns, tops, list(rng.choice(ids, len(ids), replace=True)), Path(tmp))
             for _ in range(args.draws)
         ]
     a, b = args.configs

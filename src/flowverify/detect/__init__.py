@@ -6,13 +6,13 @@ the adapter to supervision."""
 # better on LM-O val and on every family's val split (weights/MODEL_CARD.md).
 DEFAULT_WEIGHTS = "detector-s3"
 # The scene passes a user gets without --scales (fractions of the 960-px scene). One pass at 1.25
-# times the size: the best measured on LM-O val within the detector's time budget (1.5 times
-# detector-s2's one pass; 1.25 costs 1.40 times it since the refiner computes only the stride-8
-# cells its samples read). Against 1.2 (the default before) on LM-O val it raised mAP 0.332 ->
-# 0.352 and the instances found among a photo's best 100 from 60.1 % to 63.6 %, eth80,
-# synthetic and synthetic-shifted val by 0.015, 0.004 and 0.014, and lowered eth80-shifted val
-# by 0.007. 1.3 ranked lower on LM-O val (0.340) at 1.49 times; 1.5 higher at about 1.9 times;
-# --scales 2 1 at 4.2 (benchmarks/detector_recall.py; the model card).
+# times the size, chosen on LM-O val among 1.0, 1.2, 1.25, 1.3 and 1.5: against 1.2 (the default
+# before) it raised LM-O val mAP 0.332 -> 0.352 (paired bootstrap over its photos: 95 % interval
+# +0.002 to +0.041) and the instances found among a photo's best 100 from 60.1 % to 63.6 %, the
+# mean val mAP over LM-O and the four families 0.330 -> 0.340 (1.3: 0.343 on LM-O, 0.341 on the
+# mean; 1.5 higher on LM-O, lower on every family). LM-O test does not confirm it (a tie). It
+# costs 1.45 times detector-s2's one pass where the CPU multiplies bfloat16, 2.13 times without
+# (benchmarks/detector_recall.py, detector_bootstrap.py, bench_detect.py; the model card).
 SCENE_SCALES = (1.25,)
 PER_OBJECT = 50  # boxes the detector keeps per object and image after the object's NMS
 # The dtypes of the template-to-scene similarity products (detect.model.similarity_dtype): auto,

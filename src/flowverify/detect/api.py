@@ -17,7 +17,7 @@ Three settings, at enrolment and detection time (no retraining):
   long in the largest pass's frame (:func:`pass_floors`); one object's boxes are merged over the
   passes by NMS. A larger scene sees a small object at more stride-16 cells: 1.25 against 1.0
   found 9.4 points more of LM-O val's instances among a photo's best 100; ``(2.0, 1.0)`` (the
-  full-size pass keeps the large objects) more again, at about 3 times the default's time (the
+  full-size pass keeps the large objects) more again, at about 3.3 times one pass at 1.2 (the
   model card's recall study);
 * ``rotations`` (off): every template is also enrolled turned by these angles (multiples of 90
   degrees, exact pixel rotations), so that an object on its side or upside down matches a view;

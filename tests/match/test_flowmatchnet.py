@@ -165,6 +165,40 @@ def test_lookup_correlation_equals_sampling(net):
         assert torch.allclose(a, b, atol=1e-3)
 
 
+@pytest.mark.parametrize("radius", [2, 3])
+def test_window_correlation_equals_sampling_every_channel(radius):
+    # the block gather gives each channel bilinearly sampled at the window's points (zero
+    # padding), dotted with the template cell: inside, across the border, wholly outside, NaN
+    from torch.nn import functional as F
+
+    g = torch.Generator().manual_seed(radius)
+    t = F.normalize(torch.randn(3, 16, 64, 64, generator=g), dim=1)
+    c = F.normalize(torch.randn(1, 16, 64, 64, generator=g), dim=1)
+    xy = torch.rand(3, 2, 64, 64, generator=g) * 400 - 72  # some windows past every edge
+    xy[0, :, :4] = -1e6
+    xy[1, 0, :4] = 1e6
+    xy[2, :, :2, :2] = float("nan")
+    stride = fm.SIZE // 64
+    d = torch.arange(-radius, radius + 1, dtype=torch.float32) * stride
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    off = torch.stack([dx.reshape(-1), dy.reshape(-1)], -1)
+    pts = xy.permute(0, 2, 3, 1).unsqueeze(1) + off.view(1, -1, 1, 1, 2)
+    k = off.shape[0]
+    grid = torch.nan_to_num(pts / fm.SIZE * 2 - 1, nan=-10.0).reshape(3, k * 64, 64, 2)
+    sampled = F.grid_sample(c.expand(3, -1, -1, -1), grid, align_corners=False)
+    want = (sampled.view(3, 16, k, 64, 64) * t.unsqueeze(2)).sum(1)
+    got = fm.window_correlation(t, fm.window_rows(c, radius), xy, radius)
+    assert got.shape == want.shape
+    assert torch.allclose(got, want, atol=1e-5)
+    assert (got[0, :, :4] == 0).all() and (got[2, :, :2, :2] == 0).all()
+    # a batch of crops, one per template
+    cs = torch.cat([c, c.flip(3), c.flip(2)])
+    sampled = F.grid_sample(cs, grid, align_corners=False)
+    want = (sampled.view(3, 16, k, 64, 64) * t.unsqueeze(2)).sum(1)
+    got = fm.window_correlation(t, fm.window_rows(cs, radius), xy, radius)
+    assert torch.allclose(got, want, atol=1e-5)
+
+
 def test_a_crop_matched_again_reuses_its_encoding_and_gives_the_same_matches():
     # FRival matches the rivals' templates on the crop just matched: its encoder features are
     # reused, and the matches are those a fresh network gives; other pixels are encoded anew

@@ -45,6 +45,14 @@ from flowverify.match.backbone import EfficientNetLite0, pretrained_path
 SIZE = 256  # network input size (template and crop)
 TAP_S4, TAP_S8, LAST_S16 = 2, 4, 10  # EfficientNet-Lite0 block indices
 LOOKUP_MAX_CELLS = 32 * 32  # levels up to this size use the all-pairs lookup (see Refine)
+
+
+def lookup(h: int, w: int) -> bool:
+    """Whether a refinement level of ``h x w`` cells looks its windows up in the all-pairs
+    correlation (:class:`Refine`)."""
+    return h * w <= LOOKUP_MAX_CELLS
+
+
 # the refinement decoders by name: (stride-8 widths, stride-4 widths, context blocks there when
 # FlowMatchConfig.context); "light" is distilled from "standard" (``train-flow --distil``)
 REFINE_DECODERS = {"standard": ((64, 32), (24,), True), "light": ((32,), (16,), False)}
@@ -150,7 +158,8 @@ class CropSide:
     """What the decoders take from crops alone (:meth:`FlowMatchNetModule.crop_side`), batch 1
     (one crop for every template) or B: ``c16 [B x D x HW]`` unit projected stride-16 features,
     ``cp16 [B x D x 96]`` their product with the correlation projection's weights, ``c8``,
-    ``c4`` the refinement levels' unit projections."""
+    ``c4`` the refinement levels' (:meth:`Refine.crop_side`: the unit projected stride-8
+    features ``[B x D8 x 32 x 32]``, the stride-4 ones' runs ``[B x P x n D4]``)."""
 
     c16: torch.Tensor
     cp16: torch.Tensor
@@ -227,13 +236,64 @@ class LiteEncoder(nn.Module):
         return self.net.features(x, taps=(TAP_S4, TAP_S8))
 
 
+def window_rows(c: torch.Tensor, radius: int) -> torch.Tensor:
+    """The crop side of :func:`window_correlation`: of unit features ``c [B x C x h x w]``
+    zero-padded by ``p = 2 radius + 3`` cells on each side, every run of ``n = 2 radius + 2``
+    cells along a row, one row of the result per run's first cell: ``[B x (h + 2p + n - 1)(w +
+    2p) x n C]``, the runs row by row, each cell's channels together. Computed once per crop."""
+    n, p = 2 * radius + 2, 2 * radius + 3
+    b, ch, _, w = c.shape
+    wp = w + 2 * p
+    padded = F.pad(c, (p, p + n - 1, p, p + n - 1)).permute(0, 2, 3, 1)  # B x rows x cols x C
+    runs = torch.cat([padded[:, :, dx : dx + wp] for dx in range(n)], -1)
+    return runs.reshape(b, -1, n * ch)
+
+
+def window_correlation(t: torch.Tensor, rows: torch.Tensor, xy: torch.Tensor, radius: int):
+    """``[B x K x H x W]``, ``K = (2 radius + 1)^2``: each template cell's feature (``t [B x C x
+    H x W]``, unit) dotted with the crop's features (of :func:`window_rows`, batch 1 or B, a
+    grid of the same H x W cells over the SIZE-pixel crop) bilinearly sampled at ``xy [B x 2 x
+    H x W]`` (pixels) plus whole cells ``-radius..radius`` in x and y, dy-major, zero outside
+    the crop (``grid_sample`` with zero padding; a NaN position reads zeros).
+
+    The window's offsets are whole cells, so its samples share one pair of bilinear weights:
+    each template cell gathers the ``n x n`` crop cells around its window (``n`` rows of
+    ``rows``), dots them with its feature (one batched matrix product), and interpolates the
+    ``n x n`` products to the window: the numbers of sampling every channel, to float rounding,
+    at a third of the time on ONNX Runtime (docs/benchmarks.md)."""
+    b, ch, h, w = t.shape
+    n, p = 2 * radius + 2, 2 * radius + 3
+    wp = w + 2 * p
+    size = xy.new_tensor([w, h]).view(1, 2, 1, 1)
+    u = (
+        torch.nan_to_num(xy, nan=-float(SIZE)) / SIZE * size - 0.5
+    )  # cell units, centres at integers
+    # (clamped where the window lies wholly outside: there it reads the padding's zeros)
+    u = torch.maximum(torch.minimum(u, size + radius + 1), size.new_tensor(-radius - 2.0))
+    base = torch.floor(u)
+    frac = u - base
+    start = (base + (p - radius)).long()  # the padded grid's cell where the n x n cells start
+    crop = torch.arange(b, device=xy.device) % rows.shape[0]  # each template's crop (1 or B)
+    first = start[:, 1] * wp + start[:, 0] + (crop * rows.shape[1]).view(-1, 1, 1)
+    idx = first.unsqueeze(-1) + torch.arange(n, device=xy.device) * wp  # [B x H x W x n]
+    runs = rows.reshape(-1, rows.shape[-1])[idx.reshape(-1)]  # [BHWn x n C]
+    cells = t.permute(0, 2, 3, 1).reshape(b * h * w, ch, 1)
+    d = torch.matmul(runs.view(b * h * w, n * n, ch), cells).view(b, h, w, n, n)
+    fx, fy = frac[:, 0, :, :, None, None], frac[:, 1, :, :, None, None]
+    top = d[..., :-1, :-1] + fx * (d[..., :-1, 1:] - d[..., :-1, :-1])
+    bottom = d[..., 1:, :-1] + fx * (d[..., 1:, 1:] - d[..., 1:, :-1])
+    corr = top + fy * (bottom - top)  # [B x H x W x 2r+1 x 2r+1]
+    return corr.reshape(b, h, w, -1).permute(0, 3, 1, 2)
+
+
 class Refine(nn.Module):
     """One refinement level: local correlation around the current estimate, residual decoder.
 
     The local correlation is the dot product of each template cell's feature with the crop's
     features bilinearly sampled in a (2r+1)^2 window. Bilinear sampling is linear, so on small
     grids it is computed as RAFT does: all-pairs correlation (a matrix product), then the window
-    looked up in it, which costs far less than sampling every channel (same numbers).
+    looked up in it (same numbers); on larger grids from the crop's cells gathered in runs
+    (:func:`window_correlation`; :meth:`crop_side` says which a level's crop side holds).
     """
 
     def __init__(
@@ -269,10 +329,16 @@ class Refine(nn.Module):
         return t, conv_part(self.decoder[0][0], torch.cat([t, m], 1), self._channels[0], True)
 
     @staticmethod
-    def _lookup(t: torch.Tensor, c: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-        """Window correlation ``[B x K x H x W]`` via all-pairs correlation and a lookup."""
+    def _lookup(t: torch.Tensor, c: torch.Tensor, xy: torch.Tensor, r: int, stride: int):
+        """Window correlation ``[B x K x H x W]`` via all-pairs correlation and a lookup (the
+        window of ``r`` cells of ``stride`` pixels around ``xy``)."""
         b, _, h, w = t.shape
         hc, wc = c.shape[-2:]
+        d = torch.arange(-r, r + 1, dtype=xy.dtype, device=xy.device) * stride
+        dy, dx = torch.meshgrid(d, d, indexing="ij")
+        offsets = torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=-1)  # [K x 2]
+        pts = xy.permute(0, 2, 3, 1).unsqueeze(1) + offsets.view(1, -1, 1, 1, 2)
+        grid = pts / SIZE * 2 - 1  # [B x K x H x W x 2]
         k = grid.shape[1]
         corr = torch.matmul(t.flatten(2).transpose(1, 2), c.flatten(2))  # [B x HW x HcWc]
         pts = grid.permute(0, 2, 3, 1, 4).reshape(b * h * w, 1, k, 2)  # per template cell
@@ -281,34 +347,23 @@ class Refine(nn.Module):
         )
         return looked.view(b, h, w, k).permute(0, 3, 1, 2)
 
+    def crop_side(self, f: torch.Tensor) -> torch.Tensor:
+        """The crop's side of this level from its encoder features ``f``: the unit projected
+        features where the level looks its windows up in the all-pairs correlation, else their
+        runs (:func:`window_rows`)."""
+        c = project(self.proj, f)
+        return c if lookup(*_size(c)) else window_rows(c, self.radius)
+
     def forward(self, t, pre, c, xy, hidden, stride):
-        """One level: template side ``t``, ``pre`` (:meth:`template_side`), the crop's unit
-        projected features ``c`` (batch 1 or B), the coordinates ``xy`` upsampled from the level
+        """One level: template side ``t``, ``pre`` (:meth:`template_side`), the crop's side
+        ``c`` (:meth:`crop_side`, batch 1 or B), the coordinates ``xy`` upsampled from the level
         below and its decoder's ``hidden`` state -> (xy, confidence logit, hidden)."""
-        b, _, h, w = t.shape
+        h, w = t.shape[-2:]
         r = self.radius
-        d = torch.arange(-r, r + 1, dtype=xy.dtype, device=xy.device) * stride
-        dy, dx = torch.meshgrid(d, d, indexing="ij")
-        offsets = torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=-1)  # [K x 2]
-        pts = xy.permute(0, 2, 3, 1).unsqueeze(1) + offsets.view(
-            1, -1, 1, 1, 2
-        )  # [B x K x H x W x 2]
-        grid = pts / SIZE * 2 - 1
-        k = offsets.shape[0]
-        if h * w <= LOOKUP_MAX_CELLS:
-            corr = self._lookup(t, c, grid)
+        if lookup(h, w):
+            corr = self._lookup(t, c, xy, r, stride)
         else:
-            sampled = F.grid_sample(
-                c.expand(b, -1, -1, -1),
-                grid.reshape(b, k * h, w, 2),
-                align_corners=False,
-                padding_mode="zeros",
-            ).view(b, -1, k, h, w)
-            # (in place where no gradient needs the samples)
-            prod = (
-                sampled * t.unsqueeze(2) if sampled.requires_grad else sampled.mul_(t.unsqueeze(2))
-            )
-            corr = prod.sum(1)  # [B x K x H x W]
+            corr = window_correlation(t, c, xy, r)
         hidden = self.squeeze(
             F.interpolate(hidden, size=(h, w), mode="bilinear", align_corners=False)
         )
@@ -383,7 +438,7 @@ class FlowMatchNetModule(nn.Module):
         """What the decoders take from crops alone (encoder features ``fc``)."""
         c = project(self.proj16, fc[2]).flatten(2)  # [B x D x HW]
         cp = torch.matmul(c, self.corr_proj.weight[:, :, 0, 0].t())  # [B x D x 96]
-        return CropSide(c, cp, project(self.ref8.proj, fc[1]), project(self.ref4.proj, fc[0]))
+        return CropSide(c, cp, self.ref8.crop_side(fc[1]), self.ref4.crop_side(fc[0]))
 
     def coarse(self, ts: TemplateSide, cs: CropSide):
         """Stride-16 level: all-pairs correlation and its decoder -> (xy16, conf16, hidden)."""

@@ -110,12 +110,13 @@ def _stage_times(nets: dict, prepared: dict, crop, runs: int) -> None:
             st = n.stages
             _, cs = st.crop(image)
             ts = TemplateSide.cat([t.side for t in prepared[r]])
+            fine = TemplateSide.cat([t.side for t in prepared[r][:3]])
             xy16, _, z = st.coarse(ts, cs)
             funcs[("crop encoder", r)] = lambda st=st: st.crop(image)
             funcs[("template encoder", r)] = lambda st=st: st.template(image, mask)
             funcs[("coarse, 15 viewpoints", r)] = lambda st=st, ts=ts, cs=cs: st.coarse(ts, cs)
-            funcs[("refinement, 3 viewpoints", r)] = lambda st=st, ts=ts, cs=cs, xy=xy16, z=z: (
-                st.refine(ts[top], cs, xy[top], z[top])
+            funcs[("refinement, 3 viewpoints", r)] = lambda st=st, ts=fine, cs=cs, xy=xy16, z=z: (
+                st.refine(ts, cs, xy[top], z[top])
             )
         ms = _interleaved_ms(funcs, runs, time.process_time)
     names = list(nets)

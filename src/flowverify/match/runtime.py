@@ -148,7 +148,9 @@ class Graph:
         return {"path": self.path, "runtime": self.runtime, "_sessions": {}}
 
 
-def _ort_session(path: str, threads: int):
+def ort_options(threads: int):
+    """The ONNX Runtime session options every graph runs with (``benchmarks/profile_graphs.py``
+    adds the profiler to them)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -159,6 +161,13 @@ def _ort_session(path: str, threads: int):
     options.log_severity_level = 3
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     # (the memory arena stays on: without it a match took 1.4x as long, measured interleaved)
+    return options
+
+
+def _ort_session(path: str, threads: int):
+    import onnxruntime as ort
+
+    options = ort_options(threads)
     session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
 

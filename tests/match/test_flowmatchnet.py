@@ -167,8 +167,9 @@ def test_lookup_correlation_equals_sampling(net):
 
 @pytest.mark.parametrize("radius", [2, 3])
 def test_window_correlation_equals_sampling_every_channel(radius):
-    # the block gather gives each channel bilinearly sampled at the window's points (zero
-    # padding), dotted with the template cell: inside, across the border, wholly outside, NaN
+    # both gathers (from the crop's cell runs, from the all-pairs product) give each channel
+    # bilinearly sampled at the window's points (zero padding), dotted with the template cell:
+    # inside, across the border, wholly outside, NaN
     from torch.nn import functional as F
 
     g = torch.Generator().manual_seed(radius)
@@ -187,16 +188,22 @@ def test_window_correlation_equals_sampling_every_channel(radius):
     grid = torch.nan_to_num(pts / fm.SIZE * 2 - 1, nan=-10.0).reshape(3, k * 64, 64, 2)
     sampled = F.grid_sample(c.expand(3, -1, -1, -1), grid, align_corners=False)
     want = (sampled.view(3, 16, k, 64, 64) * t.unsqueeze(2)).sum(1)
-    got = fm.window_correlation(t, fm.window_rows(c, radius), xy, radius)
-    assert got.shape == want.shape
-    assert torch.allclose(got, want, atol=1e-5)
-    assert (got[0, :, :4] == 0).all() and (got[2, :, :2, :2] == 0).all()
+    for got in (
+        fm.window_correlation(t, fm.window_rows(c, radius), xy, radius),
+        fm.lookup_correlation(t, c, xy, radius),
+    ):
+        assert got.shape == want.shape
+        assert torch.allclose(got, want, atol=1e-5)
+        assert (got[0, :, :4] == 0).all() and (got[2, :, :2, :2] == 0).all()
     # a batch of crops, one per template
     cs = torch.cat([c, c.flip(3), c.flip(2)])
     sampled = F.grid_sample(cs, grid, align_corners=False)
     want = (sampled.view(3, 16, k, 64, 64) * t.unsqueeze(2)).sum(1)
-    got = fm.window_correlation(t, fm.window_rows(cs, radius), xy, radius)
-    assert torch.allclose(got, want, atol=1e-5)
+    for got in (
+        fm.window_correlation(t, fm.window_rows(cs, radius), xy, radius),
+        fm.lookup_correlation(t, cs, xy, radius),
+    ):
+        assert torch.allclose(got, want, atol=1e-5)
 
 
 def test_a_crop_matched_again_reuses_its_encoding_and_gives_the_same_matches():

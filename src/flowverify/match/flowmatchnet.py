@@ -249,6 +249,30 @@ def window_rows(c: torch.Tensor, radius: int) -> torch.Tensor:
     return runs.reshape(b, -1, n * ch)
 
 
+def _window_start(xy: torch.Tensor, h: int, w: int, radius: int):
+    """Where each window's ``n x n`` cells start (``n = 2 radius + 2``; ``[B x 2 x H x W]``, whole
+    numbers as floats, x then y, cells of an ``h x w`` grid over the SIZE-pixel crop) and the
+    bilinear fractions the window's samples share, for positions ``xy`` (pixels). A position is
+    clamped where its window lies wholly outside the grid (it reads zeros there either way); a
+    NaN one reads zeros."""
+    size = xy.new_tensor([w, h]).view(1, 2, 1, 1)
+    u = torch.nan_to_num(xy, nan=-float(SIZE)) / SIZE * size - 0.5  # cell centres at integers
+    u = torch.maximum(torch.minimum(u, size + radius + 1), size.new_tensor(-radius - 2.0))
+    base = torch.floor(u)
+    return base - radius, u - base
+
+
+def _interpolate(d: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
+    """The window's ``(2r+1)^2`` bilinear samples ``[B x K x H x W]`` (dy-major) from the
+    products at its ``n x n`` cells ``d [B x H x W x n x n]`` and the fractions ``frac``."""
+    b, h, w = d.shape[:3]
+    fx, fy = frac[:, 0, :, :, None, None], frac[:, 1, :, :, None, None]
+    top = d[..., :-1, :-1] + fx * (d[..., :-1, 1:] - d[..., :-1, :-1])
+    bottom = d[..., 1:, :-1] + fx * (d[..., 1:, 1:] - d[..., 1:, :-1])
+    corr = top + fy * (bottom - top)  # [B x H x W x 2r+1 x 2r+1]
+    return corr.reshape(b, h, w, -1).permute(0, 3, 1, 2)
+
+
 def window_correlation(t: torch.Tensor, rows: torch.Tensor, xy: torch.Tensor, radius: int):
     """``[B x K x H x W]``, ``K = (2 radius + 1)^2``: each template cell's feature (``t [B x C x
     H x W]``, unit) dotted with the crop's features (of :func:`window_rows`, batch 1 or B, a
@@ -264,26 +288,32 @@ def window_correlation(t: torch.Tensor, rows: torch.Tensor, xy: torch.Tensor, ra
     b, ch, h, w = t.shape
     n, p = 2 * radius + 2, 2 * radius + 3
     wp = w + 2 * p
-    size = xy.new_tensor([w, h]).view(1, 2, 1, 1)
-    u = (
-        torch.nan_to_num(xy, nan=-float(SIZE)) / SIZE * size - 0.5
-    )  # cell units, centres at integers
-    # (clamped where the window lies wholly outside: there it reads the padding's zeros)
-    u = torch.maximum(torch.minimum(u, size + radius + 1), size.new_tensor(-radius - 2.0))
-    base = torch.floor(u)
-    frac = u - base
-    start = (base + (p - radius)).long()  # the padded grid's cell where the n x n cells start
+    start, frac = _window_start(xy, h, w, radius)
+    start = (start + p).long()  # in the padded grid
     crop = torch.arange(b, device=xy.device) % rows.shape[0]  # each template's crop (1 or B)
     first = start[:, 1] * wp + start[:, 0] + (crop * rows.shape[1]).view(-1, 1, 1)
     idx = first.unsqueeze(-1) + torch.arange(n, device=xy.device) * wp  # [B x H x W x n]
     runs = rows.reshape(-1, rows.shape[-1])[idx.reshape(-1)]  # [BHWn x n C]
     cells = t.permute(0, 2, 3, 1).reshape(b * h * w, ch, 1)
     d = torch.matmul(runs.view(b * h * w, n * n, ch), cells).view(b, h, w, n, n)
-    fx, fy = frac[:, 0, :, :, None, None], frac[:, 1, :, :, None, None]
-    top = d[..., :-1, :-1] + fx * (d[..., :-1, 1:] - d[..., :-1, :-1])
-    bottom = d[..., 1:, :-1] + fx * (d[..., 1:, 1:] - d[..., 1:, :-1])
-    corr = top + fy * (bottom - top)  # [B x H x W x 2r+1 x 2r+1]
-    return corr.reshape(b, h, w, -1).permute(0, 3, 1, 2)
+    return _interpolate(d, frac)
+
+
+def lookup_correlation(t: torch.Tensor, c: torch.Tensor, xy: torch.Tensor, radius: int):
+    """:func:`window_correlation`'s numbers from the crop's unit features ``c [B x C x H x W]``
+    (batch 1 or B) as RAFT computes them: the all-pairs correlation (one matrix product), then
+    each template cell's ``n x n`` window cells gathered from its row (zero outside the crop)
+    and interpolated. Cheaper on small grids."""
+    b, _, h, w = t.shape
+    n = 2 * radius + 2
+    corr = torch.matmul(t.flatten(2).transpose(1, 2), c.flatten(2))  # [B x HW x HW]
+    start, frac = _window_start(xy, h, w, radius)
+    steps = torch.arange(n, dtype=xy.dtype, device=xy.device)
+    xs, ys = start[:, 0].unsqueeze(-1) + steps, start[:, 1].unsqueeze(-1) + steps  # [B x H x W x n]
+    inside = ((ys >= 0) & (ys < h)).unsqueeze(-1) & ((xs >= 0) & (xs < w)).unsqueeze(-2)
+    idx = ys.clamp(0, h - 1).unsqueeze(-1) * w + xs.clamp(0, w - 1).unsqueeze(-2)
+    d = torch.gather(corr, 2, idx.long().view(b, h * w, n * n)).view(b, h, w, n, n)
+    return _interpolate(d * inside, frac)
 
 
 class Refine(nn.Module):
@@ -292,9 +322,9 @@ class Refine(nn.Module):
     The local correlation is the dot product of each template cell's feature with the crop's
     features bilinearly sampled in a (2r+1)^2 window. Bilinear sampling is linear, so on small
     grids it is computed as RAFT does: all-pairs correlation (a matrix product), then the window
-    looked up in it (same numbers); on larger grids from the crop's cells gathered in runs
-    (:func:`window_correlation`; :meth:`crop_side` says which a level's crop side holds).
-    """
+    looked up in it (:func:`lookup_correlation`); on larger grids from the crop's cells gathered
+    in runs (:func:`window_correlation`); the same numbers either way (:meth:`crop_side` says
+    which a level's crop side holds)."""
 
     def __init__(
         self,
@@ -328,25 +358,6 @@ class Refine(nn.Module):
         m = F.adaptive_avg_pool2d(mask, _size(ft))
         return t, conv_part(self.decoder[0][0], torch.cat([t, m], 1), self._channels[0], True)
 
-    @staticmethod
-    def _lookup(t: torch.Tensor, c: torch.Tensor, xy: torch.Tensor, r: int, stride: int):
-        """Window correlation ``[B x K x H x W]`` via all-pairs correlation and a lookup (the
-        window of ``r`` cells of ``stride`` pixels around ``xy``)."""
-        b, _, h, w = t.shape
-        hc, wc = c.shape[-2:]
-        d = torch.arange(-r, r + 1, dtype=xy.dtype, device=xy.device) * stride
-        dy, dx = torch.meshgrid(d, d, indexing="ij")
-        offsets = torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=-1)  # [K x 2]
-        pts = xy.permute(0, 2, 3, 1).unsqueeze(1) + offsets.view(1, -1, 1, 1, 2)
-        grid = pts / SIZE * 2 - 1  # [B x K x H x W x 2]
-        k = grid.shape[1]
-        corr = torch.matmul(t.flatten(2).transpose(1, 2), c.flatten(2))  # [B x HW x HcWc]
-        pts = grid.permute(0, 2, 3, 1, 4).reshape(b * h * w, 1, k, 2)  # per template cell
-        looked = F.grid_sample(
-            corr.reshape(b * h * w, 1, hc, wc), pts, align_corners=False, padding_mode="zeros"
-        )
-        return looked.view(b, h, w, k).permute(0, 3, 1, 2)
-
     def crop_side(self, f: torch.Tensor) -> torch.Tensor:
         """The crop's side of this level from its encoder features ``f``: the unit projected
         features where the level looks its windows up in the all-pairs correlation, else their
@@ -360,10 +371,8 @@ class Refine(nn.Module):
         below and its decoder's ``hidden`` state -> (xy, confidence logit, hidden)."""
         h, w = t.shape[-2:]
         r = self.radius
-        if lookup(h, w):
-            corr = self._lookup(t, c, xy, r, stride)
-        else:
-            corr = window_correlation(t, c, xy, r)
+        correlation = lookup_correlation if lookup(h, w) else window_correlation
+        corr = correlation(t, c, xy, r)
         hidden = self.squeeze(
             F.interpolate(hidden, size=(h, w), mode="bilinear", align_corners=False)
         )

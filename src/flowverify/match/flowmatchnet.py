@@ -284,7 +284,8 @@ def window_correlation(t: torch.Tensor, rows: torch.Tensor, xy: torch.Tensor, ra
     each template cell gathers the ``n x n`` crop cells around its window (``n`` rows of
     ``rows``), dots them with its feature (one batched matrix product), and interpolates the
     ``n x n`` products to the window: the numbers of sampling every channel, to float rounding,
-    at a third of the time on ONNX Runtime (docs/benchmarks.md)."""
+    in a fraction of its time on ONNX Runtime (docs/benchmarks.md, "FlowMatchNet's graphs
+    operator by operator")."""
     b, ch, h, w = t.shape
     n, p = 2 * radius + 2, 2 * radius + 3
     wp = w + 2 * p

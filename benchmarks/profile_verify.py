@@ -4,10 +4,13 @@ each stage, each check and the rest (Python).
 
     python benchmarks/profile_verify.py --bench demo/bench/synthetic-small [--split test]
         [--detections 40] [--viewpoints 15] [--threads 2] [--repeats 3] [--config default]
+        [--all-scores]
 
 The detections: the split's ground-truth boxes, each claimed for its own object and for the next
 enrolled one (half of them right), on the first images until ``--detections``; FlowVerify with
-``--config`` (the shipped default unless named) on PyTorch in verdict mode, as ``verify`` runs.
+``--config`` (the shipped default unless named) on PyTorch in verdict mode, as ``verify`` runs
+(``--all-scores``: score mode, every check of every viewpoint, as the demo's stages and ``tune``
+run).
 The network's stages (FlowMatchNet's ``crop`` encoder, ``coarse`` and ``refine`` decoders, the
 verification ``head``) are wrapped to time them and, on a first pass, to count their FLOPs
 (``torch.utils.flop_counter``: convolutions and matrix products); the template side is prepared
@@ -102,7 +105,9 @@ def run(args) -> dict:
     work = claims(bench, args.split, objects, args.detections)
     n = sum(len(d) for _, d in work)
     config = VerifyConfig.named(args.config, "flowmatchnet")
-    verifier = Verifier(objects, "flowmatchnet", config, runtime="torch")
+    verifier = Verifier(
+        objects, "flowmatchnet", config, runtime="torch", all_scores=args.all_scores
+    )
     net = verifier.backend.net
     meters = {
         "crop encoder": Meter(net.stages.crop),
@@ -161,6 +166,7 @@ def run(args) -> dict:
         "viewpoints": args.viewpoints,
         "threads": args.threads,
         "config": config.decision,
+        "mode": "score" if args.all_scores else "verdict",
         "peak_gflops": peak,
         "total_s": totals[best],
         "sift_s": float(np.median(sift_s)),
@@ -177,7 +183,7 @@ def report(res: dict) -> None:
     n, peak, total = res["detections"], res["peak_gflops"], res["total_s"]
     print(
         f"\n{n} detections on {res['images']} images, {res['viewpoints']} viewpoints, "
-        f"{res['threads']} thread(s), decision {res['config']}; matmul peak {peak:.1f} GFLOP/s; "
+        f"{res['threads']} thread(s), decision {res['config']}, {res.get('mode', 'verdict')} mode; matmul peak {peak:.1f} GFLOP/s; "
         f"total {1000 * total / n:.1f} ms per detection; SIFTVerify on the same detections "
         f"{1000 * res['sift_s'] / n:.1f} ms ({total / res['sift_s']:.1f}x)\n"
     )
@@ -216,6 +222,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--config", default="default")
+    parser.add_argument(
+        "--all-scores", action="store_true", help="score mode: every check of every viewpoint"
+    )
     _harness.add_json_option(parser)
     args = parser.parse_args()
     res = run(args)

@@ -8,6 +8,7 @@ torch = pytest.importorskip("torch")
 skimage_data = pytest.importorskip("skimage.data")
 
 import flowverify.match.flowmatchnet as fm  # noqa: E402
+import flowverify.match.windows as windows  # noqa: E402
 from flowverify import FlowMatchNet  # noqa: E402
 from flowverify.errors import InputError  # noqa: E402
 
@@ -189,8 +190,8 @@ def test_window_correlation_equals_sampling_every_channel(radius):
     sampled = F.grid_sample(c.expand(3, -1, -1, -1), grid, align_corners=False)
     want = (sampled.view(3, 16, k, 64, 64) * t.unsqueeze(2)).sum(1)
     for got in (
-        fm.window_correlation(t, fm.window_rows(c, radius), xy, radius),
-        fm.lookup_correlation(t, c, xy, radius),
+        windows.window_correlation(t, windows.window_rows(c, radius), xy, radius, fm.SIZE),
+        windows.lookup_correlation(t, c, xy, radius, fm.SIZE),
     ):
         assert got.shape == want.shape
         assert torch.allclose(got, want, atol=1e-5)
@@ -200,8 +201,8 @@ def test_window_correlation_equals_sampling_every_channel(radius):
     sampled = F.grid_sample(cs, grid, align_corners=False)
     want = (sampled.view(3, 16, k, 64, 64) * t.unsqueeze(2)).sum(1)
     for got in (
-        fm.window_correlation(t, fm.window_rows(cs, radius), xy, radius),
-        fm.lookup_correlation(t, cs, xy, radius),
+        windows.window_correlation(t, windows.window_rows(cs, radius), xy, radius, fm.SIZE),
+        windows.lookup_correlation(t, cs, xy, radius, fm.SIZE),
     ):
         assert torch.allclose(got, want, atol=1e-5)
 

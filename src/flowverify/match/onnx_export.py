@@ -53,8 +53,8 @@ MANIFEST = "manifest.json"
 EXPORT_REVISION = 1  # bumped when what is exported changes without its modules' source changing
 # the modules whose code the graphs are traced from (their text is part of the cache key)
 SOURCES = {
-    "flowmatchnet": ("flowmatchnet.py", "backbone.py", "head.py", "onnx_export.py"),
-    "detector": ("backbone.py", "flowmatchnet.py", "onnx_export.py"),
+    "flowmatchnet": ("flowmatchnet.py", "windows.py", "backbone.py", "head.py", "onnx_export.py"),
+    "detector": ("backbone.py", "flowmatchnet.py", "windows.py", "onnx_export.py"),
 }
 TEMPLATE_FIELDS = ("t16", "pre16", "m16", "t8", "pre8", "t4", "pre4")
 CROP_FIELDS = ("c16", "cp16", "c8", "c4")

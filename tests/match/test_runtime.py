@@ -16,6 +16,7 @@ from flowverify.cli import main  # noqa: E402
 from flowverify.errors import InputError  # noqa: E402
 from flowverify.formats import Detections  # noqa: E402
 from flowverify.formats.templates import load_templates  # noqa: E402
+from flowverify.geometry import iou_xywh  # noqa: E402
 from flowverify.match import runtime  # noqa: E402
 from flowverify.match.api import FlowMatchNet  # noqa: E402
 from flowverify.verify.config import VerifyConfig  # noqa: E402
@@ -243,11 +244,27 @@ def test_the_engines_and_the_service_carry_the_runtime(cache, world):
 
 @pytest.mark.parametrize("name", ["onnx", "openvino"])
 def test_the_detector_on_the_runtime_finds_what_torch_finds(cache, world, name):
+    from flowverify.detect.api import Detector
     from flowverify.engine.jobs import DetectSpec
 
     _needs(name)
     root, _ = world
     scene = cv2.cvtColor(cv2.imread(str(root / "scene.png")), cv2.COLOR_BGR2RGB)
+    objects = load_objects(load_templates(root / "objects.json"), root)
+
+    def detect(runtime, precision):
+        detector = Detector.from_pretrained(runtime=runtime, top_k=20, precision=precision)
+        detector.enroll(objects)
+        return detector.detect(scene)
+
+    # float32: only the encoders' last bits differ, so the boxes agree to a hundredth of a pixel
+    a, b = detect("torch", "float32"), detect(name, "float32")
+    assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
+    assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.01  # px
+    assert np.abs(a.scores - b.scores).max() < 1e-5
+    # the default (the engine's recipe): where the CPU multiplies bfloat16 natively the similarity
+    # products and the heads' and refiner's layers are bfloat16 (8 bits of mantissa), so a last-bit
+    # difference of the features can move a refined box by a few hundredths of its size
     found = {
         r: DetectSpec(str(root / "objects.json"), top_k=20, threads=1, runtime=r)
         .build()
@@ -256,10 +273,8 @@ def test_the_detector_on_the_runtime_finds_what_torch_finds(cache, world, name):
     }
     a, b = found["torch"], found[name]
     assert len(a) == len(b) > 0 and (a.category_ids == b.category_ids).all()
-    # the encoders' features differ in their last bits; where the similarity products are in
-    # bfloat16 (the default on CPUs that multiply it natively) such a difference can round a
-    # template-to-scene product differently (by up to 2**-8), so the boxes agree to 0.1 px
-    assert np.abs(a.boxes_xywh - b.boxes_xywh).max() < 0.1  # px
+    overlap = [iou_xywh(p, q) for p, q in zip(a.boxes_xywh, b.boxes_xywh, strict=True)]
+    assert min(overlap) > 0.95
     assert np.abs(a.scores - b.scores).max() < 1e-3
 
 

@@ -5,8 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from flowverify.cli.options import add_data_option, add_scales_option, int_range, positive_int
-from flowverify.detect import PRECISIONS
+from flowverify.cli.options import (
+    add_data_option,
+    add_precision_option,
+    add_scales_option,
+    int_range,
+    positive_int,
+)
 from flowverify.formats.atomic import write_text_atomic
 from flowverify.formats.outputs import check_outputs
 from flowverify.progress import SplitBars
@@ -182,13 +187,7 @@ def register(sub) -> None:
         "--weights",
         help="detector weights (a shipped name or a file; default: the shipped default)",
     )
-    p.add_argument(
-        "--precision",
-        choices=PRECISIONS,
-        default="auto",
-        help="the dtype of the detector's similarity products (auto: bfloat16 where the CPU "
-        "multiplies it natively, float32 elsewhere; float32: the exact products)",
-    )
+    add_precision_option(p)
     add_data_option(p)
     p.set_defaults(func=cmd_bench_lmo)
     p = bench.add_parser(

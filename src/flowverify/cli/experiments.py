@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from flowverify.cli.options import add_data_option, int_range
+from flowverify.cli.options import add_data_option, add_precision_option, int_range
 from flowverify.experiments.config import ExperimentConfig
 from flowverify.experiments.report import console_summary
 from flowverify.experiments.runner import run_experiment
@@ -12,7 +12,9 @@ from flowverify.formats.outputs import check_outputs
 def cmd_demo(args) -> int:
     check_outputs(work_dirs=[args.out])
     shift = None if args.shift == "none" else args.shift
-    config = ExperimentConfig.for_preset(args.preset, jobs=args.jobs, shift=shift)
+    config = ExperimentConfig.for_preset(
+        args.preset, jobs=args.jobs, shift=shift, detector_precision=args.precision
+    )
     print(console_summary(run_experiment(config, args.out, args.data), args.out), end="")
     return 0
 
@@ -41,6 +43,7 @@ def register(sub) -> None:
         "--shift realistic) or both (the default: every choice is then measured on shifted and "
         "unshifted test splits)",
     )
+    add_precision_option(p)
     add_data_option(p)
     p.set_defaults(func=cmd_demo)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from flowverify.detect import SCENE_SCALES
+from flowverify.detect import PRECISIONS, SCENE_SCALES
 from flowverify.engine import make_engine
 from flowverify.errors import InputError
 from flowverify.evaluate import EvalConfig
@@ -310,6 +310,18 @@ def report_skipped(skipped) -> None:
 
     for image_id, reason in skipped:
         print(f"skipped image {image_id!r}: {reason}", file=sys.stderr)
+
+
+def add_precision_option(parser) -> None:
+    """``--precision``: the dtype of the detector's similarity products (Detector's setting)."""
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="the dtype of the detector's similarity products (auto: bfloat16 where the CPU "
+        "multiplies it natively, float32 elsewhere; float32: the exact products, the same on "
+        "every CPU to float rounding)",
+    )
 
 
 def add_scales_option(parser) -> None:

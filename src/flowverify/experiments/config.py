@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import MISSING, asdict, dataclass, field, fields
 
-from flowverify.detect import DEFAULT_WEIGHTS
+from flowverify.detect import DEFAULT_WEIGHTS, PRECISIONS
 from flowverify.errors import InputError
 from flowverify.formats.atomic import read_json
 from flowverify.formats.schema import bool_value, int_value, real_value, str_value
@@ -36,6 +36,9 @@ class ExperimentConfig:
     ``combiner_features``: the verification probability's features
     (:mod:`flowverify.verify.probability`), fitted on the val split of ``combiner_source``
     (a family's label: ``eth80-shifted`` is eth80's shifted variant) for ``OUT/probability.json``.
+    ``detector_precision``: the detector's similarity products (``"auto"``: bfloat16 where the
+    CPU multiplies it natively, so the detections, and every table after them, depend on the
+    CPU; ``"float32"``: the same detections on every CPU).
     """
 
     preset: str = "small"
@@ -44,6 +47,7 @@ class ExperimentConfig:
     seed: int = 0
     top_k: int = 10
     detector_weights: str = DEFAULT_WEIGHTS
+    detector_precision: str = "auto"  # the detector's similarity products (Detector's precision)
     flow_weights: dict = field(
         default_factory=lambda: {"synthetic": "flowmatchnet-s2c", "eth80": "flowmatchnet-s2c"}
     )
@@ -91,6 +95,15 @@ class ExperimentConfig:
         int_value(self.seed, "'seed'", path, lo=0, hi=2**32 - 1)
         int_value(self.top_k, "'top_k'", path, lo=1, hi=10_000)
         str_value(self.detector_weights, "'detector_weights'", path)
+        if (
+            not isinstance(self.detector_precision, str)
+            or self.detector_precision not in PRECISIONS
+        ):
+            raise InputError(
+                f"'detector_precision' must be one of {PRECISIONS}, "
+                f"got {self.detector_precision!r:.40}",
+                path,
+            )
         if not isinstance(self.flow_weights, dict):
             raise InputError("'flow_weights' must be an object {family: weights}", path)
         for family, weights in self.flow_weights.items():

@@ -287,17 +287,21 @@ def run_dreambooth(data: Path, out: Path) -> Path:
     return out
 
 
-def real_section(top_k: int | None, jobs: int, out: Path, data: Path) -> dict | None:
+def real_section(
+    top_k: int | None, jobs: int, out: Path, data: Path, precision: str = "auto"
+) -> dict | None:
     """The demo's real photos' section: LM-O's test half at ``top_k`` boxes per photo, its
-    stages under ``OUT/real/lmo``; None when ``top_k`` is None or the data has no LM-O."""
+    stages under ``OUT/real/lmo`` (the detector's similarity products: ``precision``); None
+    when ``top_k`` is None or the data has no LM-O."""
 
     if top_k is None or not (data / "lmo").is_dir():
         return None
     k, folder = top_k, out / "real" / "lmo"
     stage = folder / f"test-top{k}"
-    if (stage / "detections.json").exists() and stage_detector(stage) != detector_record():
+    wanted = detector_record(precision=precision)
+    if (stage / "detections.json").exists() and stage_detector(stage) != wanted:
         shutil.rmtree(stage)  # made with another detector: the demo makes it again
-    bench = run_lmo(data, folder, k, ("test",), jobs)
+    bench = run_lmo(data, folder, k, ("test",), jobs, precision=precision)
     split = load_split(bench / "test" / "gt.json", folder / f"test-top{k}")
     rows = methods(split, {"absolute-2026": Absolute})
     text = (

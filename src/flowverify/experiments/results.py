@@ -3,8 +3,12 @@
 
 from __future__ import annotations
 
+import platform
 from dataclasses import dataclass, fields, is_dataclass
 
+import numpy as np
+
+from flowverify import __version__
 from flowverify.evaluate.analysis import Claim, FalsePositives, PassRate
 from flowverify.evaluate.search import Accepted
 
@@ -128,3 +132,23 @@ def _json(obj):
     if isinstance(obj, list):
         return [_json(v) for v in obj]
     return obj
+
+
+def run_versions(precision: str = "auto") -> dict:
+    """``ExperimentResult.versions``: the software, the machine, and the dtype of the detector's
+    similarity products that ``precision`` gives on this CPU (the one setting whose result
+    depends on the CPU)."""
+    import cv2
+    import torch  # lazy: this module is loaded by `flowverify --help`
+
+    from flowverify.detect.model import similarity_name
+
+    return {
+        "flowverify": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "machine": platform.machine(),
+        "detector_similarity": similarity_name(precision),
+    }

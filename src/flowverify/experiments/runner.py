@@ -8,14 +8,13 @@ and the figures under ``OUT/figures``; the per-family detections and score files
 
 from __future__ import annotations
 
-import platform
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from flowverify import __version__, memory
+from flowverify import memory
 from flowverify.errors import InputError
 from flowverify.evaluate import CocoEvaluator
 from flowverify.evaluate.analysis import false_positives, paper_claims, pass_rates
@@ -47,6 +46,7 @@ from flowverify.experiments.results import (
     Transfer,
     TransferRow,
     ViewpointRow,
+    run_versions,
 )
 from flowverify.formats.atomic import write_json_atomic
 from flowverify.io import read_image
@@ -456,20 +456,6 @@ def _qualitative(
     return out
 
 
-def _versions() -> dict:
-    import cv2
-    import torch  # lazy: this module is loaded by `flowverify --help`
-
-    return {
-        "flowverify": __version__,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
-        "machine": platform.machine(),
-    }
-
-
 def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) -> ExperimentResult:
     """Run every family; write ``summary.json`` and ``report.md`` under ``out``."""
     out, data = Path(out), Path(data)
@@ -482,7 +468,7 @@ def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) 
             families[label], tuning[label] = run_family(variant, family, out, data)
     transfer = _transfer(config, tuning, out)
     probability = _probability(config, tuning, out)
-    real = real_section(config.real_top_k, config.jobs, out, data)
+    real = real_section(config.real_top_k, config.jobs, out, data, config.detector_precision)
     wall = time.perf_counter() - t0
     result = ExperimentResult(
         config.to_json(),
@@ -490,7 +476,7 @@ def run_experiment(config: ExperimentConfig, out: str | Path, data: str | Path) 
         transfer,
         wall,
         memory.peak_mb(),
-        _versions(),
+        run_versions(config.detector_precision),
         probability,
         real,
     )

@@ -143,7 +143,8 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
     dets_path = out / "detections.json"
     stamp_path = out / "detect_timing.json"
     # the detector's scene passes, weights and similarity dtype, its top k and the benchmark
-    stamp = {**detector_record(weights=config.detector_weights), "top_k": config.top_k}
+    record = detector_record(weights=config.detector_weights, precision=config.detector_precision)
+    stamp = {**record, "top_k": config.top_k}
     stamp["bench"] = str(bench)
     gt_path = bench / split / "gt.json"
     if not _fresh(stamp_path, stamp):
@@ -153,7 +154,9 @@ def detect_split(config: ExperimentConfig, bench: Path, split: str, out: Path, o
         from flowverify.detect.batch import detect_images
 
         torch.set_num_threads(config.jobs)
-        detector = Detector.from_pretrained(config.detector_weights, top_k=config.top_k)
+        detector = Detector.from_pretrained(
+            config.detector_weights, top_k=config.top_k, precision=config.detector_precision
+        )
         detector.enroll(objects)
         images = read_json(gt_path)["images"]
         print(f"detect {bench.name} {split}: {len(images)} images, {len(objects)} objects")

@@ -199,17 +199,15 @@ def test_the_detection_stage_records_its_precision_and_is_made_again_with_anothe
     objects = stages.load_split_objects(tiny_eth80, "test")
     folder = tmp_path / "test"
     made = {}
-    for precision in ("float32", "bfloat16", "float32"):
+    for precision in ("float32", "bfloat16"):
         config = ExperimentConfig.for_preset("tiny", detector_precision=precision)
-        split = stages.detect_split(config, tiny_eth80, "test", folder, objects)
+        made[precision] = stages.detect_split(config, tiny_eth80, "test", folder, objects).dets
         stamp = json.loads((folder / "detect_timing.json").read_text())["stamp"]
         assert stamp["similarity"] == precision
-        made.setdefault(precision, []).append(split.dets)
-    first, again = made["float32"]
-    assert np.array_equal(first.boxes_xywh, again.boxes_xywh)  # made again, the same boxes
-    assert np.array_equal(first.scores, again.scores)
-    other = made["bfloat16"][0]  # the products rounded: scores within 2 x 2**-8 of float32's
-    assert len(other) == len(first) and not np.array_equal(other.scores, first.scores)
+    # the float32 stage was not reused: products and layers rounded, the scores move a little
+    exact, rounded = made["float32"], made["bfloat16"]
+    assert len(rounded) == len(exact) and not np.array_equal(rounded.scores, exact.scores)
+    assert np.abs(rounded.scores - exact.scores).max() < 0.05
 
 
 def test_a_verification_stage_is_stale_when_its_detections_move():

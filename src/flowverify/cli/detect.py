@@ -63,7 +63,7 @@ def cmd_train_detector(args) -> int:
     from flowverify.detect.training.loop import DetectTrainConfig, train
 
     check_outputs(inputs=list(args.bench), work_dirs=[args.out])
-    caches = run_caches(args.out, args.bench)
+    caches = run_caches(args.out, args.bench, first=args.tune_from)
     config = DetectTrainConfig(
         steps=args.steps,
         batch=args.batch,
@@ -71,6 +71,7 @@ def cmd_train_detector(args) -> int:
         seed=args.seed,
         threads=args.threads,
         init=args.init,
+        tune_from=args.tune_from,
     )
     figures = train(config, args.out, caches)
     print(json.dumps({"run": args.out, "last": figures}))
@@ -81,12 +82,14 @@ def cmd_export_detector(args) -> int:
     # lazy: training loads torch, too heavy for `flowverify --help`
     from flowverify.detect.training.cache import run_caches
     from flowverify.detect.training.export import export_detector
+    from flowverify.io import load_checkpoint
 
     check_outputs(inputs=[args.checkpoint], files=[args.output])
-    caches = run_caches(Path(args.checkpoint).parent) if args.rescore else []
+    first = load_checkpoint(args.checkpoint)["config"].get("tune_from")
+    caches = run_caches(Path(args.checkpoint).parent, first=first) if args.rescore else []
     if args.rescore and not caches:
         raise InputError("no feature caches beside the checkpoint", args.checkpoint)
-    path, meta = export_detector(args.checkpoint, args.output, caches)
+    path, meta = export_detector(args.checkpoint, args.output, caches, args.base)
     print(f"wrote {path}: {json.dumps(meta)}")
     return 0
 
@@ -186,6 +189,12 @@ def register(sub) -> None:
     p.add_argument(
         "--init", help="fine-tune from these detector weights (a shipped name or a file)"
     )
+    p.add_argument(
+        "--tune-from",
+        type=int_range(1, 10),
+        help="also fine-tune the frozen encoder's blocks from this one to its last (10); the "
+        "cache then holds the block's input (RUN/cache-fromN)",
+    )
     p.set_defaults(func=cmd_train_detector)
 
     p = sub.add_parser("export-detector", help="write a training checkpoint as shipped weights")
@@ -197,6 +206,11 @@ def register(sub) -> None:
         "--rescore",
         action="store_true",
         help="fit the box re-scoring on the run's cached training scenes (RUN/cache)",
+    )
+    p.add_argument(
+        "--base",
+        help="keep these detector weights' box refiner, and their re-scoring unless --rescore "
+        "(a shipped name or a file)",
     )
     p.set_defaults(func=cmd_export_detector)
 

@@ -4,6 +4,10 @@ the adapter to supervision."""
 # The shipped weights a user gets without --weights: detector-s3 (detector-s2's heads with the box
 # refiner, which refits every kept box from the object's stride-8 template similarity) ranked
 # better on LM-O val and on every family's val split (weights/MODEL_CARD.md).
+# detector-s4 (its heads and the encoder's blocks 8-10 fine-tuned) ranks better on every val and
+# test split, but on two of the tests' example scenes its best box is refused where detector-s3's
+# is accepted (its refiner and re-scoring were fitted on the frozen encoder's maps and not
+# refitted): opt-in (--weights detector-s4) until they are.
 DEFAULT_WEIGHTS = "detector-s3"
 # The scene passes a user gets without --scales (fractions of the 960-px scene). One pass at 1.25
 # times the size, chosen on LM-O val among 1.0, 1.2, 1.25, 1.3 and 1.5: against 1.2 (the default

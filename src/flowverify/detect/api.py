@@ -67,6 +67,9 @@ WEIGHTS = {
     "detector-s1": "detector_s1.pt",
     "detector-s2": "detector_s2.pt",
     "detector-s3": "detector_s3.pt",  # detector-s2 with the box refiner
+    # detector-s3 with the encoder's blocks 8-10 and the heads fine-tuned on shifted and plain
+    # training scenes (train-detector --tune-from 8)
+    "detector-s4": "detector_s4.pt",
 }
 # the boxes refitted per scene pass, as a multiple of top_k (the best before refitting): on LM-O
 # val the image's best 100 were the same as with every box refitted (the model card)
@@ -91,6 +94,7 @@ class Detector:
         rotations: tuple[int, ...] = (0,),
         scales: tuple[float, ...] = SCENE_SCALES,
         precision: str = "auto",
+        tuned_encoder: dict | None = None,
     ):
         """``runtime``: where the encoder runs, "torch", "onnx" or "openvino" (None:
         :func:`flowverify.match.runtime.resolve`, ONNX Runtime where the ``runtime`` extra is
@@ -99,7 +103,9 @@ class Detector:
         the 960-px scene): see the module's docstring. ``precision``: the dtype of the
         template-to-scene similarity products and of the heads' and the refiner's layers
         (:func:`flowverify.detect.model.similarity_dtype`; "auto": bfloat16 where the CPU
-        multiplies it natively, "float32" for the exact arithmetic)."""
+        multiplies it natively, "float32" for the exact arithmetic). ``tuned_encoder``: the encoder's
+        last blocks fine-tuned (weights that carry an ``encoder``, :func:`flowverify.detect.
+        features.load_tuned`)."""
         if not rotations or any(r % 90 for r in rotations):
             raise InputError(f"rotations must be multiples of 90 degrees, got {rotations}")
         if not scales or any(not 0.1 <= s <= 2 for s in scales):
@@ -114,7 +120,7 @@ class Detector:
         for module in (self.head, self.refiner):
             if module is not None:
                 module.compute_dtype = self.dtype
-        self.encoder = Encoder()
+        self.encoder = Encoder(tuned=tuned_encoder)
         self.runtime = resolve(runtime, "detector")
         if self.runtime != "torch":
             self.encoder.graph = encoder_graph(self.encoder, self.runtime)
@@ -136,7 +142,7 @@ class Detector:
         if state.get("refine"):
             refiner = BoxRefiner(RefineConfig(**state["refine"]["config"]))
             refiner.load_state_dict(state["refine"]["model"])
-        return cls(head, rescorer, refiner, **kwargs)
+        return cls(head, rescorer, refiner, tuned_encoder=state.get("encoder"), **kwargs)
 
     @property
     def enrolled(self) -> list[int]:
@@ -349,14 +355,29 @@ def rotated(images: list, masks: list, rotations: tuple[int, ...]) -> tuple[list
     return out_images, out_masks
 
 
-ENCODER_WEIGHTS = "efficientnet-lite0"  # the encoder graph's weights (ImageNet, frozen)
+ENCODER_WEIGHTS = "efficientnet-lite0"  # the encoder graph's weights (tuned blocks: a suffix)
+
+
+def state_digest(state: dict) -> str:
+    """A sha256 of a state dict's names and values (float32 bytes)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for key in sorted(state):
+        digest.update(key.encode())
+        digest.update(state[key].detach().float().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def encoder_graph(encoder: Encoder, runtime: str) -> Graph:
     """The detector's encoder as an exported graph on ``runtime``, built on first use."""
 
-    def build(folder):
-        export(encoder, "detector", folder, ENCODER_WEIGHTS, None)
+    name = ENCODER_WEIGHTS
+    if encoder.tuned is not None:  # the graph of these tuned blocks, cached apart
+        name = f"{name}-tuned-{state_digest(encoder.tuned['model'])[:16]}"
 
-    folder = cached_export("detector", build, ENCODER_WEIGHTS, None)
+    def build(folder):
+        export(encoder, "detector", folder, name, None)
+
+    folder = cached_export("detector", build, name, None)
     return Graph(folder / read_manifest(folder)["graphs"]["encoder"]["file"], runtime)

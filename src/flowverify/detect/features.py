@@ -1,4 +1,5 @@
-"""The detector's frozen encoder: scene and template features (shared by training and use)."""
+"""The detector's encoder: scene and template features (shared by training and use); the
+ImageNet blocks, and the last ones fine-tuned where detector weights carry them."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from torch.nn import functional as F
 
 from flowverify.detect.model import STRIDE, TEMPLATE_SCALES
 from flowverify.detect.refine import TAP
+from flowverify.errors import InputError
 from flowverify.match.backbone import EfficientNetLite0, normalise
 from flowverify.match.flowmatchnet import LAST_S16
 from flowverify.memory import tune_allocator
@@ -17,15 +19,20 @@ SCENE_LONG_SIDE = 960  # the training scenes' size; other images are resized to 
 
 
 class Encoder:
-    """EfficientNet-Lite0 (ImageNet weights, frozen) to stride 16, in PyTorch or (``graph``, a
+    """EfficientNet-Lite0 (ImageNet weights, not trained here) to stride 16, in PyTorch or (``graph``, a
     :class:`flowverify.match.runtime.Graph` of :mod:`flowverify.match.onnx_export`'s detector
-    encoder) on ONNX Runtime or OpenVINO."""
+    encoder) on ONNX Runtime or OpenVINO. ``tuned``: the last blocks fine-tuned
+    (:func:`load_tuned`'s ``{"first", "model"}``, from detector weights); ``blocks``: run only
+    the stem and the first ``blocks`` blocks (the input of a fine-tuning run's first block)."""
 
-    def __init__(self, graph=None):
+    def __init__(self, graph=None, tuned: dict | None = None, blocks: int = LAST_S16 + 1):
         tune_allocator()  # (flowverify.memory: page faults cost a quarter of a scene's time)
         # frozen: batch norms folded into the convolutions (the same features, a quarter faster)
-        self.net = EfficientNetLite0.pretrained(num_blocks=LAST_S16 + 1, head=False)
+        self.net = EfficientNetLite0.pretrained(num_blocks=blocks, head=False)
         self.net.fold_batchnorm()
+        self.tuned = tuned
+        if tuned is not None:
+            load_tuned(self.net, tuned)
         self.graph = graph
 
     @torch.no_grad()
@@ -36,6 +43,16 @@ class Encoder:
         if self.graph is not None:
             return self.graph(normalise(rgb))[-1]
         return self.net.features(normalise(rgb))[-1]
+
+    @torch.no_grad()
+    def rest(self, feat: torch.Tensor) -> torch.Tensor:
+        """The tuned blocks run on their input (a fine-tuning run's cached features) ->
+        ``[B x 112 x h x w]``; without tuned blocks, ``feat`` as it is."""
+        if self.tuned is None:
+            return feat
+        for block in self.net._blocks[int(self.tuned["first"]) :]:
+            feat = block(feat)
+        return feat
 
     @torch.no_grad()
     def both(self, rgb: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -78,6 +95,34 @@ class Encoder:
             feats.append(f16)
             cells.append(F.avg_pool2d(mk, STRIDE)[:, 0])
         return (feats, cells, feats8, cells8) if stride8 else (feats, cells)
+
+
+def tunable_blocks(first: int) -> torch.nn.ModuleList:
+    """The ImageNet encoder's blocks ``first`` .. ``LAST_S16`` with their batch norms folded
+    (convolutions with biases, nothing left whose statistics train mode would change), to
+    fine-tune."""
+    if not 0 < first <= LAST_S16:
+        raise InputError(f"the first tuned block must lie in 1..{LAST_S16}, got {first}")
+    net = EfficientNetLite0.pretrained(num_blocks=LAST_S16 + 1, head=False).fold_batchnorm()
+    blocks = torch.nn.ModuleList(net._blocks[first:])
+    for p in blocks.parameters():
+        p.requires_grad_(True)
+    return blocks.train()
+
+
+def load_tuned(net: EfficientNetLite0, tuned: dict) -> None:
+    """Replace ``net``'s (folded) blocks from ``tuned["first"]`` on by ``tuned["model"]``, the
+    state of :func:`tunable_blocks`' module list."""
+    first = int(tuned["first"])
+    if first + _count(tuned["model"]) != len(net._blocks):
+        raise InputError(
+            f"tuned encoder blocks {first}.. do not fit an encoder of {len(net._blocks)} blocks"
+        )
+    torch.nn.ModuleList(net._blocks[first:]).load_state_dict(tuned["model"])
+
+
+def _count(state: dict) -> int:
+    return 1 + max(int(k.split(".", 1)[0]) for k in state)
 
 
 def _square(image: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,9 +1,9 @@
 """The one-shot detector's network (TDID-style, anchor-free heads).
 
-A frozen ImageNet-pretrained EfficientNet-Lite0 (blocks 0..10, stride 16, the same truncation
-as FlowMatchNet's encoder) encodes the scene once and every template viewpoint of every
-enrolled object once (at three scales: 192, 96 and 48 px, since an object may appear at any
-size). A shared 1x1 projection maps both to a matching space. For one query object and every
+An ImageNet-pretrained EfficientNet-Lite0 (blocks 0..10, stride 16, the same truncation
+as FlowMatchNet's encoder; in ``detector-s4`` blocks 8-10 fine-tuned with the heads) encodes
+the scene once and every template viewpoint of every enrolled object once (at three scales:
+192, 96 and 48 px, since an object may appear at any size). A shared 1x1 projection maps both to a matching space. For one query object and every
 scene cell the head sees:
 
 * ``part``: the best cosine similarity of the cell with any masked template cell of any view

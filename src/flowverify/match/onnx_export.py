@@ -248,13 +248,17 @@ def _detector_graphs(encoder, out: Path) -> dict:
 
 def weight_files(model: str, weights_name: str, weights_path: str | None) -> dict[str, str]:
     """``{file name: sha256}`` of every PyTorch weights file the model's graphs come from (the
-    detector's encoder is the ImageNet EfficientNet-Lite0 checkpoint alone)."""
+    detector's encoder is the ImageNet EfficientNet-Lite0 checkpoint, and its fine-tuned blocks
+    where the detector weights carry them)."""
     files = [pretrained_path()]
     if model == "flowmatchnet":
         files.append(weights_path)
         if weights_name in HEADS:
             files.append(str(resources.files("flowverify.match") / "weights" / HEADS[weights_name]))
-    return {Path(f).name: sha256_file(f) for f in files}
+    hashes = {Path(f).name: sha256_file(f) for f in files}
+    if model == "detector" and "-tuned-" in weights_name:
+        hashes["tuned blocks"] = weights_name  # their digest is in the name (detect.api)
+    return hashes
 
 
 def export(target, model: str, out: str | os.PathLike, weights_name: str, weights_path) -> dict:

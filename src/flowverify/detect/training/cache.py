@@ -28,11 +28,19 @@ def truth_boxes(gt: dict) -> dict:
     return boxes
 
 
-def build(bench: str | Path, out: str | Path, split: str = "train", progress: bool = True) -> Path:
-    """Encode a benchmark split's scenes and templates into ``out``; return ``out``."""
+def build(
+    bench: str | Path,
+    out: str | Path,
+    split: str = "train",
+    progress: bool = True,
+    first: int | None = None,
+) -> Path:
+    """Encode a benchmark split's scenes and templates into ``out``; return ``out``. With
+    ``first``, the features are the input of the encoder's block ``first`` (a run that
+    fine-tunes the blocks from there), not its last block's output."""
     bench, out = Path(bench), Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    enc = Encoder()
+    enc = Encoder() if first is None else Encoder(blocks=first)
     gt = read_json(bench / split / "gt.json")
     images = gt["images"]
     boxes = truth_boxes(gt)
@@ -91,16 +99,19 @@ class Cache:
         self.groups = groups
 
 
-def run_caches(run: str | Path, benches: list[str | Path] | None = None) -> list[Cache]:
-    """The feature caches of a training run (``RUN/cache/<bench name>``): with ``benches``,
-    built where missing; without, the ones already there."""
-    root = Path(run) / "cache"
+def run_caches(
+    run: str | Path, benches: list[str | Path] | None = None, first: int | None = None
+) -> list[Cache]:
+    """The feature caches of a training run (``RUN/cache/<bench name>``; with ``first``, the
+    input of the encoder's block ``first``, ``RUN/cache-from<first>/<bench name>``): with
+    ``benches``, built where missing; without, the ones already there."""
+    root = Path(run) / ("cache" if first is None else f"cache-from{first}")
     if benches is None:
         return [Cache(p.parent) for p in sorted(root.glob("*/scenes.json"))]
     caches = []
     for bench in benches:
         folder = root / Path(bench).name
         if not (folder / "scenes.json").exists():
-            build(bench, folder)
+            build(bench, folder, first=first)
         caches.append(Cache(folder))
     return caches

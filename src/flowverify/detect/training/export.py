@@ -7,7 +7,7 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
-from flowverify.detect.api import Detector
+from flowverify.detect.api import Detector, weights_state
 from flowverify.detect.model import DetectorConfig, DetectorHead
 from flowverify.detect.training.rescore_fit import fit_rescorer
 from flowverify.formats.atomic import torch_save_atomic
@@ -15,13 +15,23 @@ from flowverify.io import load_checkpoint
 
 
 def export_detector(
-    checkpoint: str | os.PathLike, out: str | os.PathLike, caches: list | None = None
+    checkpoint: str | os.PathLike,
+    out: str | os.PathLike,
+    caches: list | None = None,
+    base: str | os.PathLike | None = None,
 ) -> tuple[Path, dict]:
-    """Write ``{"model", "config", "rescore", "meta"}`` (float32) atomically; with training
-    ``caches``, fit the re-scoring on them first. Returns the path and the meta."""
+    """Write ``{"model", "config", "rescore", "meta"}`` (float32; and ``"encoder"``, the tuned
+    blocks, from a run with ``tune_from``) atomically; with training ``caches``, fit the
+    re-scoring on them first. With ``base`` (detector weights, a name or a file), its re-scoring
+    (unless refitted) and box refiner are kept. Returns the path and the meta."""
     state = load_checkpoint(checkpoint)
     cfg = state["config"]
     model = {k: v.float() for k, v in state["model"].items()}
+    encoder = None
+    if cfg.get("tune_from") is not None:
+        blocks = {k.removeprefix("blocks."): v for k, v in model.items() if k.startswith("blocks.")}
+        encoder = {"first": int(cfg["tune_from"]), "model": blocks}
+        model = {k.removeprefix("head."): v for k, v in model.items() if k.startswith("head.")}
     meta = {
         "steps": int(state["step"]),
         "train_seconds": float(state["elapsed"]),
@@ -29,17 +39,23 @@ def export_detector(
         "queries": cfg["queries"],
         "seed": cfg["seed"],
     }
-    rescore = None
+    shipped = {} if base is None else dict(weights_state(base))
+    rescore = shipped.get("rescore")
     if caches:
         head = DetectorHead(DetectorConfig())
         head.load_state_dict(model)
-        rescorer, stats = fit_rescorer(Detector(head), caches, seed=cfg["seed"])
+        detector = Detector(head, runtime="torch", tuned_encoder=encoder)
+        rescorer, stats = fit_rescorer(detector, caches, seed=cfg["seed"])
         rescore = rescorer.to_json()
         meta["rescore_fit"] = stats
-    path = torch_save_atomic(
-        {"model": model, "config": asdict(DetectorConfig()), "rescore": rescore, "meta": meta}, out
-    )
-    return path, meta
+    if base is not None:
+        meta["base"] = str(base)
+    state = {"model": model, "config": asdict(DetectorConfig()), "rescore": rescore, "meta": meta}
+    if shipped.get("refine"):
+        state["refine"] = shipped["refine"]
+    if encoder is not None:
+        state["encoder"] = encoder
+    return torch_save_atomic(state, out), meta
 
 
 def export_refiner(
@@ -47,7 +63,6 @@ def export_refiner(
 ) -> tuple[Path, dict]:
     """Write detector ``weights`` (a shipped name or a file) with the box refiner of a
     ``train-refiner`` checkpoint added, atomically. Returns the path and the refiner's meta."""
-    from flowverify.detect.api import weights_state
     from flowverify.detect.training.refine import refine_state
 
     state = dict(weights_state(weights))

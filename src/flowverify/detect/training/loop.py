@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from flowverify.detect.api import weights_state
+from flowverify.detect.features import tunable_blocks
 from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
@@ -39,20 +41,46 @@ class DetectTrainConfig:
     ckpt_every: int = 100
     log_every: int = 20
     init: str | None = None  # start from these detector weights (a name or a file), not at random
+    tune_from: int | None = (
+        None  # also fine-tune the encoder's blocks from this one on (None: frozen)
+    )
 
 
 def _lr(config: DetectTrainConfig, step: int) -> float:
     return cosine_lr(config.lr, config.warmup, config.steps, step)
 
 
-def sample(cache: Cache, rng: np.random.Generator, config: DetectTrainConfig) -> list[tuple]:
-    """One scene window and its queries: ``[(feat, query_id, boxes, crowd)]``."""
+class TunedHeads(nn.Module):
+    """The heads and, beside them, the encoder's blocks from ``first`` on (the run's model when
+    ``tune_from`` is set)."""
+
+    def __init__(self, first: int):
+        super().__init__()
+        self.head = DetectorHead(DetectorConfig())
+        self.blocks = tunable_blocks(first)
+        # the cells a window's edge reaches into through the blocks' depthwise convolutions
+        self.margin = sum(b._depthwise_conv.kernel_size[0] // 2 for b in self.blocks)
+
+    def encode(self, feat: torch.Tensor) -> torch.Tensor:
+        for block in self.blocks:
+            feat = block(feat)
+        return feat
+
+
+def sample(
+    cache: Cache, rng: np.random.Generator, config: DetectTrainConfig, margin: int = 0
+) -> tuple[torch.Tensor, tuple[int, int], list[tuple]]:
+    """One scene window and its queries: ``(feat, (dy, dx), [(query_id, boxes, crowd)])``. The
+    features reach up to ``margin`` cells beyond the window (where the scene has them); the
+    window starts ``(dy, dx)`` cells into them."""
     k = int(rng.integers(len(cache.boxes)))
     feat = cache.feats[k]
     _, h, w = feat.shape
     ch, cw = min(config.crop[0], h), min(config.crop[1], w)
     y0, x0 = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
-    window = torch.from_numpy(feat[:, y0 : y0 + ch, x0 : x0 + cw].astype(np.float32))
+    ya, xa = max(0, y0 - margin), max(0, x0 - margin)
+    yb, xb = min(h, y0 + ch + margin), min(w, x0 + cw + margin)
+    window = torch.from_numpy(feat[:, ya:yb, xa:xb].astype(np.float32))
     boxes = cache.boxes[k].copy()
     boxes[:, [1, 3]] -= x0 * STRIDE
     boxes[:, [2, 4]] -= y0 * STRIDE
@@ -78,13 +106,12 @@ def sample(cache: Cache, rng: np.random.Generator, config: DetectTrainConfig) ->
         mine = boxes[boxes[:, 0] == q]
         out.append(
             (
-                window,
                 q,
                 torch.from_numpy(mine[mine[:, 5] == 0, 1:5]),
                 torch.from_numpy(mine[mine[:, 5] == 1, 1:5]),
             )
         )
-    return out
+    return window, (y0 - ya, x0 - xa), out
 
 
 def _template_tensors(caches: list[Cache]) -> list[dict]:
@@ -102,7 +129,7 @@ def _template_tensors(caches: list[Cache]) -> list[dict]:
 
 
 def _batch_losses(
-    head: DetectorHead,
+    model: DetectorHead | TunedHeads,
     caches: list[Cache],
     templates: list[dict],
     config: DetectTrainConfig,
@@ -113,17 +140,25 @@ def _batch_losses(
     totals: dict = {"focal": 0.0, "box": 0.0, "centredness": 0.0}
     n_pos = 0
     query_cache: dict = {}
+    tuned = isinstance(model, TunedHeads)
+    head = model.head if tuned else model
     for i in range(config.batch):
         ci = (step * config.batch + i) % len(caches)
-        items = sample(caches[ci], rng, config)
+        window, (dy, dx), items = sample(caches[ci], rng, config, model.margin if tuned else 0)
         if not items:
             continue
-        unit, base = head.scene(items[0][0][None])
-        for _, q, _, _ in items:
+        if tuned:
+            ch, cw = min(config.crop[0], window.shape[1]), min(config.crop[1], window.shape[2])
+            window = model.encode(window[None])[0, :, dy : dy + ch, dx : dx + cw]
+        unit, base = head.scene(window[None])
+        for q, _, _ in items:
             if (ci, q) not in query_cache:
-                query_cache[(ci, q)] = head.query(*templates[ci][q])
-        raws = head(unit, base, [query_cache[(ci, q)] for _, q, _, _ in items])
-        for raw, (_, _, boxes, crowd) in zip(raws, items, strict=True):
+                feats, cells = templates[ci][q]
+                if tuned:
+                    feats = [model.encode(f) for f in feats]
+                query_cache[(ci, q)] = head.query(feats, cells)
+        raws = head(unit, base, [query_cache[(ci, q)] for q, _, _ in items])
+        for raw, (_, boxes, crowd) in zip(raws, items, strict=True):
             t = targets(boxes, crowd, raw.shape[1], raw.shape[2])
             parts = detection_loss(raw, t)
             n_pos += parts.pop("positives")
@@ -149,14 +184,18 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
     saved = asdict(config)
     saved["crop"] = list(saved["crop"])
     claim_run(run, saved)
-    head = DetectorHead(DetectorConfig())
-    opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=1e-4)
+    model = (
+        DetectorHead(DetectorConfig()) if config.tune_from is None else TunedHeads(config.tune_from)
+    )
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=1e-4)
     if not (run / "last.pt").exists() and config.init is not None:
-        head.load_state_dict(initial_weights(config.init))
+        (model if config.tune_from is None else model.head).load_state_dict(
+            initial_weights(config.init)
+        )
     templates = _template_tensors(caches)
 
     def loss_at(step: int) -> tuple[torch.Tensor, dict]:
-        totals, n_pos = _batch_losses(head, caches, templates, config, step)
+        totals, n_pos = _batch_losses(model, caches, templates, config, step)
         norm = max(n_pos, 1)
         loss = (totals["focal"] + totals["box"] + totals["centredness"]) / norm
         figures = {k: float(v.detach()) / norm for k, v in totals.items()}
@@ -164,7 +203,7 @@ def train(config: DetectTrainConfig, run_dir: str | os.PathLike, caches: list[Ca
 
     return run_steps(
         run,
-        head,
+        model,
         opt,
         saved,
         config.steps,

@@ -20,12 +20,13 @@ def collect(
     objects present and ``absent`` others (half of them look-alikes of a present object)."""
     import torch
 
+    finish = detector.encoder.rest  # the tuned blocks, where the cache holds their input
     for oid in cache.object_ids:
         t = cache.templates[oid]
-        detector.enroll_features(oid, t["feats"], t["cells"])
+        detector.enroll_features(oid, [finish(f.float()) for f in t["feats"]], t["cells"])
     xs, ys = [], []
     for k in scenes:
-        feat = torch.from_numpy(cache.feats[k].astype(np.float32))[None]
+        feat = finish(torch.from_numpy(cache.feats[k].astype(np.float32))[None])
         gt = cache.boxes[k]
         present = sorted(set(gt[:, 0].astype(int).tolist()))
         look = {o for p in present for o in cache.groups[cache.templates[p]["group"]]}

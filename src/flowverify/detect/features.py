@@ -50,9 +50,7 @@ class Encoder:
         ``[B x 112 x h x w]``; without tuned blocks, ``feat`` as it is."""
         if self.tuned is None:
             return feat
-        for block in self.net._blocks[int(self.tuned["first"]) :]:
-            feat = block(feat)
-        return feat
+        return run_blocks(self.net._blocks[int(self.tuned["first"]) :], feat)
 
     @torch.no_grad()
     def both(self, rgb: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,6 +106,13 @@ def tunable_blocks(first: int) -> torch.nn.ModuleList:
     for p in blocks.parameters():
         p.requires_grad_(True)
     return blocks.train()
+
+
+def run_blocks(blocks, feat: torch.Tensor) -> torch.Tensor:
+    """``feat`` through ``blocks`` in turn (the encoder's tuned blocks, in use and in training)."""
+    for block in blocks:
+        feat = block(feat)
+    return feat
 
 
 def load_tuned(net: EfficientNetLite0, tuned: dict) -> None:

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from flowverify.detect.api import weights_state
-from flowverify.detect.features import tunable_blocks
+from flowverify.detect.features import run_blocks, tunable_blocks
 from flowverify.detect.model import STRIDE, DetectorConfig, DetectorHead
 from flowverify.detect.training.cache import Cache
 from flowverify.detect.training.targets import detection_loss, targets
@@ -62,9 +62,7 @@ class TunedHeads(nn.Module):
         self.margin = sum(b._depthwise_conv.kernel_size[0] // 2 for b in self.blocks)
 
     def encode(self, feat: torch.Tensor) -> torch.Tensor:
-        for block in self.blocks:
-            feat = block(feat)
-        return feat
+        return run_blocks(self.blocks, feat)
 
 
 def sample(
